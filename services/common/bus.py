@@ -1,0 +1,38 @@
+"""The zenoh session from a service's bus flags, in one place (after zenoh-python's examples/common)."""
+
+from __future__ import annotations
+
+import json
+from typing import Iterator
+
+import zenoh
+
+from bus_schema import SchemaError
+
+
+def zenoh_config(mode: str = "peer", connect: list[str] | tuple = (), listen: list[str] | tuple = (),
+                 config_file: str | None = None, no_multicast_scouting: bool = False) -> zenoh.Config:
+    conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
+    conf.insert_json5("mode", json.dumps(mode))
+    if connect:
+        conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
+    if listen:
+        conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
+    if no_multicast_scouting:
+        conf.insert_json5("scouting/multicast/enabled", "false")
+    return conf
+
+
+def open_session(cfg) -> zenoh.Session:
+    """A session from any :class:`ServiceConfig` (or object with the same bus fields)."""
+    return zenoh.open(zenoh_config(cfg.mode, cfg.connect, cfg.listen, cfg.zenoh_config, cfg.no_multicast_scouting))
+
+
+def query_all(session: zenoh.Session, selector: str, timeout: float = 10.0) -> Iterator[bytes]:
+    """Every reply payload of a query, unconsolidated (the default keeps only the last reply per key,
+    which would drop all but one chunk of a chunked answer). Error replies raise SchemaError."""
+    for reply in session.get(selector, consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout):
+        if reply.ok is not None:
+            yield reply.ok.payload.to_bytes()
+        else:
+            raise SchemaError(f"query {selector}: error reply {reply.err.payload.to_bytes()[:200]!r}")

@@ -1,0 +1,157 @@
+"""Typed service configs: defaults in code, then environment variables, then command-line flags.
+
+A service's config is a dataclass deriving from :class:`ServiceConfig`; each field is declared with
+:func:`option` (default, one-line help with its reason). ``Cfg.from_args(argv)`` builds the
+argparse parser from the fields, so every field is a flag ``--field-name`` and an environment
+variable ``AEROTWIN_FIELD_NAME``, and ``Cfg.env_vars()`` lists the variables the service reads
+(compose.yaml is checked against it).
+
+The bus fields follow the zenoh examples: ``--mode``, ``--connect``, ``--listen``, ``--config``,
+``--no-multicast-scouting``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import socket
+import typing
+from dataclasses import dataclass, field
+from typing import Any, Sequence, TypeVar
+
+ENV_PREFIX = "AEROTWIN_"
+T = TypeVar("T", bound="ServiceConfig")
+
+
+def option(default: Any, help: str, *, choices: Sequence[Any] | None = None, flag: str | None = None,
+           env: str | None = None, positional: bool = False) -> Any:
+    """A config field: its default, its help (say why that default), optional choices and names."""
+    meta = {"help": help, "choices": choices, "flag": flag, "env": env, "positional": positional}
+    if isinstance(default, (list, dict)):
+        return field(default_factory=lambda: type(default)(default), metadata=meta)
+    return field(default=default, metadata=meta)
+
+
+def _env_name(f: dataclasses.Field) -> str:
+    return f.metadata.get("env") or ENV_PREFIX + f.name.upper()
+
+
+def _flag_name(f: dataclasses.Field) -> str:
+    return f.metadata.get("flag") or "--" + f.name.replace("_", "-")
+
+
+def _parse_bool(s: str) -> bool:
+    if s.strip().lower() in ("1", "true", "yes", "on"):
+        return True
+    if s.strip().lower() in ("0", "false", "no", "off", ""):
+        return False
+    raise ValueError(f"not a boolean: {s!r}")
+
+
+def _convert(tp: Any, raw: str) -> Any:
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if origin is typing.Union or str(origin) == "types.UnionType":  # Optional[X]
+        inner = [a for a in args if a is not type(None)][0]
+        return None if raw.strip().lower() in ("", "none", "null") else _convert(inner, raw)
+    if origin in (list, tuple):
+        inner = args[0] if args else str
+        parts = json.loads(raw) if raw.strip().startswith("[") else [p for p in raw.split(",") if p.strip()]
+        return [_convert(inner, str(p)) for p in parts]
+    if tp is bool:
+        return _parse_bool(raw)
+    if tp in (int, float, str):
+        return tp(raw)
+    raise TypeError(f"unsupported config type {tp}")
+
+
+@dataclass
+class ServiceConfig:
+    """The flags every service takes (DESIGN.md §3.4)."""
+
+    SERVICE: typing.ClassVar[str] = "service"
+
+    mode: str = option("peer", "zenoh mode: peer, client or router (the launcher runs services as clients of its router)",
+                       choices=("peer", "client", "router"))
+    connect: list[str] = option([], "zenoh endpoints to connect to, e.g. tcp/127.0.0.1:7447 (repeatable or comma-separated)")
+    listen: list[str] = option([], "zenoh endpoints to listen on (repeatable or comma-separated)")
+    zenoh_config: str | None = option(None, "a zenoh JSON5 config file; the flags above override it",
+                                      flag="--config", env="AEROTWIN_ZENOH_CONFIG")
+    no_multicast_scouting: bool = option(False, "disable zenoh multicast scouting (needed inside containers and in tests)")
+    instance: str = option("", "instance name in health keys; default: hostname-pid")
+    log_level: str = option("INFO", "logging level", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
+
+    # ------------------------------------------------------------------
+    @classmethod
+    def parser(cls, prog: str | None = None, description: str | None = None) -> argparse.ArgumentParser:
+        p = argparse.ArgumentParser(prog=prog or f"aerotwin {cls.SERVICE}", description=description or cls.__doc__,
+                                    formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        hints = typing.get_type_hints(cls)
+        for f in dataclasses.fields(cls):
+            tp = hints[f.name]
+            meta = f.metadata
+            help_ = f"{meta.get('help', '')} [env {_env_name(f)}]"
+            if meta.get("positional"):
+                p.add_argument(f.name, nargs="?", default=argparse.SUPPRESS, help=help_)
+                continue
+            flag = _flag_name(f)
+            if tp is bool:
+                p.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=argparse.SUPPRESS,
+                               help=help_)
+            elif typing.get_origin(tp) in (list, tuple):
+                p.add_argument(flag, dest=f.name, action="append", default=argparse.SUPPRESS, help=help_,
+                               metavar=f.name.upper())
+            else:
+                p.add_argument(flag, dest=f.name, type=lambda s, tp=tp: _convert(tp, s), default=argparse.SUPPRESS,
+                               choices=meta.get("choices"), help=help_, metavar=f.name.upper())
+        return p
+
+    @classmethod
+    def from_args(cls: type[T], argv: Sequence[str] | None = None, env: dict[str, str] | None = None,
+                  prog: str | None = None, description: str | None = None) -> T:
+        """Defaults in code, overridden by ``AEROTWIN_*`` environment variables, overridden by flags."""
+        env = os.environ if env is None else env
+        hints = typing.get_type_hints(cls)
+        values: dict[str, Any] = {}
+        parser = cls.parser(prog, description)
+        for f in dataclasses.fields(cls):
+            name = _env_name(f)
+            if name in env:
+                try:
+                    values[f.name] = _convert(hints[f.name], env[name])
+                except (ValueError, TypeError) as e:
+                    parser.error(f"environment variable {name}={env[name]!r}: {e}")
+                choices = f.metadata.get("choices")
+                if choices and values[f.name] not in choices:
+                    parser.error(f"environment variable {name}={env[name]!r}: not one of {list(choices)}")
+        ns = parser.parse_args(list(argv) if argv is not None else None)
+        for k, v in vars(ns).items():
+            if isinstance(v, list) and typing.get_origin(hints[k]) in (list, tuple):  # --x a,b --x c
+                v = [item for s in v for item in _convert(hints[k], s)] if v and isinstance(v[0], str) else v
+            values[k] = v
+        cfg = cls(**values)
+        if not cfg.instance:
+            cfg.instance = f"{socket.gethostname()}-{os.getpid()}".replace("/", "_")
+        return cfg
+
+    @classmethod
+    def env_vars(cls) -> set[str]:
+        return {_env_name(f) for f in dataclasses.fields(cls)}
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def bus_args(self) -> list[str]:
+        """The bus flags of this config, to hand on to a child process."""
+        out = ["--mode", self.mode]
+        for e in self.connect:
+            out += ["--connect", e]
+        for e in self.listen:
+            out += ["--listen", e]
+        if self.zenoh_config:
+            out += ["--config", self.zenoh_config]
+        if self.no_multicast_scouting:
+            out.append("--no-multicast-scouting")
+        return out

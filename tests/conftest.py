@@ -1,0 +1,88 @@
+"""Shared fixtures: the recorded data folder, and a real zenoh router on a free loopback port."""
+
+from __future__ import annotations
+
+import os
+import socket
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+if str(REPO) not in sys.path:
+    sys.path.insert(0, str(REPO))
+
+ARTIFACTS = Path(os.environ.get("AEROTWIN_ARTIFACTS", REPO / "artifacts"))
+
+
+def data_root() -> Path:
+    return Path(os.environ.get("AEROTWIN_DATA", REPO.parent / "shared" / "data"))
+
+
+@pytest.fixture(scope="session")
+def data_dir() -> Path:
+    """``$AEROTWIN_DATA`` (default ``../shared/data``); the test skips where it is absent."""
+    root = data_root()
+    if not root.is_dir():
+        pytest.skip(f"recorded data not found at {root} (set AEROTWIN_DATA)")
+    return root
+
+
+def need_data(*parts: str) -> Path:
+    """A file or folder under the data root, or skip the calling test with the reason."""
+    p = data_root().joinpath(*parts)
+    if not p.exists():
+        pytest.skip(f"recorded data {p} not found (set AEROTWIN_DATA)")
+    return p
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@pytest.fixture
+def zenoh_router():
+    """A zenoh router (Python session in router mode) on tcp/127.0.0.1:<free port>, multicast off.
+    Yields its endpoint; connect clients with ``client_session(endpoint)``."""
+    from services.common.bus import zenoh_config
+    import zenoh
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = zenoh.open(zenoh_config("router", listen=[endpoint], no_multicast_scouting=True))
+    try:
+        yield endpoint
+    finally:
+        router.close()
+
+
+def client_session(endpoint: str):
+    from services.common.bus import zenoh_config
+    import zenoh
+
+    return zenoh.open(zenoh_config("client", connect=[endpoint], no_multicast_scouting=True))
+
+
+def bus_argv(endpoint: str) -> list[str]:
+    """The flags that put a service on the test router."""
+    return ["--mode", "client", "--connect", endpoint, "--no-multicast-scouting"]
+
+
+def wait_for(pred, timeout: float = 10.0, period: float = 0.05, what: str = "condition"):
+    """Poll ``pred()`` until truthy; fail the test with ``what`` after ``timeout`` seconds."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        v = pred()
+        if v:
+            return v
+        time.sleep(period)
+    pytest.fail(f"timed out after {timeout}s waiting for {what}")
+
+
+@pytest.fixture
+def artifacts_dir() -> Path:
+    ARTIFACTS.mkdir(parents=True, exist_ok=True)
+    return ARTIFACTS
