@@ -1,0 +1,38 @@
+"""``python -m bus_schema.doc``: the field tables of bus_schema/README.md, from the message classes."""
+
+from __future__ import annotations
+
+import dataclasses
+
+from .messages import MESSAGE_TYPES, Spec
+
+_WIRE = {"float": "float64", "int": "int", "bool": "bool", "str": "str", "geo": "[float64 ×3]",
+         "map": "map str → number/str"}
+
+
+def _type(spec: Spec) -> str:
+    if spec.wire == "array":
+        shape = ", ".join("*" if s is None else str(s) for s in spec.shape)
+        return f"array `{spec.dtype}` [{shape}]"
+    return _WIRE[spec.wire]
+
+
+def tables() -> str:
+    out = []
+    for kind, cls in MESSAGE_TYPES.items():
+        out.append(f"### `{kind}` — {cls.__name__}\n\n{(cls.__doc__ or '').strip()}\n")
+        out.append("| field | type | unit | frame | required | meaning |")
+        out.append("|---|---|---|---|---|---|")
+        out.append("| `v` | int | | | yes | schema version (1) |")
+        out.append(f"| `kind` | str | | | yes | `\"{kind}\"` |")
+        for f in dataclasses.fields(cls):
+            spec: Spec = f.metadata["spec"]
+            required = "no" if (spec.optional or f.default is not dataclasses.MISSING
+                                or f.default_factory is not dataclasses.MISSING) else "yes"
+            out.append(f"| `{f.name}` | {_type(spec)} | {spec.unit} | {spec.frame} | {required} | {spec.doc} |")
+        out.append("")
+    return "\n".join(out)
+
+
+if __name__ == "__main__":
+    print(tables())

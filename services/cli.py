@@ -1,0 +1,64 @@
+"""``aerotwin``: one console script, a subcommand per service and tool.
+
+Each subcommand is a ``main(argv) -> int`` somewhere in ``services``; it is imported only when it
+runs, so ``aerotwin --help`` and every ``aerotwin X --help`` stay fast.
+"""
+
+from __future__ import annotations
+
+import importlib
+import sys
+
+# name -> (module:function, one line of help)
+COMMANDS: dict[str, tuple[str, str]] = {
+    "up": ("services.launcher:main", "run the whole stack locally (router + every service) and open the live twin"),
+    "router": ("services.common.router:main", "run a zenoh router (a Python session in router mode)"),
+    "sim": ("services.sim.__main__:main", "simulated drone: pybullet city, LiDAR, telemetry (lock-step or free)"),
+    "processor": ("services.processor.__main__:main", "Kalman smoothing, novelty filter, reward and maps, the map store"),
+    "trainer": ("services.trainer.__main__:main", "DQN training over the bus, or --deploy a checkpoint to drones"),
+    "recon": ("services.recon.__main__:main", "per-tile surface reconstruction (service), or IN OUT for files"),
+    "viewer": ("services.viewer.__main__:main", "the live twin in a browser"),
+    "field": ("services.field.__main__:main", "a real drone: RPLIDAR + MAVLink adapters onto the bus"),
+    "clean": ("services.processor.tools:clean_main", "remove outliers from a PCD/PLY/LAS/LAZ file"),
+    "export": ("services.processor.tools:export_main", "export a fleet's map to PLY/LAS/LAZ"),
+    "eval": ("services.trainer.evaluate:main", "evaluate policies (DQN, random, frontier, SB3) on unseen cities"),
+    "record": ("services.field.mcap_io:record_main", "record bus topics to MCAP"),
+    "replay": ("services.field.mcap_io:replay_main", "replay an MCAP recording onto the bus"),
+    "import": ("services.field.importers:main", "import recorded data (clf, av2, kitti-oxts, boreas) to MCAP"),
+    "accuracy": ("services.recon.accuracy:main", "accuracy analysis: Table 4 metric, Chamfer/Hausdorff, --model"),
+}
+
+
+def usage() -> str:
+    width = max(map(len, COMMANDS))
+    lines = ["usage: aerotwin COMMAND [options]   (aerotwin COMMAND --help for its options)", "", "commands:"]
+    lines += [f"  {name:<{width}}  {help_}" for name, (_, help_) in COMMANDS.items()]
+    return "\n".join(lines)
+
+
+def resolve(name: str):
+    target, _ = COMMANDS[name]
+    module, func = target.split(":")
+    return getattr(importlib.import_module(module), func)
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if not argv or argv[0] in ("-h", "--help", "help"):
+        print(usage())
+        return 0
+    name, rest = argv[0], argv[1:]
+    if name not in COMMANDS:
+        print(f"aerotwin: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
+        return 2
+    try:
+        fn = resolve(name)
+    except (ImportError, AttributeError) as e:
+        print(f"aerotwin {name}: not available in this build ({e})", file=sys.stderr)
+        return 2
+    rc = fn(rest)
+    return int(rc or 0)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
