@@ -1,0 +1,64 @@
+# The full stack in containers: `docker compose up`, more drones with `docker compose up --scale sim=4`.
+# Every service is a client of the zenoh router, reached by explicit endpoint: multicast scouting does
+# not cross container networks, so it is off everywhere (AEROTWIN_NO_MULTICAST_SCOUTING in the image).
+name: aerotwin
+
+x-service: &service
+  image: aerotwin:0.1.0
+  build: .
+  restart: unless-stopped
+  depends_on: [router]
+
+services:
+  router:
+    image: eclipse/zenoh:1.10.2   # the router version matches the Python binding (eclipse-zenoh==1.10.2)
+    command: ["--no-multicast-scouting", "--listen", "tcp/0.0.0.0:7447"]
+    ports: ["7447:7447"]
+    restart: unless-stopped
+
+  sim:
+    <<: *service
+    command: ["sim", "--run", "lockstep"]
+    environment:
+      AEROTWIN_CONNECT: tcp/router:7447
+      AEROTWIN_FLEET: city
+      AEROTWIN_DRONE: auto        # each replica names itself after its container: --scale sim=N gives N drones
+      AEROTWIN_CITY_SEED: "7"
+      AEROTWIN_LIDAR: paper
+
+  processor:
+    <<: *service
+    command: ["processor"]
+    environment:
+      AEROTWIN_CONNECT: tcp/router:7447
+      AEROTWIN_FLEET: city
+      AEROTWIN_STORE: /data/store
+    volumes: ["map-store:/data/store"]
+
+  trainer:
+    <<: *service
+    command: ["trainer", "--deploy", "/app/services/trainer/checkpoints/dqn.pt"]
+    environment:
+      AEROTWIN_CONNECT: tcp/router:7447
+      AEROTWIN_FLEET: city
+      AEROTWIN_DRONE: "*"         # serve every drone of the fleet, however many sims are scaled up
+    volumes: ["checkpoints:/data/checkpoints"]
+
+  recon:
+    <<: *service
+    command: ["recon"]
+    environment:
+      AEROTWIN_CONNECT: tcp/router:7447
+      AEROTWIN_FLEET: city
+
+  viewer:
+    <<: *service
+    command: ["viewer", "--port", "8080"]
+    environment:
+      AEROTWIN_CONNECT: tcp/router:7447
+      AEROTWIN_FLEET: city
+    ports: ["8080:8080"]
+
+volumes:
+  map-store:
+  checkpoints:

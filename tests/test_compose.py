@@ -1,0 +1,75 @@
+"""compose.yaml, checked statically (no Docker engine runs here): every service's command is a real
+subcommand that answers --help, every environment variable it sets is one that service reads, and
+images, endpoints, ports and volumes are consistent."""
+
+from __future__ import annotations
+
+import importlib
+import importlib.metadata
+import inspect
+import subprocess
+import sys
+
+import pytest
+import yaml
+
+from conftest import REPO
+from services.cli import COMMANDS
+from services.common.config import ServiceConfig
+
+COMPOSE = yaml.safe_load((REPO / "compose.yaml").read_text())
+SERVICES = {k: v for k, v in COMPOSE["services"].items() if k != "router"}
+
+
+def config_class(command: str) -> type[ServiceConfig]:
+    module, _ = COMMANDS[command][0].split(":")
+    package = module.rsplit(".", 1)[0] if module.endswith("__main__") else module
+    mod = importlib.import_module(package + ".config")
+    found = [c for _, c in inspect.getmembers(mod, inspect.isclass)
+             if issubclass(c, ServiceConfig) and c is not ServiceConfig and c.__module__ == mod.__name__]
+    assert found, f"no ServiceConfig in {mod.__name__}"
+    return found[0]
+
+
+def test_router_image_matches_python_binding():
+    image = COMPOSE["services"]["router"]["image"]
+    assert image == f"eclipse/zenoh:{importlib.metadata.version('eclipse-zenoh')}"
+    assert "tcp/0.0.0.0:7447" in COMPOSE["services"]["router"]["command"]
+
+
+@pytest.mark.parametrize("name", sorted(SERVICES))
+def test_service_command_answers_help(name):
+    cmd = SERVICES[name]["command"]
+    assert cmd[0] in COMMANDS, f"{name}: {cmd[0]!r} is not an aerotwin subcommand"
+    r = subprocess.run([sys.executable, "-m", "services", *cmd, "--help"], cwd=REPO, capture_output=True,
+                       text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert "usage" in r.stdout.lower()
+
+
+@pytest.mark.parametrize("name", sorted(SERVICES))
+def test_service_environment_is_read(name):
+    svc = SERVICES[name]
+    env = svc.get("environment", {})
+    cls = config_class(svc["command"][0])
+    unknown = set(env) - cls.env_vars()
+    assert not unknown, f"{name} sets {sorted(unknown)}, which {cls.__name__} never reads"
+    # Containers reach the router by explicit endpoint (multicast does not cross container networks).
+    assert env.get("AEROTWIN_CONNECT") == "tcp/router:7447"
+
+
+def test_image_defaults_are_read_by_every_service():
+    dockerfile = (REPO / "Dockerfile").read_text()
+    for var in ("AEROTWIN_MODE", "AEROTWIN_NO_MULTICAST_SCOUTING"):
+        assert var in dockerfile and var in ServiceConfig.env_vars()
+
+
+def test_ports_and_volumes_are_consistent():
+    viewer = SERVICES["viewer"]
+    port = viewer["command"][viewer["command"].index("--port") + 1]
+    assert viewer["ports"] == [f"{port}:{port}"]
+    declared = set(COMPOSE.get("volumes", {}))
+    for svc in SERVICES.values():
+        for v in svc.get("volumes", []):
+            assert v.split(":")[0] in declared
+    assert all(s.get("image") == SERVICES["sim"]["image"] for s in SERVICES.values())

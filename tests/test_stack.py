@@ -1,0 +1,106 @@
+"""The whole local stack from outside: ``aerotwin up`` on a free port, watched with a plain zenoh
+session and plain msgpack (not bus_schema), then fed malformed payloads on every drone topic the
+services subscribe to; every service must keep heartbeating with its ``rejected`` counter up."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+
+import msgpack
+import pytest
+import zenoh
+
+from conftest import REPO, free_port, wait_for
+
+SERVICES = {"sim", "processor", "trainer", "recon", "viewer"}
+
+
+def plain_session(endpoint: str) -> zenoh.Session:
+    conf = zenoh.Config()
+    conf.insert_json5("mode", '"client"')
+    conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
+    conf.insert_json5("scouting/multicast/enabled", "false")
+    return zenoh.open(conf)
+
+
+def malformed(valid_scan: bytes) -> list[bytes]:
+    good = msgpack.unpackb(valid_scan)
+    short = dict(good)
+    short["points"] = {"dtype": "<f4", "shape": [1000, 3], "data": b"\0" * 12}  # data shorter than its shape
+    wrong_v = dict(good, v=999)
+    return [b"", os.urandom(64), msgpack.packb(wrong_v), msgpack.packb(short), msgpack.packb([1, 2, 3]),
+            msgpack.packb("not a map")]
+
+
+@pytest.fixture
+def stack(tmp_path):
+    port, http = free_port(), free_port()
+    router = f"tcp/127.0.0.1:{port}"
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    proc = subprocess.Popen([sys.executable, "-m", "services", "up", "--duration", "150", "--no-browser",
+                             "--drones", "1", "--port", str(http), "--router", router, "--state-dir", str(tmp_path)],
+                            cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    lines: list[str] = []
+    threading.Thread(target=lambda: lines.extend(iter(proc.stdout.readline, "")), daemon=True).start()
+    yield router, http, proc, lines
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(30)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def test_up_heartbeats_and_survives_malformed_input(stack):
+    router, _http, proc, lines = stack
+    beats: dict[str, list[dict]] = {}
+    scans: list[bytes] = []
+    lock = threading.Lock()
+
+    def on_health(sample):
+        h = msgpack.unpackb(sample.payload.to_bytes())
+        with lock:
+            beats.setdefault(h["service"], []).append({**h, "_at": time.monotonic()})
+
+    time.sleep(1.0)
+    s = plain_session(router)
+    s.declare_subscriber("aerotwin/health/**", on_health)
+    s.declare_subscriber("aerotwin/city/drone/*/scan", lambda smp: scans.append(smp.payload.to_bytes()))
+    # The issue's bound: every service heartbeats within 30 s of `aerotwin up`.
+    wait_for(lambda: SERVICES <= set(beats) or proc.poll() is not None, timeout=30, what="every service heartbeat")
+    assert proc.poll() is None, "aerotwin up exited:\n" + "".join(lines[-40:])
+    assert SERVICES <= set(beats), f"no heartbeat from {SERVICES - set(beats)}"
+    for h in (beats[name][-1] for name in SERVICES):
+        assert {"received", "published", "rejected", "queue_depth", "uptime_s"} <= set(h)
+
+    wait_for(lambda: scans, timeout=30, what="a scan from the sim")
+    before = {name: beats[name][-1]["rejected"] for name in SERVICES}
+    bad = malformed(scans[-1])
+    for topic in ("telemetry", "scan", "cmd", "step"):
+        for payload in bad:
+            s.put(f"aerotwin/city/drone/d0/{topic}", payload)
+    for topic in ("map/points",):
+        for payload in bad:
+            s.put(f"aerotwin/city/{topic}", payload)
+
+    # Every subscriber of those topics counts them; every service keeps heartbeating afterwards.
+    sent_at = time.monotonic()
+    time.sleep(3.0)
+
+    def all_alive_and_counted():
+        with lock:
+            fresh = all(beats[n][-1]["_at"] > sent_at + 1.0 for n in SERVICES)
+            counted = {n: beats[n][-1]["rejected"] - before[n] for n in SERVICES}
+        return fresh and all(v > 0 for v in counted.values()) and counted
+
+    counted = wait_for(all_alive_and_counted, timeout=20, what="fresh heartbeats with rejected counters up")
+    assert proc.poll() is None, "a service died:\n" + "".join(lines[-40:])
+    for n, v in counted.items():
+        assert v >= len(bad), f"{n} counted only {v} of the {len(bad)} malformed payloads on its topics"
+    s.close()
