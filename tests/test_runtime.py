@@ -122,3 +122,15 @@ def test_sigterm_shuts_down_cleanly_and_runs_closers(zenoh_router, tmp_path):
         proc.kill()
         listener.close()
     assert out.read_text() == "flushed"
+
+
+@dataclass
+class OptionalConfig(ServiceConfig):
+    path: str | None = option(None, "a path")
+    limit: float | None = option(None, "a limit")
+
+
+def test_optional_fields_parse_from_flags_and_env():
+    cfg = OptionalConfig.from_args(["--path", "/x/y.pt"], env={"AEROTWIN_LIMIT": "2.5"})
+    assert cfg.path == "/x/y.pt" and cfg.limit == 2.5
+    assert OptionalConfig.from_args([], env={}).path is None

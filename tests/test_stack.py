@@ -22,6 +22,19 @@ SERVICES = {"sim", "processor", "trainer", "recon", "viewer"}
 
 
 def plain_session(endpoint: str) -> zenoh.Session:
+    """A plain zenoh client, once the launcher's router accepts connections."""
+    import socket
+
+    host, port = endpoint.split("/")[1].rsplit(":", 1)
+
+    def router_up():
+        try:
+            socket.create_connection((host, int(port)), timeout=0.5).close()
+            return True
+        except OSError:
+            return False
+
+    wait_for(router_up, timeout=30, what=f"the launcher's router on {endpoint}")
     conf = zenoh.Config()
     conf.insert_json5("mode", '"client"')
     conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
@@ -68,7 +81,6 @@ def test_up_heartbeats_and_survives_malformed_input(stack):
         with lock:
             beats.setdefault(h["service"], []).append({**h, "_at": time.monotonic()})
 
-    time.sleep(1.0)
     s = plain_session(router)
     s.declare_subscriber("aerotwin/health/**", on_health)
     s.declare_subscriber("aerotwin/city/drone/*/scan", lambda smp: scans.append(smp.payload.to_bytes()))
@@ -99,8 +111,35 @@ def test_up_heartbeats_and_survives_malformed_input(stack):
             counted = {n: beats[n][-1]["rejected"] - before[n] for n in SERVICES}
         return fresh and all(v > 0 for v in counted.values()) and counted
 
-    counted = wait_for(all_alive_and_counted, timeout=20, what="fresh heartbeats with rejected counters up")
+    try:
+        counted = wait_for(all_alive_and_counted, timeout=20, what="fresh heartbeats with rejected counters up")
+    except BaseException:
+        with lock:
+            state = {n: (beats[n][-1]["rejected"] - before[n], round(time.monotonic() - beats[n][-1]["_at"], 1))
+                     for n in SERVICES}
+        raise AssertionError(f"(rejected since, seconds since last heartbeat) per service: {state}")
     assert proc.poll() is None, "a service died:\n" + "".join(lines[-40:])
     for n, v in counted.items():
         assert v >= len(bad), f"{n} counted only {v} of the {len(bad)} malformed payloads on its topics"
+    s.close()
+
+
+def test_up_exits_nonzero_naming_a_dead_service(stack):
+    """kill -9 one service: the launcher says which one died, stops the rest, and exits non-zero."""
+    import psutil
+
+    router, _http, proc, lines = stack
+    s = plain_session(router)
+    seen: set[str] = set()
+    s.declare_subscriber("aerotwin/health/**", lambda smp: seen.add(msgpack.unpackb(smp.payload.to_bytes())["service"]))
+    wait_for(lambda: "processor" in seen or proc.poll() is not None, timeout=30, what="the processor's heartbeat")
+    children = psutil.Process(proc.pid).children()
+    victims = [c for c in children if "services.processor" in " ".join(c.cmdline())]
+    assert len(victims) == 1
+    victims[0].kill()
+    assert proc.wait(30) != 0
+    out = "".join(lines)
+    assert "processor exited" in out, out[-3000:]
+    left = [c for c in children if c.is_running() and c.status() != psutil.STATUS_ZOMBIE]
+    assert not left, f"the launcher left services running: {[c.cmdline() for c in left]}"
     s.close()

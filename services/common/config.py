@@ -17,6 +17,7 @@ import dataclasses
 import json
 import os
 import socket
+import types
 import typing
 from dataclasses import dataclass, field
 from typing import Any, Sequence, TypeVar
@@ -53,7 +54,7 @@ def _parse_bool(s: str) -> bool:
 def _convert(tp: Any, raw: str) -> Any:
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)
-    if origin is typing.Union or str(origin) == "types.UnionType":  # Optional[X]
+    if origin is typing.Union or origin is types.UnionType:  # Optional[X], X | None
         inner = [a for a in args if a is not type(None)][0]
         return None if raw.strip().lower() in ("", "none", "null") else _convert(inner, raw)
     if origin in (list, tuple):
