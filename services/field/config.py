@@ -1,0 +1,40 @@
+"""The field node's config: which devices, where the geographic zero is, how the LiDAR is mounted."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from services.common.config import ServiceConfig, option
+
+# The sim's default zero (Chattanooga, the paper's site), so a field flight and a sim share a frame by default.
+DEFAULT_GEO_ZERO = [35.0456, -85.3097, 210.0]
+
+
+@dataclass
+class FieldConfig(ServiceConfig):
+    """aerotwin field: a real drone (RPLIDAR A2 + MAVLink flight controller) onto the bus, published
+    exactly as the sim publishes (telemetry + scan)."""
+
+    SERVICE = "field"
+
+    fleet: str = option("field", "fleet (one world, one map) the drone flies in; separate sessions share it to share a map")
+    drone: str = option("d0", "drone name in the keys")
+    geo_zero: list[float] = option(list(DEFAULT_GEO_ZERO),
+                                   "geographic zero lat,lon,h (deg, deg, m WGS84) of the world frame; the same zero puts "
+                                   "separate sessions into one map")
+    ground_height: float | None = option(None, "true height (m) of the take-off spot for the one-time altitude zeroing; "
+                                         "default: the zero's h0 (take-off at the zero)")
+    lidar_port: str = option("", "RPLIDAR serial device (e.g. /dev/ttyUSB0); empty: no LiDAR")
+    lidar_baud: int = option(115200, "RPLIDAR A2M8 baud rate as shipped")
+    lidar_express: bool = option(True, "express scan mode (checksummed capsules, 2× the sample rate of SCAN)")
+    lidar_pwm: int = option(660, "motor PWM duty (Slamtec's default for ~10 Hz)")
+    lidar_max_range: float = option(16.0, "A2M8's rated range, m; farther returns are noise")
+    lidar_min_range: float = option(0.15, "A2's blind zone, m")
+    mavlink: str = option("", "MAVLink connection: serial device or e.g. udpin:0.0.0.0:14550; empty: no telemetry")
+    mavlink_baud: int = option(57600, "telemetry radio baud rate (SiK radios default to 57600)")
+    sysid: int = option(1, "flight controller's MAVLink system id; messages from other ids are ignored and counted")
+    mount_offset: list[float] = option([0.0, 0.0, -0.1], "LiDAR position in the body frame (m): under the frame")
+    mount_rpy: list[float] = option([1.5707963267948966, 0.0, 0.0],
+                                    "LiDAR rotation in the body frame (rad): rolled 90° so the scan plane is vertical "
+                                    "and sweeps the ground across the track (a push-broom, as on the paper's M100)")
+    emulate: bool = option(False, "run against emulated devices on pseudo-terminals (demo without hardware)")

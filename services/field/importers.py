@@ -1,0 +1,328 @@
+"""Importers of real recorded data into our telemetry + scan stream, written as MCAP recordings.
+
+    aerotwin import clf INTEL.clf.bz2 OUT.mcap          # CARMEN log: FLASER scans + ODOM (Intel Research Lab)
+    aerotwin import kitti-oxts DRIVE_DIR OUT.mcap       # KITTI raw OXTS packets (GNSS/INS), telemetry only
+    aerotwin import boreas SEQUENCE_DIR OUT.mcap        # Boreas applanix/lidar_poses.csv, telemetry only
+    aerotwin import av2 LOG_DIR OUT.mcap                # Argoverse 2 sweeps + city_SE3_egovehicle poses
+
+Each writes Telemetry (position/attitude/velocity in local ENU around ``--geo-zero``) and, where
+the data has points, Scan (points in the sensor frame, the mount in the body frame), published on
+``aerotwin/{fleet}/drone/{drone}/...`` with their capture times as MCAP log times, so
+``aerotwin replay`` plays them with the recorded timing. Telemetry always carries a sample at each
+scan's capture time, just before the scan, so the processor can place every scan.
+"""
+
+from __future__ import annotations
+
+import argparse
+import bz2
+import logging
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from bus_schema import Scan, Telemetry, keys
+
+from .geodesy import (enu_to_geodetic, geodetic_to_enu, quaternion_to_rotation, rotation_zyx, rpy_from_rotation,
+                      utm_grid_rotation, utm_to_geodetic)
+
+log = logging.getLogger(__name__)
+
+
+# ---------------------------------------------------------------- the neutral form
+
+@dataclass
+class Track:
+    """A recorded flight in our frames: poses (telemetry) and scans, both time-sorted."""
+
+    geo_zero: tuple
+    t: np.ndarray  # (K,) s
+    position: np.ndarray  # (K, 3) ENU m
+    attitude: np.ndarray  # (K, 3) roll, pitch, yaw rad
+    velocity: np.ndarray  # (K, 3) ENU m/s
+    fix: np.ndarray  # (K,) NMEA GGA quality
+    scans: list[tuple[float, np.ndarray]] = field(default_factory=list)  # (t, (N, 3) float32 sensor frame)
+    mount_offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    mount_rpy: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    truth: str = ""  # what the poses are (for the metadata)
+
+
+def finite_difference_velocity(t: np.ndarray, p: np.ndarray) -> np.ndarray:
+    if len(t) < 2:
+        return np.zeros_like(p)
+    return np.gradient(p, t, axis=0)
+
+
+def strictly_increasing(t: np.ndarray) -> np.ndarray:
+    """Indices of the samples kept so that time strictly increases (the first of equal times)."""
+    order = np.argsort(t, kind="stable")
+    ts = t[order]
+    keep = np.ones(len(ts), bool)
+    keep[1:] = np.diff(ts) > 0
+    return order[keep]
+
+
+# ---------------------------------------------------------------- CARMEN (clf)
+
+def read_clf(path: str | Path, max_range: float = 40.0, height: float = 0.0, first: int = 0,
+             count: int | None = None, geo_zero=(35.0456, -85.3097, 210.0)) -> Track:
+    """CARMEN log: ``FLASER n r_1..r_n x y θ odom_x odom_y odom_θ ipc_t host logger_t`` and
+    ``ODOM x y θ tv rv accel ipc_t host logger_t``. The n beams span 180° from −90° (right) to
+    +90° − 180°/n in steps of 180°/n (the front laser of the Radish logs); ranges ≥ ``max_range``
+    are the sensor's no-return value (81.83 in the Intel log). The laser pose (x, y, θ) of each
+    FLASER line is the robot pose at the scan; the world z is ``height``. ``first``/``count``
+    select scans (by index) and the poses within their time span."""
+    opener = bz2.open if str(path).endswith(".bz2") else open
+    poses: list[tuple[float, float, float, float]] = []
+    scans: list[tuple[float, np.ndarray]] = []
+    k = 0
+    with opener(path, "rt") as f:
+        for line in f:
+            if line.startswith("FLASER"):
+                tok = line.split()
+                n = int(tok[1])
+                if k < first or (count is not None and k >= first + count):
+                    k += 1
+                    continue
+                k += 1
+                r = np.asarray(tok[2:2 + n], float)
+                x, y, th = (float(v) for v in tok[2 + n:5 + n])
+                t = float(tok[8 + n])
+                ang = -math.pi / 2 + np.arange(n) * (math.pi / n)
+                ok = (r > 0.05) & (r < max_range)
+                pts = np.stack([r[ok] * np.cos(ang[ok]), r[ok] * np.sin(ang[ok]), np.zeros(ok.sum())], 1)
+                scans.append((t, pts.astype(np.float32)))
+                poses.append((t, x, y, th))
+            elif line.startswith("ODOM"):
+                tok = line.split()
+                poses.append((float(tok[7]), float(tok[1]), float(tok[2]), float(tok[3])))
+    if not scans:
+        raise ValueError(f"{path}: no FLASER scans selected")
+    lo, hi = min(s[0] for s in scans), max(s[0] for s in scans)
+    P = np.asarray([p for p in poses if lo - 0.5 <= p[0] <= hi + 0.5], float)
+    idx = strictly_increasing(P[:, 0])
+    P = P[idx]
+    t = P[:, 0]
+    pos = np.stack([P[:, 1], P[:, 2], np.full(len(P), height)], 1)
+    yaw = np.unwrap(P[:, 3])
+    att = np.stack([np.zeros(len(P)), np.zeros(len(P)), yaw], 1)
+    # keep only scans whose time is one of the kept pose times (a duplicate time keeps the first pose)
+    kept_t = set(t.tolist())
+    scans = sorted(((ts, p) for ts, p in scans if ts in kept_t), key=lambda s: s[0])
+    return Track(tuple(geo_zero), t, pos, att, finite_difference_velocity(t, pos), np.ones(len(t), int), scans,
+                 truth="wheel odometry (raw, not SLAM-corrected)")
+
+
+# ---------------------------------------------------------------- KITTI OXTS
+
+def read_kitti_oxts(drive_dir: str | Path, geo_zero=None) -> Track:
+    """KITTI raw ``oxts/data/*.txt`` (30 values: lat lon alt roll pitch yaw vn ve vf vl vu …) with
+    ``oxts/timestamps.txt``. KITTI's angles are already ours: roll left side up, pitch front down
+    (a rotation about y = left), yaw from east counter-clockwise, applied Z·Y·X. The zero defaults to
+    the first packet."""
+    from datetime import datetime, timezone
+
+    root = Path(drive_dir)
+    oxts = next(root.rglob("oxts"))
+    stamps = [ln.strip() for ln in (oxts / "timestamps.txt").read_text().splitlines() if ln.strip()]
+    files = sorted((oxts / "data").glob("*.txt"))
+    rows, times = [], []
+    for fpath in files:
+        i = int(fpath.stem)
+        v = np.asarray(fpath.read_text().split(), float)
+        rows.append(v)
+        s = stamps[i]
+        base, frac = s.split(".") if "." in s else (s, "0")
+        dt = datetime.strptime(base, "%Y-%m-%d %H:%M:%S").replace(tzinfo=timezone.utc)
+        times.append(dt.timestamp() + float("0." + frac))
+    V = np.asarray(rows)
+    zero = tuple(geo_zero) if geo_zero else (float(V[0, 0]), float(V[0, 1]), float(V[0, 2]))
+    pos = geodetic_to_enu(V[:, 0], V[:, 1], V[:, 2], zero).reshape(-1, 3)
+    vel = np.stack([V[:, 7], V[:, 6], V[:, 10]], 1)  # ve, vn, vu
+    # posmode (index 27): 0 no GPS, 1 GPS, 2 DGPS/SBAS, 4 RTK fixed, 5 RTK float... as OXTS's gps_mode
+    fix = np.where(V[:, 27] >= 4, 4, np.where(V[:, 27] >= 1, 1, 0)).astype(int)
+    return Track(zero, np.asarray(times), pos, V[:, 3:6].copy(), vel, fix, truth="OXTS RT3003 GNSS/INS")
+
+
+# ---------------------------------------------------------------- Boreas
+
+# Boreas' Applanix frame is x right, y forward, z up; our body is x forward, y left, z up.
+R_APPLANIX_BODY = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])
+
+
+def boreas_attitude(roll, pitch, heading, R_applanix_lidar, grid_rotation=0.0) -> np.ndarray:
+    """Boreas ``lidar_poses.csv`` roll/pitch/heading (rad) → our roll, pitch, yaw of the vehicle body.
+
+    The file holds the pose of the LiDAR frame. Its convention is not stated in the file; we fixed
+    it against the recorded motion itself (the oracle: a car moves along its forward axis):
+    R_grid_lidar = Rz(−heading)·Ry(pitch)·Rx(roll) puts the vehicle's forward axis (Applanix y,
+    through ``T_applanix_lidar``) within 1° (median) of the recorded velocity over 7,500 moving
+    samples, and its vertical component correlates with the road grade; the other sign and order
+    candidates do not (``tests/test_field_importers.py``)."""
+    rpy = np.stack([np.asarray(roll, float), np.asarray(pitch, float),
+                    np.asarray(grid_rotation, float) - np.asarray(heading, float)], -1)
+    R_al = np.asarray(R_applanix_lidar, float)
+    return rpy_from_rotation(rotation_zyx(rpy) @ R_al.T @ R_APPLANIX_BODY)
+
+
+def read_boreas(seq_dir: str | Path, geo_zero=None, zone: int = 17) -> Track:
+    """Boreas ``applanix/lidar_poses.csv`` (UTM zone 17N easting/northing, altitude, ENU velocity,
+    roll/pitch/heading of the LiDAR), velocities along the grid axes: post-processed GNSS/INS poses,
+    one per LiDAR scan; telemetry only (the demo sequence's scans are empty placeholders). The
+    telemetry is the LiDAR's position with the vehicle's attitude. The zero defaults to the first pose."""
+    path = Path(seq_dir) / "applanix" / "lidar_poses.csv"
+    D = np.loadtxt(path, delimiter=",", skiprows=1)
+    R_al = np.loadtxt(Path(seq_dir) / "calib" / "T_applanix_lidar.txt")[:3, :3]
+    t = D[:, 0] * 1e-6
+    lat, lon = utm_to_geodetic(D[:, 1], D[:, 2], zone)
+    zero = tuple(geo_zero) if geo_zero else (float(lat[0]), float(lon[0]), float(D[0, 3]))
+    pos = geodetic_to_enu(lat, lon, D[:, 3], zero).reshape(-1, 3)
+    grid = utm_grid_rotation(D[:, 1], D[:, 2], zone, zero)
+    att = boreas_attitude(D[:, 7], D[:, 8], D[:, 9], R_al, grid)
+    c, s = np.cos(grid), np.sin(grid)
+    vel = np.stack([c * D[:, 4] - s * D[:, 5], s * D[:, 4] + c * D[:, 5], D[:, 6]], 1)  # grid axes → ENU
+    idx = strictly_increasing(t)
+    return Track(zero, t[idx], pos[idx], att[idx], vel[idx], np.full(len(idx), 4), truth="Applanix POS LV, post-processed")
+
+
+# ---------------------------------------------------------------- Argoverse 2
+
+AV2_CITY_ORIGINS = {"PIT": (40.44177902989321, -80.01294377242584)}  # per av2's geometry/utm.py
+
+
+def read_av2(log_dir: str | Path, city: str = "PIT", geo_zero=None, max_range: float = 100.0) -> Track:
+    """Argoverse 2 log: ``city_SE3_egovehicle.feather`` (ego → city poses, ~200 Hz) and
+    ``sensors/lidar/*.feather`` sweeps (points in the ego frame; named by their timestamp, ns). City
+    coordinates are metres added to the city origin's UTM easting/northing (av2's geometry/utm.py);
+    we go city → UTM → WGS84 → local ENU. Scans are given in the ego (body) frame, so the mount is
+    the identity. Needs pyarrow to read Feather."""
+    try:
+        import pyarrow.feather as feather
+    except ImportError as e:  # optional: only this importer needs it
+        raise RuntimeError("aerotwin import av2 needs pyarrow (pip install pyarrow)") from e
+    from .geodesy import geodetic_to_utm, utm_zone_of
+
+    root = Path(log_dir)
+    poses = feather.read_table(root / "city_SE3_egovehicle.feather").to_pydict()
+    t_ns = np.asarray(poses["timestamp_ns"], np.int64)
+    q = np.stack([poses[k] for k in ("qw", "qx", "qy", "qz")], 1).astype(float)
+    city_xyz = np.stack([poses[k] for k in ("tx_m", "ty_m", "tz_m")], 1).astype(float)
+    lat0, lon0 = AV2_CITY_ORIGINS[city]
+    zone = utm_zone_of(lon0)
+    e0, n0 = geodetic_to_utm(lat0, lon0, zone)
+    lat, lon = utm_to_geodetic(e0 + city_xyz[:, 0], n0 + city_xyz[:, 1], zone)
+    zero = tuple(geo_zero) if geo_zero else (float(lat[0]), float(lon[0]), float(city_xyz[0, 2]))
+    pos = geodetic_to_enu(lat, lon, city_xyz[:, 2], zero).reshape(-1, 3)
+    grid = utm_grid_rotation(e0 + city_xyz[:, 0], n0 + city_xyz[:, 1], zone, zero)
+    att = rpy_from_rotation(rotation_zyx(np.stack([np.zeros_like(grid)] * 2 + [grid], 1)) @ quaternion_to_rotation(q))
+    att[:, 2] = np.unwrap(att[:, 2])
+    t = t_ns * 1e-9
+    scans = []
+    for f in sorted((root / "sensors" / "lidar").glob("*.feather")):
+        sw = feather.read_table(f).to_pydict()
+        pts = np.stack([sw["x"], sw["y"], sw["z"]], 1).astype(np.float32)
+        pts = pts[np.linalg.norm(pts, axis=1) < max_range]
+        scans.append((int(f.stem) * 1e-9, pts))
+    idx = strictly_increasing(t)
+    return Track(zero, t[idx], pos[idx], att[idx], finite_difference_velocity(t[idx], pos[idx]),
+                 np.ones(len(idx), int), scans, truth="Argo AI vehicle localisation")
+
+
+# ---------------------------------------------------------------- Track → messages → MCAP
+
+def track_messages(track: Track, fleet: str, drone: str) -> Iterator[tuple[str, int, bytes]]:
+    """(key, log_time_ns, payload) in time order: telemetry, with a sample interpolated at each scan's
+    time (unless one exists there) written just before the scan."""
+    tel_key, scan_key = keys.telemetry(fleet, drone), keys.scan(fleet, drone)
+    events: list[tuple[float, int, int]] = [(float(t), 0, i) for i, t in enumerate(track.t)]
+    have = set(track.t.tolist())
+    extra = []
+    for j, (ts, _) in enumerate(track.scans):
+        if track.t[0] <= ts <= track.t[-1]:
+            if ts not in have:
+                extra.append(ts)
+            events.append((ts, 2, j))
+    extra = np.asarray(sorted(set(extra)))
+    ex_pos = np.stack([np.interp(extra, track.t, track.position[:, k]) for k in range(3)], 1) if len(extra) else None
+    ex_att = np.stack([np.interp(extra, track.t, track.attitude[:, k]) for k in range(3)], 1) if len(extra) else None
+    ex_vel = np.stack([np.interp(extra, track.t, track.velocity[:, k]) for k in range(3)], 1) if len(extra) else None
+    events += [(float(t), 1, i) for i, t in enumerate(extra)]
+    events.sort()
+    seq_t = seq_s = 0
+    for t, kind, i in events:
+        ns = int(round(t * 1e9))
+        if kind == 0:
+            msg = Telemetry(t=t, seq=seq_t, position=track.position[i], attitude=track.attitude[i],
+                            velocity=track.velocity[i], fix=int(track.fix[i]), geo_zero=track.geo_zero)
+            seq_t += 1
+            yield tel_key, ns, msg.encode()
+        elif kind == 1:
+            msg = Telemetry(t=t, seq=seq_t, position=ex_pos[i], attitude=ex_att[i], velocity=ex_vel[i], fix=1,
+                            geo_zero=track.geo_zero)
+            seq_t += 1
+            yield tel_key, ns, msg.encode()
+        else:
+            ts, pts = track.scans[i]
+            msg = Scan(t=ts, seq=seq_s, points=pts, step=seq_s, mount_offset=track.mount_offset,
+                       mount_rpy=track.mount_rpy)
+            seq_s += 1
+            yield scan_key, ns + 1000, msg.encode()  # 1 µs after its pose
+
+
+def write_track(track: Track, out: str | Path, fleet: str, drone: str, source: str) -> tuple[int, int]:
+    from .mcap_io import McapRecorder
+
+    n_tel = n_scan = 0
+    meta = {"source": source, "poses": track.truth, "geo_zero": ",".join(f"{v:.9f}" for v in track.geo_zero)}
+    with McapRecorder(out, meta) as rec:
+        for key, ns, payload in track_messages(track, fleet, drone):
+            rec.add(key, payload, ns)
+            if key.endswith("/scan"):
+                n_scan += 1
+            else:
+                n_tel += 1
+    return n_tel, n_scan
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .config import DEFAULT_GEO_ZERO
+
+    p = argparse.ArgumentParser(prog="aerotwin import", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("kind", choices=("clf", "av2", "kitti-oxts", "boreas"))
+    p.add_argument("input", help="the log file (clf) or the dataset folder (others)")
+    p.add_argument("output", help="the MCAP file to write")
+    p.add_argument("--fleet", default="field", help="fleet of the written keys")
+    p.add_argument("--drone", default="d0", help="drone of the written keys")
+    p.add_argument("--geo-zero", default="", help="lat,lon,h of the world frame; default: the first pose for "
+                   "georeferenced data, the sim's zero for clf (odometry has no geodetic position)")
+    p.add_argument("--first", type=int, default=0, help="clf: first scan index")
+    p.add_argument("--count", type=int, default=None, help="clf: number of scans (default all)")
+    p.add_argument("--max-range", type=float, default=40.0, help="clf: ranges at or past this are no-returns "
+                   "(the Intel log's 81.83)")
+    p.add_argument("--height", type=float, default=0.0, help="clf: world height of the scan plane, m")
+    p.add_argument("--align", action="store_true", help="correct the poses by scan-to-map ICP before writing "
+                   "(see services.field.align)")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    zero = [float(v) for v in args.geo_zero.split(",")] if args.geo_zero else None
+    if args.kind == "clf":
+        track = read_clf(args.input, args.max_range, args.height, args.first, args.count, zero or DEFAULT_GEO_ZERO)
+    elif args.kind == "kitti-oxts":
+        track = read_kitti_oxts(args.input, zero)
+    elif args.kind == "boreas":
+        track = read_boreas(args.input, zero)
+    else:
+        track = read_av2(args.input, geo_zero=zero)
+    if args.align:
+        from .align import align_track
+
+        track, report = align_track(track)
+        print(f"alignment: sharpness {report['sharpness_before']:.4f} m → {report['sharpness_after']:.4f} m")
+    n_tel, n_scan = write_track(track, args.output, args.fleet, args.drone, f"{args.kind}:{Path(args.input).name}")
+    print(f"{args.output}: {n_tel} telemetry + {n_scan} scans, {track.t[-1] - track.t[0]:.1f} s, "
+          f"geo zero {track.geo_zero}")
+    return 0

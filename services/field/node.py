@@ -1,0 +1,113 @@
+"""The field node's bus wiring: device readers on their own threads → Telemetry and Scan messages.
+
+Published exactly as the sim publishes: ``telemetry`` and ``scan`` of (fleet, drone). Scans wait
+while there is no telemetry with a good fix (they could not be placed); those held are counted.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+import numpy as np
+
+from bus_schema import Scan, Telemetry, keys
+from services.common.runtime import Node
+
+from .config import FieldConfig
+from .geodesy import AltitudeZero
+from .mavlink import TelemetryTracker, connect, iter_telemetry
+from .rplidar import RPLidar, revolution_points
+
+log = logging.getLogger(__name__)
+
+
+def run(cfg: FieldConfig, session=None, ready: threading.Event | None = None, stop: threading.Event | None = None) -> int:
+    """Serve until SIGINT/SIGTERM (or ``stop`` is set, for callers running it on a thread)."""
+    geo_zero = tuple(cfg.geo_zero)
+    emulators = []
+    lidar_port, mav_device = cfg.lidar_port, cfg.mavlink
+    if cfg.emulate:
+        from .emulators import MavlinkEmulator, RPLidarEmulator, circle_trajectory
+
+        emulators = [RPLidarEmulator(), MavlinkEmulator(circle_trajectory(geo_zero), count=10**9)]
+        lidar_port, mav_device = emulators[0].path, emulators[1].path
+        for e in emulators:
+            e.start()
+    ground = cfg.ground_height if cfg.ground_height is not None else geo_zero[2]
+    tracker = TelemetryTracker(geo_zero, cfg.sysid, AltitudeZero(ground))
+    held = {"scans_held": 0}
+
+    with Node("field", cfg, session=session) as node:
+        # telemetry and scans are the sensor stream: a late sample is better than none, so block
+        tel_pub = node.publisher(keys.telemetry(cfg.fleet, cfg.drone), block=True)
+        scan_pub = node.publisher(keys.scan(cfg.fleet, cfg.drone), block=True)
+        seq = {"tel": 0, "scan": 0}
+        devices: dict[str, RPLidar] = {}
+
+        def mavlink_loop() -> None:
+            conn = connect(mav_device, cfg.mavlink_baud)
+            for s in iter_telemetry(conn, tracker, node.stopping):
+                tel_pub.put(Telemetry(t=s.t, seq=seq["tel"], position=s.position, attitude=s.attitude,
+                                      velocity=s.velocity, fix=s.fix, geo_zero=geo_zero))
+                seq["tel"] += 1
+            conn.close()
+
+        def lidar_loop() -> None:
+            lidar = devices["lidar"] = RPLidar(lidar_port, cfg.lidar_baud)
+            log.info("RPLIDAR %s, health %s", lidar.get_info(), lidar.get_health())
+            lidar.start_motor(cfg.lidar_pwm)
+            for t, angles, dists in lidar.iter_revolutions(cfg.lidar_express, node.stopping):
+                if mav_device and (tracker.stats.accepted == 0 or not tracker.fix_ok):
+                    held["scans_held"] += 1  # no placeable pose: the processor could not use it
+                    continue
+                pts = revolution_points(angles, dists, cfg.lidar_min_range, cfg.lidar_max_range)
+                scan_pub.put(Scan(t=t, seq=seq["scan"], points=pts, step=seq["scan"],
+                                  mount_offset=np.asarray(cfg.mount_offset, float),
+                                  mount_rpy=np.asarray(cfg.mount_rpy, float)))
+                seq["scan"] += 1
+            lidar.stop()
+            lidar.stop_motor()
+            lidar.close()
+
+        def guarded(fn):
+            def wrapper() -> None:
+                try:
+                    fn()
+                except Exception:
+                    node.counters.add("errors")
+                    log.exception("%s stopped", fn.__name__)
+            return wrapper
+
+        threads = []
+        for dev, fn in ((mav_device, mavlink_loop), (lidar_port, lidar_loop)):
+            if dev:
+                th = threading.Thread(target=guarded(fn), name=fn.__name__, daemon=True)
+                th.start()
+                threads.append(th)
+        if not threads:
+            log.warning("no --lidar-port and no --mavlink: nothing to publish (try --emulate)")
+
+        def figures() -> None:
+            st = tracker.stats
+            ls = devices["lidar"].stats if "lidar" in devices else None
+            lidar_bad = (ls.bad_frames + ls.bad_checksums) if ls else 0
+            node.values.update(lidar_bad_checksums=ls.bad_checksums if ls else 0,
+                               lidar_bad_frames=ls.bad_frames if ls else 0,
+                               telemetry_accepted=st.accepted, foreign_sysid=st.foreign_sysid, fix_lost=st.fix_lost,
+                               positions_held=st.held_no_fix, scans_held=held["scans_held"], scans=seq["scan"],
+                               mavlink_bad_data=st.bad_data)
+            # bad input from the devices counts as rejected input of this service (DESIGN §3.3)
+            node.counters.rejected = st.foreign_sysid + st.bad_data + lidar_bad
+
+        node.every(0.5, figures, name="figures")
+        if ready is not None:
+            ready.set()
+        if stop is not None:
+            threading.Thread(target=lambda: (stop.wait(), node.stop()), daemon=True).start()
+        node.spin()
+        for th in threads:
+            th.join(timeout=3.0)
+    for e in emulators:
+        e.close()
+    return 0

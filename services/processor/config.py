@@ -1,0 +1,49 @@
+"""The processor's config: bus flags (ServiceConfig) plus the paper's open constants (DESIGN.md §4.12)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from services.common.config import ServiceConfig, option
+
+
+@dataclass
+class ProcessorConfig(ServiceConfig):
+    """aerotwin processor: Kalman smoothing, the novelty filter, reward and maps, the map store."""
+
+    SERVICE = "processor"
+
+    fleet: list[str] = option(["*"], "fleets to serve (repeatable, comma-separated); '*' serves every fleet on the bus")
+    training: bool = option(False, "the fleets are training fleets: one map per drone, reset every episode, not "
+                                   "persisted (otherwise one shared, persisted map per mapping fleet)")
+    store: str = option("var/store", "map store directory of mapping fleets ({store}/{fleet}/points.log); '' = none")
+    fsync: bool = option(True, "fsync every record before publishing (survives power loss, not just kill -9)")
+    delta_ob: float = option(0.25, "δ_ob, m: minimum spacing of map points (about a consumer LiDAR's range noise)")
+    c_range: float = option(40.0, "C_range, m: useful range; farther points are dropped (angular error grows with range)")
+    n: int = option(32, "azimuth bins of the observation maps (11.25° each)")
+    m: int = option(16, "Gall–Peters height bins (equal-area cells)")
+    a: float = option(1.0, "Eq. 1's reward per point a (the reward's scale)")
+    xi: float = option(2.0, "Eq. 1's regression factor ξ (the paper's example)")
+    delta_td: float = option(10.0, "Eq. 1's threshold distance δ_td, m (the paper's example)")
+    c_col: float = option(-100.0, "collision penalty C_col (< 0): worth ~200 new points at 10 m")
+    episode_steps: int = option(500, "steps per episode: a step with index ≥ this is truncated (match the sims' "
+                                     "--episode-steps); 0 = never truncate")
+    done_on_collision: bool = option(True, "a collision ends the episode (DESIGN.md §4.4)")
+    sigma_xy: float = option(2.1, "telemetry horizontal σ per axis, m (consumer GPS 2.5 m CEP)")
+    sigma_z: float = option(0.5, "telemetry vertical σ, m (barometer)")
+    sigma_v: float = option(0.1, "telemetry velocity σ, m/s (GNSS Doppler)")
+    accel_q: float = option(2.0, "Kalman white-acceleration density, m²/s³ (a small drone's manoeuvres)")
+    jump_m: float = option(25.0, "telemetry farther than this from the filtered track is a glitch, m (≈12σ GPS)")
+    cloud_chunk: int = option(200_000, "points per map/cloud reply chunk (~4.8 MB messages)")
+
+    def exploration(self):
+        from .exploration import ExplorationParams  # numba: imported only when the service runs
+
+        return ExplorationParams(delta_ob=self.delta_ob, c_range=self.c_range, n=self.n, m=self.m, a=self.a,
+                                 xi=self.xi, delta_td=self.delta_td, c_col=self.c_col)
+
+    def kalman(self):
+        from .kalman import KalmanParams
+
+        return KalmanParams(sigma_xy=self.sigma_xy, sigma_z=self.sigma_z, sigma_v=self.sigma_v, accel_q=self.accel_q,
+                            jump_m=self.jump_m)

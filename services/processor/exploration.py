@@ -1,0 +1,93 @@
+"""The RL core of the LiDAR processing unit: novelty filter, reward and observation maps per step.
+
+The sim's gymnasium environment calls it in-process; the processor node calls it for each scan.
+
+    core = ExplorationCore(ExplorationParams())
+    res = core.step(points_world, position, collision)
+    res.reward, res.new_points, res.density, res.closeness
+
+r_t = Σ_{p ∈ V_t} R(p) + C_col · 1_S(x_t)   (Eq. 10), with R from Eq. 1 and V_t from Algorithm 1.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .novelty import NoveltyMap
+from .observation import c_max, information_gain, maps_from_projection, project
+
+
+@dataclass
+class ExplorationParams:
+    """The paper's open constants (DESIGN.md §4.12), each with the reason for its default."""
+
+    delta_ob: float = 0.25
+    """δ_ob, m: about the range noise of a consumer LiDAR plus the spacing a 0.25 m mesh needs."""
+    c_range: float = 40.0
+    """C_range, m: beyond ~40 m a small drone LiDAR's returns get sparse and its angular error
+    (0.5° ≈ 0.35 m at 40 m) exceeds δ_ob."""
+    n: int = 32
+    """azimuth bins: 11.25° each, enough to tell streets from buildings around the drone."""
+    m: int = 16
+    """Gall–Peters height bins: equal-area, so 16 rows give cells of equal solid angle."""
+    a: float = 1.0
+    """Eq. 1's unscaled reward per point (the paper's a; only the reward's scale)."""
+    xi: float = 2.0
+    """Eq. 1's regression factor ξ (the paper's example)."""
+    delta_td: float = 10.0
+    """Eq. 1's threshold distance δ_td, m (the paper's example: one point at 10 m = two at 20 m)."""
+    c_col: float = -100.0
+    """C_col (< 0): a collision costs as much as ~200 new points at 10 m, so no scan pays for one."""
+
+
+@dataclass
+class StepResult:
+    reward: float
+    new_points: int
+    accepted: np.ndarray
+    """(N,) bool over the input points."""
+    density: np.ndarray
+    """(n, m) float32 in [0, 1]."""
+    closeness: np.ndarray
+    """(n, m) float32 in [0, 1]."""
+
+
+class ExplorationCore:
+    """One map O_t (an episode's, or a fleet's) and the step function over it."""
+
+    def __init__(self, params: ExplorationParams | None = None, novelty: NoveltyMap | None = None):
+        self.params = params if params is not None else ExplorationParams()
+        p = self.params
+        if not p.c_col < 0:
+            raise ValueError(f"c_col must be negative (a penalty), got {p.c_col}")
+        self.map = novelty if novelty is not None else NoveltyMap(p.delta_ob, p.c_range)
+        self._cmax = c_max(p.c_range, p.delta_ob, p.n, p.m)
+
+    def reset(self) -> None:
+        """Empty the map (a new episode)."""
+        self.map.reset()
+
+    def observe(self, position: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(M_d, M_c) around ``position`` over the current map."""
+        p = self.params
+        counts, closest = project(self.map.points, position, p.c_range, p.n, p.m)
+        return maps_from_projection(counts, closest, p.c_range, self._cmax)
+
+    def step(self, points_world: np.ndarray, position: np.ndarray, collision: bool,
+             sensor_origin: np.ndarray | None = None, drone: int = 0, t: float = 0.0) -> StepResult:
+        p = self.params
+        position = np.asarray(position, np.float64).reshape(3)
+        pts = np.asarray(points_world, np.float32).reshape(-1, 3)
+        accepted = self.map.insert(pts, position, origins=sensor_origin if sensor_origin is not None else position,
+                                   drone=drone, t=t)
+        new = pts[accepted]
+        reward = float(information_gain(new, position, p.a, p.xi, p.delta_td).sum()) + p.c_col * float(bool(collision))
+        density, closeness = self.observe(position)
+        return StepResult(reward=reward, new_points=int(accepted.sum()), accepted=accepted,
+                          density=density, closeness=closeness)
+
+    def map_points(self) -> np.ndarray:
+        """(M, 3) float32: every accepted point (a copy)."""
+        return self.map.points.copy()

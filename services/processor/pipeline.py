@@ -1,0 +1,230 @@
+"""The processor's state machine, without a bus: telemetry and scans in, Step and MapPoints out.
+
+Per drone: a Kalman :class:`~services.processor.kalman.PoseTracker`. Per map: an
+:class:`~services.processor.exploration.ExplorationCore` — one per drone for a training fleet
+(reset with its episode), one shared by all drones of a mapping fleet (persisted in a
+:class:`~services.processor.store.MapStore`, rebuilt from it on start).
+
+Bad input (DESIGN.md §3.3) raises :class:`BadInput` (a ``SchemaError``: the node runtime logs one
+line and counts it) after counting its kind in :attr:`Pipeline.bad`; nothing accepted is touched.
+An empty scan is counted and logged but still makes a step (a trainer waits for every step).
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Iterator
+
+import numpy as np
+
+from bus_schema import MapPoints, Scan, SchemaError, Step, Telemetry
+
+from .exploration import ExplorationCore, ExplorationParams
+from .geometry import scan_to_world, sensor_origin
+from .kalman import KalmanParams, PoseTracker
+from .store import MapStore, store_path
+
+log = logging.getLogger(__name__)
+
+
+class BadInput(SchemaError):
+    """Input that decodes but cannot be used; ``kind`` names the counter."""
+
+    def __init__(self, kind: str, reason: str):
+        super().__init__(f"{kind}: {reason}")
+        self.kind = kind
+
+
+@dataclass
+class _Drone:
+    name: str
+    index: int
+    tracker: PoseTracker
+    core: ExplorationCore | None = None  # training fleets: the drone's own map
+    episode: int | None = None
+    last_scan: tuple | None = None  # (t, episode, step) of the last scan processed
+    last_step: Step | None = None
+
+
+@dataclass
+class _Fleet:
+    name: str
+    core: ExplorationCore | None = None  # mapping fleets: the shared map
+    store: MapStore | None = None
+    geo_zero: tuple | None = None
+    drones: dict[str, _Drone] = field(default_factory=dict)
+    names: list[str] = field(default_factory=list)  # drone index -> name (also recovered drones)
+
+
+@dataclass
+class ScanResult:
+    step: Step
+    map_points: MapPoints | None
+
+
+class Pipeline:
+    def __init__(self, params: ExplorationParams, kalman: KalmanParams, training: bool,
+                 store_dir: str | Path | None = None, fsync: bool = True, episode_steps: int = 0,
+                 done_on_collision: bool = True):
+        self.params, self.kalman, self.training = params, kalman, training
+        self.store_dir = Path(store_dir) if store_dir else None
+        self.fsync, self.episode_steps, self.done_on_collision = fsync, episode_steps, done_on_collision
+        self.fleets: dict[str, _Fleet] = {}
+        self.bad: Counter = Counter()
+        self.seq: Counter = Counter()
+
+    # ------------------------------------------------------------------ state
+    def fleet(self, name: str) -> _Fleet:
+        f = self.fleets.get(name)
+        if f is None:
+            f = self.fleets[name] = _Fleet(name)
+            if not self.training:
+                f.core = ExplorationCore(self.params)
+                if self.store_dir is not None:
+                    self._recover(f)
+        return f
+
+    def _recover(self, f: _Fleet) -> None:
+        f.store = MapStore(store_path(self.store_dir, f.name), fsync=self.fsync)
+        n = 0
+        for rec in f.store:
+            f.core.map.add(rec.points, rec.origins, drone=self._index(f, rec.drone), t=rec.t)
+            f.geo_zero = f.geo_zero or rec.geo_zero
+            n += len(rec.points)
+        f.store.recovered = []
+        if f.store.records:
+            log.info("fleet %s: recovered %d points from %d records of %s", f.name, n, f.store.records, f.store.path)
+
+    def _index(self, f: _Fleet, drone: str) -> int:
+        if drone not in f.names:
+            f.names.append(drone)
+        return f.names.index(drone)
+
+    def drone(self, fleet: str, drone: str) -> _Drone:
+        f = self.fleet(fleet)
+        d = f.drones.get(drone)
+        if d is None:
+            d = f.drones[drone] = _Drone(drone, self._index(f, drone), PoseTracker(self.kalman))
+            if self.training:
+                d.core = ExplorationCore(self.params)
+        return d
+
+    def _bad(self, kind: str, reason: str) -> BadInput:
+        self.bad[kind] += 1
+        return BadInput(kind, reason)
+
+    def _next_seq(self, key: str) -> int:
+        s = self.seq[key]
+        self.seq[key] += 1
+        return s
+
+    # ------------------------------------------------------------------ input
+    def on_telemetry(self, fleet: str, drone: str, msg: Telemetry) -> None:
+        f = self.fleet(fleet)
+        d = self.drone(fleet, drone)
+        if f.geo_zero is None:
+            f.geo_zero = tuple(msg.geo_zero)
+        status = d.tracker.update(msg.t, msg.position, msg.attitude, msg.velocity)
+        if status == "relocated":
+            self.bad["telemetry_restarted"] += 1
+            log.info("%s/%s: telemetry restarted at t=%.3f, %s; Kalman track restarted there", fleet, drone, msg.t,
+                     np.round(msg.position, 2).tolist())
+        self._raise_strays(fleet, drone, d)
+
+    def _raise_strays(self, fleet: str, drone: str, d: _Drone) -> None:
+        strays = d.tracker.take_strays()
+        if not strays:
+            return
+        for _, kind, _ in strays:
+            self.bad[f"telemetry_{kind}"] += 1
+        what = "; ".join(
+            f"t={t:.4f} is not newer than the track" if kind == "out_of_order" else
+            f"t={t:.4f} position {np.round(p, 2).tolist()} jumps more than {self.kalman.jump_m} m from the track"
+            for t, kind, p in strays)
+        raise BadInput("telemetry_" + "+".join(sorted({k for _, k, _ in strays})),
+                       f"{fleet}/{drone} telemetry {what}; ignored")
+
+    def on_scan(self, fleet: str, drone: str, msg: Scan) -> ScanResult:
+        f = self.fleet(fleet)
+        d = self.drone(fleet, drone)
+        ident = (msg.t, msg.episode, msg.step)
+        if d.last_scan == ident and d.last_step is not None:  # a lock-step sim re-publishing its last scan
+            self.bad["scan_repeated"] += 1
+            return ScanResult(d.last_step, None)
+        if d.last_scan is not None and not msg.reset and msg.episode == d.last_scan[1] and msg.t < d.last_scan[0]:
+            raise self._bad("scan_out_of_order", f"{fleet}/{drone} scan t={msg.t:.4f} is older than the previous "
+                                                 f"scan t={d.last_scan[0]:.4f}; ignored")
+        if (msg.reset or msg.episode != d.episode) and d.tracker.held:
+            d.tracker.restart_from_held(until=msg.t)  # a new episode: its clock and start are new
+            log.info("%s/%s: episode %d starts; Kalman track restarted at t=%.3f", fleet, drone, msg.episode,
+                     d.tracker.last_t)
+            for t, kind, p in d.tracker.take_strays():
+                self.bad[f"telemetry_{kind}"] += 1
+                log.warning("%s/%s telemetry t=%.4f at %s was %s before the episode restart; ignored", fleet, drone,
+                            t, np.round(p, 2).tolist(), kind.replace("_", " "))
+        pose = d.tracker.pose_at(msg.t)
+        if isinstance(pose, str):
+            kind = "scan_before_telemetry" if d.tracker.last_t is None else "scan_without_pose"
+            raise self._bad(kind, f"{fleet}/{drone} scan t={msg.t:.4f}: {pose}; ignored")
+        position, attitude = pose
+        if len(msg.points) == 0:
+            self.bad["scan_empty"] += 1
+            log.warning("%s/%s scan t=%.4f step %d has no points: a step with no new points", fleet, drone,
+                        msg.t, msg.step)
+        if self.training:
+            core = d.core
+            if msg.reset or d.episode != msg.episode:
+                core.reset()
+        else:
+            core = f.core
+        d.episode = msg.episode
+        world = scan_to_world(msg.points, position, attitude, msg.mount_offset, msg.mount_rpy)
+        origin = sensor_origin(position, attitude, msg.mount_offset)
+        res = core.step(world, position, msg.collision, sensor_origin=origin, drone=d.index, t=msg.t)
+        mp = None
+        if res.new_points:
+            new = world[res.accepted]
+            origins = np.broadcast_to(origin.astype(np.float32), new.shape)
+            if f.store is not None:  # on disk before anyone hears of it
+                f.store.append(drone, msg.t, msg.episode, f.geo_zero, new, origins)
+            mp = MapPoints(t=msg.t, seq=self._next_seq(f"{fleet}/points"), drone=drone, points=new,
+                           sensor_origins=np.ascontiguousarray(origins), geo_zero=f.geo_zero, episode=msg.episode)
+        truncated = self.episode_steps > 0 and msg.step >= self.episode_steps
+        done = truncated or (self.done_on_collision and bool(msg.collision))
+        step = Step(t=msg.t, seq=self._next_seq(f"{fleet}/{drone}/step"), episode=msg.episode, step=msg.step,
+                    density=res.density, closeness=res.closeness, position=position, collision=bool(msg.collision),
+                    reward=res.reward, new_points=res.new_points, done=done, truncated=truncated)
+        d.last_scan, d.last_step = ident, step
+        return ScanResult(step, mp)
+
+    # ------------------------------------------------------------------ output
+    def map_size(self) -> int:
+        n = 0
+        for f in self.fleets.values():
+            n += len(f.core.map) if f.core is not None else sum(len(d.core.map) for d in f.drones.values())
+        return n
+
+    def cloud(self, fleet: str, chunk_points: int = 200_000) -> Iterator[MapPoints]:
+        """The whole current map of a fleet, as chunks of MapPoints (copied: safe to send later)."""
+        f = self.fleets.get(fleet)
+        if f is None:
+            raise SchemaError(f"map/cloud: unknown fleet {fleet!r}")
+        maps = [f.core.map] if f.core is not None else [d.core.map for d in f.drones.values()]
+        pts = np.concatenate([m.points for m in maps] or [np.zeros((0, 3), np.float32)])
+        org = np.concatenate([m.origins for m in maps] or [np.zeros((0, 3), np.float32)])
+        ids = np.concatenate([m.drones for m in maps] or [np.zeros(0, np.int32)]).astype(np.uint16)
+        names = {str(i): n for i, n in enumerate(f.names)}
+        geo = f.geo_zero or (0.0, 0.0, 0.0)
+        chunks = max(1, -(-len(pts) // chunk_points))
+        for c in range(chunks):
+            s = slice(c * chunk_points, (c + 1) * chunk_points)
+            yield MapPoints(t=0.0, seq=c, drone="", points=pts[s], sensor_origins=org[s], geo_zero=geo,
+                            drone_ids=ids[s], drone_names=names, chunk=c, chunks=chunks)
+
+    def close(self) -> None:
+        for f in self.fleets.values():
+            if f.store is not None:
+                f.store.close()

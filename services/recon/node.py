@@ -1,0 +1,69 @@
+"""The reconstructor on the bus: map points in, one MeshTile per rebuilt tile out."""
+
+from __future__ import annotations
+
+import logging
+import time
+
+import numpy as np
+
+from bus_schema import MapPoints, MeshTile, SchemaError, keys
+from services.common.runtime import FIFO, Node
+
+from .config import ReconConfig
+from .reconstructor import BadPoints, Reconstructor
+
+log = logging.getLogger(__name__)
+
+
+def build(cfg: ReconConfig) -> Reconstructor:
+    rng = np.random.default_rng(cfg.seed)
+    log.info("recon seed %d", cfg.seed)
+    return Reconstructor(cfg.pipeline_params(), cfg.tile_size, cfg.tile_margin, cfg.min_new_points,
+                         cfg.max_tiles_per_round, rng)
+
+
+def run(cfg: ReconConfig, session=None, install_signals: bool = True) -> int:
+    recon = build(cfg)
+    with Node(ReconConfig.SERVICE, cfg, session=session, install_signals=install_signals) as node:
+
+        def on_points(msg: MapPoints, key: str) -> None:
+            try:
+                recon.add(msg.points, msg.sensor_origins, msg.geo_zero)
+            except BadPoints as e:
+                raise SchemaError(str(e)) from None
+
+        # FIFO, not LATEST: each MapPoints holds only the points new since the last one, so keeping
+        # the latest would lose the rest for good. The handler only files points into tiles (no
+        # geometry), so the queue stays short and never pushes back on the processor's Block
+        # publisher; the slow work runs on the rebuild timer, which always takes each tile's latest
+        # points and coalesces any number of updates into one rebuild ("keep the latest" per tile).
+        node.subscribe(keys.map_points(cfg.fleet), MapPoints, on_points, policy=FIFO, maxsize=1024)
+
+        # Start-up fill from the processor's whole map (after subscribing, so nothing falls in
+        # between; a point in both is removed as a duplicate at rebuild).
+        for chunk in node.query(keys.map_cloud(cfg.fleet), MapPoints, timeout=cfg.fill_timeout_s):
+            try:
+                recon.add(chunk.points, chunk.sensor_origins, chunk.geo_zero)
+            except BadPoints as e:
+                node.reject(keys.map_cloud(cfg.fleet), "map/cloud reply", str(e))
+        log.info("filled %d points from %s", len(recon.store), keys.map_cloud(cfg.fleet))
+
+        pubs = {}
+
+        def rebuild() -> None:
+            for b in recon.rebuild_round():
+                key = keys.map_mesh(cfg.fleet, b.tile)
+                if key not in pubs:  # a mesh tile is replaced by the next one: dropping one is harmless
+                    pubs[key] = node.publisher(key, block=False)
+                pubs[key].put(MeshTile(
+                    t=time.time(), seq=b.version - 1, tile=b.tile, vertices=b.vertices, triangles=b.triangles,
+                    normals=b.normals, geo_zero=recon.geo_zero, bounds=b.bounds, source_points=b.source_points,
+                    version=b.version))
+                if cfg.export_dir:
+                    recon.export(b, cfg.export_dir, cfg.fleet)
+            node.values.update(recon.figures())
+
+        node.every(cfg.rebuild_period_s, rebuild, name="rebuild")
+        node.spin()
+    return 0

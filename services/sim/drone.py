@@ -1,0 +1,134 @@
+"""The drone: the discrete action model (DESIGN.md §4.4), collisions with the city and the area
+bounds, collision-free start poses, and the motion between steps sampled for telemetry.
+
+Actions move the drone by C_step along a world axis (+x, -x, +y, -y, +z, -z) or hover, the ids of
+``bus_schema.ACTIONS``. With the altitude lock the environment offers five actions (±x, ±y, hover);
+a ±z command that still arrives is held at the locked altitude (it hovers).
+
+A step lasts C_step / speed seconds of sim time. The drone follows a smooth-step profile
+s(τ) = 3τ² − 2τ³ (zero velocity at both ends, as a position-controlled multirotor stopping at each
+waypoint). The swept sphere of radius ``radius`` is checked at spacing radius/2 along the segment;
+at the first sample that touches the city or leaves the bounds the move stops at the last free
+sample and the step is a collision.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from bus_schema import ACTIONS
+
+from .city import BulletScene
+
+ACTION_DIRECTIONS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1], [0, 0, 0]], float)
+assert len(ACTION_DIRECTIONS) == len(ACTIONS)
+HOVER = ACTIONS.index("hover")
+ALTITUDE_LOCK_ACTIONS = (0, 1, 2, 3, HOVER)
+"""With the altitude lock, Discrete(5) index k means action id ALTITUDE_LOCK_ACTIONS[k]."""
+
+
+@dataclass(frozen=True)
+class DroneParams:
+    c_step: float = 2.0
+    radius: float = 0.5
+    speed: float = 4.0
+    telemetry_hz: float = 200.0
+    start_clearance: float = 1.5
+    start_altitude: tuple = (4.0, 25.0)
+
+
+@dataclass
+class Motion:
+    """One step's motion: telemetry sample times and true states, excluding the start, including the end."""
+
+    t: np.ndarray  # (K,)
+    position: np.ndarray  # (K, 3)
+    velocity: np.ndarray  # (K, 3)
+    collision: bool
+    out_of_bounds: bool
+
+
+class Drone:
+    def __init__(self, scene: BulletScene, bounds: np.ndarray, params: DroneParams = DroneParams(),
+                 altitude_lock: bool = False):
+        self.scene, self.bounds, self.params, self.altitude_lock = scene, np.asarray(bounds, float), params, altitude_lock
+        self.position = np.zeros(3)
+        self.attitude = np.zeros(3)  # roll, pitch, yaw: level flight, heading east
+        self.t = 0.0
+
+    # -- geometry
+    def in_bounds(self, x: np.ndarray, margin: float | None = None) -> bool:
+        r = self.params.radius if margin is None else margin
+        lo, hi = self.bounds[:3] + r, self.bounds[3:] - r
+        return bool(np.all(x >= lo) and np.all(x <= hi))
+
+    def free(self, x: np.ndarray, radius: float | None = None) -> bool:
+        """In bounds and not touching the city."""
+        r = self.params.radius if radius is None else radius
+        return self.in_bounds(x, r) and not self.scene.sphere_hits(x, r)
+
+    def _inside_or_under(self, x: np.ndarray) -> bool:
+        """Something above: inside a building (Bullet's ray casts hit back faces) or under a canopy."""
+        top = x.copy()
+        top[2] = self.bounds[5] + 1.0
+        return self.scene.segment_hit(x, top) is not None
+
+    # -- life cycle
+    def reset(self, rng: np.random.Generator, start: np.ndarray | None = None, tries: int = 10_000) -> np.ndarray:
+        """A collision-free start (``start`` if given and free, else drawn from ``rng``). Sim time goes on
+        across episodes (telemetry consumers never see it run backwards), with a 1 s gap at each new start."""
+        self.t = self.t + 1.0 if self.t > 0 else 0.0
+        self.attitude = np.zeros(3)
+        if start is not None:
+            start = np.asarray(start, float)
+            if not self.free(start):
+                raise ValueError(f"start {start} is not collision-free")
+            self.position = start.copy()
+            return self.position
+        p = self.params
+        lo = self.bounds[:3] + p.radius + p.start_clearance
+        hi = self.bounds[3:] - p.radius - p.start_clearance
+        zlo, zhi = max(lo[2], p.start_altitude[0]), min(hi[2], p.start_altitude[1])
+        for _ in range(tries):
+            x = np.array([rng.uniform(lo[0], hi[0]), rng.uniform(lo[1], hi[1]), rng.uniform(zlo, zhi)])
+            if self.free(x, p.radius + p.start_clearance) and not self._inside_or_under(x):
+                self.position = x
+                return x.copy()
+        raise RuntimeError(f"no collision-free start found in {tries} tries")
+
+    def step(self, action: int) -> Motion:
+        """Fly one action; returns the sampled motion. ``action`` is an id of ``bus_schema.ACTIONS``."""
+        if not (0 <= int(action) < len(ACTIONS)):
+            raise ValueError(f"action {action!r} is not one of 0..{len(ACTIONS) - 1}")
+        p = self.params
+        d = ACTION_DIRECTIONS[int(action)].copy()
+        if self.altitude_lock:
+            d[2] = 0.0
+        a = self.position.copy()
+        target = a + d * p.c_step
+        stop, collision, oob = target, False, False
+        if np.any(d):
+            n = max(1, int(np.ceil(p.c_step / (0.5 * p.radius))))
+            last = a
+            for k in range(1, n + 1):
+                x = a + (target - a) * (k / n)
+                if not self.in_bounds(x):
+                    collision = oob = True
+                elif self.scene.sphere_hits(x, p.radius):
+                    collision = True
+                if collision:
+                    stop = last
+                    break
+                last = x
+        duration = p.c_step / p.speed
+        k = max(1, int(round(duration * p.telemetry_hz)))
+        tau = np.arange(1, k + 1) / k
+        s = 3 * tau**2 - 2 * tau**3
+        ds = 6 * tau * (1 - tau) / duration
+        pos = a + np.outer(s, stop - a)
+        vel = np.outer(ds, stop - a)
+        t = self.t + tau * duration
+        self.position, self.t = stop.copy(), float(t[-1])
+        return Motion(t, pos, vel, collision, oob)

@@ -1,0 +1,167 @@
+"""The simulator core: a city, a drone, a LiDAR and an error model, numpy in and out (no bus).
+
+    sim = Simulator(generate_city(7), preset("paper"), profile("ideal"), seed=1)
+    first = sim.reset()                 # Frame: the first scan of the episode
+    telemetry, frame = sim.step(0)      # +x: the motion's telemetry, then the scan at the new pose
+
+The scan is taken from the true pose; telemetry carries the measured (noisy) pose and, in a
+separate evaluation field, the truth. :func:`scan_to_world` places a scan with a given pose.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .city import BulletScene, CityMesh
+from .drone import Drone, DroneParams
+from .lidar import LidarPattern, RayCaster, rotate, rotation_matrix, unit_vectors
+from .noise import NoiseProfile
+
+
+@dataclass
+class Telemetry:
+    """Telemetry samples of one step (K samples at the telemetry rate)."""
+
+    t: np.ndarray  # (K,)
+    position: np.ndarray  # (K, 3) measured
+    attitude: np.ndarray  # (K, 3) measured
+    velocity: np.ndarray  # (K, 3) measured
+    truth_position: np.ndarray  # (K, 3)
+    truth_attitude: np.ndarray  # (K, 3)
+
+
+@dataclass
+class Frame:
+    """One scan: points in the sensor frame (misses dropped) and the step it closes."""
+
+    t: float
+    points: np.ndarray  # (N, 3) float32, sensor frame
+    truth_pose: np.ndarray  # (6,) x, y, z, roll, pitch, yaw at capture
+    measured_position: np.ndarray  # (3,) the telemetry at capture time
+    measured_attitude: np.ndarray  # (3,)
+    episode: int
+    step: int
+    collision: bool
+    reset: bool
+    telemetry: Telemetry | None = None  # the samples that lead up to this scan (one at a reset)
+
+
+def scan_to_world(points: np.ndarray, position: np.ndarray, attitude: np.ndarray, mount_offset: np.ndarray,
+                  mount_rpy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """World points p = x + R·(mount_offset + R_mount·s) and the sensor origin x + R·mount_offset."""
+    r = rotation_matrix(*attitude)
+    r_ws = r @ rotation_matrix(*mount_rpy)
+    origin = np.asarray(position, float) + r @ np.asarray(mount_offset, float)
+    return (rotate(np.asarray(points, float).reshape(-1, 3), r_ws) + origin).astype(np.float32), origin
+
+
+class Simulator:
+    def __init__(self, city: CityMesh, lidar: LidarPattern, noise: NoiseProfile, drone: DroneParams = DroneParams(),
+                 seed: int = 0, altitude_lock: bool = False, ray_threads: int = 1):
+        self.city, self.lidar, self.noise = city, lidar, noise
+        self.scene = BulletScene(city)
+        self.drone = Drone(self.scene, city.bounds, drone, altitude_lock)
+        self.caster = RayCaster(self.scene.client, ray_threads)
+        self.rng = np.random.default_rng(seed)
+        self._az, self._el = lidar.angles()
+        self._dirs = unit_vectors(self._az, self._el)  # nominal beam directions, sensor frame
+        self._dirs32 = self._dirs.astype(np.float32)
+        self._rays, self._rays_key = self._dirs, b""
+        self._mount_offset = np.asarray(lidar.mount_offset, float)
+        self._r_mount = rotation_matrix(*lidar.mount_rpy)
+        self.episode = 0
+        self.step_index = 0
+        self.last_frame: Frame | None = None
+
+    # -- episodes
+    def reset(self, seed: int | None = None, start: np.ndarray | None = None) -> Frame:
+        """A new episode from a collision-free start; returns its first scan (``reset=True``, step 0)."""
+        if seed is not None:
+            self.rng = np.random.default_rng(seed)
+        self.drone.reset(self.rng, start)
+        self.episode += 1
+        self.step_index = 0
+        return self._capture(collision=False, reset=True)
+
+    def step(self, action: int) -> tuple[Telemetry, Frame]:
+        """Fly one action, then scan. Raises ValueError for an action outside ``bus_schema.ACTIONS``."""
+        motion = self.drone.step(action)
+        k = len(motion.t)
+        truth_att = np.tile(self.drone.attitude, (k, 1))
+        tel = Telemetry(motion.t, self.noise.measure_position(self.rng, motion.position),
+                        self.noise.measure_attitude(self.rng, truth_att),
+                        self.noise.measure_velocity(self.rng, motion.velocity), motion.position, truth_att)
+        self.step_index += 1
+        frame = self._capture(collision=motion.collision, reset=False, tel=tel)
+        return tel, frame
+
+    def telemetry_now(self) -> Telemetry:
+        """One telemetry sample at the current pose (for a node that has nothing else to say)."""
+        x, a = self.drone.position[None], self.drone.attitude[None]
+        return Telemetry(np.array([self.drone.t]), self.noise.measure_position(self.rng, x),
+                         self.noise.measure_attitude(self.rng, a), self.noise.measure_velocity(self.rng, np.zeros((1, 3))),
+                         x.copy(), a.copy())
+
+    # -- the LiDAR
+    def scan_points(self) -> np.ndarray:
+        """One rotation from the true pose: returns in the sensor frame, (N, 3) float32, misses dropped."""
+        lid, noise, rng = self.lidar, self.noise, self.rng
+        r_wb = rotation_matrix(*self.drone.attitude)
+        r_ws = r_wb @ self._r_mount
+        origin = self.drone.position + r_wb @ self._mount_offset
+        if noise.sigma_theta > 0.0:  # each beam leaves at its own perturbed angle
+            rays = rotate(unit_vectors(*noise.beam_angles(rng, self._az, self._el)), r_ws * lid.range_m)
+        else:  # the rays in the world frame only change with the attitude: keep them between scans
+            key = r_ws.tobytes()
+            if self._rays_key != key:
+                self._rays, self._rays_key = rotate(self._dirs, r_ws * lid.range_m), key
+            rays = self._rays
+        frac = self.caster.cast(origin, rays + origin)
+        hit = frac < 1.0
+        if lid.min_range_m > 0.0:
+            hit &= frac >= lid.min_range_m / lid.range_m
+        d_meas = noise.measure_range(rng, frac[hit] * lid.range_m).astype(np.float32)
+        return self._dirs32[hit] * d_meas[:, None]
+
+    def _capture(self, collision: bool, reset: bool, tel: Telemetry | None = None) -> Frame:
+        pts = self.scan_points()
+        if tel is None:
+            tel = self.telemetry_now()
+        frame = Frame(self.drone.t, pts, np.concatenate([self.drone.position, self.drone.attitude]),
+                      tel.position[-1].copy(), tel.attitude[-1].copy(), self.episode, self.step_index, collision,
+                      reset, tel)
+        self.last_frame = frame
+        return frame
+
+    def world_points(self, frame: Frame, truth: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """The frame's points in the world, placed with the measured pose (or the truth)."""
+        pos, att = (frame.truth_pose[:3], frame.truth_pose[3:]) if truth else (frame.measured_position,
+                                                                               frame.measured_attitude)
+        return scan_to_world(frame.points, pos, att, self._mount_offset, self.lidar.mount_rpy)
+
+    def close(self) -> None:
+        self.scene.close()
+
+
+def make_simulator(city_seed: int = 7, city_file: str = "", city_size: float = 120.0, lidar: str = "paper",
+                   noise: str = "ideal", c_step: float = 2.0, speed: float = 4.0, radius: float = 0.5,
+                   telemetry_hz: float = 200.0, seed: int = 0, altitude_lock: bool = False,
+                   ray_threads: int = 1, geo_zero: tuple | None = None) -> Simulator:
+    """The one factory from plain values (the node passes its config's fields, the env its kwargs).
+    ``geo_zero`` places GeoJSON footprints (lon/lat) in the fleet's local frame."""
+    from pathlib import Path
+
+    from .city import generate_city, load_city
+    from .lidar import preset
+    from .noise import profile
+
+    if city_file:
+        geo = Path(city_file).suffix.lower() in (".geojson", ".json")
+        city = load_city(city_file, **({"geo_zero": tuple(geo_zero)} if geo and geo_zero is not None else {}))
+    else:
+        city = generate_city(city_seed, size=city_size)
+    params = DroneParams(c_step=c_step, radius=radius, speed=speed, telemetry_hz=telemetry_hz)
+    return Simulator(city, preset(lidar), profile(noise), params, seed=seed, altitude_lock=altitude_lock,
+                     ray_threads=ray_threads)

@@ -1,0 +1,84 @@
+"""Checkpoints, written atomically (a temporary file in the same folder, fsync, then rename: a
+crash leaves the old file or the new one, never half of one).
+
+- The resumable state (``Learner.state_dict``: networks, optimiser, replay buffer, schedule
+  position, numpy and torch RNG states) — :func:`save_state` / :func:`load_state`.
+- A small policy file for deployment and evaluation (the online network's weights, its shape and
+  the observation conventions) — :func:`save_policy` / :func:`load_policy`. The committed
+  ``checkpoints/dqn.pt`` is one of these; it loads with ``torch.load(weights_only=True)``.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import torch
+
+
+def atomic_torch_save(obj, path: str | os.PathLike) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            torch.save(obj, f)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    try:  # make the rename itself durable
+        dfd = os.open(path.parent, os.O_RDONLY)
+        try:
+            os.fsync(dfd)
+        finally:
+            os.close(dfd)
+    except OSError:
+        pass
+    return path
+
+
+def save_state(learner, path: str | os.PathLike, extra: dict | None = None) -> Path:
+    sd = learner.state_dict()
+    sd["extra"] = dict(extra or {})
+    return atomic_torch_save(sd, path)
+
+
+def load_state(learner, path: str | os.PathLike) -> dict:
+    """Restore ``learner`` exactly; returns the ``extra`` dict saved with it. Our own file, so a
+    full unpickle (numpy arrays, RNG states) is fine."""
+    sd = torch.load(path, map_location=learner.dqn.device, weights_only=False)
+    learner.load_state_dict(sd)
+    return sd.get("extra", {})
+
+
+def save_policy(dqn, path: str | os.PathLike, meta: dict | None = None) -> Path:
+    """Weights + network spec + ``meta`` (plain numbers/strings: area bounds, training summary)."""
+    obj = {"format": "aerotwin-dqn-policy-1", "net_spec": dqn.q.spec(),
+           "state_dict": {k: v.detach().cpu() for k, v in dqn.q.state_dict().items()}, "meta": dict(meta or {})}
+    return atomic_torch_save(obj, path)
+
+
+def load_policy(path: str | os.PathLike, device: str = "cpu"):
+    """→ (QNetwork in eval mode, meta). Accepts a policy file or a resumable state file."""
+    from .dqn import QNetwork
+
+    try:
+        obj = torch.load(path, map_location=device, weights_only=True)
+    except Exception:  # a resumable state (numpy inside): our own format
+        obj = torch.load(path, map_location=device, weights_only=False)
+    if obj.get("format") == "aerotwin-dqn-policy-1":
+        net = QNetwork.from_spec(obj["net_spec"])
+        net.load_state_dict(obj["state_dict"])
+        meta = obj.get("meta", {})
+    else:
+        net = QNetwork.from_spec(obj["net_spec"])
+        net.load_state_dict(obj["q"])
+        meta = obj.get("extra", {})
+    return net.to(device).eval(), meta

@@ -1,0 +1,74 @@
+"""Environment factories for in-process training and evaluation: the real ``aerotwin/DroneLidar-v0``
+(or the ``toy`` stand-in), and a wrapper that moves to a new city every few episodes so that one
+vector env sees many cities."""
+
+from __future__ import annotations
+
+import logging
+from typing import Callable, Sequence
+
+import gymnasium as gym
+
+log = logging.getLogger(__name__)
+
+ENV_ID = "aerotwin/DroneLidar-v0"
+
+
+def make_env(env_id: str, city_seed: int, **kwargs) -> gym.Env:
+    if env_id == "toy":
+        from .toy_env import ToyExploreEnv
+
+        return ToyExploreEnv(city_seed=city_seed)
+    import services.sim  # noqa: F401  (registers aerotwin/DroneLidar-v0)
+
+    return gym.make(env_id, city_seed=city_seed, **kwargs)
+
+
+class CityCycler(gym.Env):
+    """Wraps an env factory: every ``episodes_per_city`` resets it builds the env of the next city seed.
+    Spaces are the inner env's (every city has the same spaces)."""
+
+    def __init__(self, factory: Callable[[int], gym.Env], seeds: Sequence[int], episodes_per_city: int = 5,
+                 offset: int = 0):
+        self.factory, self.seeds, self.per = factory, list(seeds), max(1, int(episodes_per_city))
+        self.k, self.episodes = offset % len(self.seeds), 0
+        self.inner = factory(self.seeds[self.k])
+        self.observation_space, self.action_space = self.inner.observation_space, self.inner.action_space
+        self.metadata = getattr(self.inner, "metadata", {})
+
+    @property
+    def city_seed(self) -> int:
+        return self.seeds[self.k]
+
+    def reset(self, *, seed=None, options=None):
+        if self.episodes and self.episodes % self.per == 0 and len(self.seeds) > 1:
+            self.inner.close()
+            self.k = (self.k + 1) % len(self.seeds)
+            self.inner = self.factory(self.seeds[self.k])
+        self.episodes += 1
+        return self.inner.reset(seed=seed, options=options)
+
+    def step(self, action):
+        return self.inner.step(action)
+
+    def close(self):
+        self.inner.close()
+
+
+def env_kwargs(cfg) -> dict:
+    if cfg.env == "toy":
+        return {}
+    return {"lidar": cfg.lidar, "noise": cfg.noise, "altitude_lock": cfg.altitude_lock, "max_steps": cfg.max_steps}
+
+
+def vector_env(cfg, seeds: Sequence[int], n: int, episodes_per_city: int = 5) -> gym.vector.VectorEnv:
+    """n in-process envs, env i starting at city seeds[i·len/n] (SyncVectorEnv: the 2-core machine gains
+    nothing from subprocesses, and one process keeps the learner's code path the same)."""
+    kw = env_kwargs(cfg)
+    seeds = list(seeds)
+
+    def thunk(i: int):
+        return lambda: CityCycler(lambda s: make_env(cfg.env, s, **kw), seeds, episodes_per_city,
+                                  offset=i * max(1, len(seeds) // n))
+
+    return gym.vector.SyncVectorEnv([thunk(i) for i in range(n)])

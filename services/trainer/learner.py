@@ -1,0 +1,232 @@
+"""The learner: one code path that turns environment steps into replay transitions, ε-greedy
+actions and gradient steps, whatever produced the steps — in-process vectorised gymnasium
+environments (:func:`run_vector_env`) or lock-step sims over the bus (``node.py``).
+
+Every source hands :meth:`Learner.observe` a list of :class:`StepInput` (one per stream that moved)
+and gets back the next action of each stream (``None``: the episode ended, reset it).
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import deque
+from dataclasses import dataclass
+from typing import Callable, Hashable
+
+import numpy as np
+import torch
+
+from .dqn import DQN
+from .params import DQNParams
+from .replay import ReplayBuffer
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class StepInput:
+    """One step of one stream. ``first``: ``obs`` opens an episode (reward and flags are ignored)."""
+
+    stream: Hashable
+    obs: dict
+    reward: float = 0.0
+    terminated: bool = False
+    truncated: bool = False
+    first: bool = False
+    new_points: int = 0
+
+
+@dataclass
+class Episode:
+    stream: Hashable
+    reward: float
+    length: int
+    new_points: int
+    global_step: int
+
+
+class Learner:
+    def __init__(self, dqn: DQN, buffer: ReplayBuffer, params: DQNParams, rng: np.random.Generator):
+        self.dqn, self.buffer, self.params, self.rng = dqn, buffer, params, rng
+        self.global_step = 0
+        self.episodes: list[Episode] = []
+        self.step_rewards: list[float] = []  # every step's reward in order (Figure 10)
+        self.pending: dict[Hashable, int] = {}  # stream → the action it is executing
+        self.running: dict[Hashable, list] = {}  # stream → [reward, length, new_points] of its episode
+        self.last_loss: float | None = None
+        self.last_q: float | None = None
+        self.on_episode: list[Callable[[Episode], None]] = []
+
+    @property
+    def epsilon(self) -> float:
+        return 1.0 if self.global_step < self.params.learning_starts else self.params.epsilon(self.global_step)
+
+    def recent_reward(self, k: int = 20) -> float | None:
+        if not self.episodes:
+            return None
+        return float(np.mean([e.reward for e in self.episodes[-k:]]))
+
+    # -- the one code path
+    def observe(self, steps: list[StepInput]) -> dict[Hashable, int | None]:
+        need_action: list[StepInput] = []
+        out: dict[Hashable, int | None] = {}
+        for s in steps:
+            if s.first or s.stream not in self.pending:
+                self.pending.pop(s.stream, None)
+                if not s.first:  # a stream we never sent an action to (joined mid-episode): start here
+                    log.info("stream %s: no pending action, its step opens a new history", s.stream)
+                self.buffer.start(s.stream, s.obs)
+                self.running[s.stream] = [0.0, 0, 0]
+            else:
+                action = self.pending.pop(s.stream)
+                reward = float(s.reward)
+                self.buffer.add(s.stream, action, reward, s.obs, bool(s.terminated))
+                run = self.running.setdefault(s.stream, [0.0, 0, 0])
+                run[0] += reward
+                run[1] += 1
+                run[2] += int(s.new_points)
+                self.step_rewards.append(reward)
+                self.global_step += 1
+                self._learn_if_due()
+                if s.terminated or s.truncated:
+                    self._end_episode(s.stream)
+                    out[s.stream] = None
+                    continue
+            need_action.append(s)
+        if need_action:
+            obs = {k: np.stack([np.asarray(s.obs[k]) for s in need_action]) for k in ("density", "closeness", "state")}
+            actions = self.dqn.act(obs, self.epsilon, self.rng)
+            for s, a in zip(need_action, actions):
+                self.pending[s.stream] = int(a)
+                out[s.stream] = int(a)
+        return out
+
+    def drop_stream(self, stream: Hashable) -> None:
+        """A stream stopped answering: forget its pending action and partial episode (transitions
+        already stored stay)."""
+        self.pending.pop(stream, None)
+        self.running.pop(stream, None)
+        self.buffer.end(stream)
+
+    def _learn_if_due(self) -> None:
+        p = self.params
+        if self.global_step <= p.learning_starts or len(self.buffer) < p.batch_size:
+            return
+        if self.global_step % p.train_freq == 0:
+            for _ in range(p.gradient_steps):
+                stats = self.dqn.update(self.buffer.sample(p.batch_size, self.rng))
+                self.last_loss, self.last_q = stats.loss, stats.q_mean
+        if self.global_step % p.target_update_interval == 0:
+            self.dqn.sync_target()
+
+    def _end_episode(self, stream: Hashable) -> None:
+        r, n, pts = self.running.pop(stream, [0.0, 0, 0])
+        ep = Episode(stream, r, n, pts, self.global_step)
+        self.episodes.append(ep)
+        for fn in self.on_episode:
+            fn(ep)
+
+    # -- exact resume
+    def state_dict(self) -> dict:
+        return {"global_step": self.global_step, "episodes": [vars(e) for e in self.episodes],
+                "step_rewards": np.asarray(self.step_rewards, dtype=np.float64), "pending": dict(self.pending),
+                "running": {k: list(v) for k, v in self.running.items()}, "last_loss": self.last_loss,
+                "rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
+                "q": self.dqn.q.state_dict(), "q_target": self.dqn.q_target.state_dict(),
+                "optimizer": self.dqn.optimizer.state_dict(), "updates": self.dqn.updates,
+                "net_spec": self.dqn.q.spec(), "params": vars(self.params).copy(),
+                "buffer": self.buffer.state_dict()}
+
+    def load_state_dict(self, sd: dict) -> None:
+        self.global_step = int(sd["global_step"])
+        self.episodes = [Episode(**e) for e in sd["episodes"]]
+        self.step_rewards = [float(x) for x in sd["step_rewards"]]
+        self.pending, self.running = dict(sd["pending"]), {k: list(v) for k, v in sd["running"].items()}
+        self.last_loss = sd["last_loss"]
+        self.rng.bit_generator.state = sd["rng"]
+        torch.set_rng_state(sd["torch_rng"])
+        self.dqn.q.load_state_dict(sd["q"])
+        self.dqn.q_target.load_state_dict(sd["q_target"])
+        self.dqn.optimizer.load_state_dict(sd["optimizer"])
+        self.dqn.updates = int(sd["updates"])
+        self.buffer = ReplayBuffer.from_state_dict(sd["buffer"])
+
+
+def make_learner(map_shape: tuple[int, int], state_dim: int, n_actions: int, params: DQNParams, seed: int,
+                 device: str = "cpu") -> Learner:
+    """Seed once (torch for the network's initialisation, numpy for everything drawn later)."""
+    torch.set_num_threads(1)  # a small network: more threads only contend (measured 12× slower with 2 on 2 cores)
+    torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
+    dqn = DQN(map_shape, state_dim, n_actions, params, device)
+    return Learner(dqn, ReplayBuffer(params.buffer_size, map_shape, state_dim), params, rng)
+
+
+def _unbatch(obs: dict, i: int) -> dict:
+    return {k: np.asarray(v[i]) for k, v in obs.items()}
+
+
+class Progress:
+    """A tqdm bar with steps/s, the recent episode reward and ε (a null object when off)."""
+
+    def __init__(self, total: int, enabled: bool, initial: int = 0):
+        self.bar = None
+        if enabled:
+            from tqdm import tqdm
+
+            self.bar = tqdm(total=total, initial=initial, unit="step", dynamic_ncols=True)
+        self.last = initial
+
+    def update(self, learner: Learner) -> None:
+        if self.bar is None:
+            return
+        self.bar.update(learner.global_step - self.last)
+        self.last = learner.global_step
+        r = learner.recent_reward()
+        self.bar.set_postfix(ep_reward="-" if r is None else f"{r:.1f}", eps=f"{learner.epsilon:.3f}",
+                             loss="-" if learner.last_loss is None else f"{learner.last_loss:.3g}", refresh=False)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def run_vector_env(learner: Learner, envs, total_steps: int, seed: int,
+                   on_tick: Callable[[Learner], None] | None = None, progress: bool = False) -> None:
+    """Train on a gymnasium vector env (1.x next-step autoreset: after a done, the next ``step``
+    returns the reset observation and ignores its action) until ``learner.global_step`` reaches
+    ``total_steps``. ``on_tick`` runs after every vector step (checkpoints, metrics)."""
+    n = envs.num_envs
+    obs, _ = envs.reset(seed=seed)
+    steps = [StepInput(stream=i, obs=_unbatch(obs, i), first=True) for i in range(n)]
+    bar = Progress(total_steps, progress, learner.global_step)
+    t0, s0 = time.monotonic(), learner.global_step
+    try:
+        while learner.global_step < total_steps:
+            acts = learner.observe(steps)
+            actions = np.array([acts.get(i) if acts.get(i) is not None else 0 for i in range(n)], dtype=np.int64)
+            restarting = {i for i in range(n) if acts.get(i) is None}
+            obs, rew, term, trunc, info = envs.step(actions)
+            newp = info.get("new_points", np.zeros(n, dtype=np.int64))
+            steps = []
+            for i in range(n):
+                o = _unbatch(obs, i)
+                if i in restarting:  # this step was the autoreset: o opens the next episode
+                    steps.append(StepInput(stream=i, obs=o, first=True))
+                else:
+                    r = float(rew[i])
+                    if not math.isfinite(r):
+                        log.warning("env %d returned a non-finite reward %r; the step is recorded as 0", i, r)
+                        r = 0.0
+                    steps.append(StepInput(stream=i, obs=o, reward=r, terminated=bool(term[i]),
+                                           truncated=bool(trunc[i]), new_points=int(np.asarray(newp)[i])))
+            if on_tick is not None:
+                on_tick(learner)
+            bar.update(learner)
+    finally:
+        bar.close()
+    dt = time.monotonic() - t0
+    log.info("in-process training: %d steps in %.1f s (%.1f steps/s), %d episodes", learner.global_step - s0, dt,
+             (learner.global_step - s0) / max(dt, 1e-9), len(learner.episodes))

@@ -1,0 +1,166 @@
+"""The trainer on the bus: train against lock-step sims (``--fleets``) or serve a checkpoint
+(``--deploy``). Wiring only: StreamTracker, Learner and the policies do the work."""
+
+from __future__ import annotations
+
+import logging
+import queue
+import time
+
+import numpy as np
+
+from bus_schema import ACTION_RESET, Cmd, Step, TrainerMetrics, keys
+from services.common.runtime import FIFO, Node
+
+from .streams import SIM_DEFAULT_BOUNDS, StreamTracker
+
+log = logging.getLogger(__name__)
+
+
+def run(cfg) -> int:
+    if cfg.deploy is not None:
+        return run_deploy(cfg)
+    if cfg.fleets:
+        return run_bus_training(cfg)
+    if cfg.envs > 0:
+        from .train import train_inprocess
+
+        return train_inprocess(cfg)
+    log.error("nothing to do: give --fleets F1,F2 (bus training), --envs N (in-process) or --deploy CKPT")
+    return 2
+
+
+class _Cmds:
+    """One declared cmd publisher per drone; a reset cmd after a done, else the action."""
+
+    def __init__(self, node: Node, seed: int):
+        self.node, self.pubs, self.rng, self.seq = node, {}, np.random.default_rng(seed), 0
+
+    def send(self, fleet: str, drone: str, action: int | None, step: int) -> Cmd:
+        if (fleet, drone) not in self.pubs:  # block: a lost cmd stalls a lock-step sim
+            self.pubs[(fleet, drone)] = self.node.publisher(keys.cmd(fleet, drone), block=True)
+        if action is None:
+            cmd = Cmd(t=time.time(), seq=self.seq, action=ACTION_RESET, step=0, reset=True,
+                      seed=int(self.rng.integers(2**31 - 1)))
+        else:
+            cmd = Cmd(t=time.time(), seq=self.seq, action=int(action), step=step + 1)
+        self.seq += 1
+        self.pubs[(fleet, drone)].put(cmd)
+        return cmd
+
+    def resend(self, fleet: str, drone: str, cmd: Cmd | None) -> None:
+        if cmd is not None:
+            self.pubs[(fleet, drone)].put(cmd)
+
+
+def run_deploy(cfg) -> int:
+    from .policy import load_or_random
+
+    n_actions = 5 if cfg.altitude_lock else 7
+    policy = load_or_random(cfg.deploy, n_actions, np.random.default_rng(cfg.seed))
+    bounds = cfg.area_bounds or policy.meta.get("area_bounds") or SIM_DEFAULT_BOUNDS
+    shape = policy.meta.get("map_shape")
+    tracker = StreamTracker((cfg.fleet,), tuple(cfg.drone), cfg.stall_timeout_s, tuple(shape) if shape else None)
+    with Node("trainer", cfg) as node:
+        cmds = _Cmds(node, cfg.seed)
+        node.values.update(mode="deploy", policy=policy.name, checkpoint=str(cfg.deploy))
+
+        def on_step(msg: Step, key: str) -> None:
+            fleet, drone, _ = keys.parse_drone_key(key)
+            inp = tracker.accept(fleet, drone, msg, time.monotonic(), bounds)  # SchemaError: unknown drone
+            if inp is None:  # a lock-step sim re-published: our cmd was lost or late
+                cmds.resend(fleet, drone, tracker.last_cmd((fleet, drone)))
+                return
+            action = None if msg.done else policy.act(inp.obs)
+            tracker.sent((fleet, drone), cmds.send(fleet, drone, action, msg.step), time.monotonic())
+            node.values["actions"] = node.values.get("actions", 0) + 1
+
+        # FIFO: every step gets its action, in order (a lock-step drone waits for it)
+        node.subscribe(keys.step(cfg.fleet, "*"), Step, on_step, policy=FIFO)
+        node.spin()
+    return 0
+
+
+def run_bus_training(cfg) -> int:
+    from .run import TrainingRun
+
+    n_actions = 5 if cfg.altitude_lock else 7
+    bounds = cfg.area_bounds or SIM_DEFAULT_BOUNDS
+    tracker = StreamTracker(tuple(cfg.fleets), tuple(cfg.drone), cfg.stall_timeout_s)
+    transitions: queue.Queue = queue.Queue(maxsize=cfg.queue_size)
+    holder: dict = {}
+    with Node("trainer", cfg) as node:
+        cmds = _Cmds(node, cfg.seed + 1)
+        metrics = {f: node.publisher(keys.trainer_metrics(f)) for f in cfg.fleets}
+
+        def on_step(msg: Step, key: str) -> None:
+            fleet, drone, _ = keys.parse_drone_key(key)
+            tracker.check(fleet, drone, msg)  # SchemaError: unknown drone or wrong map shape
+            # never drop: a full queue blocks this worker, then the bus (congestion Block)
+            transitions.put((fleet, drone, msg))
+
+        def publish_metrics() -> None:
+            run_ = holder.get("run")
+            if run_ is None:
+                return
+            L = run_.learner
+            m = TrainerMetrics(t=time.time(), seq=L.global_step, global_step=L.global_step,
+                               episodes=len(L.episodes), epsilon=L.epsilon, steps_per_s=run_.steps_per_s,
+                               episode_reward=L.episodes[-1].reward if L.episodes else None, loss=L.last_loss,
+                               values={"live_sims": tracker.live(), "stalls": tracker.stalls,
+                                       "duplicates": tracker.duplicates, "queue": transitions.qsize()})
+            for pub in metrics.values():
+                pub.put(m)
+            node.values.update(global_step=L.global_step, steps_per_s=round(run_.steps_per_s, 2),
+                               stalls=tracker.stalls, live_sims=tracker.live())
+
+        for fleet in cfg.fleets:
+            node.subscribe(keys.step(fleet, "*"), Step, on_step, policy=FIFO, maxsize=cfg.queue_size)
+        node.every(cfg.metrics_period_s, publish_metrics, name="metrics")
+        log.info("training over the bus on fleets %s for %d steps", ",".join(cfg.fleets), cfg.total_steps)
+        while not node.stopping.is_set():
+            batch = _drain(transitions, 0.2)
+            now = time.monotonic()
+            inputs, last_step = [], {}
+            for fleet, drone, msg in batch:
+                inp = tracker.accept(fleet, drone, msg, now, bounds)
+                if inp is None:
+                    cmds.resend(fleet, drone, tracker.last_cmd((fleet, drone)))
+                    continue
+                inputs.append(inp)
+                last_step[inp.stream] = msg.step
+            if inputs and "run" not in holder:  # the network's shape comes from the first step
+                shape = tuple(inputs[0].obs["density"].shape)
+                tracker.map_shape = shape
+                holder["run"] = TrainingRun(cfg, shape, len(inputs[0].obs["state"]), n_actions,
+                                            {"area_bounds": list(bounds), "map_shape": list(shape),
+                                             "n_actions": n_actions, "source": "bus", "fleets": list(cfg.fleets)})
+            run_ = holder.get("run")
+            if run_ is not None and inputs:
+                for stream, action in run_.learner.observe(inputs).items():
+                    tracker.sent(stream, cmds.send(*stream, action, last_step[stream]), time.monotonic())
+                run_.tick()
+                if run_.learner.global_step >= cfg.total_steps:
+                    break
+            for stream in tracker.stalled(now):
+                log.warning("sim %s/%s stopped answering (no step for %.0f s); training goes on with %d others",
+                            *stream, cfg.stall_timeout_s, tracker.live())
+                if run_ is not None:
+                    run_.learner.drop_stream(stream)
+        if "run" in holder:
+            holder["run"].finish()
+            log.info("bus training done: %s", holder["run"].summary())
+    return 0
+
+
+def _drain(q: queue.Queue, timeout: float, most: int = 256) -> list:
+    try:
+        out = [q.get(timeout=timeout)]
+    except queue.Empty:
+        return []
+    while len(out) < most:
+        try:
+            out.append(q.get_nowait())
+        except queue.Empty:
+            break
+    return out

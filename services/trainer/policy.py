@@ -1,0 +1,67 @@
+"""A policy to fly: a checkpoint's greedy DQN, or a random walk when there is no checkpoint."""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+
+class RandomPolicy:
+    """The paper's random walk: a uniform action per step."""
+
+    name = "random"
+
+    def __init__(self, n_actions: int, rng: np.random.Generator):
+        self.n_actions, self.rng, self.meta = int(n_actions), rng, {}
+
+    def act(self, obs: dict) -> int:
+        return int(self.rng.integers(self.n_actions))
+
+    def reset(self) -> None:
+        pass
+
+
+class DQNPolicy:
+    """Greedy actions of a trained Q-network (one observation at a time)."""
+
+    name = "dqn"
+
+    def __init__(self, net, meta: dict):
+        self.net, self.meta, self.n_actions = net, meta, net.n_actions
+
+    @classmethod
+    def load(cls, path: str | Path, device: str = "cpu") -> "DQNPolicy":
+        import torch
+
+        from .checkpoint import load_policy
+
+        torch.set_num_threads(1)  # one small forward pass per step: threads only contend
+        net, meta = load_policy(path, device)
+        return cls(net, meta)
+
+    def act(self, obs: dict) -> int:
+        import torch
+
+        from .dqn import to_tensors
+
+        batched = {k: np.asarray(v)[None] for k, v in obs.items()}
+        with torch.no_grad():
+            maps, state = to_tensors(batched, next(self.net.parameters()).device)
+            return int(self.net(maps, state).argmax(dim=1).item())
+
+    def reset(self) -> None:
+        pass
+
+
+def load_or_random(path: str | None, n_actions: int, rng: np.random.Generator):
+    """The checkpoint's policy; without a checkpoint file, a random walk, said clearly in the log."""
+    if path and Path(path).is_file():
+        pol = DQNPolicy.load(path)
+        log.info("deploying DQN policy from %s (%s)", path, pol.meta.get("summary", "no summary"))
+        return pol
+    log.warning("no checkpoint at %r: deploying a RANDOM WALK policy instead", path)
+    return RandomPolicy(n_actions, rng)

@@ -1,0 +1,63 @@
+"""In-process training: the learner on vectorised gymnasium envs (the same Learner.observe path as the bus)."""
+
+from __future__ import annotations
+
+import logging
+
+import numpy as np
+
+from .config import parse_seed_range
+from .envs import vector_env
+from .learner import run_vector_env
+from .run import TrainingRun
+
+log = logging.getLogger(__name__)
+
+
+def random_walk_rollout(envs, steps: int, seed: int) -> dict:
+    """The paper's baseline on the same envs: per-episode and per-step rewards of uniform actions."""
+    rng = np.random.default_rng(seed)
+    n = envs.num_envs
+    envs.reset(seed=seed)
+    ep_r, step_r, running, restarting = [], [], np.zeros(n), np.zeros(n, bool)
+    while len(step_r) < steps:
+        _, rew, term, trunc, _ = envs.step(rng.integers(envs.single_action_space.n, size=n))
+        for i in range(n):
+            if restarting[i]:
+                restarting[i] = False
+                continue
+            step_r.append(float(rew[i]))
+            running[i] += rew[i]
+            if term[i] or trunc[i]:
+                ep_r.append(float(running[i]))
+                running[i] = 0.0
+                restarting[i] = True
+    return {"episode_rewards": ep_r, "step_rewards": step_r}
+
+
+def train_inprocess(cfg) -> int:
+    seeds = parse_seed_range(cfg.city_seeds)
+    envs = vector_env(cfg, seeds, cfg.envs)
+    space = envs.single_observation_space
+    shape = tuple(space["density"].shape)
+    n_actions = int(envs.single_action_space.n)
+    meta = {"map_shape": list(shape), "n_actions": n_actions, "env": cfg.env, "lidar": cfg.lidar,
+            "city_seeds": cfg.city_seeds, "max_steps": cfg.max_steps, "source": "in-process"}
+    city = getattr(getattr(envs.envs[0].inner.unwrapped, "sim", None), "city", None)
+    bounds = getattr(city, "bounds", None)
+    if bounds is not None:
+        meta["area_bounds"] = [float(b) for b in np.asarray(bounds).ravel()]
+    run = TrainingRun(cfg, shape, int(space["state"].shape[0]), n_actions, meta)
+    log.info("in-process training: %d × %s, city seeds %s, %d steps", cfg.envs, cfg.env, cfg.city_seeds,
+             cfg.total_steps)
+    try:
+        run_vector_env(run.learner, envs, cfg.total_steps, cfg.seed + run.learner.global_step, on_tick=run.tick,
+                       progress=cfg.progress)
+    except KeyboardInterrupt:
+        log.warning("interrupted: writing the checkpoint at step %d", run.learner.global_step)
+    rw = random_walk_rollout(envs, max(2000, cfg.total_steps // 10), cfg.seed + 12345)
+    envs.close()
+    run.finish(rw)
+    log.info("done: %s; random walk mean episode reward %.1f over %d episodes", run.summary(),
+             np.mean(rw["episode_rewards"]) if rw["episode_rewards"] else float("nan"), len(rw["episode_rewards"]))
+    return 0

@@ -1,0 +1,149 @@
+"""The viewer's bus wiring: subscriptions → :class:`Twin` (under one lock) → :class:`Page`. No math here."""
+
+from __future__ import annotations
+
+import logging
+import signal
+import threading
+import time
+
+import numpy as np
+
+from bus_schema import Health, MapPoints, MeshTile, SchemaError, Telemetry, TrainerMetrics, keys
+from services.common.bus import open_session
+from services.common.runtime import FIFO, LATEST, Node
+
+from .config import ViewerConfig
+from .scene import Page
+from .twin import Twin
+
+log = logging.getLogger(__name__)
+
+
+def run(cfg: ViewerConfig) -> int:
+    log.info("decimation seed %d", cfg.seed)
+    twin = Twin(tile_size=cfg.tile_size, point_budget=cfg.point_budget, chunks_per_tile=cfg.chunks_per_tile,
+                height_range=tuple(cfg.height_range), color_by=cfg.color_by, trajectory_step=cfg.trajectory_step,
+                trajectory_len=cfg.trajectory_len, rng=np.random.default_rng(cfg.seed))
+    page = Page(cfg.host, cfg.port, cfg.point_size)
+    page.color_dd.value = cfg.color_by
+    log.info("viewer page on http://%s:%d", "localhost" if cfg.host in ("0.0.0.0", "::") else cfg.host, page.port)
+    lock = threading.Lock()
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+
+    # The page comes up first and says so while the bus cannot be reached (a client with no router fails to open).
+    session = None
+    while session is None and not stop.is_set():
+        try:
+            session = open_session(cfg)
+        except Exception as e:  # zenoh raises its own error type; any failure means "not yet"
+            with lock:
+                page.render(twin, False, f"cannot open a zenoh session to {cfg.connect or 'the network'} ({e})",
+                            time.monotonic(), cfg.stale_s)
+            stop.wait(1.0)
+    if session is None:
+        page.close()
+        return 0
+    try:
+        with Node(ViewerConfig.SERVICE, cfg, session=session) as node:
+            wire(node, cfg, twin, page, lock)
+            while not stop.is_set() and not node.stopping.is_set():
+                node.spin(0.2)
+    finally:
+        session.close()
+        page.close()
+    return 0
+
+
+def wire(node: Node, cfg: ViewerConfig, twin: Twin, page: Page, lock: threading.Lock) -> None:
+    me = (ViewerConfig.SERVICE, node.instance)
+
+    def on_points(msg: MapPoints, key: str) -> None:
+        fleet = keys.parse_fleet_key(key)[0]
+        with lock:
+            page.apply([(fleet, op) for op in twin.add_points(fleet, msg)])
+
+    def on_mesh(msg: MeshTile, key: str) -> None:
+        fleet, tile = keys.parse_mesh_key(key)
+        with lock:
+            page.apply([(fleet, op) for op in twin.add_mesh(fleet, tile, msg)])
+
+    def on_telemetry(msg: Telemetry, key: str) -> None:
+        fleet, drone, _ = keys.parse_drone_key(key)
+        with lock:
+            twin.add_telemetry(fleet, drone, msg, time.monotonic())
+
+    def on_metrics(msg: TrainerMetrics, key: str) -> None:
+        with lock:
+            twin.add_metrics(keys.parse_fleet_key(key)[0], msg, time.monotonic())
+
+    def on_health(msg: Health, key: str) -> None:
+        with lock:
+            twin.add_health(msg, time.monotonic())
+
+    fleets = ["*"] if "*" in cfg.fleet or not cfg.fleet else list(cfg.fleet)
+    for f in fleets:
+        # FIFO, never dropped: map points are increments; one dropped is missing from the page for good.
+        node.subscribe(keys.map_points(f), MapPoints, on_points, policy=FIFO, maxsize=1024)
+        # LATEST per key: a tile's new mesh replaces its previous version, so only the newest per tile matters.
+        node.subscribe(keys.map_mesh(f), MeshTile, on_mesh, policy=LATEST)
+        # LATEST per drone: 200 Hz, only the current pose is drawn; the trajectory is sampled from what arrives.
+        node.subscribe(keys.telemetry(f), Telemetry, on_telemetry, policy=LATEST)
+        # LATEST: the panel shows the current figures only.
+        node.subscribe(keys.trainer_metrics(f), TrainerMetrics, on_metrics, policy=LATEST)
+    # LATEST per service instance: the panel shows each one's latest counters and how old they are.
+    node.subscribe(keys.ALL_HEALTH, Health, on_health, policy=LATEST)
+
+    def link_up() -> bool:
+        info = node.session.info
+        return cfg.mode == "router" or bool(list(info.routers_zid())) or bool(list(info.peers_zid()))
+
+    def render() -> None:
+        asked = page.take_pending()
+        now = time.monotonic()
+        with lock:
+            ops = []
+            if "color_by" in asked:
+                ops += twin.set_color_by(asked["color_by"])
+            if "meshes" in asked:
+                ops += twin.set_meshes_replace_points(asked["meshes"])
+            if "show_meshes" in asked:
+                page.show_meshes(asked["show_meshes"])
+            if "fleet" in asked:
+                page.select_fleet(asked["fleet"])
+            page.apply(ops)
+            ok, why = twin.bus_status(now, link_up(), cfg.stale_s, me)
+            page.render(twin, ok, why, now, cfg.stale_s)
+            node.values.update(twin.stats(), bus_ok=int(ok), clients=page.clients())
+
+    node.every(1.0 / cfg.render_hz, render, name="render")
+    if cfg.query_cloud:
+        threading.Thread(target=fetch_clouds, args=(node, fleets, on_points), name="cloud", daemon=True).start()
+
+
+def fetch_clouds(node: Node, fleets: list[str], on_points) -> None:
+    """The maps made before this viewer started, from the processor's map/cloud queryable (replies keep their key,
+    so one wildcard query serves every fleet)."""
+    import zenoh
+
+    for f in fleets:
+        selector = keys.map_cloud(f)
+        try:
+            replies = list(node.session.get(selector, consolidation=zenoh.ConsolidationMode.NONE, timeout=10.0))
+        except Exception as e:
+            log.warning("query %s failed: %s", selector, e)
+            continue
+        n = 0
+        for reply in replies:
+            if reply.ok is None:
+                log.warning("query %s: error reply %r", selector, reply.err.payload.to_bytes()[:200])
+                continue
+            key = str(reply.ok.key_expr)
+            try:
+                on_points(MapPoints.decode(reply.ok.payload.to_bytes()), key)
+                n += 1
+            except SchemaError as e:
+                node.reject(key, "map/cloud reply", str(e))
+        log.info("map/cloud %s: %d chunks", selector, n)

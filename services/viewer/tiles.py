@@ -1,0 +1,206 @@
+"""The points a browser is shown: square tiles, a global point budget, per-tile decimation, incremental chunks.
+
+Every accepted world point is kept here (server side) in the square tile ``ix_iy`` that holds it (the recon
+tiles' naming, so a mesh tile can hide exactly its own points). Each point draws a rank in [0, 2^16) once,
+from the passed generator; a tile at decimation level L shows the points with ``rank < 2^16 >> L`` (about
+one in 2^L), so what a tile shows is a fixed function of its points and its level, whatever the arrival order.
+
+New points go out as ONE new chunk (a point-cloud node) per tile they fall in; nothing already sent is
+sent again. Two things make a tile rebuild as one chunk (its old chunks removed), and each touches only
+that tile, never the whole cloud:
+
+- the budget: while more than ``budget`` points are shown, the tile that shows the most goes one level
+  coarser (dense tiles are thinned first; sparse ones keep every point);
+- the chunk cap: a tile with more than ``chunks_per_tile`` nodes is merged into one node.
+
+The core is numpy in, plain operations out (:class:`PutChunk`, :class:`DropChunk`); the scene module turns
+those into viser calls. No bus, no viser, no globals.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+RANK_RANGE = 1 << 16
+
+Colorize = Callable[[np.ndarray, np.ndarray], np.ndarray]
+"""``colorize(points_world (N,3) float32, drone_index (N,) uint16) -> (N,3) uint8``."""
+
+
+@dataclass
+class PutChunk:
+    """Show ``points`` (tile-local: world minus ``origin``) as node ``chunk`` of tile ``tile``."""
+
+    tile: str
+    chunk: str
+    origin: np.ndarray
+    points: np.ndarray
+    colors: np.ndarray
+
+
+@dataclass
+class DropChunk:
+    tile: str
+    chunk: str
+
+
+@dataclass
+class _Chunk:
+    name: str
+    seg: int  # the chunk shows the tile's segments seg, seg+1, ... up to the next chunk's seg
+    shown: int
+
+
+@dataclass
+class _Tile:
+    key: str
+    origin: np.ndarray
+    segments: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=list)  # points, drones, ranks
+    chunks: list[_Chunk] = field(default_factory=list)  # in segment order; together they cover every segment
+    level: int = 0
+    next_chunk: int = 0
+    count: int = 0
+
+    @property
+    def shown(self) -> int:
+        return sum(c.shown for c in self.chunks)
+
+    def threshold(self) -> int:
+        return RANK_RANGE >> self.level
+
+    def merge_from(self, seg: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Merge segments seg.. into one (in place) and return it."""
+        if len(self.segments) - seg > 1:
+            tail = self.segments[seg:]
+            self.segments[seg:] = [tuple(np.concatenate([s[i] for s in tail]) for i in range(3))]  # type: ignore
+        return self.segments[seg]
+
+
+def tile_index(points: np.ndarray, tile_size: float) -> np.ndarray:
+    """(N, 2) int64 tile indices of world points (x and y floored to the tile grid)."""
+    return np.floor(np.asarray(points)[:, :2] / tile_size).astype(np.int64)
+
+
+def tile_key(ix: int, iy: int) -> str:
+    return f"{int(ix)}_{int(iy)}"
+
+
+class TileCloud:
+    """One fleet's points, tiled and decimated under a point budget. See the module docstring."""
+
+    def __init__(self, tile_size: float, budget: int, chunks_per_tile: int, rng: np.random.Generator,
+                 colorize: Colorize):
+        if tile_size <= 0 or budget <= 0 or chunks_per_tile < 1:
+            raise ValueError("tile_size and budget must be positive, chunks_per_tile at least 1")
+        self.tile_size, self.budget, self.chunks_per_tile = float(tile_size), int(budget), int(chunks_per_tile)
+        self.rng, self.colorize = rng, colorize
+        self.tiles: dict[str, _Tile] = {}
+        self.received = 0
+        self.shown = 0
+
+    # ---------------------------------------------------------------- ingest
+    def add(self, points: np.ndarray, drones: np.ndarray) -> list[PutChunk | DropChunk]:
+        """Take new world points (N,3) with their drone indices (N,); return what the browser must change."""
+        points = np.ascontiguousarray(points, dtype=np.float32)
+        drones = np.ascontiguousarray(drones, dtype=np.uint16)
+        if len(points) == 0:
+            return []
+        ranks = self.rng.integers(0, RANK_RANGE, size=len(points), dtype=np.uint32).astype(np.uint16)
+        idx = tile_index(points, self.tile_size)
+        order = np.lexsort((idx[:, 1], idx[:, 0]))
+        idx, points, drones, ranks = idx[order], points[order], drones[order], ranks[order]
+        starts = np.flatnonzero(np.r_[True, np.any(idx[1:] != idx[:-1], axis=1)])
+        ends = np.r_[starts[1:], len(points)]
+        ops: list[PutChunk | DropChunk] = []
+        for s, e in zip(starts, ends):
+            ops += self._add_to_tile(int(idx[s, 0]), int(idx[s, 1]), points[s:e], drones[s:e], ranks[s:e])
+        self.received += len(points)
+        ops += self._enforce_budget()
+        return ops
+
+    def _add_to_tile(self, ix: int, iy: int, pts: np.ndarray, drn: np.ndarray, rnk: np.ndarray) -> list:
+        key = tile_key(ix, iy)
+        tile = self.tiles.get(key)
+        if tile is None:
+            tile = self.tiles[key] = _Tile(key, np.array([ix * self.tile_size, iy * self.tile_size, 0.0]))
+        tile.segments.append((pts, drn, rnk))
+        tile.count += len(pts)
+        keep = rnk < tile.threshold()
+        if not keep.any() and tile.chunks:
+            return []  # nothing to show: the segment joins the last chunk's range (chunks cover up to the next)
+        ops: list[PutChunk | DropChunk] = [self._put(tile, len(tile.segments) - 1, pts[keep], drn[keep])]
+        # Log-structured merging (a binary counter): the newest two chunks merge while the newer is at least as
+        # big, so a tile holds O(log n) chunks and each point is re-sent O(log n) times, never the whole cloud.
+        while len(tile.chunks) >= 2 and (tile.chunks[-1].shown >= tile.chunks[-2].shown
+                                          or len(tile.chunks) > self.chunks_per_tile):
+            ops += self._merge_last_two(tile)
+        return [op for op in ops if not (isinstance(op, PutChunk) and len(op.points) == 0)]
+
+    def _put(self, tile: _Tile, seg: int, pts: np.ndarray, drn: np.ndarray) -> PutChunk:
+        name = f"c{tile.next_chunk}"
+        tile.next_chunk += 1
+        tile.chunks.append(_Chunk(name, seg, len(pts)))
+        self.shown += len(pts)
+        local = (pts - tile.origin.astype(np.float32)).astype(np.float32)
+        return PutChunk(tile.key, name, tile.origin.copy(), local, self.colorize(pts, drn))
+
+    def _drop(self, tile: _Tile, chunks: list[_Chunk]) -> list[DropChunk]:
+        for c in chunks:
+            tile.chunks.remove(c)
+            self.shown -= c.shown
+        # an empty chunk was never sent (see _add_to_tile), so there is nothing to remove in the browser
+        return [DropChunk(tile.key, c.name) for c in chunks if c.shown > 0]
+
+    def _merge_last_two(self, tile: _Tile) -> list[PutChunk | DropChunk]:
+        a, b = tile.chunks[-2], tile.chunks[-1]
+        ops: list[PutChunk | DropChunk] = list(self._drop(tile, [a, b]))
+        pts, drn, rnk = tile.merge_from(a.seg)
+        keep = rnk < tile.threshold()
+        ops.append(self._put(tile, a.seg, pts[keep], drn[keep]))
+        return ops
+
+    def _rebuild(self, tile: _Tile) -> list[PutChunk | DropChunk]:
+        """Replace a tile's chunks by one chunk of what its level shows."""
+        ops: list[PutChunk | DropChunk] = list(self._drop(tile, list(tile.chunks)))
+        pts, drn, rnk = tile.merge_from(0)
+        keep = rnk < tile.threshold()
+        ops.append(self._put(tile, 0, pts[keep], drn[keep]))
+        return [op for op in ops if not (isinstance(op, PutChunk) and len(op.points) == 0)]
+
+    def _enforce_budget(self) -> list[PutChunk | DropChunk]:
+        ops: list[PutChunk | DropChunk] = []
+        while self.shown > self.budget:
+            tile = max(self.tiles.values(), key=lambda t: t.shown)
+            if tile.threshold() <= 1:  # cannot thin further (one point in 65536 shown)
+                break
+            tile.level += 1
+            ops += self._rebuild(tile)
+        return ops
+
+    # ---------------------------------------------------------------- whole-state views
+    def recolor(self) -> list[PutChunk | DropChunk]:
+        """Every tile again as one chunk (after the colouring changed): the one whole resend, on request."""
+        ops: list[PutChunk | DropChunk] = []
+        for tile in self.tiles.values():
+            ops += self._rebuild(tile)
+        return ops
+
+    def points_of(self, key: str) -> np.ndarray:
+        """All of a tile's points, in arrival order."""
+        return self.tiles[key].merge_from(0)[0]
+
+    def shown_mask(self, key: str) -> np.ndarray:
+        """Which of a tile's points (in :meth:`points_of` order) its level shows."""
+        tile = self.tiles[key]
+        return tile.merge_from(0)[2] < tile.threshold()
+
+    def chunk_names(self, key: str) -> list[str]:
+        return [c.name for c in self.tiles[key].chunks if c.shown > 0]
+
+    def stats(self) -> dict[str, int]:
+        return {"points_received": self.received, "points_shown": self.shown, "tiles": len(self.tiles),
+                "chunks": sum(1 for t in self.tiles.values() for c in t.chunks if c.shown > 0),
+                "max_level": max((t.level for t in self.tiles.values()), default=0)}

@@ -1,0 +1,232 @@
+"""The twin as the page shows it: per fleet, tiled points, mesh tiles, drones with trajectories, trainer metrics;
+plus every service's health. Pure state (numpy, bus_schema messages in, scene operations out): no bus, no viser.
+
+Every world position is re-expressed around the fleet's display zero (the first geographic zero seen for that
+fleet), so a map made in two sessions over one site lands in one seamless scene even when their zeros differ
+(DESIGN.md §2).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from bus_schema import Health, MapPoints, MeshTile, SchemaError, Telemetry, TrainerMetrics
+
+from .colors import drone_color, drone_colors, height_colors
+from .geo import reframe
+from .tiles import DropChunk, PutChunk, TileCloud, tile_key
+
+
+@dataclass
+class PutMesh:
+    tile: str
+    vertices: np.ndarray
+    triangles: np.ndarray
+    colors: np.ndarray | None
+    version: int
+
+
+@dataclass
+class TileVisibility:
+    """Points of ``tile`` shown (``visible``) or replaced by a mesh."""
+
+    tile: str
+    visible: bool
+
+
+class Track:
+    """A drone's latest pose and its trajectory: a new vertex each time it has moved ``step`` metres."""
+
+    def __init__(self, step: float, maxlen: int):
+        self.step, self.maxlen = float(step), int(maxlen)
+        self.vertices = np.zeros((0, 3))
+        self.position = np.zeros(3)
+        self.attitude = np.zeros(3)
+        self.seen = 0.0  # monotonic time of the last telemetry
+        self.updated = False  # set on change, cleared by whoever renders it
+
+    def update(self, position: np.ndarray, attitude: np.ndarray, now: float) -> None:
+        self.position, self.attitude, self.seen = np.asarray(position, float), np.asarray(attitude, float), now
+        if len(self.vertices) == 0 or np.linalg.norm(self.vertices[-1] - self.position) >= self.step:
+            self.vertices = np.vstack([self.vertices, self.position])[-self.maxlen:]
+        self.updated = True
+
+    def segments(self) -> np.ndarray:
+        """(K, 2, 3) line segments along the trajectory, ending at the current position."""
+        v = np.vstack([self.vertices, self.position])
+        return np.stack([v[:-1], v[1:]], axis=1) if len(v) > 1 else np.zeros((0, 2, 3))
+
+
+@dataclass
+class Fleet:
+    name: str
+    cloud: TileCloud
+    zero: tuple | None = None
+    drone_index: dict[str, int] = field(default_factory=dict)
+    meshes: dict[str, PutMesh] = field(default_factory=dict)
+    mesh_covers: dict[str, set[str]] = field(default_factory=dict)  # mesh tile -> point tiles it replaces
+    tracks: dict[str, Track] = field(default_factory=dict)
+    metrics: TrainerMetrics | None = None
+    metrics_seen: float = 0.0
+
+    def drone(self, name: str) -> int:
+        return self.drone_index.setdefault(name, len(self.drone_index))
+
+    def covered(self) -> set[str]:
+        return set().union(*self.mesh_covers.values()) if self.mesh_covers else set()
+
+
+class Twin:
+    """All fleets' state. Not thread-safe: the node calls it under one lock."""
+
+    def __init__(self, *, tile_size: float, point_budget: int, chunks_per_tile: int, height_range: tuple,
+                 color_by: str, trajectory_step: float, trajectory_len: int, rng: np.random.Generator):
+        self.tile_size, self.point_budget, self.chunks_per_tile = tile_size, point_budget, chunks_per_tile
+        self.height_range = (float(height_range[0]), float(height_range[1]))
+        self.color_by = color_by
+        self.trajectory_step, self.trajectory_len = trajectory_step, trajectory_len
+        self.rng = rng
+        self.fleets: dict[str, Fleet] = {}
+        self.health: dict[tuple[str, str], tuple[Health, float]] = {}
+        self.meshes_replace_points = True
+
+    # ---------------------------------------------------------------- fleets
+    def fleet(self, name: str) -> Fleet:
+        f = self.fleets.get(name)
+        if f is None:
+            # Each fleet gets its own budget: the page shows one fleet at a time (or all of a few small ones).
+            cloud = TileCloud(self.tile_size, self.point_budget, self.chunks_per_tile, self.rng, self._colorize)
+            f = self.fleets[name] = Fleet(name, cloud)
+        return f
+
+    def _colorize(self, points: np.ndarray, drones: np.ndarray) -> np.ndarray:
+        if self.color_by == "drone":
+            return drone_colors(drones)
+        return height_colors(points[:, 2], *self.height_range)
+
+    def _to_display(self, f: Fleet, points: np.ndarray, zero: tuple) -> np.ndarray:
+        if f.zero is None:
+            f.zero = tuple(zero)
+        return reframe(points, tuple(zero), f.zero)
+
+    # ---------------------------------------------------------------- inputs
+    def add_points(self, fleet: str, msg: MapPoints) -> list:
+        """New map points (or a map/cloud chunk): the scene operations that show them."""
+        names: dict[int, str] = {}
+        if msg.drone_ids is not None and msg.drone_names:
+            try:
+                names = {int(k): str(v) for k, v in msg.drone_names.items()}
+            except ValueError:
+                raise SchemaError("map_points.drone_names: keys must be indices ('0', '1', ...)") from None
+            ids = np.unique(msg.drone_ids)
+            missing = [int(i) for i in ids if int(i) not in names]
+            if missing:
+                raise SchemaError(f"map_points.drone_ids: indices {missing[:5]} have no name in drone_names")
+        f = self.fleet(fleet)
+        pts = self._to_display(f, np.asarray(msg.points, dtype=np.float32), msg.geo_zero)
+        if names:
+            lut = np.zeros(max(names) + 1, dtype=np.uint16)
+            for i, name in names.items():
+                lut[i] = f.drone(name)
+            drones = lut[msg.drone_ids]
+        else:
+            drones = np.full(len(pts), f.drone(msg.drone or "?"), dtype=np.uint16)
+        ops = f.cloud.add(pts, drones)
+        covered = f.covered() if self.meshes_replace_points else set()
+        # a tile seen for the first time under an existing mesh starts hidden
+        return ops + [TileVisibility(op.tile, False) for op in ops
+                      if isinstance(op, PutChunk) and op.tile in covered]
+
+    def add_mesh(self, fleet: str, tile: str, msg: MeshTile) -> list:
+        if msg.tile != tile:
+            raise SchemaError(f"mesh_tile.tile: {msg.tile!r} published on the key of tile {tile!r}")
+        if len(msg.triangles) and int(msg.triangles.max()) >= len(msg.vertices):
+            raise SchemaError(f"mesh_tile.triangles: index {int(msg.triangles.max())} >= {len(msg.vertices)} vertices")
+        f = self.fleet(fleet)
+        old = f.meshes.get(tile)
+        if old is not None and msg.version < old.version:
+            return []  # an older build that arrived late: the newer one stays
+        verts = self._to_display(f, np.asarray(msg.vertices, dtype=np.float32), msg.geo_zero)
+        mesh = f.meshes[tile] = PutMesh(tile, verts.astype(np.float32), np.asarray(msg.triangles, dtype=np.uint32),
+                                        None if msg.colors is None else np.asarray(msg.colors), msg.version)
+        before = f.covered()
+        f.mesh_covers[tile] = self.tiles_within(msg.bounds, f.zero, msg.geo_zero)
+        ops: list = [mesh]
+        if self.meshes_replace_points:
+            ops += [TileVisibility(t, False) for t in sorted(f.covered() - before)]
+        return ops
+
+    def tiles_within(self, bounds: np.ndarray, display_zero: tuple, zero: tuple) -> set[str]:
+        """Point tiles whose centre lies inside a mesh tile's bounds [xmin, ymin, xmax, ymax] (the same tile when
+        recon and viewer share a grid; still right, tile by tile, when they do not)."""
+        corners = reframe(np.array([[bounds[0], bounds[1], 0.0], [bounds[2], bounds[3], 0.0]]), zero, display_zero)
+        (x0, y0), (x1, y1) = corners[0, :2], corners[1, :2]
+        ts = self.tile_size
+        out = set()
+        for ix in range(int(np.floor(x0 / ts)), int(np.floor(x1 / ts)) + 1):
+            for iy in range(int(np.floor(y0 / ts)), int(np.floor(y1 / ts)) + 1):
+                cx, cy = (ix + 0.5) * ts, (iy + 0.5) * ts
+                if x0 <= cx <= x1 and y0 <= cy <= y1:
+                    out.add(tile_key(ix, iy))
+        return out
+
+    def add_telemetry(self, fleet: str, drone: str, msg: Telemetry, now: float) -> None:
+        f = self.fleet(fleet)
+        f.drone(drone)
+        pos = self._to_display(f, np.asarray(msg.position, dtype=np.float64)[None, :], msg.geo_zero)[0]
+        track = f.tracks.get(drone)
+        if track is None:
+            track = f.tracks[drone] = Track(self.trajectory_step, self.trajectory_len)
+        track.update(pos, msg.attitude, now)
+
+    def add_metrics(self, fleet: str, msg: TrainerMetrics, now: float) -> None:
+        f = self.fleet(fleet)
+        f.metrics, f.metrics_seen = msg, now
+
+    def add_health(self, msg: Health, now: float) -> None:
+        self.health[(msg.service, msg.instance)] = (msg, now)
+
+    # ---------------------------------------------------------------- controls
+    def set_color_by(self, mode: str) -> list:
+        if mode not in ("height", "drone"):
+            raise ValueError(f"colour mode {mode!r}")
+        if mode == self.color_by:
+            return []
+        self.color_by = mode
+        return [(name, op) for name, f in self.fleets.items() for op in f.cloud.recolor()]
+
+    def set_meshes_replace_points(self, on: bool) -> list[tuple[str, TileVisibility]]:
+        self.meshes_replace_points = bool(on)
+        return [(name, TileVisibility(t, not on)) for name, f in self.fleets.items() for t in sorted(f.covered())]
+
+    def drone_color(self, fleet: str, drone: str) -> tuple[int, int, int]:
+        return drone_color(self.fleet(fleet).drone(drone))
+
+    # ---------------------------------------------------------------- status
+    def bus_status(self, now: float, link_up: bool, stale_s: float, me: tuple[str, str]) -> tuple[bool, str]:
+        """(reachable, why): the bus is reachable when the session has a link and some OTHER service's heartbeat
+        arrived within ``stale_s`` (the viewer's own heartbeat proves nothing: zenoh delivers it locally)."""
+        if not link_up:
+            return False, "no zenoh router or peer connected"
+        fresh = [k for k, (_, seen) in self.health.items() if k != me and now - seen <= stale_s]
+        if not fresh:
+            heard = [now - seen for k, (_, seen) in self.health.items() if k != me]
+            if heard:
+                return False, f"no heartbeat from any service for {min(heard):.0f} s"
+            return False, "no heartbeat from any service yet"
+        return True, f"{len(fresh)} services heard"
+
+    def stats(self) -> dict[str, int]:
+        out = {"points_received": 0, "points_shown": 0, "tiles": 0, "chunks": 0, "mesh_tiles": 0, "drones": 0}
+        for f in self.fleets.values():
+            for k, v in f.cloud.stats().items():
+                if k in out:
+                    out[k] += v
+            out["mesh_tiles"] += len(f.meshes)
+            out["drones"] += len(f.tracks)
+        return out
+
+
+__all__ = ["Twin", "Fleet", "Track", "PutMesh", "TileVisibility", "PutChunk", "DropChunk"]

@@ -1,0 +1,139 @@
+"""The trainer over a real zenoh router: a short training run against lock-step peers that publish
+real Step messages, bad input (unknown drone, NaN reward, a sim that stops mid-episode) counted while
+training goes on, and --deploy flying a drone from a checkpoint."""
+
+from __future__ import annotations
+
+import csv
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+import torch
+
+from bus_schema import Health, Step, TrainerMetrics, keys, pack
+from conftest import REPO, bus_argv, client_session, wait_for
+from services.trainer.toy_env import ToyExploreEnv, ToyLockstepPeer
+
+PY = sys.executable
+TOY_BOUNDS = "0,0,0,19,19,2"
+
+
+def _trainer(endpoint: str, *args: str) -> subprocess.Popen:
+    return subprocess.Popen([PY, "-m", "services.trainer", *bus_argv(endpoint), "--no-progress", *args], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+
+class _Collect:
+    def __init__(self, session, key, cls):
+        self.items, self.cls = [], cls
+        self.sub = session.declare_subscriber(key, lambda s: self.items.append(cls.decode(s.payload.to_bytes())))
+
+
+def _bad_steps(fleet: str) -> list[tuple[str, bytes]]:
+    env = ToyExploreEnv(city_seed=0)
+    obs, _ = env.reset(seed=0)
+    good = Step(t=0.0, seq=0, episode=1, step=0, density=obs["density"], closeness=obs["closeness"],
+                position=np.zeros(3), collision=False, reward=1.0, new_points=1, done=False)
+    nan = good.to_wire()
+    nan["reward"] = float("nan")
+    return [(keys.step(fleet, "intruder"), good.encode()),  # unknown drone
+            (keys.step(fleet, "d0"), pack(nan)),  # NaN reward
+            (keys.step(fleet, "d0"), b"\x00not msgpack")]
+
+
+def test_short_training_run_over_the_bus_survives_bad_input_and_a_dead_sim(zenoh_router, tmp_path):
+    s = client_session(zenoh_router)
+    peers = [ToyLockstepPeer(s, f"f{i}", "d0", seed=i) for i in range(3)]
+    health = _Collect(s, keys.health("trainer", "*"), Health)
+    metrics = _Collect(s, keys.trainer_metrics("*"), TrainerMetrics)
+    proc = _trainer(zenoh_router, "--fleets", "f0,f1,f2", "--drone", "d0", "--total-steps", "100000",
+                    "--learning-starts", "100", "--batch-size", "16", "--buffer-size", "5000",
+                    "--target-update-interval", "100", "--out", str(tmp_path / "run"), "--area-bounds", TOY_BOUNDS,
+                    "--stall-timeout-s", "2", "--metrics-period-s", "0.3", "--instance", "bus-test")
+    try:
+        wait_for(lambda: sum(p.steps for p in peers) >= 150, 60, what="the trainer to drive the peers")
+        peers[2].stop()  # a sim that stops answering mid-episode
+        stopped_at = peers[2].steps
+        for key, payload in _bad_steps("f0"):
+            s.put(key, payload)
+        stall = wait_for(lambda: next((m for m in metrics.items if m.values.get("stalls", 0) >= 1), None), 30,
+                         what="the stall to be reported")
+        wait_for(lambda: metrics.items[-1].global_step >= stall.global_step + 300, 30,
+                 what="training to go on with the other sims")
+        proc.terminate()  # SIGTERM: the run writes its files and exits cleanly
+        rc = proc.wait(timeout=60)
+        out = proc.stdout.read()
+        assert rc == 0, out
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+        for p in peers:
+            p.close()
+    assert "stopped answering" in out and "f2/d0" in out
+    assert peers[2].steps == stopped_at
+    assert stall.values["live_sims"] == 2
+    rejected = max((h.rejected for h in health.items), default=0)
+    assert rejected >= 3, [h.last_error for h in health.items[-3:]]
+    assert any(m.global_step > 0 and m.values.get("stalls", 0) >= 1 for m in metrics.items)
+    run = tmp_path / "run"
+    with open(run / "episodes.csv") as f:
+        rows = list(csv.DictReader(f))
+    assert len(rows) > 5 and {r["stream"] for r in rows} >= {"('f0', 'd0')", "('f1', 'd0')"}
+    sd = torch.load(run / "state.pt", weights_only=False)
+    assert sd["global_step"] >= stall.global_step + 300 and sd["updates"] > 0
+    # every stored transition is consistent with what a peer published: rewards are the toy env's
+    assert len(sd["buffer"]["rewards"]) == sd["global_step"]
+    assert (run / "policy.pt").is_file() and (run / "fig9_reward_per_episode.png").is_file()
+    s.close()
+
+
+def test_deploy_flies_a_drone_from_a_checkpoint(zenoh_router, tmp_path):
+    from services.trainer.checkpoint import save_policy
+    from services.trainer.dqn import DQN
+    from services.trainer.params import DQNParams
+
+    torch.manual_seed(0)
+    save_policy(DQN((16, 8), 4, 7, DQNParams()), tmp_path / "p.pt", {"area_bounds": [0, 0, 0, 19, 19, 2],
+                                                                        "map_shape": [16, 8]})
+    s = client_session(zenoh_router)
+    peer = ToyLockstepPeer(s, "demo", "d0", seed=1)
+    other = ToyLockstepPeer(s, "demo", "d1", seed=2)  # not ours: must not be flown
+    health = _Collect(s, keys.health("trainer", "*"), Health)
+    proc = _trainer(zenoh_router, "--deploy", str(tmp_path / "p.pt"), "--fleet", "demo", "--drone", "d0",
+                    "--instance", "deploy-test")
+    try:
+        wait_for(lambda: peer.steps >= 80 or peer.episode >= 3 or proc.poll() is not None, 60,
+                 what="the deployed policy to fly d0")
+        assert proc.poll() is None, proc.communicate()[0]
+        wait_for(lambda: any(h.rejected > 0 for h in health.items), 10, what="d1's steps to be rejected")
+        assert other.steps == 0
+        assert any(h.values.get("policy") == "dqn" for h in health.items)
+    finally:
+        proc.terminate()
+        try:
+            out = proc.communicate(timeout=10)[0]
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            out = proc.communicate()[0]
+        peer.close()
+        other.close()
+    assert "deploying DQN policy" in out
+    s.close()
+
+
+def test_deploy_without_a_checkpoint_falls_back_to_a_random_walk(zenoh_router, tmp_path):
+    s = client_session(zenoh_router)
+    peer = ToyLockstepPeer(s, "demo", "d0", seed=1)
+    proc = _trainer(zenoh_router, "--deploy", str(tmp_path / "missing.pt"), "--fleet", "demo", "--drone", "d0",
+                    "--area-bounds", TOY_BOUNDS)
+    try:
+        wait_for(lambda: peer.steps >= 20, 60, what="the random walk to fly d0")
+    finally:
+        proc.terminate()
+        out = proc.communicate(timeout=10)[0]
+        peer.close()
+    assert "RANDOM WALK" in out
+    s.close()

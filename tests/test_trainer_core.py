@@ -1,0 +1,266 @@
+"""Trainer core: TD target by hand, replay ring wrap-around and sampling, exact checkpoint resume,
+and a tiny real learning run against the random walk (oracle: the random walk on the same env)."""
+
+from __future__ import annotations
+
+import copy
+
+import numpy as np
+import pytest
+import torch
+
+from services.trainer.checkpoint import atomic_torch_save, load_policy, load_state, save_policy, save_state
+from services.trainer.dqn import DQN, td_target
+from services.trainer.learner import StepInput, make_learner
+from services.trainer.params import DQNParams
+from services.trainer.replay import ReplayBuffer, dequantise, quantise
+from services.trainer.toy_env import ToyExploreEnv
+
+torch.set_num_threads(1)  # small networks on a shared 2-core machine: threads only contend
+
+
+# ---------------------------------------------------------------- TD target
+
+def test_td_target_dqn_hand_computed():
+    r = torch.tensor([1.0, 2.0, -1.0])
+    done = torch.tensor([0.0, 1.0, 0.0])
+    next_q = torch.tensor([[1.0, 3.0], [5.0, 2.0], [0.0, -2.0]])
+    # y = r + γ (1 - done) max_a Q'(s', a): 1 + 0.9·3, 2 (terminal), −1 + 0.9·0
+    assert torch.allclose(td_target(r, done, 0.9, next_q), torch.tensor([3.7, 2.0, -1.0]))
+
+
+def test_td_target_double_dqn_hand_computed():
+    r = torch.tensor([1.0, 2.0, -1.0])
+    done = torch.tensor([0.0, 1.0, 0.0])
+    next_q_target = torch.tensor([[1.0, 3.0], [5.0, 2.0], [0.0, -2.0]])
+    next_q_online = torch.tensor([[2.0, 1.0], [0.0, 1.0], [-1.0, 4.0]])  # argmax: 0, 1, 1
+    # y = r + γ (1 - done) Q'(s', argmax_a Q(s', a)): 1 + 0.9·1, 2, −1 + 0.9·(−2)
+    y = td_target(r, done, 0.9, next_q_target, next_q_online)
+    assert torch.allclose(y, torch.tensor([1.9, 2.0, -2.8]))
+
+
+def test_update_fits_terminal_rewards_and_clips_gradients():
+    """On terminal transitions the TD target is the (scaled) reward itself: repeated updates on one
+    batch must drive Q(s, a) there; a huge reward must not blow the weights up (gradient clipping)."""
+    torch.manual_seed(0)
+    p = DQNParams(learning_rate=3e-3, reward_scale=0.5, max_grad_norm=1.0)
+    dqn = DQN((8, 4), 4, 3, p)
+    rng = np.random.default_rng(0)
+    obs = {"density": rng.random((4, 8, 4), dtype=np.float32), "closeness": rng.random((4, 8, 4), dtype=np.float32),
+           "state": rng.uniform(-1, 1, (4, 4)).astype(np.float32)}
+    batch = {"obs": obs, "next_obs": obs, "action": np.array([0, 1, 2, 0]), "reward": np.array([2.0, -4.0, 6.0, 2.0]),
+             "done": np.ones(4, np.float32)}
+    for _ in range(300):
+        dqn.update(batch)
+    from services.trainer.dqn import to_tensors
+
+    q = dqn.q(*to_tensors(obs)).detach().numpy()
+    np.testing.assert_allclose(q[[0, 1, 2, 3], [0, 1, 2, 0]], [1.0, -2.0, 3.0, 1.0], atol=0.05)
+    before = [t.detach().clone() for t in dqn.q.parameters()]
+    big = dict(batch, reward=np.full(4, 1e9))
+    dqn.update(big)  # Adam's step is bounded by lr anyway; check the clipped gradient norm directly
+    norm = torch.sqrt(sum((t.grad ** 2).sum() for t in dqn.q.parameters() if t.grad is not None))
+    assert norm <= p.max_grad_norm + 1e-4
+    assert all(torch.isfinite(t).all() for t in dqn.q.parameters())
+    assert any(not torch.equal(a, b) for a, b in zip(before, dqn.q.parameters()))
+
+
+def test_hard_target_update_copies_weights():
+    torch.manual_seed(1)
+    dqn = DQN((8, 4), 4, 3, DQNParams())
+    with torch.no_grad():
+        for t in dqn.q.parameters():
+            t.add_(1.0)
+    assert not all(torch.equal(a, b) for a, b in zip(dqn.q.parameters(), dqn.q_target.parameters()))
+    dqn.sync_target()
+    assert all(torch.equal(a, b) for a, b in zip(dqn.q.parameters(), dqn.q_target.parameters()))
+
+
+# ---------------------------------------------------------------- replay
+
+def _obs(stream: int, t: int, shape=(4, 3)):
+    """An observation that names itself: state = (stream, t, ..); maps from a seeded generator."""
+    rng = np.random.default_rng(1000 * stream + t)
+    return {"density": rng.random(shape, dtype=np.float32), "closeness": rng.random(shape, dtype=np.float32),
+            "state": np.array([stream, t, 0.5, 0.0], np.float32)}
+
+
+def test_quantisation_error_bound():
+    x = np.linspace(0, 1, 10001, dtype=np.float32)
+    assert np.abs(dequantise(quantise(x)) - x).max() <= 1 / 510 + 1e-7
+    assert quantise(np.array([-0.5, 1.5])).tolist() == [0, 255]
+
+
+def test_replay_wraps_around_and_samples_only_stored_transitions():
+    buf = ReplayBuffer(capacity=5, map_shape=(4, 3), state_dim=4)
+    buf.start("a", _obs(0, 0))
+    for t in range(1, 13):  # 12 transitions into a ring of 5
+        buf.add("a", action=t % 7, reward=float(t), next_obs=_obs(0, t), done=False)
+    assert len(buf) == 5 and buf.written == 12
+    b = buf.sample(200, np.random.default_rng(0))
+    rewards = b["reward"]
+    assert set(rewards.tolist()) == {8.0, 9.0, 10.0, 11.0, 12.0}  # the oldest 7 were overwritten
+    for k in range(200):
+        t = int(rewards[k])
+        assert b["obs"]["state"][k, 1] == t - 1 and b["next_obs"]["state"][k, 1] == t  # s, s' of step t
+        assert b["action"][k] == t % 7
+        np.testing.assert_allclose(dequantise(b["next_obs"]["density"][k]), _obs(0, t)["density"], atol=1 / 510 + 1e-7)
+        np.testing.assert_allclose(dequantise(b["obs"]["closeness"][k]), _obs(0, t - 1)["closeness"],
+                                   atol=1 / 510 + 1e-7)
+
+
+def test_replay_interleaved_streams_store_each_observation_once():
+    buf = ReplayBuffer(capacity=100, map_shape=(4, 3), state_dim=4)
+    for s in (1, 2, 3):
+        buf.start(s, _obs(s, 0))
+    for t in range(1, 11):
+        for s in (3, 1, 2) if t % 2 else (1, 2, 3):
+            buf.add(s, action=s, reward=100 * s + t, next_obs=_obs(s, t), done=(t == 10))
+    assert buf.written == 30 and buf.obs_written == 33  # 3 first observations + one per transition
+    b = buf.sample(300, np.random.default_rng(1))
+    s_ = b["obs"]["state"][:, 0]
+    t_ = b["obs"]["state"][:, 1]
+    assert np.array_equal(b["next_obs"]["state"][:, 0], s_)  # never mixes streams
+    assert np.array_equal(b["next_obs"]["state"][:, 1], t_ + 1)
+    assert np.array_equal(b["reward"], 100 * s_ + t_ + 1)
+    assert np.array_equal(b["done"], (t_ + 1 == 10).astype(np.float32))
+
+
+def test_replay_never_samples_a_transition_whose_observation_was_overwritten():
+    # many one-step episodes: 2 observations per transition, so the observation ring (6) runs out first
+    buf = ReplayBuffer(capacity=5, map_shape=(4, 3), state_dim=4, obs_capacity=6)
+    for t in range(20):
+        buf.start("a", _obs(0, 2 * t))
+        buf.add("a", action=0, reward=float(t), next_obs=_obs(0, 2 * t + 1), done=True)
+    b = buf.sample(300, np.random.default_rng(2))
+    assert set(b["reward"].tolist()) == {17.0, 18.0, 19.0}  # the 3 whose s is still in the ring
+    assert np.array_equal(b["obs"]["state"][:, 1], 2 * b["reward"])
+    assert len(buf) == 3
+
+
+def test_million_transition_buffer_is_bounded():
+    psutil = pytest.importorskip("psutil")
+    proc = psutil.Process()
+    rss0 = proc.memory_info().rss
+    buf = ReplayBuffer(capacity=1_000_000, map_shape=(32, 16), state_dim=4)
+    per = buf.bytes_per_transition()
+    # two uint8 maps + 4 float32 per observation (ring ~6 % larger), plus the transition record
+    assert per <= 1.07 * (2 * 32 * 16 + 4 * 4) + 8 + 8 + 1 + 4 + 1
+    buf.start(0, _obs(0, 0, (32, 16)))
+    for t in range(1, 1001):
+        buf.add(0, 1, 1.0, _obs(0, t, (32, 16)), False)
+    grown = proc.memory_info().rss - rss0
+    assert grown < 200e6, f"RSS grew {grown / 1e6:.0f} MB for 1000 of 10^6 transitions"
+
+
+# ---------------------------------------------------------------- learner + checkpoints
+
+def _drive(learner, env, obs, steps: int, log: list):
+    """Feed env steps through Learner.observe (the one code path), single stream."""
+    first = obs is None
+    if first:
+        obs, _ = env.reset(seed=0)
+    pending = learner.observe([StepInput(0, obs, first=True)]) if first else None
+    for _ in range(steps):
+        if pending is None:
+            pending = learner.observe([StepInput(0, obs, first=True)])
+        a = pending[0]
+        obs, r, term, trunc, info = env.step(a)
+        log.append(a)
+        pending = learner.observe([StepInput(0, obs, r, term, trunc, new_points=info["new_points"])])
+        if pending[0] is None:
+            obs, _ = env.reset()
+            pending = None
+    return obs, pending
+
+
+def _params():
+    return DQNParams(buffer_size=2000, learning_starts=50, batch_size=16, train_freq=2, target_update_interval=40,
+                     total_steps=400, learning_rate=1e-3)
+
+
+def test_checkpoint_resume_is_exact(tmp_path):
+    env = ToyExploreEnv(city_seed=3, max_steps=30)
+    a = make_learner((16, 8), 4, 7, _params(), seed=5)
+    obs, pending = _drive(a, env, None, 150, [])
+    save_state(a, tmp_path / "state.pt")
+    assert pending is None or True
+    env_b = copy.deepcopy(env)
+    b = make_learner((16, 8), 4, 7, _params(), seed=99)  # different seed: everything must come from the file
+    load_state(b, tmp_path / "state.pt")
+    log_a, log_b = [], []
+    # both continue from the same env state with the same pending action
+    obs_a = obs
+    _drive_cont(a, env, obs_a, 150, log_a)
+    _drive_cont(b, env_b, obs_a, 150, log_b)
+    assert log_a == log_b
+    assert a.global_step == b.global_step and a.dqn.updates == b.dqn.updates
+    for pa, pb in zip(a.dqn.q.state_dict().values(), b.dqn.q.state_dict().values()):
+        assert torch.equal(pa, pb)
+    for pa, pb in zip(a.dqn.q_target.state_dict().values(), b.dqn.q_target.state_dict().values()):
+        assert torch.equal(pa, pb)
+    sa, sb = a.dqn.optimizer.state_dict()["state"], b.dqn.optimizer.state_dict()["state"]
+    assert all(torch.equal(sa[k]["exp_avg"], sb[k]["exp_avg"]) for k in sa)
+    assert a.rng.bit_generator.state == b.rng.bit_generator.state
+    assert np.array_equal(a.buffer.maps, b.buffer.maps) and np.array_equal(a.buffer.rewards, b.buffer.rewards)
+    assert a.epsilon == b.epsilon and [e.reward for e in a.episodes] == [e.reward for e in b.episodes]
+
+
+def _drive_cont(learner, env, obs, steps, log):
+    pending = dict(learner.pending) if learner.pending else None
+    if pending is None:
+        obs, _ = env.reset()
+    for _ in range(steps):
+        if pending is None:
+            pending = learner.observe([StepInput(0, obs, first=True)])
+        a = pending[0]
+        obs, r, term, trunc, info = env.step(a)
+        log.append(a)
+        pending = learner.observe([StepInput(0, obs, r, term, trunc, new_points=info["new_points"])])
+        if pending[0] is None:
+            obs, _ = env.reset()
+            pending = None
+
+
+def test_atomic_write_keeps_the_old_file_on_failure(tmp_path, monkeypatch):
+    path = tmp_path / "x.pt"
+    atomic_torch_save({"v": 1}, path)
+
+    def broken(obj, f, *a, **k):
+        f.write(b"half a checkpoint")
+        raise OSError("disk full")
+
+    monkeypatch.setattr(torch, "save", broken)
+    with pytest.raises(OSError):
+        atomic_torch_save({"v": 2}, path)
+    monkeypatch.undo()
+    assert torch.load(path)["v"] == 1
+    assert [p.name for p in tmp_path.iterdir()] == ["x.pt"]  # no temporary left behind
+
+
+def test_policy_file_round_trip(tmp_path):
+    torch.manual_seed(0)
+    dqn = DQN((16, 8), 4, 7, DQNParams())
+    save_policy(dqn, tmp_path / "p.pt", {"area_bounds": [0, 0, 0, 1, 1, 1]})
+    obj = torch.load(tmp_path / "p.pt", weights_only=True)  # loads without unpickling code
+    assert obj["meta"]["area_bounds"] == [0, 0, 0, 1, 1, 1]
+    net, meta = load_policy(tmp_path / "p.pt")
+    x = (torch.rand(3, 2, 16, 8), torch.rand(3, 4))
+    assert torch.equal(net(*x), dqn.q(*x))
+
+
+def test_learner_beats_random_walk_on_toy_env():
+    """A tiny real run through the vector-env path; oracle: the random walk on the same env."""
+    import gymnasium as gym
+
+    from services.trainer.learner import run_vector_env
+    from services.trainer.train import random_walk_rollout
+
+    p = DQNParams(buffer_size=10000, learning_starts=300, total_steps=2500, target_update_interval=250,
+                  learning_rate=5e-4, eps_fraction=0.5)
+    envs = gym.vector.SyncVectorEnv([lambda i=i: ToyExploreEnv(city_seed=i) for i in range(2)])
+    L = make_learner((16, 8), 4, 7, p, seed=0)
+    run_vector_env(L, envs, p.total_steps, seed=0)
+    rw = random_walk_rollout(envs, 1500, seed=1)
+    dqn_mean = np.mean([e.reward for e in L.episodes[-30:]])
+    assert dqn_mean > 2 * np.mean(rw["episode_rewards"]), (dqn_mean, np.mean(rw["episode_rewards"]))

@@ -1,0 +1,376 @@
+"""The viewer: tiling/decimation core against brute force, the twin's rules, the node over a real bus, and the
+page in Debian's chromium (Playwright) with real airborne LiDAR points and a mesh tile."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from conftest import REPO, bus_argv, client_session, free_port, need_data, wait_for
+
+from bus_schema import Health, MapPoints, MeshTile, SchemaError, Telemetry, keys
+from services.viewer.colors import PALETTE, _RAMP, height_colors
+from services.viewer.geo import reframe
+from services.viewer.tiles import DropChunk, PutChunk, TileCloud, tile_index
+from services.viewer.twin import PutMesh, TileVisibility, Twin
+
+GEO = (35.0456, -85.3097, 210.0)
+
+
+def _nocolor(p, d):
+    return np.zeros((len(p), 3), np.uint8)
+
+
+class Browser:
+    """What a browser holds after applying the viewer's operations in order (the oracle for 'what is shown')."""
+
+    def __init__(self):
+        self.nodes: dict[tuple[str, str], np.ndarray] = {}
+        self.sent = 0
+
+    def apply(self, ops):
+        for op in ops:
+            if isinstance(op, PutChunk):
+                assert (op.tile, op.chunk) not in self.nodes, "a chunk name was reused while still shown"
+                self.nodes[(op.tile, op.chunk)] = op.points + op.origin.astype(np.float32)
+                self.sent += len(op.points)
+            elif isinstance(op, DropChunk):
+                del self.nodes[(op.tile, op.chunk)]  # KeyError = dropping what was never sent
+
+    def points(self, tile=None) -> np.ndarray:
+        arrs = [v for (t, _), v in self.nodes.items() if tile is None or t == tile]
+        return np.concatenate(arrs) if arrs else np.zeros((0, 3), np.float32)
+
+
+def _matched(a: np.ndarray, b: np.ndarray, tol: float = 1e-4) -> np.ndarray:
+    """For each point of a, the index of the point of b it equals (to float32 round-off), or -1."""
+    from scipy.spatial import cKDTree
+
+    if len(a) == 0 or len(b) == 0:
+        return np.full(len(a), -1)
+    d, i = cKDTree(np.asarray(b, np.float64)).query(np.asarray(a, np.float64))
+    return np.where(d <= tol, i, -1)
+
+
+def _same(a: np.ndarray, b: np.ndarray) -> bool:
+    """The same multiset of points (a bijection up to float32 round-off; the inputs have no duplicates)."""
+    m = _matched(a, b)
+    return len(a) == len(b) and (m >= 0).all() and len(np.unique(m)) == len(m)
+
+
+def _subset(a: np.ndarray, b: np.ndarray) -> bool:
+    m = _matched(a, b)
+    return (m >= 0).all() and len(np.unique(m)) == len(m)
+
+
+# ---------------------------------------------------------------- core: tiles, budget, decimation
+def test_under_budget_every_point_is_shown_exactly_once_in_its_own_tile():
+    rng = np.random.default_rng(1)
+    tc = TileCloud(20.0, 10**9, 8, np.random.default_rng(0), _nocolor)
+    b = Browser()
+    allp = []
+    for _ in range(60):
+        p = np.c_[rng.uniform(-50, 90, (700, 2)), rng.uniform(0, 30, 700)].astype(np.float32)
+        allp.append(p)
+        b.apply(tc.add(p, np.zeros(len(p), np.uint16)))
+    allp = np.concatenate(allp)
+    shown = b.points()
+    assert _same(shown, allp)  # brute force: all, once
+    for (tile, _), pts in b.nodes.items():  # each chunk holds only its own tile's points
+        ix, iy = (int(s) for s in tile.split("_"))
+        assert (tile_index(pts, 20.0) == [ix, iy]).all()
+    # increments, not resends: each point went out O(log n) times (binary-counter merging), not once per scan
+    # (binary counter: a point is in at most log2(k) merges, k = increments its tile received = 60 here)
+    assert b.sent <= len(allp) * (1 + np.log2(60))
+    assert b.sent < sum(700 * (i + 1) for i in range(60)) / 4  # vs resending the whole cloud per message
+    assert max(sum(1 for (t, _) in b.nodes if t == k) for k in tc.tiles) <= 8
+
+
+def test_budget_thins_dense_tiles_first_and_keeps_sparse_tiles_whole():
+    rng = np.random.default_rng(2)
+    budget = 20_000
+    tc = TileCloud(10.0, budget, 16, np.random.default_rng(0), _nocolor)
+    b = Browser()
+    sparse = np.c_[rng.uniform(100, 110, (500, 2)), rng.uniform(0, 5, 500)].astype(np.float32)  # one tile
+    b.apply(tc.add(sparse, np.zeros(500, np.uint16)))
+    dense = []
+    for _ in range(40):
+        p = np.c_[rng.uniform(0, 20, (2000, 2)), rng.uniform(0, 5, 2000)].astype(np.float32)  # four tiles
+        dense.append(p)
+        ops = tc.add(p, np.zeros(len(p), np.uint16))
+        b.apply(ops)
+        assert len(b.points()) == tc.shown <= budget  # the budget holds after every message
+        assert all(op.tile != "10_10" for op in ops)  # the sparse tile is never touched again
+    assert _same(b.points("10_10"), sparse)
+    dense = np.concatenate(dense)
+    shown = b.points()
+    assert _subset(shown, np.concatenate([dense, sparse]))  # a subset of what arrived, nothing invented
+    assert len(shown) > budget // 2  # thinned by halving: never below half the budget
+    # decimation is even across the dense tiles (each keeps about 1/2^level of its points)
+    frac = [len(b.points(t)) / len(tc.points_of(t)) for t in ("0_0", "0_1", "1_0", "1_1")]
+    assert max(frac) / min(frac) < 2.5
+
+
+def test_recolor_resends_every_tile_once_with_the_new_colours():
+    tc = TileCloud(20.0, 10**6, 8, np.random.default_rng(0), lambda p, d: PALETTE[d % 10])
+    b = Browser()
+    p = np.random.default_rng(3).uniform(0, 60, (3000, 3)).astype(np.float32)
+    b.apply(tc.add(p, np.arange(3000, dtype=np.uint16) % 3))
+    tc.colorize = lambda p, d: np.full((len(p), 3), 7, np.uint8)
+    ops = tc.recolor()
+    b.apply(ops)
+    puts = [op for op in ops if isinstance(op, PutChunk)]
+    assert len(puts) == len(tc.tiles) and all((op.colors == 7).all() for op in puts)
+    assert _same(b.points(), p)
+
+
+def test_height_ramp_ends_and_midpoints():
+    z = np.array([-5.0, 0.0, 40.0, 99.0, 2.5])
+    c = height_colors(z, 0.0, 40.0)
+    assert (c[0] == _RAMP[0]).all() and (c[1] == _RAMP[0]).all()  # clipped below
+    assert (c[2] == _RAMP[-1]).all() and (c[3] == _RAMP[-1]).all()  # clipped above
+    assert np.abs(c[4].astype(float) - (_RAMP[0] + _RAMP[1]) / 2).max() <= 0.5  # halfway to the 2nd anchor
+
+
+# ---------------------------------------------------------------- twin: sessions, meshes, bad input, bus state
+def _twin(**kw) -> Twin:
+    args = dict(tile_size=20.0, point_budget=10**6, chunks_per_tile=8, height_range=(0, 40), color_by="height",
+                trajectory_step=0.5, trajectory_len=100, rng=np.random.default_rng(0))
+    args.update(kw)
+    return Twin(**args)
+
+
+def test_two_sessions_with_different_zeros_make_one_scene():
+    import pymap3d
+
+    rng = np.random.default_rng(4)
+    truth = np.c_[rng.uniform(0, 40, (200, 2)), rng.uniform(0, 10, 200)]  # ENU around zero A
+    zero_b = pymap3d.enu2geodetic(150.0, -80.0, 3.0, *GEO)  # session 2's zero, 170 m away
+    in_b = np.stack(pymap3d.geodetic2enu(*pymap3d.enu2geodetic(*truth.T, *GEO), *zero_b), axis=1)
+    tw = _twin()
+    b = Browser()
+    b.apply(tw.add_points("city", MapPoints(t=0.0, seq=0, drone="d0", points=truth.astype(np.float32),
+                                            sensor_origins=truth.astype(np.float32), geo_zero=GEO)))
+    b.apply(tw.add_points("city", MapPoints(t=0.0, seq=0, drone="d1", points=in_b.astype(np.float32),
+                                            sensor_origins=in_b.astype(np.float32), geo_zero=zero_b)))
+    from scipy.spatial import cKDTree
+
+    shown = b.points()
+    d, i = cKDTree(truth).query(shown)
+    # every point of both sessions lands on its true place (1 cm: float32 at ~170 m offsets), each exactly twice
+    assert len(shown) == 400 and d.max() < 0.01 and (np.bincount(i, minlength=200) == 2).all()
+    assert len(tw.fleets["city"].cloud.tiles) == len({tuple(k) for k in tile_index(truth, 20.0)})
+    assert np.allclose(reframe(reframe(truth, GEO, zero_b), zero_b, GEO), truth, atol=1e-6)
+
+
+def test_mesh_tile_hides_exactly_its_tile_and_the_toggle_brings_it_back():
+    tw = _twin()
+    p = np.c_[np.random.default_rng(5).uniform(0, 60, (3000, 2)), np.full(3000, 2.0)].astype(np.float32)
+    tw.add_points("city", MapPoints(t=0.0, seq=0, drone="d0", points=p, sensor_origins=p, geo_zero=GEO))
+    v = np.array([[20, 0, 2], [40, 0, 2], [40, 20, 2], [20, 20, 2]], np.float32)
+    mesh = MeshTile(t=0.0, seq=0, tile="1_0", vertices=v, triangles=np.array([[0, 1, 2], [0, 2, 3]], np.uint32), geo_zero=GEO,
+                    bounds=np.array([20.0, 0.0, 40.0, 20.0]))
+    ops = tw.add_mesh("city", "1_0", mesh)
+    assert isinstance(ops[0], PutMesh) and [o for o in ops[1:]] == [TileVisibility("1_0", False)]
+    assert tw.set_meshes_replace_points(False) == [("city", TileVisibility("1_0", True))]
+    assert tw.set_meshes_replace_points(True) == [("city", TileVisibility("1_0", False))]
+    # an older build arriving late changes nothing; a malformed one is rejected, the good one stays
+    newer = MeshTile(t=0.0, seq=0, tile="1_0", vertices=v, triangles=mesh.triangles, geo_zero=GEO, bounds=mesh.bounds, version=3)
+    tw.add_mesh("city", "1_0", newer)
+    assert tw.add_mesh("city", "1_0", mesh) == []
+    bad = MeshTile(t=0.0, seq=0, tile="1_0", vertices=v, triangles=np.array([[0, 1, 9]], np.uint32), geo_zero=GEO,
+                   bounds=mesh.bounds, version=4)
+    with pytest.raises(SchemaError):
+        tw.add_mesh("city", "1_0", bad)
+    with pytest.raises(SchemaError):
+        tw.add_mesh("city", "2_0", newer)  # tile id disagrees with its key
+    assert tw.fleets["city"].meshes["1_0"].version == 3
+
+
+def test_drone_colours_and_cloud_chunks_with_drone_ids():
+    tw = _twin(color_by="drone")
+    p = np.zeros((4, 3), np.float32)
+    ops = tw.add_points("f", MapPoints(t=0.0, seq=0, drone="", points=p, sensor_origins=p, geo_zero=GEO,
+                                       drone_ids=np.array([0, 1, 1, 0], np.uint16),
+                                       drone_names={"0": "alpha", "1": "beta"}))
+    (put,) = [o for o in ops if isinstance(o, PutChunk)]
+    assert {tuple(c) for c in put.colors} == {tuple(PALETTE[0]), tuple(PALETTE[1])}
+    with pytest.raises(SchemaError):
+        tw.add_points("f", MapPoints(t=0.0, seq=0, drone="", points=p, sensor_origins=p, geo_zero=GEO,
+                                     drone_ids=np.array([0, 5, 1, 0], np.uint16), drone_names={"0": "a"}))
+
+
+def test_bus_status_needs_a_link_and_another_services_heartbeat():
+    tw = _twin()
+    me = ("viewer", "v1")
+    assert tw.bus_status(10.0, False, 3.0, me)[0] is False
+    tw.add_health(Health(t=0.0, seq=0, service="viewer", instance="v1", received=0, published=0, rejected=0, queue_depth=0,
+                         uptime_s=1.0), 10.0)
+    ok, why = tw.bus_status(10.0, True, 3.0, me)
+    assert not ok and "no heartbeat" in why  # its own heartbeat proves nothing
+    tw.add_health(Health(t=0.0, seq=0, service="sim", instance="d0", received=0, published=0, rejected=0, queue_depth=0,
+                         uptime_s=1.0), 10.0)
+    assert tw.bus_status(12.0, True, 3.0, me)[0] is True
+    assert tw.bus_status(14.0, True, 3.0, me)[0] is False  # three missed heartbeats
+
+
+def test_trajectory_samples_by_distance():
+    tw = _twin()
+    for i in range(200):  # 200 Hz for 1 s along x at 2 m/s: 2 m of flight
+        tw.add_telemetry("f", "d0", Telemetry(t=0.0, seq=0, position=np.array([i * 0.01, 0, 30.0]), attitude=np.zeros(3),
+                                              velocity=np.zeros(3), geo_zero=GEO), float(i))
+    tr = tw.fleets["f"].tracks["d0"]
+    assert len(tr.vertices) == 4 and np.allclose(np.diff(tr.vertices[:, 0]), 0.5, atol=0.011)
+    assert np.allclose(tr.position, [1.99, 0, 30])
+
+
+# ---------------------------------------------------------------- the node on a real bus, and the page
+def _autzen(n_chunks: int):
+    """Real airborne LiDAR (Autzen, laspy test data): feet → metres, centred, as a list of point chunks."""
+    import laspy
+
+    las = laspy.read(need_data("d_airborne_lidar", "autzen_trim.laz"))
+    p = np.c_[las.x, las.y, las.z] * 0.3048
+    p = (p - [p[:, 0].mean(), p[:, 1].mean(), p[:, 2].min()]).astype(np.float32)
+    return np.array_split(p, n_chunks)
+
+
+def _heightfield_tile(points: np.ndarray, ix: int, iy: int, size: float = 20.0, cell: float = 2.0) -> MeshTile:
+    """A small surface for one tile from the real points (max height per 2 m cell), as recon would send."""
+    x0, y0 = ix * size, iy * size
+    n = int(size / cell)
+    grid = np.full((n + 1, n + 1), np.nan)
+    inside = (points[:, 0] >= x0) & (points[:, 0] < x0 + size) & (points[:, 1] >= y0) & (points[:, 1] < y0 + size)
+    q = points[inside]
+    gi = np.clip(np.rint((q[:, 0] - x0) / cell).astype(int), 0, n)
+    gj = np.clip(np.rint((q[:, 1] - y0) / cell).astype(int), 0, n)
+    np.fmax.at(grid, (gi, gj), q[:, 2])
+    grid = np.where(np.isnan(grid), np.nanmedian(grid) if np.isfinite(grid).any() else 0.0, grid)
+    ii, jj = np.meshgrid(np.arange(n + 1), np.arange(n + 1), indexing="ij")
+    verts = np.c_[x0 + ii.ravel() * cell, y0 + jj.ravel() * cell, grid.ravel()].astype(np.float32)
+    idx = (ii * (n + 1) + jj)[:-1, :-1].ravel()
+    tris = np.r_[np.c_[idx, idx + n + 1, idx + n + 2], np.c_[idx, idx + n + 2, idx + 1]].astype(np.uint32)
+    return MeshTile(t=time.time(), seq=0, tile=f"{ix}_{iy}", vertices=verts, triangles=tris, geo_zero=GEO,
+                    bounds=np.array([x0, y0, x0 + size, y0 + size]), source_points=int(inside.sum()))
+
+
+class ViewerProcess:
+    def __init__(self, argv: list[str], log_path):
+        self.port = free_port()
+        self.log = open(log_path, "wb")
+        self.proc = subprocess.Popen([sys.executable, "-m", "services.viewer", *argv, "--port", str(self.port),
+                                      "--host", "127.0.0.1", "--instance", "test"], cwd=REPO, stdout=self.log,
+                                     stderr=subprocess.STDOUT)
+        self.url = f"http://127.0.0.1:{self.port}/"
+
+    def close(self):
+        self.proc.terminate()
+        try:
+            rc = self.proc.wait(10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            rc = self.proc.wait(5)
+        self.log.close()
+        return rc
+
+
+def _heartbeats(session, stop: threading.Event):
+    """A stand-in service's 1 Hz heartbeat, so the page sees a live bus."""
+    pub = session.declare_publisher(keys.health("sim", "test"))
+    k = 0
+    while not stop.is_set():
+        pub.put(Health(t=time.time(), seq=k, service="sim", instance="test", received=0, published=k, rejected=0,
+                       queue_depth=0, uptime_s=float(k)).encode())
+        k += 1
+        stop.wait(0.5)
+
+
+def test_node_counts_bad_input_and_keeps_what_it_accepted(zenoh_router, artifacts_dir):
+    chunks = [np.random.default_rng(i).uniform(0, 50, (1000, 3)).astype(np.float32) for i in range(3)]
+    viewer = ViewerProcess([*bus_argv(zenoh_router), "--fleet", "city"], artifacts_dir / "viewer_node.log")
+    s = client_session(zenoh_router)
+    beats = []
+    s.declare_subscriber(keys.health("viewer", "test"), lambda smp: beats.append(Health.decode(smp.payload.to_bytes())))
+    try:
+        wait_for(lambda: beats, 30, what="the viewer's first heartbeat")
+        pub = s.declare_publisher(keys.map_points("city"))
+        pub.put(MapPoints(t=0.0, seq=0, drone="d0", points=chunks[0], sensor_origins=chunks[0], geo_zero=GEO).encode())
+        pub.put(b"\x93not msgpack of a message")
+        bad = chunks[1].copy()
+        bad[5, 2] = np.nan
+        pub.put(MapPoints(t=0.0, seq=0, drone="d0", points=bad, sensor_origins=bad, geo_zero=GEO).encode())
+        pub.put(MapPoints(t=0.0, seq=0, drone="d0", points=chunks[2], sensor_origins=chunks[2], geo_zero=GEO).encode())
+        s.put(keys.map_mesh("city", "0_0"), MeshTile(t=0.0, seq=0, tile="0_0", vertices=np.zeros((3, 3), np.float32),
+                                                      triangles=np.array([[0, 1, 7]], np.uint32), geo_zero=GEO,
+                                                      bounds=np.array([0, 0, 20, 20.0])).encode())
+        last = wait_for(lambda: beats[-1] if beats[-1].values.get("points_received") == 2000
+                        and beats[-1].rejected >= 3 else None, 20, what="2000 points and 3 rejections")
+        assert last.values["points_shown"] == 2000 and last.values["mesh_tiles"] == 0
+        assert viewer.proc.poll() is None  # still serving
+    finally:
+        s.close()
+        assert viewer.close() == 0
+
+
+@pytest.fixture
+def live_viewer(zenoh_router, artifacts_dir):
+    viewer = ViewerProcess([*bus_argv(zenoh_router), "--fleet", "autzen"], artifacts_dir / "viewer_browser.log")
+    s = client_session(zenoh_router)
+    stop = threading.Event()
+    th = threading.Thread(target=_heartbeats, args=(s, stop), daemon=True)
+    th.start()
+    try:
+        yield viewer, s
+    finally:
+        stop.set()
+        th.join(2)
+        s.close()
+        viewer.close()
+
+
+def test_browser_shows_real_points_and_a_mesh_tile(live_viewer, artifacts_dir):
+    from viewer_page import check_page
+
+    viewer, s = live_viewer
+    chunks = _autzen(20)
+    ready = []
+    s.declare_subscriber(keys.health("viewer", "test"), lambda smp: ready.append(1))
+    wait_for(lambda: ready, 30, what="the viewer on the bus")
+    pub = s.declare_publisher(keys.map_points("autzen"), congestion_control=__import__("zenoh").CongestionControl.BLOCK)
+    for i, c in enumerate(chunks):
+        pub.put(MapPoints(t=time.time(), seq=i, drone=f"d{i % 2}", points=c, sensor_origins=c + [0, 0, 40],
+                          geo_zero=GEO).encode())
+    allp = np.concatenate(chunks)
+    for ix in (-1, 0):  # a 40 m × 40 m block of four mesh tiles in the middle of the scan
+        for iy in (-1, 0):
+            mesh = _heightfield_tile(allp, ix, iy)
+            s.put(keys.map_mesh("autzen", mesh.tile), mesh.encode())
+    report = check_page(viewer.url, artifacts_dir / "viewer_browser.png", min_points=len(allp), min_meshes=4)
+    print(report.summary())
+    assert report.points_received == len(allp) == 110_000  # the page's own state: every real point arrived
+    assert report.points_shown == len(allp)  # under the 2 M budget nothing is decimated
+    assert report.mesh_tiles == 4
+    assert not report.bus_unreachable, report.bus_line
+    assert report.point_pixels > 5000, "no point pixels rendered"
+    assert report.mesh_pixels > 300, "no mesh pixels rendered"
+    assert report.screenshot.stat().st_size > 10_000
+
+
+def test_page_says_when_the_bus_is_unreachable(artifacts_dir):
+    from viewer_page import check_page
+
+    nowhere = f"tcp/127.0.0.1:{free_port()}"  # nothing listens here
+    viewer = ViewerProcess([*bus_argv(nowhere), "--fleet", "city"], artifacts_dir / "viewer_unreachable.log")
+    try:
+        report = check_page(viewer.url, artifacts_dir / "viewer_unreachable.png", expect_unreachable=True,
+                            timeout=40, settle_s=0.5)
+        assert report.bus_unreachable, report.panel_text[:500]
+        assert "cannot open a zenoh session" in report.bus_line
+        assert viewer.proc.poll() is None
+    finally:
+        assert viewer.close() == 0

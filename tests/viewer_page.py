@@ -1,0 +1,120 @@
+"""Look at a running viewer page in Debian's chromium (Playwright) and say what it shows.
+
+Reusable against any viewer URL (the browser test's own viewer, or the page ``aerotwin up`` serves):
+
+    report = check_page("http://127.0.0.1:8080/", Path("artifacts/viewer.png"), min_points=1, min_meshes=1)
+    assert report.points_shown > 0 and report.mesh_pixels > 500
+
+Two independent witnesses: the page's own state (the panel the viewer renders into the DOM: points shown,
+mesh tiles, the bus line) and the rendered pixels of the WebGL canvas (saturated pixels are points on the
+height/drone ramps; low-saturation mid-grey pixels are lit mesh surfaces).
+"""
+
+from __future__ import annotations
+
+import re
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+CHROMIUM = "/usr/bin/chromium"
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-background-networking",
+                 "--disable-component-update", "--disable-sync", "--no-first-run"]
+VIEWPORT = {"width": 1280, "height": 800}
+
+
+@dataclass
+class PageReport:
+    url: str
+    screenshot: Path
+    points_shown: int = 0
+    points_received: int = 0
+    mesh_tiles: int = 0
+    bus_line: str = ""
+    bus_unreachable: bool = False
+    point_pixels: int = 0
+    mesh_pixels: int = 0
+    panel_text: str = ""
+    console_errors: list[str] = field(default_factory=list)
+
+    def summary(self) -> str:
+        return (f"{self.url}: shown {self.points_shown:,} / received {self.points_received:,} points, "
+                f"{self.mesh_tiles} mesh tiles, {self.point_pixels} point px, {self.mesh_pixels} mesh px, "
+                f"bus: {self.bus_line!r} → {self.screenshot}")
+
+
+def _number(pattern: str, text: str) -> int:
+    m = re.search(pattern, text)
+    return int(m.group(1).replace(",", "")) if m else 0
+
+
+def read_panel(text: str, report: PageReport) -> None:
+    report.panel_text = text
+    report.points_shown = _number(r"Points shown\s+([\d,]+)", text)
+    report.points_received = _number(r"of\s+([\d,]+)\s+received", text)
+    report.mesh_tiles = _number(r"mesh tiles\s+(\d+)", text)
+    line = next((ln for ln in text.splitlines() if "Bus:" in ln or "BUS UNREACHABLE" in ln), "")
+    report.bus_line = line.strip()
+    report.bus_unreachable = "BUS UNREACHABLE" in text
+
+
+def classify_pixels(png: bytes, viewport: dict = VIEWPORT) -> tuple[int, int]:
+    """(point pixels, mesh pixels) in the scene area of a screenshot: the panel (top right), the WebGL notice
+    (top left) and the axes gizmo (bottom left) are cut away first."""
+    import io
+
+    import matplotlib.image as mpimg
+    import numpy as np
+
+    img = mpimg.imread(io.BytesIO(png), format="png")[..., :3]
+    img = (img * 255).astype(np.int16) if img.dtype != np.uint8 else img.astype(np.int16)
+    w, h = viewport["width"], viewport["height"]
+    scene = img[int(0.2 * h):int(0.9 * h), int(0.08 * w):int(0.72 * w)]
+    mx, mn = scene.max(axis=2), scene.min(axis=2)
+    mean = scene.mean(axis=2)
+    points = (mx - mn) > 60
+    mesh = ((mx - mn) < 30) & (mean > 80) & (mean < 235) & (scene[..., 2] >= scene[..., 0])
+    return int(points.sum()), int(mesh.sum())
+
+
+def check_page(url: str, screenshot: Path, *, min_points: int = 1, min_meshes: int = 0, timeout: float = 60.0,
+               settle_s: float = 2.0, expect_unreachable: bool = False) -> PageReport:
+    """Load ``url``, wait until the panel reports at least ``min_points`` shown points and ``min_meshes`` mesh
+    tiles (or the bus-unreachable line when ``expect_unreachable``), let WebGL draw, save a screenshot, classify
+    its pixels. Returns what it found (it never asserts: the caller decides)."""
+    from playwright.sync_api import sync_playwright
+
+    report = PageReport(url, Path(screenshot))
+    report.screenshot.parent.mkdir(parents=True, exist_ok=True)
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport=VIEWPORT)
+            page.on("console", lambda m: report.console_errors.append(m.text) if m.type == "error" else None)
+            page.goto(url)
+            end = time.monotonic() + timeout
+            while time.monotonic() < end:
+                try:
+                    read_panel(page.inner_text("body", timeout=5000), report)
+                except Exception:  # the page is still building its DOM
+                    pass
+                if expect_unreachable and report.bus_unreachable:
+                    break
+                if (not expect_unreachable and report.points_shown >= min_points
+                        and report.mesh_tiles >= min_meshes):
+                    break
+                time.sleep(0.5)
+            time.sleep(settle_s)  # software WebGL needs a moment for the first frames
+            png = page.screenshot(path=str(report.screenshot))
+            read_panel(page.inner_text("body"), report)
+            report.point_pixels, report.mesh_pixels = classify_pixels(png)
+        finally:
+            browser.close()
+    return report
+
+
+if __name__ == "__main__":  # python tests/viewer_page.py http://127.0.0.1:8080/ [shot.png]
+    import sys
+
+    r = check_page(sys.argv[1], Path(sys.argv[2] if len(sys.argv) > 2 else "artifacts/viewer_page.png"))
+    print(r.summary())
