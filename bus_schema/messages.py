@@ -257,7 +257,8 @@ class Cmd(Message):
 
     KIND: ClassVar[str] = "cmd"
     action: int = I("discrete action 0..6 (+x, -x, +y, -y, +z, -z, hover); -1 with reset")
-    step: int = I("RL step index this action is for", default=0)
+    step: int = I("the step this action asks for: answering the scan of step k, send k+1 (a cmd with step k is "
+                  "a resend and is ignored)", default=0)
     reset: bool = B("start a new episode (action ignored)", default=False)
     seed: int | None = I("seed for the new episode (reset only)", optional=True)
 

@@ -136,13 +136,14 @@ def test_mavlink_foreign_sysid_and_fix_loss():
 
 
 def test_field_node_publishes_like_the_sim(zenoh_router):
-    """The node on the bus with both emulated devices: telemetry and scans arrive, decodable, with
-    scans' mount and geographic zero; rejected device input shows in the heartbeat."""
+    """The node on the bus with both emulated devices, which inject bad input (bad LiDAR checksums,
+    a foreign MAVLink system, a GPS fix loss): telemetry and scans keep arriving, decodable, with the
+    scans' mount and geographic zero; each fault is counted in the heartbeat."""
     from bus_schema import Health, Scan, Telemetry, keys
     from services.field.config import FieldConfig
     from services.field.node import run
 
-    cfg = FieldConfig.from_args(bus_argv(zenoh_router) + ["--emulate", "--fleet", "ft", "--drone", "d1"])
+    cfg = FieldConfig.from_args(bus_argv(zenoh_router) + ["--emulate", "--emulate-faults", "--fleet", "ft", "--drone", "d1"])
     got = {"tel": [], "scan": [], "health": []}
     with client_session(zenoh_router) as s:
         subs = [s.declare_subscriber(keys.telemetry("ft", "d1"), lambda x: got["tel"].append(Telemetry.decode(x.payload.to_bytes()))),
@@ -152,13 +153,24 @@ def test_field_node_publishes_like_the_sim(zenoh_router):
         th = threading.Thread(target=run, args=(cfg,), kwargs={"stop": stop}, daemon=True)
         th.start()
         try:
-            wait_for(lambda: len(got["scan"]) >= 3 and len(got["tel"]) >= 20, timeout=20, what="scans and telemetry")
-            wait_for(lambda: got["health"], timeout=5, what="a heartbeat")
+            # the fix is lost from message 100 to 150 (2–3 s at 50 Hz): wait until well after it
+            wait_for(lambda: len(got["tel"]) >= 200 and len(got["scan"]) >= 10, timeout=30, what="scans and telemetry")
+            wait_for(lambda: got["health"] and got["health"][-1].values.get("fix_lost") == 1
+                     and got["health"][-1].values.get("scans", 0) > 0, timeout=5, what="a heartbeat after the fix loss")
         finally:
             stop.set()
             th.join(timeout=10)
         for sub in subs:
             sub.undeclare()
+    hb = got["health"][-1].values
+    assert hb["lidar_bad_checksums"] >= 1 and hb["foreign_sysid"] >= 2 and hb["fix_lost"] == 1
+    assert hb["positions_held"] == 50 and hb["scans_held"] >= 1
+    assert got["health"][-1].rejected >= hb["foreign_sysid"] + hb["lidar_bad_checksums"]
+    # nothing published while the fix was lost: telemetry has a 1 s gap (50 messages at 50 Hz)
+    ts = np.array([m.t for m in got["tel"]])
+    assert np.diff(ts).max() > 0.8
+    seqs = [m.seq for m in got["tel"]]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # and none lost around it
     tel = got["tel"][-1]
     assert tel.geo_zero == GEO_ZERO and tel.fix == 1
     assert abs(np.linalg.norm(tel.position[:2]) - 20.0) < 0.05  # on the emulated circle

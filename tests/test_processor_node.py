@@ -86,7 +86,7 @@ def start(endpoint: str, *args: str, log=None) -> subprocess.Popen:
     """The processor as a real process; its log goes to ``log`` (a path), never to an unread pipe."""
     out = open(log, "wb") if log else subprocess.DEVNULL
     return subprocess.Popen([sys.executable, "-m", "services.processor", *bus_argv(endpoint), "--instance", "t",
-                             *args], cwd=REPO, stdout=out, stderr=subprocess.STDOUT)
+                             "--c-range", "60", *args], cwd=REPO, stdout=out, stderr=subprocess.STDOUT)
 
 
 def cloud(session, fleet: str) -> np.ndarray:

@@ -142,3 +142,22 @@ def test_cli_exports_the_city_mesh(tmp_path):
     assert main(["--city-seed", "4", "--export-city", str(out)]) == 0
     m = trimesh.load(out, process=False)
     np.testing.assert_array_equal(m.faces, generate_city(4).triangles)
+
+
+def test_geojson_city_is_placed_around_the_fleets_geo_zero(tmp_path):
+    """The service's --city-file with --geo-zero: footprints land where pymap3d puts them in that frame."""
+    import pymap3d
+
+    from services.sim.simulator import make_simulator
+
+    lat0, lon0, h0 = 35.0456, -85.3097, 210.0
+    lat, lon, d = lat0 + 3e-4, lon0 - 2e-4, 1e-4
+    ring = [[lon, lat], [lon + d, lat], [lon + d, lat + d], [lon, lat + d], [lon, lat]]
+    path = tmp_path / "one.geojson"
+    path.write_text(json.dumps({"type": "FeatureCollection", "features": [
+        {"type": "Feature", "properties": {"height": 20}, "geometry": {"type": "Polygon", "coordinates": [ring]}}]}))
+    sim = make_simulator(city_file=str(path), geo_zero=(lat0, lon0, h0))
+    e, n, _ = pymap3d.geodetic2enu(lat + d / 2, lon + d / 2, h0, lat0, lon0, h0)
+    f = sim.scene.segment_hit(np.array([e, n, 100.0]), np.array([e, n, -1.0]))
+    assert 100.0 - f * 101.0 == pytest.approx(20.0, abs=1e-3)
+    sim.close()

@@ -84,8 +84,8 @@ def test_under_budget_every_point_is_shown_exactly_once_in_its_own_tile():
     for (tile, _), pts in b.nodes.items():  # each chunk holds only its own tile's points
         ix, iy = (int(s) for s in tile.split("_"))
         assert (tile_index(pts, 20.0) == [ix, iy]).all()
-    # increments, not resends: each point went out O(log n) times (binary-counter merging), not once per scan
-    # (binary counter: a point is in at most log2(k) merges, k = increments its tile received = 60 here)
+    # increments, not resends: each point went out O(log k) times (tiered merging, k = increments its tile
+    # received = 60 here), not once per message as a whole-cloud resend would
     assert b.sent <= len(allp) * (1 + np.log2(60))
     assert b.sent < sum(700 * (i + 1) for i in range(60)) / 4  # vs resending the whole cloud per message
     assert max(sum(1 for (t, _) in b.nodes if t == k) for k in tc.tiles) <= 8

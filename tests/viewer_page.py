@@ -6,8 +6,9 @@ Reusable against any viewer URL (the browser test's own viewer, or the page ``ae
     assert report.points_shown > 0 and report.mesh_pixels > 500
 
 Two independent witnesses: the page's own state (the panel the viewer renders into the DOM: points shown,
-mesh tiles, the bus line) and the rendered pixels of the WebGL canvas (saturated pixels are points on the
-height/drone ramps; low-saturation mid-grey pixels are lit mesh surfaces).
+mesh tiles, the bus line) and the rendered pixels of the WebGL canvas: saturated pixels are points (on the
+height or drone ramps), and the mesh pixels are those that change when only the page's "Show mesh tiles"
+box is unticked (the tiles' raw points stay hidden under "Meshes replace points", so nothing else moves).
 """
 
 from __future__ import annotations
@@ -58,23 +59,29 @@ def read_panel(text: str, report: PageReport) -> None:
     report.bus_unreachable = "BUS UNREACHABLE" in text
 
 
-def classify_pixels(png: bytes, viewport: dict = VIEWPORT) -> tuple[int, int]:
-    """(point pixels, mesh pixels) in the scene area of a screenshot: the panel (top right), the WebGL notice
-    (top left) and the axes gizmo (bottom left) are cut away first."""
+def _scene(png: bytes, viewport: dict):
+    """The scene area of a screenshot as int16 RGB: the panel (top right), the WebGL notice (top left) and the
+    axes gizmo (bottom left) cut away."""
     import io
 
     import matplotlib.image as mpimg
     import numpy as np
 
     img = mpimg.imread(io.BytesIO(png), format="png")[..., :3]
-    img = (img * 255).astype(np.int16) if img.dtype != np.uint8 else img.astype(np.int16)
+    img = np.rint(img * 255).astype(np.int16) if img.dtype != np.uint8 else img.astype(np.int16)
     w, h = viewport["width"], viewport["height"]
-    scene = img[int(0.2 * h):int(0.9 * h), int(0.08 * w):int(0.72 * w)]
-    mx, mn = scene.max(axis=2), scene.min(axis=2)
-    mean = scene.mean(axis=2)
-    points = (mx - mn) > 60
-    mesh = ((mx - mn) < 30) & (mean > 80) & (mean < 235) & (scene[..., 2] >= scene[..., 0])
-    return int(points.sum()), int(mesh.sum())
+    return img[int(0.2 * h):int(0.9 * h), int(0.08 * w):int(0.72 * w)]
+
+
+def point_pixels(png: bytes, viewport: dict = VIEWPORT) -> int:
+    """Saturated pixels (max − min channel > 60): the point ramps; the white page and grey UI never are."""
+    scene = _scene(png, viewport)
+    return int(((scene.max(axis=2) - scene.min(axis=2)) > 60).sum())
+
+
+def changed_pixels(png_a: bytes, png_b: bytes, viewport: dict = VIEWPORT) -> int:
+    a, b = _scene(png_a, viewport), _scene(png_b, viewport)
+    return int((abs(a - b).sum(axis=2) > 60).sum())
 
 
 def check_page(url: str, screenshot: Path, *, min_points: int = 1, min_meshes: int = 0, timeout: float = 60.0,
@@ -107,7 +114,13 @@ def check_page(url: str, screenshot: Path, *, min_points: int = 1, min_meshes: i
             time.sleep(settle_s)  # software WebGL needs a moment for the first frames
             png = page.screenshot(path=str(report.screenshot))
             read_panel(page.inner_text("body"), report)
-            report.point_pixels, report.mesh_pixels = classify_pixels(png)
+            report.point_pixels = point_pixels(png)
+            if report.mesh_tiles:
+                page.get_by_label("Show mesh tiles").click()
+                time.sleep(settle_s)
+                without = page.screenshot(path=str(report.screenshot.with_name(report.screenshot.stem + "_nomesh.png")))
+                report.mesh_pixels = changed_pixels(png, without)
+                page.get_by_label("Show mesh tiles").click()  # leave the page as it was
         finally:
             browser.close()
     return report

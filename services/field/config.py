@@ -38,3 +38,5 @@ class FieldConfig(ServiceConfig):
                                     "LiDAR rotation in the body frame (rad): rolled 90° so the scan plane is vertical "
                                     "and sweeps the ground across the track (a push-broom, as on the paper's M100)")
     emulate: bool = option(False, "run against emulated devices on pseudo-terminals (demo without hardware)")
+    emulate_faults: bool = option(False, "with --emulate: inject bad input (bad LiDAR checksums, a foreign MAVLink "
+                                         "system id, a GPS fix loss 2–3 s into the flight) to show it is survived")

@@ -111,12 +111,12 @@ def contributions(sig: Sigmas, d: float, theta: float, phi: float = 0.0, **geome
 def paper_eqs(sig: Sigmas, d: float, theta: float, attitude=(0.0, 0.0, 0.0)) -> np.ndarray:
     """The paper's Eqs. 13–17 as read in the module docstring: (σ_tx, σ_ty, σ_tz)."""
     roll, pitch, _ = attitude
-    st, ct = np.sin(theta), np.cos(theta)
+    st, ct = abs(np.sin(theta)), abs(np.cos(theta))  # magnitudes: each term is a size, not a signed error
     w_x = st * np.sin(sig.theta) + st * np.sin(sig.yaw) + ct * np.sin(sig.pitch)
     w_y = ct * np.sin(sig.theta) + ct * np.sin(sig.yaw) + st * np.sin(sig.roll)
     w_z = np.hypot(st * np.sin(sig.roll), ct * np.sin(sig.pitch))
     r_z = np.hypot(st * np.sin(roll), ct * np.sin(pitch))
-    return np.array([sig.x + w_x * d + abs(ct) * sig.d, sig.y + w_y * d + abs(st) * sig.d, sig.z + w_z * d + r_z * sig.d])
+    return np.array([sig.x + w_x * d + ct * sig.d, sig.y + w_y * d + st * sig.d, sig.z + w_z * d + r_z * sig.d])
 
 
 def monte_carlo(profile_name: str, d: float, theta: float, phi: float = 0.0, n: int = 20000,

@@ -272,7 +272,7 @@ def track_messages(track: Track, fleet: str, drone: str) -> Iterator[tuple[str, 
             yield scan_key, ns + 1000, msg.encode()  # 1 µs after its pose
 
 
-def write_track(track: Track, out: str | Path, fleet: str, drone: str, source: str) -> tuple[int, int]:
+def write_track(track: Track, out: str | Path, fleet: str, drone: str, source: str = "") -> tuple[int, int]:
     from .mcap_io import McapRecorder
 
     n_tel = n_scan = 0

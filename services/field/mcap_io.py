@@ -78,7 +78,7 @@ def read_recording(path: str | Path, from_s: float | None = None, to_s: float | 
         start_ns = recording_span(path)[0]
         lo = None if from_s is None else start_ns + int(from_s * 1e9)
         hi = None if to_s is None else start_ns + int(to_s * 1e9)
-        for _schema, channel, msg in reader.iter_messages(topics=topics, start_time=lo, end_time=hi):
+        for _schema, channel, msg in reader.iter_messages(topics=topics, starting_at=lo, ending_before=hi):
             if channel.message_encoding != MESSAGE_ENCODING:
                 continue
             yield channel.topic, msg.log_time, msg.data

@@ -30,7 +30,9 @@ def run(cfg: FieldConfig, session=None, ready: threading.Event | None = None, st
     if cfg.emulate:
         from .emulators import MavlinkEmulator, RPLidarEmulator, circle_trajectory
 
-        emulators = [RPLidarEmulator(), MavlinkEmulator(circle_trajectory(geo_zero), count=10**9)]
+        faults = dict(corrupt={5, 50, 51, 200}) if cfg.emulate_faults else {}
+        mfaults = dict(fix_lost=range(100, 150), foreign={20, 60, 300}) if cfg.emulate_faults else {}
+        emulators = [RPLidarEmulator(**faults), MavlinkEmulator(circle_trajectory(geo_zero), count=10**9, **mfaults)]
         lidar_port, mav_device = emulators[0].path, emulators[1].path
         for e in emulators:
             e.start()

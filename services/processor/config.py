@@ -19,15 +19,16 @@ class ProcessorConfig(ServiceConfig):
     store: str = option("var/store", "map store directory of mapping fleets ({store}/{fleet}/points.log); '' = none")
     fsync: bool = option(True, "fsync every record before publishing (survives power loss, not just kill -9)")
     delta_ob: float = option(0.25, "δ_ob, m: minimum spacing of map points (about a consumer LiDAR's range noise)")
-    c_range: float = option(40.0, "C_range, m: useful range; farther points are dropped (angular error grows with range)")
+    c_range: float = option(10.0, "C_range, m: useful range, farther points dropped; the paper LiDAR's 10 m, which the "
+                                  "DQN is trained with (a deployed policy needs the maps it learned on)")
     n: int = option(32, "azimuth bins of the observation maps (11.25° each)")
     m: int = option(16, "Gall–Peters height bins (equal-area cells)")
     a: float = option(1.0, "Eq. 1's reward per point a (the reward's scale)")
     xi: float = option(2.0, "Eq. 1's regression factor ξ (the paper's example)")
     delta_td: float = option(10.0, "Eq. 1's threshold distance δ_td, m (the paper's example)")
-    c_col: float = option(-100.0, "collision penalty C_col (< 0): worth ~200 new points at 10 m")
-    episode_steps: int = option(500, "steps per episode: a step with index ≥ this is truncated (match the sims' "
-                                     "--episode-steps); 0 = never truncate")
+    c_col: float = option(-100.0, "collision penalty C_col (< 0): ~200 new points at 10 m, more than one scan brings")
+    episode_steps: int = option(0, "a step with index ≥ this is truncated (set it to the sims' --episode-steps); "
+                                   "0 = never (the sims' default: episodes end on collision or a reset cmd)")
     done_on_collision: bool = option(True, "a collision ends the episode (DESIGN.md §4.4)")
     sigma_xy: float = option(2.1, "telemetry horizontal σ per axis, m (consumer GPS 2.5 m CEP)")
     sigma_z: float = option(0.5, "telemetry vertical σ, m (barometer)")

@@ -25,9 +25,9 @@ class ExplorationParams:
 
     delta_ob: float = 0.25
     """δ_ob, m: about the range noise of a consumer LiDAR plus the spacing a 0.25 m mesh needs."""
-    c_range: float = 40.0
-    """C_range, m: beyond ~40 m a small drone LiDAR's returns get sparse and its angular error
-    (0.5° ≈ 0.35 m at 40 m) exceeds δ_ob."""
+    c_range: float = 10.0
+    """C_range, m: the range of the paper's LiDAR (Table 3), which the DQN is trained with; a
+    deployed policy must see the same maps it learned on (raise it for mapping with a VLP-16)."""
     n: int = 32
     """azimuth bins: 11.25° each, enough to tell streets from buildings around the drone."""
     m: int = 16
@@ -39,7 +39,8 @@ class ExplorationParams:
     delta_td: float = 10.0
     """Eq. 1's threshold distance δ_td, m (the paper's example: one point at 10 m = two at 20 m)."""
     c_col: float = -100.0
-    """C_col (< 0): a collision costs as much as ~200 new points at 10 m, so no scan pays for one."""
+    """C_col (< 0): about 200 new points at 10 m, more than one 300-point scan of the paper's LiDAR
+    can bring, so no scan pays for a collision."""
 
 
 @dataclass

@@ -68,20 +68,25 @@ def _basis(n: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return u, np.cross(n, u)
 
 
-def auto_patches(points: np.ndarray, n_patches: int = 4, threshold: float = 0.3, slab: float = 1.0,
-                 min_points: int = 200, seed: int = 0) -> list[Patch]:
-    """Planar patches found on the raw cloud by RANSAC (Open3D ``segment_plane``, one plane at a time,
-    its inliers removed before the next): each patch is the 10–90 % in-plane extent of a plane's
-    inliers, widened to ``slab`` across it."""
+def auto_patches(points: np.ndarray, n_planes: int = 4, threshold: float = 0.3, slab: float = 1.0,
+                 cell: float = 6.0, min_points: int = 40, purity: float = 0.8, seed: int = 0) -> list[Patch]:
+    """Cropped planar patches found on the raw cloud, as in the paper's Figure 17.
+
+    RANSAC (Open3D ``segment_plane``) finds the ``n_planes`` largest planes one after another (each
+    one's inliers removed before the next). Each plane is cut into ``cell`` × ``cell`` m squares in
+    its own coordinates; a square becomes a patch when it holds ``min_points`` points within ``slab``
+    of the plane and at least ``purity`` of them are RANSAC inliers (nothing else, a wall's foot or a
+    tree, shares the crop)."""
     import open3d as o3d
 
     o3d.utility.random.seed(int(seed))
-    rest = np.asarray(points, dtype=np.float64)
+    pts = np.asarray(points, dtype=np.float64)
+    rest = np.arange(len(pts))
     out: list[Patch] = []
-    for _ in range(int(n_patches)):
+    for _ in range(int(n_planes)):
         if len(rest) < min_points:
             break
-        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(rest))
+        pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts[rest]))
         model, idx = pcd.segment_plane(distance_threshold=float(threshold), ransac_n=3, num_iterations=500)
         if len(idx) < min_points:
             break
@@ -89,12 +94,18 @@ def auto_patches(points: np.ndarray, n_patches: int = 4, threshold: float = 0.3,
         scale = np.linalg.norm(n)
         n, d = n / scale, -float(model[3]) / scale
         u, v = _basis(n)
-        inl = rest[idx]
-        uv = np.stack([inl @ u, inl @ v], axis=1)
-        out.append(Patch(n, d, u, v, np.percentile(uv, 10, axis=0), np.percentile(uv, 90, axis=0), float(slab)))
-        mask = np.ones(len(rest), bool)
-        mask[idx] = False
-        rest = rest[mask]
+        near = np.abs(pts @ n - d) <= slab
+        inlier = np.abs(pts @ n - d) <= threshold
+        uv = np.stack([pts @ u, pts @ v], axis=1)
+        cells = np.floor(uv / cell).astype(np.int64)
+        for c in np.unique(cells[rest[idx]], axis=0):
+            inside = near & (cells == c).all(axis=1)
+            k = int(inside.sum())
+            if k >= min_points and inlier[inside].mean() >= purity:
+                out.append(Patch(n, d, u, v, c * cell, (c + 1) * cell, float(slab)))
+        keep = np.ones(len(rest), bool)
+        keep[idx] = False
+        rest = rest[keep]
     return out
 
 
@@ -158,6 +169,17 @@ def surface_distances(reference: tuple[np.ndarray, np.ndarray], points: np.ndarr
             "n": len(a)}
 
 
+def crop_mesh(vertices: np.ndarray, triangles: np.ndarray, lo: np.ndarray, hi: np.ndarray):
+    """The triangles whose centroid lies in the box [lo, hi]: a city's ground truth cut to the
+    scanned region (its ground runs on far past what any scan reached)."""
+    from .poisson import Mesh, compact
+
+    c = vertices[triangles].mean(axis=1)
+    keep = ((c >= lo) & (c <= hi)).all(axis=1)
+    m = compact(Mesh(np.asarray(vertices, float), np.asarray(triangles, np.int64)[keep], np.zeros_like(vertices)))
+    return m.vertices, m.triangles
+
+
 # ---------------------------------------------------------------- the bunny
 
 def _quat_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
@@ -199,15 +221,17 @@ def _parser() -> argparse.ArgumentParser:
     p.add_argument("--processed", help="processed cloud to score; default: run outlier removal + WLOP on RAW")
     p.add_argument("--mesh", help="mesh to score against --reference; default: Poisson of the processed cloud")
     p.add_argument("--reference", help="ground-truth surface mesh (PLY/OBJ/GLB) for Chamfer/Hausdorff")
-    p.add_argument("--bunny", metavar="DIR", help="score the Stanford bunny: DIR holds bun.conf, bun*.ply, bun_zipper.ply")
+    p.add_argument("--bunny", metavar="DIR",
+                   help="score the Stanford bunny: DIR holds bun.conf, bun*.ply, bun_zipper.ply")
     p.add_argument("--patch", action="append", default=[], metavar="XMIN,YMIN,ZMIN,XMAX,YMAX,ZMAX",
                    help="a horizontal planar patch as a box (repeatable); default: RANSAC patches")
-    p.add_argument("--auto-patches", type=int, default=4, help="RANSAC planes to use as patches")
+    p.add_argument("--auto-patches", type=int, default=4, help="RANSAC planes to cut into patches")
+    p.add_argument("--patch-size", type=float, default=6.0, help="edge of the square patches cut from each plane, m")
     p.add_argument("--plane-threshold", type=float, default=0.3, help="RANSAC inlier distance, m")
     p.add_argument("--slab", type=float, default=1.0, help="half-width of a patch across its plane, m")
     p.add_argument("--sensor-origin", help="one sensor origin x,y,z for every point")
     p.add_argument("--trajectory", help="'t x y z' file; origins interpolated at --time-column")
-    p.add_argument("--origin-columns", default="sensor_x,sensor_y,sensor_z")
+    p.add_argument("--origin-columns", default="origin_x,origin_y,origin_z")
     p.add_argument("--time-column", default="gps_time")
     p.add_argument("--wlop-fraction", type=float, default=0.25)
     p.add_argument("--wlop-radius", type=float, default=1.0, help="WLOP support h, m")
@@ -241,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
     else:
         _parser().error("give RAW, --bunny DIR or --model")
     if a.reference:
-        reference = read_mesh(a.reference)
+        reference = crop_mesh(*read_mesh(a.reference), raw.min(axis=0) - a.slab, raw.max(axis=0) + a.slab)
     built = None
     try:
         if a.processed:
@@ -255,7 +279,7 @@ def main(argv: list[str] | None = None) -> int:
     out: dict = {}
     if not a.bunny:
         patches = ([box_patch(np.array([float(v) for v in s.split(",")])) for s in a.patch] if a.patch
-                   else auto_patches(raw, a.auto_patches, a.plane_threshold, a.slab, seed=a.seed))
+                   else auto_patches(raw, a.auto_patches, a.plane_threshold, a.slab, a.patch_size, seed=a.seed))
         t4 = table4(raw, processed, patches)
         out["table4"] = t4
         print("Table 4 (mean distance to the plane of best fit)")

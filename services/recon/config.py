@@ -25,7 +25,7 @@ class ReconConfig(ServiceConfig):
     sensor_origin: str | None = option(None, "file mode: one sensor origin 'x,y,z' for every point (a static scanner)")
     trajectory: str | None = option(None, "file mode: CSV/whitespace file 't x y z' of sensor positions; each point's "
                                           "origin is interpolated at its time column")
-    origin_columns: str = option("sensor_x,sensor_y,sensor_z",
+    origin_columns: str = option("origin_x,origin_y,origin_z",
                                  "file mode: per-point origin columns (what `aerotwin export` writes)")
     time_column: str = option("gps_time", "file mode: per-point time column used with --trajectory (LAS's own name)")
     whole: bool = option(False, "file mode: reconstruct the file as one piece instead of tiles (small objects)")
@@ -33,9 +33,12 @@ class ReconConfig(ServiceConfig):
     # -- service
     fleet: str = option("city", "the mapping fleet whose map is reconstructed (the launcher's default fleet)")
     tile_size: float = option(40.0, "tile edge in metres: a city block, so one Poisson solve stays ~1 s")
-    tile_margin: float = option(4.0, "points this far outside a tile join its solve, so cropped tiles meet without seams")
-    min_new_points: int = option(2000, "a tile is rebuilt only after this many new points: fewer barely change the surface")
-    rebuild_period_s: float = option(5.0, "how often tiles are checked for a rebuild: the slow rate of the paper's 3.4.2")
+    tile_margin: float = option(4.0, "points this far outside a tile join its solve, so cropped tiles meet "
+                                     "without seams")
+    min_new_points: int = option(2000, "a tile is rebuilt only after this many new points: fewer barely change "
+                                       "the surface")
+    rebuild_period_s: float = option(5.0, "how often tiles are checked for a rebuild: the slow rate of the "
+                                          "paper's 3.4.2")
     max_tiles_per_round: int = option(2, "tiles rebuilt per round at most, so one busy round stays short")
     export_dir: str | None = option(None, "also write every rebuilt tile as DIR/<fleet>_<tile>.glb for game engines")
     fill_timeout_s: float = option(10.0, "how long the start-up map/cloud query may take before serving anyway")
@@ -43,13 +46,18 @@ class ReconConfig(ServiceConfig):
     # -- the per-tile pipeline (PipelineParams)
     outlier_k: int = option(20, "ω: neighbours for statistical outlier removal (PCL/Open3D mean_k)")
     outlier_std: float = option(2.0, "k of Ω = mean + k·std: 2 keeps real edges, drops isolated returns")
-    normal_k: int = option(20, "neighbours for the Open3D normal fit: enough to average noise, few enough for edges")
-    wlop_fraction: float = option(0.25, "fraction of points WLOP keeps: the paper's Table 4 kept ~11 per cent, a map wants more")
+    normal_k: int = option(20, "neighbours for the Open3D normal fit: enough to average noise, few enough for "
+                               "edges")
+    wlop_fraction: float = option(0.25, "fraction of points WLOP keeps: the paper's Table 4 kept ~11 per cent, "
+                                        "a live map wants more")
     wlop_radius: float = option(1.0, "WLOP support radius h in metres: a few times the point spacing and the noise")
     wlop_iterations: int = option(20, "WLOP iterations: Huang et al. converge in 10–30")
     wlop_mu: float = option(0.45, "WLOP repulsion μ in [0, 0.5): Huang et al.'s value")
-    poisson_depth: int = option(8, "screened Poisson octree depth: 40 m / 2^8 ≈ 0.16 m cells")
-    density_quantile: float = option(0.0, "also trim Poisson vertices below this density quantile (0: the gap trim suffices)")
+    wlop_kernel: str = option("cgal", "WLOP kernel: cgal (L2 mean, measured to denoise) or huang (the paper's L1; "
+                                      "see wlop.py)", choices=("cgal", "huang"))
+    poisson_depth: int = option(8, "screened Poisson octree depth: a 48 m solve box / 2^8 ≈ 0.19 m cells")
+    density_quantile: float = option(0.0, "also trim Poisson vertices below this density quantile (0: the gap "
+                                          "trim suffices)")
     trim_distance: float = option(-1.0, "m: drop surface farther than this from every return (invented by Poisson); "
                                         "<0: the WLOP radius, the scale the surface was smoothed at")
     min_points: int = option(200, "a tile with fewer points is degenerate and skipped")
@@ -59,6 +67,7 @@ class ReconConfig(ServiceConfig):
         return PipelineParams(
             outlier_k=self.outlier_k, outlier_std=self.outlier_std, normal_k=self.normal_k,
             wlop_fraction=self.wlop_fraction, wlop_radius=self.wlop_radius, wlop_iterations=self.wlop_iterations,
-            wlop_mu=self.wlop_mu, poisson_depth=self.poisson_depth, density_quantile=self.density_quantile,
+            wlop_mu=self.wlop_mu, wlop_kernel=self.wlop_kernel, poisson_depth=self.poisson_depth,
+            density_quantile=self.density_quantile,
             trim_distance=None if self.trim_distance < 0 else self.trim_distance,
             min_points=self.min_points, crop_margin=0.0)

@@ -67,7 +67,7 @@ def origins_from_trajectory(times: np.ndarray, trajectory: np.ndarray) -> np.nda
 
 
 def sensor_origins(points: np.ndarray, cols: dict[str, np.ndarray], sensor_origin: str | None = None,
-                   trajectory: str | None = None, origin_columns: str = "sensor_x,sensor_y,sensor_z",
+                   trajectory: str | None = None, origin_columns: str = "origin_x,origin_y,origin_z",
                    time_column: str = "gps_time") -> np.ndarray:
     """Each point's sensor origin: one fixed origin, a trajectory at the time column, or three columns."""
     if sensor_origin:
@@ -88,14 +88,15 @@ def sensor_origins(points: np.ndarray, cols: dict[str, np.ndarray], sensor_origi
 
 
 def write_cloud(path: str | Path, points: np.ndarray, origins: np.ndarray | None = None) -> Path:
-    """A PLY with the origin columns ``sensor_x/y/z`` (what ``read_cloud`` + ``sensor_origins`` read)."""
+    """A PLY with the origin columns ``origin_x/y/z``, as ``aerotwin export`` writes them and
+    ``read_cloud`` + ``sensor_origins`` read them."""
     import open3d as o3d
 
     pc = o3d.t.geometry.PointCloud()
     pc.point.positions = o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float32))
     if origins is not None:
         for i, c in enumerate("xyz"):
-            pc.point[f"sensor_{c}"] = o3d.core.Tensor(np.ascontiguousarray(origins[:, i:i + 1], dtype=np.float32))
+            pc.point[f"origin_{c}"] = o3d.core.Tensor(np.ascontiguousarray(origins[:, i:i + 1], dtype=np.float32))
     o3d.t.io.write_point_cloud(str(path), pc)
     return Path(path)
 

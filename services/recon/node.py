@@ -23,6 +23,20 @@ def build(cfg: ReconConfig) -> Reconstructor:
                          cfg.max_tiles_per_round, rng)
 
 
+def fill(node: Node, recon: Reconstructor, fleet: str, timeout: float) -> bool:
+    """File the processor's whole map (``map/cloud``); False when no processor answered."""
+    chunks = node.query(keys.map_cloud(fleet), MapPoints, timeout=timeout)
+    for chunk in chunks:
+        try:
+            recon.add(chunk.points, chunk.sensor_origins, chunk.geo_zero)
+        except BadPoints as e:
+            node.reject(keys.map_cloud(fleet), "map/cloud reply", str(e))
+    if chunks:
+        log.info("filled from %s: %d chunks, %d points in the map", keys.map_cloud(fleet), len(chunks),
+                 len(recon.store))
+    return bool(chunks)
+
+
 def run(cfg: ReconConfig, session=None, install_signals: bool = True) -> int:
     recon = build(cfg)
     with Node(ReconConfig.SERVICE, cfg, session=session, install_signals=install_signals) as node:
@@ -41,17 +55,15 @@ def run(cfg: ReconConfig, session=None, install_signals: bool = True) -> int:
         node.subscribe(keys.map_points(cfg.fleet), MapPoints, on_points, policy=FIFO, maxsize=1024)
 
         # Start-up fill from the processor's whole map (after subscribing, so nothing falls in
-        # between; a point in both is removed as a duplicate at rebuild).
-        for chunk in node.query(keys.map_cloud(cfg.fleet), MapPoints, timeout=cfg.fill_timeout_s):
-            try:
-                recon.add(chunk.points, chunk.sensor_origins, chunk.geo_zero)
-            except BadPoints as e:
-                node.reject(keys.map_cloud(cfg.fleet), "map/cloud reply", str(e))
-        log.info("filled %d points from %s", len(recon.store), keys.map_cloud(cfg.fleet))
+        # between; a point in both is removed as a duplicate at rebuild). A processor that is not up
+        # yet answers nothing: ask again each rebuild round until one does.
+        filled = [fill(node, recon, cfg.fleet, cfg.fill_timeout_s)]
 
         pubs = {}
 
         def rebuild() -> None:
+            if not filled[0]:
+                filled[0] = fill(node, recon, cfg.fleet, min(2.0, cfg.fill_timeout_s))
             for b in recon.rebuild_round():
                 key = keys.map_mesh(cfg.fleet, b.tile)
                 if key not in pubs:  # a mesh tile is replaced by the next one: dropping one is harmless

@@ -29,6 +29,7 @@ class PipelineParams:
     wlop_radius: float = 1.0       # support h, m
     wlop_iterations: int = 20
     wlop_mu: float = 0.45
+    wlop_kernel: str = "cgal"      # "cgal" (L2) or "huang" (the paper's L1), wlop.py says why
     poisson_depth: int = 8
     poisson_scale: float = 1.1
     density_quantile: float = 0.0  # Poisson-density trim (quantile); the distance trim below does the work
@@ -104,7 +105,7 @@ def process_points(points: np.ndarray, origins: np.ndarray, params: PipelinePara
     if why:
         raise DegenerateTile(f"after outlier removal: {why}")
     x = wlop(pts, rng, fraction=params.wlop_fraction, radius=params.wlop_radius,
-             iterations=params.wlop_iterations, mu=params.wlop_mu)
+             iterations=params.wlop_iterations, mu=params.wlop_mu, kernel=params.wlop_kernel)
     if len(x) < 4:
         raise DegenerateTile(f"WLOP kept {len(x)} points")
     # Normals of the projected points, each oriented toward the sensor of its nearest original point.
@@ -115,11 +116,15 @@ def process_points(points: np.ndarray, origins: np.ndarray, params: PipelinePara
 def reconstruct(points: np.ndarray, origins: np.ndarray, params: PipelineParams, rng: np.random.Generator,
                 bounds: np.ndarray | None = None) -> TileResult:
     """The whole pipeline for one tile (or one object with ``bounds=None``). Raises DegenerateTile."""
-    x, xn, n_in, inliers = process_points(points, origins, params, rng, return_inliers=True)
+    x, xn, n_in = process_points(points, origins, params, rng)
     gap = params.wlop_radius if params.trim_distance is None else params.trim_distance
+    # The gap trim asks "was anything seen here?", so every return counts as support, outliers too:
+    # they are isolated by definition and support no more than a speck, while the inliers alone would
+    # also erase the sparse rims of a scan, where the surface is real.
+    pts = np.asarray(points, dtype=np.float64)
     mesh = screened_poisson(x, xn, depth=params.poisson_depth, scale=params.poisson_scale,
                             density_quantile=params.density_quantile, n_threads=params.n_threads,
-                            max_gap=gap, support=inliers)
+                            max_gap=gap, support=pts[np.isfinite(pts).all(axis=1)])
     if bounds is not None:
         b = np.asarray(bounds, dtype=np.float64) + np.array([-1, -1, 1, 1]) * params.crop_margin
         mesh = crop_xy(mesh, b)

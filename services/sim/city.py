@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import json
 import logging
+import weakref
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -367,6 +368,8 @@ class BulletScene:
             raise RuntimeError("pybullet could not build the city mesh")
         self.body = p.createMultiBody(baseMass=0, baseCollisionShapeIndex=shape, physicsClientId=self.client)
         self._spheres: dict[float, int] = {}
+        # pybullet has a fixed number of client slots: give this one back even if close() is never called.
+        self._finalizer = weakref.finalize(self, _disconnect, p, self.client)
 
     def sphere_hits(self, center: np.ndarray, radius: float) -> bool:
         """Does a sphere at ``center`` touch or cross a city surface?"""
@@ -385,7 +388,11 @@ class BulletScene:
         return None if r[0] < 0 else float(r[2])
 
     def close(self) -> None:
-        try:
-            self._p.disconnect(physicsClientId=self.client)
-        except Exception:  # already gone
-            pass
+        self._finalizer()
+
+
+def _disconnect(p, client: int) -> None:
+    try:
+        p.disconnect(physicsClientId=client)
+    except Exception:  # already gone (interpreter shutdown)
+        pass

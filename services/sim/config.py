@@ -18,7 +18,8 @@ class SimConfig(ServiceConfig):
     SERVICE = "sim"
 
     fleet: str = option("sim", "fleet (one world, one map); a training sim owns a fleet of its own")
-    drone: str = option("d0", "drone name in the keys; several sims side by side need distinct fleet/drone pairs")
+    drone: str = option("d0", "drone name in the keys; several sims side by side need distinct fleet/drone pairs; "
+                              "'auto' names the drone after the host (one per container with --scale sim=N)")
     city_seed: int = option(7, "seed of the procedural city: one seed is one city, the same for every drone of a fleet")
     city_file: str = option("", "fly a real city instead: a mesh (OBJ/PLY/GLB, z up, metres) or GeoJSON footprints")
     city_size: float = option(120.0, "side of the procedural city (m): 3×3 blocks, crossed in ~60 steps of C_step")

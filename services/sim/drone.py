@@ -61,8 +61,8 @@ class Drone:
     # -- geometry
     def in_bounds(self, x: np.ndarray, margin: float | None = None) -> bool:
         r = self.params.radius if margin is None else margin
-        lo, hi = self.bounds[:3] + r, self.bounds[3:] - r
-        return bool(np.all(x >= lo) and np.all(x <= hi))
+        b = self.bounds
+        return (b[0] + r <= x[0] <= b[3] - r) and (b[1] + r <= x[1] <= b[4] - r) and (b[2] + r <= x[2] <= b[5] - r)
 
     def free(self, x: np.ndarray, radius: float | None = None) -> bool:
         """In bounds and not touching the city."""
@@ -109,19 +109,20 @@ class Drone:
         a = self.position.copy()
         target = a + d * p.c_step
         stop, collision, oob = target, False, False
-        if np.any(d):
+        if d.any():
             n = max(1, int(np.ceil(p.c_step / (0.5 * p.radius))))
-            last = a
-            for k in range(1, n + 1):
-                x = a + (target - a) * (k / n)
-                if not self.in_bounds(x):
+            path = a + np.outer(np.arange(1, n + 1) / n, target - a)  # the sphere's samples, start excluded
+            lo, hi = self.bounds[:3] + p.radius, self.bounds[3:] - p.radius
+            outside = np.flatnonzero(((path < lo) | (path > hi)).any(axis=1))
+            first_out = int(outside[0]) if len(outside) else n
+            for k in range(n):
+                if k == first_out:
                     collision = oob = True
-                elif self.scene.sphere_hits(x, p.radius):
+                elif self.scene.sphere_hits(path[k], p.radius):
                     collision = True
                 if collision:
-                    stop = last
+                    stop = path[k - 1] if k else a
                     break
-                last = x
         duration = p.c_step / p.speed
         k = max(1, int(round(duration * p.telemetry_hz)))
         tau = np.arange(1, k + 1) / k

@@ -138,7 +138,10 @@ class RayCaster:
 
         n = len(ends)
         frac = np.empty(n)
-        origins = np.broadcast_to(origins, ends.shape)
+        if origins.shape != ends.shape:  # one origin for every ray
+            full = np.empty_like(ends)
+            full[:] = origins
+            origins = full
         # pybullet answers with a tuple of tuples per ray (~10 objects each), freed right after reading
         # the hit fraction; letting the cyclic GC scan them costs more than the cast for large batches.
         gc_was_on = gc.isenabled()

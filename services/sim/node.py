@@ -2,8 +2,9 @@
 
 Lock-step (training, deployed policies): the first scan of episode 1 goes out at start, then one
 step per cmd; with no cmd for ``republish_s`` the latest scan is re-published unchanged (same seq,
-so consumers can tell), after the telemetry sample at its capture time, for late joiners. Free-running (mapping): one step per 1/rate s
-with the latest cmd's action, hover when none came. A reset cmd starts a new episode at once.
+so consumers can tell), after the telemetry sample at its capture time, for late joiners.
+Free-running (mapping): one step per 1/rate s with the latest cmd's action, hover when none came.
+A reset cmd starts a new episode at once.
 
 A lock-step action cmd asks for the next step: ``cmd.step`` = the current step index + 1 (the step
 the action produces). Bad cmds (undecodable, an action outside 0..6, an out-of-order step) are

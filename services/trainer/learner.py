@@ -194,7 +194,8 @@ class Progress:
 
 
 def run_vector_env(learner: Learner, envs, total_steps: int, seed: int,
-                   on_tick: Callable[[Learner], None] | None = None, progress: bool = False) -> None:
+                   on_tick: Callable[[Learner], None] | None = None, progress: bool = False,
+                   should_stop: Callable[[], bool] | None = None) -> None:
     """Train on a gymnasium vector env (1.x next-step autoreset: after a done, the next ``step``
     returns the reset observation and ignores its action) until ``learner.global_step`` reaches
     ``total_steps``. ``on_tick`` runs after every vector step (checkpoints, metrics)."""
@@ -204,7 +205,7 @@ def run_vector_env(learner: Learner, envs, total_steps: int, seed: int,
     bar = Progress(total_steps, progress, learner.global_step)
     t0, s0 = time.monotonic(), learner.global_step
     try:
-        while learner.global_step < total_steps:
+        while learner.global_step < total_steps and not (should_stop is not None and should_stop()):
             acts = learner.observe(steps)
             actions = np.array([acts.get(i) if acts.get(i) is not None else 0 for i in range(n)], dtype=np.int64)
             restarting = {i for i in range(n) if acts.get(i) is None}

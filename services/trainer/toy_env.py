@@ -92,24 +92,24 @@ class ToyExploreEnv(gym.Env):
             "new_points": new, "collision": collided, "position": self.pos.astype(float)}
 
 
-class ToyLockstepPeer:
-    """The toy env behind the bus, standing in for a lock-step sim + processor pair: it publishes
+class LockstepPeer:
+    """A gymnasium env behind the bus, standing in for a lock-step sim + processor pair: it publishes
     one real ``Step`` message per ``cmd`` on ``aerotwin/{fleet}/drone/{drone}/step`` (the first at
     start), a new episode on a reset cmd, and re-publishes its latest step when no cmd comes within
     ``republish_s`` (as the lock-step sim does). ``stop()`` makes it fall silent (a dead sim)."""
 
-    def __init__(self, session, fleet: str, drone: str, env: "ToyExploreEnv | None" = None, seed: int = 0,
+    def __init__(self, session, fleet: str, drone: str, env: gym.Env | None = None, seed: int = 0,
                  republish_s: float = 2.0):
         import threading
 
         from bus_schema import keys
 
-        self.env = env or ToyExploreEnv(city_seed=seed)
+        self.env = env if env is not None else ToyExploreEnv(city_seed=seed)
         self.fleet, self.drone, self.seed, self.republish_s = fleet, drone, seed, republish_s
+        self.position = np.zeros(3)
         self.lock, self.episode, self.t, self.seq, self.steps, self.silent = threading.Lock(), 0, 0, 0, 0, False
         self.last_payload: bytes | None = None
         self.stopping = threading.Event()
-        self.bounds = (0.0, 0.0, 0.0, float(self.env.size - 1), float(self.env.size - 1), 2.0)
         self.pub = session.declare_publisher(keys.step(fleet, drone))
         self.sub = session.declare_subscriber(keys.cmd(fleet, drone), self._on_cmd)
         self._new_episode(seed)
@@ -119,7 +119,7 @@ class ToyLockstepPeer:
     def _publish(self, obs, reward, done, truncated, collision, new_points) -> None:
         from bus_schema import Step
 
-        pos = self.env.pos.astype(np.float64)
+        pos = np.asarray(self.position, dtype=np.float64)
         msg = Step(t=float(self.steps), seq=self.seq, episode=self.episode, step=self.t,
                    density=obs["density"], closeness=obs["closeness"], position=pos, collision=collision,
                    reward=reward, new_points=new_points, done=done, truncated=truncated)
@@ -129,7 +129,8 @@ class ToyLockstepPeer:
             self.pub.put(self.last_payload)
 
     def _new_episode(self, seed) -> None:
-        obs, _ = self.env.reset(seed=seed)
+        obs, info = self.env.reset(seed=seed)
+        self.position = info["position"]
         self.episode += 1
         self.t = 0
         self._publish(obs, 0.0, False, False, False, 0)
@@ -150,6 +151,7 @@ class ToyLockstepPeer:
             if cmd.step != self.t + 1:  # a re-sent cmd for a step already taken
                 return
             obs, r, term, trunc, info = self.env.step(cmd.action)
+            self.position = info["position"]
             self.t += 1
             self.steps += 1
             self._publish(obs, float(r), bool(term or trunc), bool(trunc), bool(info["collision"]),
@@ -175,3 +177,6 @@ class ToyLockstepPeer:
         self.thread.join(timeout=2)
         self.sub.undeclare()
         self.pub.undeclare()
+
+
+ToyLockstepPeer = LockstepPeer

@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import logging
+import signal
+import threading
 
 import numpy as np
 
@@ -50,11 +52,17 @@ def train_inprocess(cfg) -> int:
     run = TrainingRun(cfg, shape, int(space["state"].shape[0]), n_actions, meta)
     log.info("in-process training: %d × %s, city seeds %s, %d steps", cfg.envs, cfg.env, cfg.city_seeds,
              cfg.total_steps)
-    try:
-        run_vector_env(run.learner, envs, cfg.total_steps, cfg.seed + run.learner.global_step, on_tick=run.tick,
-                       progress=cfg.progress)
-    except KeyboardInterrupt:
-        log.warning("interrupted: writing the checkpoint at step %d", run.learner.global_step)
+    stop = threading.Event()
+
+    def on_signal(signum, frame) -> None:  # finish the current step, then write everything
+        log.warning("signal %d: stopping at step %d, writing the checkpoint", signum, run.learner.global_step)
+        stop.set()
+
+    if threading.current_thread() is threading.main_thread():
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, on_signal)
+    run_vector_env(run.learner, envs, cfg.total_steps, cfg.seed + run.learner.global_step, on_tick=run.tick,
+                   progress=cfg.progress, should_stop=stop.is_set)
     rw = random_walk_rollout(envs, max(2000, cfg.total_steps // 10), cfg.seed + 12345)
     envs.close()
     run.finish(rw)

@@ -17,6 +17,7 @@ render timer; viser's own event loop only ever queues their messages. GUI callba
 
 from __future__ import annotations
 
+import functools
 import logging
 import threading
 from typing import Any
@@ -32,11 +33,35 @@ MESH_COLOR = (176, 184, 196)  # a light concrete grey when a tile has no vertex 
 ALL_FLEETS = "all fleets"
 
 
+def _cache_viser_prop_hints() -> None:
+    """viser 1.1.1 runs ``typing.get_type_hints`` once per new handle (a per-instance cached_property), about
+    1 ms of a point-cloud node's ~2 ms on this machine; the hints depend only on the props class, so cache them
+    per class. A viser without that attribute is left alone (only the speed-up is lost)."""
+    import typing
+
+    from viser import _assignable_props_api as api
+
+    base = getattr(api, "AssignablePropsBase", None)
+    if base is None or not isinstance(base.__dict__.get("_prop_hints"), functools.cached_property):
+        return
+    cache: dict[type, dict] = {}
+
+    def hints(self):  # noqa: ANN001 - viser's handle
+        cls = type(self._impl.props)
+        if cls not in cache:
+            cache[cls] = typing.get_type_hints(cls)
+        return cache[cls]
+
+    base._prop_hints = property(hints)
+
+
 class Page:
     """The viser server, its scene handles and its panel."""
 
     def __init__(self, host: str, port: int, point_size: float):
         import viser  # lazy: `aerotwin viewer --help` must not pay for it
+
+        _cache_viser_prop_hints()
 
         self.server = viser.ViserServer(host=host, port=port, label="aerotwin — live twin", verbose=False)
         self.port = self.server.get_port() if hasattr(self.server, "get_port") else port

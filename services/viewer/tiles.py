@@ -52,6 +52,12 @@ class _Chunk:
     name: str
     seg: int  # the chunk shows the tile's segments seg, seg+1, ... up to the next chunk's seg
     shown: int
+    tier: int = 0  # 0: one message's points; k: the merge of FANOUT chunks of tier k-1
+
+
+FANOUT = 4
+"""Chunks of one tier that merge into one of the next (log-structured, tiered): each point is re-sent about
+log_4(n) times and a tile holds at most 3 chunks per tier, while only every 3rd message causes a merge."""
 
 
 @dataclass
@@ -132,11 +138,16 @@ class TileCloud:
         if not keep.any() and tile.chunks:
             return []  # nothing to show: the segment joins the last chunk's range (chunks cover up to the next)
         ops: list[PutChunk | DropChunk] = [self._put(tile, len(tile.segments) - 1, pts[keep], drn[keep])]
-        # Log-structured merging (a binary counter): the newest two chunks merge while the newer is at least as
-        # big, so a tile holds O(log n) chunks and each point is re-sent O(log n) times, never the whole cloud.
-        while len(tile.chunks) >= 2 and (tile.chunks[-1].shown >= tile.chunks[-2].shown
-                                          or len(tile.chunks) > self.chunks_per_tile):
-            ops += self._merge_last_two(tile)
+        # Log-structured, tiered merging: FANOUT chunks of one tier at the tail merge into one of the next tier,
+        # so a tile holds O(log n) chunks and each point is re-sent O(log n) times, never the whole cloud.
+        while True:
+            tail = tile.chunks[-FANOUT:]
+            if len(tail) == FANOUT and len({c.tier for c in tail}) == 1:
+                ops += self._merge_tail(tile, FANOUT, tail[0].tier + 1)
+            elif len(tile.chunks) > self.chunks_per_tile:
+                ops += self._merge_tail(tile, 2, max(c.tier for c in tile.chunks[-2:]))
+            else:
+                break
         return [op for op in ops if not (isinstance(op, PutChunk) and len(op.points) == 0)]
 
     def _put(self, tile: _Tile, seg: int, pts: np.ndarray, drn: np.ndarray) -> PutChunk:
@@ -154,20 +165,24 @@ class TileCloud:
         # an empty chunk was never sent (see _add_to_tile), so there is nothing to remove in the browser
         return [DropChunk(tile.key, c.name) for c in chunks if c.shown > 0]
 
-    def _merge_last_two(self, tile: _Tile) -> list[PutChunk | DropChunk]:
-        a, b = tile.chunks[-2], tile.chunks[-1]
-        ops: list[PutChunk | DropChunk] = list(self._drop(tile, [a, b]))
-        pts, drn, rnk = tile.merge_from(a.seg)
+    def _merge_tail(self, tile: _Tile, k: int, tier: int) -> list[PutChunk | DropChunk]:
+        """Replace the last k chunks of a tile by one chunk (of the given tier) showing the same points."""
+        tail = tile.chunks[-k:]
+        ops: list[PutChunk | DropChunk] = list(self._drop(tile, tail))
+        pts, drn, rnk = tile.merge_from(tail[0].seg)
         keep = rnk < tile.threshold()
-        ops.append(self._put(tile, a.seg, pts[keep], drn[keep]))
+        ops.append(self._put(tile, tail[0].seg, pts[keep], drn[keep]))
+        tile.chunks[-1].tier = tier
         return ops
 
     def _rebuild(self, tile: _Tile) -> list[PutChunk | DropChunk]:
         """Replace a tile's chunks by one chunk of what its level shows."""
+        top = max((c.tier for c in tile.chunks), default=0)
         ops: list[PutChunk | DropChunk] = list(self._drop(tile, list(tile.chunks)))
         pts, drn, rnk = tile.merge_from(0)
         keep = rnk < tile.threshold()
         ops.append(self._put(tile, 0, pts[keep], drn[keep]))
+        tile.chunks[-1].tier = top + 1
         return [op for op in ops if not (isinstance(op, PutChunk) and len(op.points) == 0)]
 
     def _enforce_budget(self) -> list[PutChunk | DropChunk]:

@@ -1,0 +1,120 @@
+"""Reconstructor benchmark, each figure against a named peer measured in the same run.
+
+1. Normal orientation on a multi-viewpoint scan of the sim's city: Eq. 8 toward each point's own
+   sensor origin vs Open3D's ``orient_normals_consistent_tangent_plane`` (Hoppe's MST propagation,
+   the method the paper timed at 4 h) and vs one camera location (``orient_normals_towards_camera_location``
+   at the mean sensor position): time and % agreeing with the ground-truth normals.
+2. WLOP: ours (numba, CGAL's kernel; and the paper's kernel) vs CGAL's
+   ``wlop_simplify_and_regularize_point_set`` on the same noisy city tile, same h, iterations and
+   kept fraction: time and mean distance of the output to the ground-truth surface.
+3. Screened Poisson (Open3D) seconds per tile by octree depth, and the whole per-tile pipeline.
+
+    .venv/bin/python bench/recon.py          # last line: one JSON object
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+import numpy as np  # noqa: E402
+
+
+def timed(fn, *a, **kw):
+    t = time.perf_counter()
+    out = fn(*a, **kw)
+    return out, time.perf_counter() - t
+
+
+def main() -> int:
+    import open3d as o3d
+
+    from services.recon import normals as nrm
+    from services.recon.accuracy import point_to_surface
+    from services.recon.pipeline import PipelineParams, reconstruct
+    from services.recon.poisson import screened_poisson
+    from services.recon.synthetic import city_scan
+    from services.recon.tiles import TileStore
+    from services.recon.wlop import cgal_wlop, wlop
+
+    fig: dict = {}
+
+    # 1. orientation
+    scan = city_scan(seed=0, n_viewpoints=8, noise="ideal", n_azimuth=900)
+    n, t_est = timed(nrm.estimate_normals, scan.points, 20)
+    ours, t_ours = timed(nrm.orient_toward_origins, n, scan.points, scan.origins)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scan.points))
+    pcd.normals = o3d.utility.Vector3dVector(n.copy())
+    _, t_tp = timed(pcd.orient_normals_consistent_tangent_plane, 20)
+    tp = np.asarray(pcd.normals).copy()
+    pcd.normals = o3d.utility.Vector3dVector(n.copy())
+    pcd.orient_normals_towards_camera_location(scan.viewpoints.mean(axis=0))
+    one = np.asarray(pcd.normals).copy()
+    truth = scan.true_normals
+    fig["orientation_points"] = len(scan.points)
+    fig["orientation_correct_pct"] = 100 * nrm.orientation_agreement(ours, truth)
+    fig["tangent_plane_correct_pct"] = 100 * max(nrm.orientation_agreement(tp, truth),
+                                                 nrm.orientation_agreement(-tp, truth))  # its global sign is free
+    fig["one_location_correct_pct"] = 100 * nrm.orientation_agreement(one, truth)
+    fig["orientation_s"] = t_ours
+    fig["tangent_plane_s"] = t_tp
+    fig["normal_estimation_s"] = t_est
+    fig["orientation_speedup_vs_tangent_plane"] = t_tp / max(t_ours, 1e-9)
+    fig["orientation_speedup_vs_tangent_plane_incl_estimation"] = (t_est + t_tp) / (t_est + t_ours)
+    print(f"orientation on {len(scan.points)} points of an 8-viewpoint city scan:")
+    print(f"  sensor origins (Eq. 8): {fig['orientation_correct_pct']:.1f} % correct in {t_ours * 1e3:.2f} ms")
+    print(f"  consistent tangent plane: {fig['tangent_plane_correct_pct']:.1f} % in {t_tp:.2f} s "
+          f"→ {fig['orientation_speedup_vs_tangent_plane']:.0f}× slower")
+    print(f"  one camera location: {fig['one_location_correct_pct']:.1f} %")
+
+    # 2. WLOP against CGAL on a noisy tile
+    noisy = city_scan(seed=2, n_viewpoints=12, noise="sbas", lidar="vlp16", n_azimuth=300, z_range=(10, 20),
+                      city_size=60.0, max_range=40.0, tilt=np.pi / 2)
+    h, it, frac = 2.0, 20, 0.25
+    wlop(noisy.points[:500], np.random.default_rng(0), frac, h, 2)  # compile the numba pass outside the timing
+    x_ours, t_w = timed(wlop, noisy.points, np.random.default_rng(0), frac, h, it)
+    x_huang, t_wh = timed(wlop, noisy.points, np.random.default_rng(0), frac, h, it, kernel="huang")
+    x_cgal, t_c = timed(cgal_wlop, noisy.points, frac, h, it)
+    d = {k: float(point_to_surface(v, noisy.vertices, noisy.triangles).mean())
+         for k, v in (("raw", noisy.points), ("ours", x_ours), ("huang", x_huang), ("cgal", x_cgal))}
+    fig.update({"wlop_points_in": len(noisy.points), "wlop_points_out": len(x_ours), "wlop_s": t_w,
+                "wlop_huang_kernel_s": t_wh, "cgal_wlop_s": t_c, "wlop_time_ratio_vs_cgal": t_w / t_c,
+                "raw_mean_dist_to_truth_m": d["raw"], "wlop_mean_dist_to_truth_m": d["ours"],
+                "wlop_huang_kernel_mean_dist_to_truth_m": d["huang"], "cgal_wlop_mean_dist_to_truth_m": d["cgal"]})
+    print(f"WLOP on {len(noisy.points)} points (sbas noise), h={h} m, {it} iterations, keep {frac:.0%}:")
+    print(f"  ours (CGAL kernel): {t_w:.2f} s, mean distance to truth {d['ours']:.3f} m")
+    print(f"  ours (paper kernel): {t_wh:.2f} s, {d['huang']:.3f} m")
+    print(f"  CGAL: {t_c:.2f} s, {d['cgal']:.3f} m   (raw {d['raw']:.3f} m)  → time ratio ours/CGAL "
+          f"{fig['wlop_time_ratio_vs_cgal']:.2f}")
+
+    # 3. Poisson per tile by depth, on the busiest 40 m tile of a dense ideal scan
+    dense = city_scan(seed=0, n_viewpoints=12, noise="ideal", n_azimuth=1800)
+    store = TileStore(40.0, 4.0)
+    store.add(dense.points, dense.origins)
+    tile = store.due(1)[0]
+    pts, org = store.gather(tile)
+    params = PipelineParams(wlop_radius=1.0)
+    res, t_tile = timed(reconstruct, pts, org, params, np.random.default_rng(0), store.bounds(tile))
+    by_depth = {}
+    for depth in (6, 7, 8, 9):
+        _, t = timed(screened_poisson, res.points, res.normals, depth, 1.1, 0.0, 1, 1.0, pts)
+        by_depth[depth] = t
+    fig["poisson_tile_points"] = len(res.points)
+    fig["poisson_s_by_depth"] = by_depth
+    fig["poisson_s_per_tile"] = by_depth[8]
+    fig["pipeline_s_per_tile"] = t_tile
+    fig["pipeline_tile_points"] = len(pts)
+    print(f"Poisson on tile {tile} ({len(res.points)} WLOP points of {len(pts)}): "
+          + ", ".join(f"depth {k}: {v:.2f} s" for k, v in by_depth.items()))
+    print(f"  whole pipeline (outliers, normals, WLOP, Poisson, crop): {t_tile:.2f} s")
+    print(json.dumps({k: (round(v, 6) if isinstance(v, float) else v) for k, v in fig.items()}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

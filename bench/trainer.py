@@ -1,0 +1,192 @@
+"""Trainer benchmark: environment steps/s of the same learner over the bus (lock-step peers that
+publish real Step messages through a zenoh router, trainer in its own process) against in-process
+vectorised envs; learner updates/s against Stable-Baselines3's DQN gradient steps on the same batch
+size; replay bytes per transition.
+
+    .venv/bin/python bench/trainer.py [--env toy|aerotwin/DroneLidar-v0] [--steps K]
+
+Last line: one JSON object with bus_vs_inprocess_steps_ratio and learner_updates_per_s (and more).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+torch.set_num_threads(1)
+
+N_ENVS = 2
+WARM = 700  # steps before the timed window (learning starts at 500: the window includes gradient steps)
+
+
+def _params(total: int):
+    from services.trainer.params import DQNParams
+
+    return DQNParams(buffer_size=50_000, learning_starts=500, total_steps=total, target_update_interval=1000)
+
+
+def _env(env_id: str, city: int):
+    from services.trainer.envs import make_env
+
+    return make_env(env_id, city) if env_id == "toy" else make_env(env_id, city, lidar="paper", max_steps=150)
+
+
+def inprocess(env_id: str, steps: int) -> float:
+    import gymnasium as gym
+
+    from services.trainer.learner import make_learner, run_vector_env
+
+    envs = gym.vector.SyncVectorEnv([lambda i=i: _env(env_id, i) for i in range(N_ENVS)])
+    sp = envs.single_observation_space
+    L = make_learner(tuple(sp["density"].shape), sp["state"].shape[0], int(envs.single_action_space.n),
+                     _params(WARM + steps), seed=0)
+    marks = {}
+
+    def tick(learner):
+        if "t0" not in marks and learner.global_step >= WARM:
+            marks["t0"], marks["s0"] = time.perf_counter(), learner.global_step
+
+    run_vector_env(L, envs, WARM + steps, seed=0, on_tick=tick)
+    rate = (L.global_step - marks["s0"]) / (time.perf_counter() - marks["t0"])
+    envs.close()
+    return rate, L
+
+
+def over_bus(env_id: str, steps: int) -> float:
+    import zenoh
+
+    from bus_schema import TrainerMetrics, keys
+    from services.common.bus import zenoh_config
+    from services.trainer.toy_env import LockstepPeer
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    ep = f"tcp/127.0.0.1:{port}"
+    router = zenoh.open(zenoh_config("router", listen=[ep], no_multicast_scouting=True))
+    sess = zenoh.open(zenoh_config("client", connect=[ep], no_multicast_scouting=True))
+    envs = [_env(env_id, i) for i in range(N_ENVS)]
+    peers = [LockstepPeer(sess, f"bench{i}", "d0", env=envs[i], seed=i) for i in range(N_ENVS)]
+    if env_id == "toy":
+        bounds = "0,0,0,19,19,2"
+    else:
+        bounds = ",".join(str(float(b)) for b in envs[0].unwrapped.sim.city.bounds)
+    marks, lock = [], threading.Lock()
+
+    def on_metrics(sample):
+        m = TrainerMetrics.decode(sample.payload.to_bytes())
+        with lock:
+            marks.append((time.perf_counter(), m.global_step))
+
+    sub = sess.declare_subscriber(keys.trainer_metrics("bench0"), on_metrics)
+    p = _params(WARM + steps)
+    with tempfile.TemporaryDirectory() as out:
+        cmd = [sys.executable, "-m", "services.trainer", "--mode", "client", "--connect", ep,
+               "--no-multicast-scouting", "--fleets", ",".join(f"bench{i}" for i in range(N_ENVS)),
+               "--total-steps", str(WARM + steps), "--buffer-size", str(p.buffer_size),
+               "--learning-starts", str(p.learning_starts), "--target-update-interval", str(p.target_update_interval),
+               "--area-bounds", bounds, "--metrics-period-s", "0.2", "--out", out, "--no-progress",
+               "--log-level", "WARNING"]
+        proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600)
+        if proc.returncode != 0:
+            raise RuntimeError(proc.stdout + proc.stderr)
+    sub.undeclare()
+    for peer in peers:
+        peer.close()
+    for e in envs:
+        e.close()
+    sess.close()
+    router.close()
+    window = [(t, s) for t, s in marks if s >= WARM]
+    (t0, s0), (t1, s1) = window[0], window[-1]
+    return (s1 - s0) / (t1 - t0)
+
+
+def updates(L, n: int = 200) -> float:
+    rng = np.random.default_rng(0)
+    batches = [L.buffer.sample(64, rng) for _ in range(n)]
+    t = time.perf_counter()
+    for b in batches:
+        L.dqn.update(b)
+    return n / (time.perf_counter() - t)
+
+
+def sb3_updates(env_id: str, n: int = 200) -> float | None:
+    try:
+        from stable_baselines3 import DQN
+    except ImportError:
+        return None
+    import gymnasium as gym
+
+    if env_id == "toy":
+        env = gym.wrappers.FlattenObservation(_env(env_id, 0))
+        policy = "MlpPolicy"
+    else:
+        from services.trainer.envs import make_env
+
+        env, policy = make_env(env_id, 0, lidar="paper", max_steps=150, flatten_maps=True), "MultiInputPolicy"
+    model = DQN(policy, env, learning_starts=300, batch_size=64, buffer_size=5000, train_freq=10_000, seed=0,
+                device="cpu", verbose=0)
+    model.learn(total_timesteps=400)
+    t = time.perf_counter()
+    model.train(gradient_steps=n, batch_size=64)
+    rate = n / (time.perf_counter() - t)
+    env.close()
+    return rate
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--env", default=None, help="default: the real env if the sim imports, else toy")
+    ap.add_argument("--steps", type=int, default=2000, help="timed environment steps per path")
+    a = ap.parse_args()
+    env_id = a.env
+    if env_id is None:
+        try:
+            import services.sim.env  # noqa: F401
+
+            env_id = "aerotwin/DroneLidar-v0"
+        except Exception:
+            env_id = "toy"
+    import logging
+
+    logging.basicConfig(level=logging.WARNING)
+    ip, L = inprocess(env_id, a.steps)
+    bus = over_bus(env_id, a.steps)
+    ups = updates(L)
+    sb3 = sb3_updates(env_id)
+    shape = L.buffer.map_shape
+    from services.trainer.replay import ReplayBuffer
+
+    bpt = ReplayBuffer(1_000_000, shape, 4).bytes_per_transition()
+    naive = 2 * (2 * shape[0] * shape[1] * 4 + 4 * 4) + 8 + 4 + 1  # SB3-style: float32 s and s' stored apiece
+    print(f"env {env_id}, {N_ENVS} envs, {a.steps} timed steps each way, CPU threads 1, cores {os.cpu_count()}")
+    print(f"  in-process vectorised envs : {ip:8.1f} env steps/s")
+    print(f"  over the bus (lock-step)   : {bus:8.1f} env steps/s   ratio bus/in-process {bus / ip:.3f}")
+    print(f"  learner updates (batch 64) : {ups:8.1f} /s" + (f"   SB3 DQN train(): {sb3:.1f} /s" if sb3 else ""))
+    print(f"  replay bytes/transition    : {bpt:8.1f}   (float32 s and s' stored apiece: {naive})")
+    out = {"env": env_id, "n_envs": N_ENVS, "inprocess_steps_per_s": round(ip, 2), "bus_steps_per_s": round(bus, 2),
+           "bus_vs_inprocess_steps_ratio": round(bus / ip, 4), "learner_updates_per_s": round(ups, 2),
+           "sb3_updates_per_s": None if sb3 is None else round(sb3, 2),
+           "updates_vs_sb3_ratio": None if not sb3 else round(ups / sb3, 3),
+           "replay_bytes_per_transition": round(bpt, 1), "replay_bytes_naive_float32": naive}
+    print(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

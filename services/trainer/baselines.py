@@ -1,0 +1,239 @@
+"""Baselines to measure the DQN against (issue 5, item 5):
+
+- :class:`RandomWalk` — the paper's baseline: a uniform action each step.
+- :class:`FrontierExplorer` — classical frontier-based exploration (Yamauchi 1997, "A frontier-based
+  approach for autonomous exploration") on a 2-D occupancy grid at the flight altitude, built from
+  the same scans the DQN's maps come from.
+- Stable-Baselines3's DQN on the same gymnasium env (:func:`train_sb3`, :class:`SB3Policy`).
+
+A policy here has ``reset(env)`` at the start of an episode and ``act(obs, env, info) -> int``.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+# bus_schema.ACTIONS order: +x, -x, +y, -y, +z, -z, hover
+_XY_MOVES = {(1, 0): 0, (-1, 0): 1, (0, 1): 2, (0, -1): 3}
+UNKNOWN, FREE, OCCUPIED = 0, 1, 2
+
+
+class RandomWalk:
+    name = "random"
+
+    def __init__(self, n_actions: int, rng: np.random.Generator):
+        self.n_actions, self.rng = int(n_actions), rng
+
+    def reset(self, env) -> None:
+        pass
+
+    def act(self, obs, env=None, info=None) -> int:
+        return int(self.rng.integers(self.n_actions))
+
+
+class OccupancyGrid:
+    """A 2-D grid over the area bounds for one altitude band: a cell is OCCUPIED once a return falls
+    in it within ``band`` metres of the flight altitude, FREE once a beam crosses it inside the band,
+    UNKNOWN until then (Yamauchi 1997 uses evidence grids; counts are enough for a static city)."""
+
+    def __init__(self, bounds, cell: float, band: float = 2.0, ray_step: float = 0.5):
+        b = np.asarray(bounds, float).reshape(6)
+        self.lo, self.hi, self.cell, self.band, self.ray_step = b[:2], b[3:5], float(cell), float(band), ray_step
+        self.shape = tuple(np.maximum(1, np.ceil((self.hi - self.lo) / self.cell).astype(int)))
+        self.grid = np.zeros(self.shape, np.uint8)
+
+    def index(self, xy: np.ndarray) -> np.ndarray:
+        return np.clip(((np.asarray(xy)[..., :2] - self.lo) / self.cell).astype(int), 0, np.array(self.shape) - 1)
+
+    def inside(self, ij) -> bool:
+        return 0 <= ij[0] < self.shape[0] and 0 <= ij[1] < self.shape[1]
+
+    def integrate(self, origin: np.ndarray, points: np.ndarray, z: float) -> None:
+        if len(points) == 0:
+            return
+        o = np.asarray(origin, float)
+        d = points - o
+        length = np.linalg.norm(d, axis=1)
+        k = int(np.ceil(length.max() / self.ray_step)) + 1
+        s = np.linspace(0.0, 1.0, k, endpoint=False)[1:]  # along each beam, short of its return
+        samples = o + d[:, None, :] * s[None, :, None]
+        samples = samples.reshape(-1, 3)
+        in_band = np.abs(samples[:, 2] - z) <= self.band
+        free = self.index(samples[in_band])
+        g = self.grid
+        keep = g[free[:, 0], free[:, 1]] != OCCUPIED
+        g[free[keep, 0], free[keep, 1]] = FREE
+        hits = points[np.abs(points[:, 2] - z) <= self.band]
+        occ = self.index(hits)
+        g[occ[:, 0], occ[:, 1]] = OCCUPIED
+
+    def frontier_mask(self) -> np.ndarray:
+        """FREE cells with an UNKNOWN 4-neighbour (cells on the grid edge see beyond it as walls)."""
+        g = self.grid
+        unknown = g == UNKNOWN
+        nb = np.zeros_like(unknown)
+        nb[1:, :] |= unknown[:-1, :]
+        nb[:-1, :] |= unknown[1:, :]
+        nb[:, 1:] |= unknown[:, :-1]
+        nb[:, :-1] |= unknown[:, 1:]
+        return (g == FREE) & nb
+
+
+class FrontierExplorer:
+    """Fly to the nearest frontier (breadth-first over known-free cells, one cell = one C_step move),
+    holding a survey altitude; hover when no frontier is reachable. Never steps into a cell known to
+    be occupied."""
+
+    name = "frontier"
+
+    def __init__(self, rng: np.random.Generator, altitude: float = 6.0, c_step: float = 2.0, band: float = 2.0):
+        self.rng, self.altitude, self.c_step, self.band = rng, float(altitude), float(c_step), float(band)
+
+    def reset(self, env) -> None:
+        u = env.unwrapped
+        self.bounds = np.asarray(u.sim.city.bounds, float)
+        self.grid = OccupancyGrid(self.bounds, self.c_step, self.band)
+        self._seen = 0
+        self.altitude_lock = bool(getattr(u, "altitude_lock", False))
+
+    def _position(self, obs) -> np.ndarray:
+        b = self.bounds
+        return b[:3] + (np.asarray(obs["state"][:3], float) + 1.0) / 2.0 * (b[3:] - b[:3])
+
+    def act(self, obs, env, info=None) -> int:
+        x = self._position(obs)
+        pts = env.unwrapped.map_points()
+        new = np.asarray(pts[self._seen:], float)
+        self._seen = len(pts)
+        self.grid.integrate(x, new, x[2])
+        if not self.altitude_lock and abs(x[2] - self.altitude) > self.c_step / 2:
+            return 4 if x[2] < self.altitude else 5  # +z / -z to the survey altitude first
+        step = self._first_step_to_frontier(self.grid.index(x))
+        if step is None:
+            return 6 if not self.altitude_lock else 4  # hover
+        a = _XY_MOVES[step]
+        return a
+
+    def _first_step_to_frontier(self, start) -> tuple[int, int] | None:
+        g, frontier = self.grid.grid, self.grid.frontier_mask()
+        start = (int(start[0]), int(start[1]))
+        first: dict = {start: None}
+        queue = deque([start])
+        order = list(_XY_MOVES)
+        self.rng.shuffle(order)  # break ties between equally near frontiers at random
+        while queue:
+            c = queue.popleft()
+            if c != start and frontier[c]:
+                return first[c]
+            for dx, dy in order:
+                nxt = (c[0] + dx, c[1] + dy)
+                if nxt in first or not self.grid.inside(nxt) or g[nxt] == OCCUPIED:
+                    continue
+                if g[nxt] == UNKNOWN and c != start:
+                    continue  # plan through known-free space only
+                first[nxt] = (dx, dy) if c == start else first[c]
+                queue.append(nxt)
+        return None
+
+
+class DQNEvalPolicy:
+    name = "dqn"
+
+    def __init__(self, path: str | Path):
+        from .policy import DQNPolicy
+
+        self.inner = DQNPolicy.load(path)
+        self.path = str(path)
+
+    def reset(self, env) -> None:
+        pass
+
+    def act(self, obs, env=None, info=None) -> int:
+        return self.inner.act(obs)
+
+
+# ---------------------------------------------------------------- Stable-Baselines3
+
+SB3_CHECKPOINT = "services/trainer/checkpoints/sb3_dqn.zip"
+
+
+class SB3Policy:
+    """SB3's DQN, greedy. Its env has flattened maps (the only map shape SB3's checker accepts silently)."""
+
+    name = "sb3"
+    flatten_maps = True
+
+    def __init__(self, path: str | Path = SB3_CHECKPOINT):
+        from stable_baselines3 import DQN
+
+        self.model = DQN.load(str(path), device="cpu")
+
+    def reset(self, env) -> None:
+        pass
+
+    def act(self, obs, env=None, info=None) -> int:
+        a, _ = self.model.predict(obs, deterministic=True)
+        return int(a)
+
+
+def train_sb3(cfg, total_steps: int, out: str | Path, n_envs: int = 4) -> Path:
+    """SB3 DQN with the same Table-2 settings, schedule and training cities as ours (same env steps)."""
+    import torch
+    from stable_baselines3 import DQN
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from .config import parse_seed_range
+    from .envs import CityCycler, env_kwargs, make_env
+
+    torch.set_num_threads(1)
+    seeds = parse_seed_range(cfg.city_seeds)
+    kw = dict(env_kwargs(cfg), flatten_maps=True)
+    import gymnasium as gym
+
+    def one(i: int):  # the same reward scaling as ours (the Huber loss sees the same numbers)
+        env = CityCycler(lambda s: make_env(cfg.env, s, **kw), seeds, 5, offset=i * max(1, len(seeds) // n_envs))
+        return gym.wrappers.TransformReward(env, lambda r: r * cfg.reward_scale)
+
+    venv = DummyVecEnv([lambda i=i: one(i) for i in range(n_envs)])
+    model = DQN("MultiInputPolicy", venv, learning_rate=cfg.learning_rate, buffer_size=min(cfg.buffer_size, total_steps),
+                learning_starts=cfg.learning_starts, batch_size=cfg.batch_size, tau=cfg.tau, gamma=cfg.gamma,
+                train_freq=max(1, cfg.train_freq // n_envs),  # SB3 counts vector steps: same updates per env step
+                gradient_steps=cfg.gradient_steps,
+                target_update_interval=cfg.target_update_interval,  # SB3 divides this by n_envs itself
+                exploration_fraction=cfg.eps_fraction, exploration_initial_eps=cfg.eps_start,
+                exploration_final_eps=cfg.eps_end, max_grad_norm=cfg.max_grad_norm, seed=cfg.seed, device="cpu",
+                verbose=0)
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    from stable_baselines3.common.callbacks import CheckpointCallback
+
+    every = CheckpointCallback(save_freq=max(1, 20_000 // n_envs), save_path=str(out.parent / "sb3_partial"),
+                               name_prefix=out.stem)  # a stopped run still leaves a model
+    model.learn(total_timesteps=total_steps, progress_bar=False, callback=every)
+    model.save(str(out))
+    venv.close()
+    log.info("SB3 DQN: %d steps, saved to %s", total_steps, out)
+    return out.with_suffix(".zip") if out.suffix != ".zip" else out
+
+
+def sb3_main(argv: list[str] | None = None) -> int:
+    """``python -m services.trainer.baselines --total-steps N --save-policy OUT.zip [trainer flags]``:
+    train the SB3 peer with the trainer's config (same Table-2 values, schedule, cities)."""
+    from services.common.runtime import setup_logging
+
+    from .config import TrainerConfig
+
+    cfg = TrainerConfig.from_args(argv, prog="python -m services.trainer.baselines")
+    setup_logging(cfg.log_level)
+    train_sb3(cfg, cfg.total_steps, cfg.save_policy or SB3_CHECKPOINT, n_envs=max(1, cfg.envs or 4))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(sb3_main())

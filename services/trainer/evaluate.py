@@ -1,0 +1,170 @@
+"""``aerotwin eval``: policies on city seeds (unseen in training), the same episodes for each.
+
+Per policy: the mean episode reward with its 95 % interval (Student t over episodes), the mean
+number of new points per episode, and the coverage of the ground truth — the fraction of the city
+mesh's area (inside the flyable area) within 0.5 m of a map point, estimated from area-uniform
+samples of the mesh (4 per m², the same samples for every policy). With ``--json`` the last line
+of stdout is ``{policy: {"mean_reward", "ci95", "new_points", "coverage", ...}}``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import sys
+import time
+
+import numpy as np
+
+log = logging.getLogger(__name__)
+
+POLICIES = ("dqn", "random", "frontier", "sb3")
+
+
+def mesh_samples(vertices: np.ndarray, triangles: np.ndarray, bounds, per_m2: float, rng: np.random.Generator,
+                 most: int = 4_000_000) -> np.ndarray:
+    """Area-uniform points on the mesh, kept where x, y lie inside the flyable area."""
+    v = np.asarray(vertices, float)
+    t = np.asarray(triangles, np.int64)
+    a, b, c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
+    area = 0.5 * np.linalg.norm(np.cross(b - a, c - a), axis=1)
+    n = int(min(most, max(1000, area.sum() * per_m2)))
+    tri = rng.choice(len(t), size=n, p=area / area.sum())
+    r1, r2 = rng.random(n), rng.random(n)
+    s = np.sqrt(r1)
+    p = (1 - s)[:, None] * a[tri] + (s * (1 - r2))[:, None] * b[tri] + (s * r2)[:, None] * c[tri]
+    bb = np.asarray(bounds, float).reshape(6)
+    keep = (p[:, 0] >= bb[0]) & (p[:, 0] <= bb[3]) & (p[:, 1] >= bb[1]) & (p[:, 1] <= bb[4])
+    return p[keep]
+
+
+def coverage(samples: np.ndarray, map_points: np.ndarray, radius: float = 0.5) -> float:
+    """Fraction of ``samples`` (the mesh's area) within ``radius`` of a map point."""
+    if len(map_points) == 0 or len(samples) == 0:
+        return 0.0
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(np.asarray(map_points, float)).query(samples, k=1, distance_upper_bound=radius)
+    return float(np.mean(np.isfinite(d)))
+
+
+def ci95(x) -> tuple[float, float]:
+    x = np.asarray(x, float)
+    if len(x) < 2:
+        return (float("nan"), float("nan"))
+    from scipy import stats
+
+    h = stats.t.ppf(0.975, len(x) - 1) * x.std(ddof=1) / math.sqrt(len(x))
+    return (float(x.mean() - h), float(x.mean() + h))
+
+
+def make_policy(spec: str, n_actions: int, seed: int):
+    from . import baselines
+    from .config import DEFAULT_CHECKPOINT
+
+    rng = np.random.default_rng(seed)
+    if spec == "random":
+        return baselines.RandomWalk(n_actions, rng)
+    if spec == "frontier":
+        return baselines.FrontierExplorer(rng)
+    if spec == "sb3":
+        return baselines.SB3Policy()
+    if spec.startswith("sb3:"):
+        return baselines.SB3Policy(spec[4:])
+    return baselines.DQNEvalPolicy(DEFAULT_CHECKPOINT if spec == "dqn" else spec)
+
+
+def evaluate(policy_specs: list[str], city_seeds: list[int], episodes: int, env_id: str, env_kw: dict,
+             seed: int = 0, radius: float = 0.5, progress: bool = False) -> dict:
+    from .envs import make_env
+
+    results = {}
+    sample_cache: dict[int, np.ndarray] = {}
+    for spec in policy_specs:
+        t0 = time.monotonic()
+        rewards, new_points, covs, lengths, collisions = [], [], [], [], 0
+        policy = None
+        for k in range(episodes):
+            city = city_seeds[k % len(city_seeds)]
+            kw = dict(env_kw)
+            env_flat = getattr(policy, "flatten_maps", False) or spec.startswith("sb3")
+            if env_flat and env_id != "toy":
+                kw["flatten_maps"] = True
+            env = make_env(env_id, city, **kw)
+            if policy is None:
+                policy = make_policy(spec, int(env.action_space.n), seed)
+            obs, info = env.reset(seed=seed * 100_003 + k)  # episode k: same city and start for every policy
+            policy.reset(env)
+            total, pts, n = 0.0, 0, 0
+            while True:
+                obs, r, term, trunc, info = env.step(policy.act(obs, env, info))
+                total += float(r)
+                pts += int(info.get("new_points", 0))
+                n += 1
+                if term or trunc:
+                    collisions += int(bool(info.get("collision", term)))
+                    break
+            u = env.unwrapped
+            if env_id != "toy":
+                if city not in sample_cache:
+                    v, t = u.city_mesh()
+                    sample_cache[city] = mesh_samples(v, t, u.sim.city.bounds, 4.0, np.random.default_rng(city))
+                covs.append(coverage(sample_cache[city], u.map_points(), radius))
+            env.close()
+            rewards.append(total)
+            new_points.append(pts)
+            lengths.append(n)
+            if progress:
+                print(f"  {spec} episode {k + 1}/{episodes}: city {city}, reward {total:.1f}, {n} steps",
+                      file=sys.stderr)
+        lo, hi = ci95(rewards)
+        results[spec] = {"mean_reward": float(np.mean(rewards)), "ci95": [lo, hi],
+                         "new_points": float(np.mean(new_points)),
+                         "coverage": float(np.mean(covs)) if covs else None, "episodes": episodes,
+                         "mean_steps": float(np.mean(lengths)), "env_steps": int(np.sum(lengths)),
+                         "collision_rate": collisions / episodes, "seconds": round(time.monotonic() - t0, 1)}
+        log.info("%s: %s", spec, results[spec])
+    return results
+
+
+def main(argv: list[str] | None = None) -> int:
+    from .config import parse_seed_range
+
+    p = argparse.ArgumentParser(prog="aerotwin eval", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--policy", action="append", default=[],
+                   help="CKPT path | dqn (the committed checkpoint) | random | frontier | sb3 | sb3:PATH; repeatable")
+    p.add_argument("--city-seeds", default="1000-1019", help="city seeds A-B (training used 0-199)")
+    p.add_argument("--episodes", type=int, default=20, help="episodes per policy (spread over the city seeds)")
+    p.add_argument("--env", default="aerotwin/DroneLidar-v0", help="gymnasium id ('toy': the stand-in env)")
+    p.add_argument("--lidar", default="paper")
+    p.add_argument("--noise", default="ideal")
+    p.add_argument("--max-steps", type=int, default=150, help="episode length (the training episodes' length)")
+    p.add_argument("--altitude-lock", action="store_true")
+    p.add_argument("--seed", type=int, default=0, help="seeds the episodes' starts and the random policies")
+    p.add_argument("--radius", type=float, default=0.5, help="coverage radius, m")
+    p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
+    p.add_argument("--progress", action="store_true", help="one line per episode on stderr")
+    p.add_argument("--log-level", default="WARNING")
+    a = p.parse_args(argv)
+    logging.basicConfig(level=getattr(logging, a.log_level.upper(), logging.WARNING),
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    import torch
+
+    torch.set_num_threads(1)
+    specs = a.policy or ["dqn", "random"]
+    env_kw = {} if a.env == "toy" else {"lidar": a.lidar, "noise": a.noise, "max_steps": a.max_steps,
+                                        "altitude_lock": a.altitude_lock}
+    res = evaluate(specs, parse_seed_range(a.city_seeds), a.episodes, a.env, env_kw, a.seed, a.radius, a.progress)
+    width = max(len(s) for s in res)
+    print(f"{'policy':<{width}}  {'mean reward':>12}  {'95% CI':>20}  {'new points':>10}  {'coverage':>8}  "
+          f"{'steps':>6}  {'collisions':>10}")
+    for s, r in res.items():
+        cov = "-" if r["coverage"] is None else f"{r['coverage']:.4f}"
+        print(f"{s:<{width}}  {r['mean_reward']:12.1f}  [{r['ci95'][0]:8.1f}, {r['ci95'][1]:8.1f}]  "
+              f"{r['new_points']:10.0f}  {cov:>8}  {r['mean_steps']:6.1f}  {r['collision_rate']:10.0%}")
+    if a.json:
+        print(json.dumps(res))
+    return 0
