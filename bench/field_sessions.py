@@ -39,15 +39,24 @@ def pipeline():
     return Pipeline(cfg.exploration(), cfg.kalman(), training=False, store_dir=None)
 
 
+REJECTED: dict[str, int] = {}
+
+
 def feed(pipe, rec, fleet, drone, from_s=None, to_s=None) -> int:
+    """Messages through the pipeline as the processor node does: bad input is counted, not fatal."""
+    from services.processor.pipeline import BadInput
+
     n = 0
     for key, _, payload in read_recording(rec, from_s, to_s):
         _, _, topic = keys.parse_drone_key(key)
-        if topic == "telemetry":
-            pipe.on_telemetry(fleet, drone, Telemetry.decode(payload))
-        else:
-            pipe.on_scan(fleet, drone, Scan.decode(payload))
-            n += 1
+        try:
+            if topic == "telemetry":
+                pipe.on_telemetry(fleet, drone, Telemetry.decode(payload))
+            else:
+                pipe.on_scan(fleet, drone, Scan.decode(payload))
+                n += 1
+        except BadInput as e:
+            REJECTED[f"{fleet}/{e.kind}"] = REJECTED.get(f"{fleet}/{e.kind}", 0) + 1
     return n
 
 
@@ -59,14 +68,28 @@ def cloud(pipe, fleet):
     return pts, who
 
 
+def aligned_sessions(tr, rec_path):
+    """Session A aligned on its own; session B aligned onto A's map (what a second flight does)."""
+    from services.field.align import align_sessions
+    from services.field.importers import split_track, write_tracks
+
+    parts, reps = align_sessions(split_track(tr, tr.t[0] + (tr.t[-1] - tr.t[0]) / 2), carry_correction=True)
+    write_tracks(parts, rec_path, "intel", "robot", "clf:intel aligned")
+    return reps
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--scans", type=int, default=1200)
+    ap.add_argument("--align", action="store_true", help="align each session (B onto A's map) before replay")
     args = ap.parse_args()
     tr = read_clf(DATA, count=args.scans)
     with tempfile.TemporaryDirectory() as tmp:
         rec = Path(tmp) / "intel.mcap"
-        write_track(tr, rec, "intel", "robot", "clf:intel")
+        if args.align:
+            aligned_sessions(tr, rec)
+        else:
+            write_track(tr, rec, "intel", "robot", "clf:intel")
         first, last, _ = recording_span(rec)
         mid = (last - first) * 1e-9 / 2
         pipe = pipeline()
@@ -93,7 +116,7 @@ def main() -> int:
           f"{agree['median_m'] * 100:.1f} cm (median, p90 {agree['p90_m'] * 100:.1f} cm) from A's surfaces")
     print(f"  two-session map vs continuous: median surface distance {np.nanmedian(d12) * 100:.2f} / "
           f"{np.nanmedian(d21) * 100:.2f} cm")
-    out = REPO / "artifacts" / "field_sessions.png"
+    out = REPO / "artifacts" / ("field_sessions_aligned.png" if args.align else "field_sessions.png")
     out.parent.mkdir(parents=True, exist_ok=True)
     import matplotlib
 
@@ -114,12 +137,13 @@ def main() -> int:
     ax[1].legend(markerscale=20, fontsize=8)
     fig.tight_layout()
     fig.savefig(out, dpi=110)
-    print(f"  figure: {out}")
-    print(json.dumps({"scans": args.scans, "points_a": len(a), "points_b_added": int((who == "b").sum()),
+    print(f"  figure: {out}; rejected by the processor: {REJECTED or 'none'}")
+    print(json.dumps({"scans": args.scans, "aligned": bool(args.align), "points_a": len(a), "points_b_added": int((who == "b").sum()),
                       "points_b_alone": len(b_alone), "points_two_sessions": len(two), "points_continuous": len(one),
                       "overlap_fraction": agree["overlap_fraction"], "overlap_median_m": agree["median_m"],
                       "overlap_p90_m": agree["p90_m"], "two_vs_continuous_median_m": float(np.nanmedian(d12)),
-                      "scans_per_s_two_sessions": (n_a + n_b) / t_two, "scans_per_s_continuous": (n_a + n_b) / t_one}))
+                      "scans_per_s_two_sessions": (n_a + n_b) / t_two, "scans_per_s_continuous": (n_a + n_b) / t_one,
+                      "rejected": sum(REJECTED.values())}))
     return 0
 
 

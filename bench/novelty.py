@@ -16,7 +16,8 @@ Each method processes the same scans against the same starting map:
 
     .venv/bin/python bench/novelty.py [--quick]
 
-The last line of stdout is one JSON object of figures.
+Times are the best of ``--reps`` runs (wall clock; CPU time too, as ``cpu_*``, since the machine
+may be shared). The last line of stdout is one JSON object of figures.
 """
 
 from __future__ import annotations
@@ -118,23 +119,25 @@ def main(argv: list[str] | None = None) -> int:
         t0 = time.perf_counter()
         built.add(base)
         build = time.perf_counter() - t0
-        t_ours = t_kiss = float("inf")
+        t_ours = t_kiss = c_ours = c_kiss = float("inf")
         for _ in range(a.reps):  # best of a.reps, each from the same starting map (the machine is shared)
             ours = built.copy()
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             our_masks = [ours.insert(p, x) for p, x in stream]
-            t_ours = min(t_ours, time.perf_counter() - t0)
+            t_ours, c_ours = min(t_ours, time.perf_counter() - t0), min(c_ours, time.process_time() - c0)
             kiss = VoxelHashMap(DELTA * np.sqrt(KISS_MAX_POINTS), C_RANGE, KISS_MAX_POINTS)
             kiss.add_points(base.astype(np.float64))
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             for p, _ in stream:
                 kiss.add_points(p.astype(np.float64))
-            t_kiss = min(t_kiss, time.perf_counter() - t0)
+            t_kiss, c_kiss = min(t_kiss, time.perf_counter() - t0), min(c_kiss, time.process_time() - c0)
             del kiss
         accepted = int(sum(m.sum() for m in our_masks))
         figures[f"points_per_s_{tag}"] = round(n_stream / t_ours)
         figures[f"kiss_icp_points_per_s_{tag}"] = round(n_stream / t_kiss)
         figures[f"speedup_vs_kiss_icp_{tag}"] = round(t_kiss / t_ours, 2)
+        figures[f"cpu_points_per_s_{tag}"] = round(n_stream / c_ours)  # CPU time: less sensitive to a busy machine
+        figures[f"cpu_speedup_vs_kiss_icp_{tag}"] = round(c_kiss / c_ours, 2)
         figures[f"accepted_{tag}"] = accepted
         figures[f"bytes_per_point_{tag}"] = round(ours.nbytes / len(ours), 1)
         print(f"map {n:>10,d}: ours {n_stream / t_ours / 1e6:6.2f} M points/s ({accepted} new), KISS-ICP add_points "
@@ -157,6 +160,13 @@ def main(argv: list[str] | None = None) -> int:
                   f"scans → ours ×{t_kd / t_same:.1f}; same accepted points: {identical}")
         del ours, built, base
     figures["bytes_per_point"] = figures[f"bytes_per_point_{'1e7' if not a.quick else '1e6'}"]
+    try:
+        import os
+
+        figures["load_average_1min"] = round(os.getloadavg()[0], 2)
+        figures["cpus"] = os.cpu_count()
+    except OSError:
+        pass
     print(json.dumps(figures))
     return 0
 

@@ -7,7 +7,9 @@
 2. WLOP: ours (numba, CGAL's kernel; and the paper's kernel) vs CGAL's
    ``wlop_simplify_and_regularize_point_set`` on the same noisy city tile, same h, iterations and
    kept fraction: time and mean distance of the output to the ground-truth surface.
-3. Screened Poisson (Open3D) seconds per tile by octree depth, and the whole per-tile pipeline.
+   (CGAL's Python wheel may run its TBB-parallel version: ours is single-threaded numba.)
+3. Screened Poisson (Open3D, one thread) seconds per tile by octree depth, and the whole per-tile
+   pipeline. Times are the best of a few runs (the machine is shared).
 
     .venv/bin/python bench/recon.py          # last line: one JSON object
 """
@@ -25,10 +27,15 @@ sys.path.insert(0, str(REPO))
 import numpy as np  # noqa: E402
 
 
-def timed(fn, *a, **kw):
-    t = time.perf_counter()
-    out = fn(*a, **kw)
-    return out, time.perf_counter() - t
+def timed(fn, *a, repeat: int = 1, **kw):
+    """(result, best wall time of ``repeat`` runs): the minimum, because the machine is shared and
+    other people's load only ever adds time."""
+    best = float("inf")
+    for _ in range(repeat):
+        t = time.perf_counter()
+        out = fn(*a, **kw)
+        best = min(best, time.perf_counter() - t)
+    return out, best
 
 
 def main() -> int:
@@ -36,7 +43,7 @@ def main() -> int:
 
     from services.recon import normals as nrm
     from services.recon.accuracy import point_to_surface
-    from services.recon.pipeline import PipelineParams, reconstruct
+    from services.recon.pipeline import reconstruct
     from services.recon.poisson import screened_poisson
     from services.recon.synthetic import city_scan
     from services.recon.tiles import TileStore
@@ -46,12 +53,16 @@ def main() -> int:
 
     # 1. orientation
     scan = city_scan(seed=0, n_viewpoints=8, noise="ideal", n_azimuth=900)
-    n, t_est = timed(nrm.estimate_normals, scan.points, 20)
-    ours, t_ours = timed(nrm.orient_toward_origins, n, scan.points, scan.origins)
+    n, t_est = timed(nrm.estimate_normals, scan.points, 20, repeat=5)
+    ours, t_ours = timed(nrm.orient_toward_origins, n, scan.points, scan.origins, repeat=5)
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(scan.points))
-    pcd.normals = o3d.utility.Vector3dVector(n.copy())
-    _, t_tp = timed(pcd.orient_normals_consistent_tangent_plane, 20)
-    tp = np.asarray(pcd.normals).copy()
+
+    def tangent_plane():
+        pcd.normals = o3d.utility.Vector3dVector(n.copy())
+        pcd.orient_normals_consistent_tangent_plane(20)
+        return np.asarray(pcd.normals).copy()
+
+    tp, t_tp = timed(tangent_plane, repeat=2)
     pcd.normals = o3d.utility.Vector3dVector(n.copy())
     pcd.orient_normals_towards_camera_location(scan.viewpoints.mean(axis=0))
     one = np.asarray(pcd.normals).copy()
@@ -77,9 +88,9 @@ def main() -> int:
                       city_size=60.0, max_range=40.0, tilt=np.pi / 2)
     h, it, frac = 2.0, 20, 0.25
     wlop(noisy.points[:500], np.random.default_rng(0), frac, h, 2)  # compile the numba pass outside the timing
-    x_ours, t_w = timed(wlop, noisy.points, np.random.default_rng(0), frac, h, it)
+    x_ours, t_w = timed(lambda: wlop(noisy.points, np.random.default_rng(0), frac, h, it), repeat=3)  # same draw
     x_huang, t_wh = timed(wlop, noisy.points, np.random.default_rng(0), frac, h, it, kernel="huang")
-    x_cgal, t_c = timed(cgal_wlop, noisy.points, frac, h, it)
+    x_cgal, t_c = timed(cgal_wlop, noisy.points, frac, h, it, repeat=3)
     d = {k: float(point_to_surface(v, noisy.vertices, noisy.triangles).mean())
          for k, v in (("raw", noisy.points), ("ours", x_ours), ("huang", x_huang), ("cgal", x_cgal))}
     fig.update({"wlop_points_in": len(noisy.points), "wlop_points_out": len(x_ours), "wlop_s": t_w,
@@ -92,23 +103,27 @@ def main() -> int:
     print(f"  CGAL: {t_c:.2f} s, {d['cgal']:.3f} m   (raw {d['raw']:.3f} m)  → time ratio ours/CGAL "
           f"{fig['wlop_time_ratio_vs_cgal']:.2f}")
 
-    # 3. Poisson per tile by depth, on the busiest 40 m tile of a dense ideal scan
+    # 3. Poisson per tile by depth, on the busiest tile (service defaults) of a dense ideal scan
+    from services.recon.config import ReconConfig
+
+    cfg = ReconConfig.from_args([], env={})
     dense = city_scan(seed=0, n_viewpoints=12, noise="ideal", n_azimuth=1800)
-    store = TileStore(40.0, 4.0)
+    store = TileStore(cfg.tile_size, cfg.tile_margin)
     store.add(dense.points, dense.origins)
     tile = store.due(1)[0]
     pts, org = store.gather(tile)
-    params = PipelineParams(wlop_radius=1.0)
-    res, t_tile = timed(reconstruct, pts, org, params, np.random.default_rng(0), store.bounds(tile))
+    params = cfg.pipeline_params()
+    res, t_tile = timed(lambda: reconstruct(pts, org, params, np.random.default_rng(0), store.bounds(tile)), repeat=2)
     by_depth = {}
     for depth in (6, 7, 8, 9):
-        _, t = timed(screened_poisson, res.points, res.normals, depth, 1.1, 0.0, 1, 1.0, pts)
+        _, t = timed(screened_poisson, res.points, res.normals, depth, 1.1, 0.0, 1, params.wlop_radius, pts, repeat=5)
         by_depth[depth] = t
     fig["poisson_tile_points"] = len(res.points)
     fig["poisson_s_by_depth"] = by_depth
     fig["poisson_s_per_tile"] = by_depth[8]
     fig["pipeline_s_per_tile"] = t_tile
     fig["pipeline_tile_points"] = len(pts)
+    fig["tile_size_m"] = cfg.tile_size
     print(f"Poisson on tile {tile} ({len(res.points)} WLOP points of {len(pts)}): "
           + ", ".join(f"depth {k}: {v:.2f} s" for k, v in by_depth.items()))
     print(f"  whole pipeline (outliers, normals, WLOP, Poisson, crop): {t_tile:.2f} s")

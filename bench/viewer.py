@@ -160,7 +160,8 @@ def bench_latency(session, endpoint: str, browser: Browser, n_scans: int, with_p
                                  "--c-range", "100", "--instance", "bench", "--log-level", "WARNING"],
                                 cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
-        assert wait_heartbeat(session, "viewer", "bench", lambda h: True, 60), "viewer did not start"
+        assert wait_heartbeat(session, "viewer", "bench", lambda h: "bus_ok" in h.values, 60), "viewer did not start"
+        time.sleep(0.5)  # subscriptions declared: let them reach the router
         if proc is not None and wait_heartbeat(session, "processor", "bench", lambda h: True, 60) is None:
             print("processor did not start: measuring from map-points publication instead")
             proc.terminate()
@@ -187,7 +188,8 @@ def bench_latency(session, endpoint: str, browser: Browser, n_scans: int, with_p
         if proc is not None:
             threading.Thread(target=telemetry, daemon=True).start()
             time.sleep(1.0)
-            scan_pub = session.declare_publisher(keys.scan(fleet, "d0"), congestion_control=zenoh.CongestionControl.BLOCK)
+            scan_pub = session.declare_publisher(keys.scan(fleet, "d0"),
+                                                 congestion_control=zenoh.CongestionControl.BLOCK)
         pts_pub = session.declare_publisher(keys.map_points(fleet), congestion_control=zenoh.CongestionControl.BLOCK)
         t_scans = []
         next_t = time.monotonic()
@@ -257,7 +259,8 @@ def bench_memory(session, endpoint: str, n_points: int) -> dict:
     port = free_port()
     viewer = start_viewer(endpoint, fleet, port, 2_000_000)
     try:
-        assert wait_heartbeat(session, "viewer", "bench", lambda h: True, 60), "viewer did not start"
+        assert wait_heartbeat(session, "viewer", "bench", lambda h: "bus_ok" in h.values, 60), "viewer did not start"
+        time.sleep(0.5)
         rss0 = psutil.Process(viewer.pid).memory_info().rss
         pub = session.declare_publisher(keys.map_points(fleet), congestion_control=zenoh.CongestionControl.BLOCK)
         rng = np.random.default_rng(1)

@@ -34,5 +34,23 @@ def tables() -> str:
     return "\n".join(out)
 
 
+MARKER = "<!-- generated below by: python -m bus_schema.doc --write -->"
+
+
+def write(readme: str) -> None:
+    """Replace everything after the marker in ``readme`` with the current tables."""
+    from pathlib import Path
+
+    path = Path(readme)
+    head = path.read_text().split(MARKER)[0]
+    path.write_text(f"{head}{MARKER}\n\n{tables()}")
+
+
 if __name__ == "__main__":
-    print(tables())
+    import sys
+    from pathlib import Path
+
+    if "--write" in sys.argv:
+        write(str(Path(__file__).with_name("README.md")))
+    else:
+        print(tables())

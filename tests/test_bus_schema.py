@@ -192,4 +192,4 @@ def test_keys_round_trip(fleet, drone):
 
 def test_readme_documents_every_field():
     readme = (Path(__file__).resolve().parent.parent / "bus_schema" / "README.md").read_text()
-    assert tables() in readme, "bus_schema/README.md is stale: regenerate with python -m bus_schema.doc"
+    assert tables() in readme, "bus_schema/README.md is stale: regenerate with python -m bus_schema.doc --write"

@@ -154,3 +154,34 @@ def test_import_kitti_oxts_packet():
     assert np.degrees(np.arctan2(tr.velocity[0, 1], tr.velocity[0, 0]) - tr.attitude[0, 2]) % 360 == pytest.approx(0, abs=5) or \
         abs(np.degrees(np.arctan2(tr.velocity[0, 1], tr.velocity[0, 0]) - tr.attitude[0, 2])) < 5
     assert tr.fix[0] == 4 or tr.fix[0] == 1
+
+
+def test_import_av2_georeferenced_and_following_the_motion(tmp_path):
+    pytest.importorskip("pyarrow", reason="the av2 importer reads Feather with pyarrow (optional dependency)")
+    from services.field.geodesy import rotation_zyx
+    from services.field.importers import read_av2, write_track
+
+    tr = read_av2(need_data("a_lidar_gnss_sequence", "av2_log_7fab2350"))
+    # PROVENANCE.md (from av2's utm.py): the first pose of this log is ≈ 40.46303 N, 79.95162 W
+    assert tr.geo_zero[0] == pytest.approx(40.46303, abs=2e-5) and tr.geo_zero[1] == pytest.approx(-79.95162, abs=2e-5)
+    assert len(tr.scans) == 2 and all(len(p) > 90_000 for _, p in tr.scans)
+    moving = np.linalg.norm(tr.velocity[:, :2], axis=1) > 1.0
+    fwd = rotation_zyx(tr.attitude[moving])[:, :, 0]
+    v = tr.velocity[moving]
+    ang = np.degrees(np.arctan2(fwd[:, 1], fwd[:, 0]) - np.arctan2(v[:, 1], v[:, 0]))
+    assert np.percentile(np.abs((ang + 180) % 360 - 180), 90) < 2.0  # the car drives along its x axis
+    n_tel, n_scan = write_track(tr, tmp_path / "av2.mcap", "f", "d")
+    assert n_scan == 2
+
+
+def test_import_and_replay_info_cli(tmp_path, capsys):
+    from services.field.importers import main as import_main
+    from services.field.mcap_io import replay_main
+
+    out = tmp_path / "i.mcap"
+    src = need_data("b_2d_laser_scans", "intel.clf.bz2")
+    assert import_main(["clf", str(src), str(out), "--count", "50", "--fleet", "lab", "--drone", "r1"]) == 0
+    assert replay_main([str(out), "--info"]) == 0
+    text = capsys.readouterr().out
+    assert "aerotwin/lab/drone/r1/scan  (msgpack): 50" in text
+    assert "aerotwin/lab/drone/r1/telemetry" in text

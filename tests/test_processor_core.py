@@ -155,3 +155,44 @@ def test_scan_pose_is_interpolated_at_capture_time_and_bad_telemetry_refused():
     assert tr.restart_from_held(until=0.0)
     pos, _ = tr.pose_at(0.0)
     assert pos == pytest.approx([50, 50, 10])
+
+
+def test_kalman_on_the_sims_own_consumer_gps_telemetry_halves_the_rmse():
+    """Ground truth from the sim: its telemetry (consumer-gps white noise) over a random flight, and
+    the pose of every scan at its capture time against the sim's true pose."""
+    pytest.importorskip("pybullet")
+    from services.sim.noise import profile
+    from services.sim.simulator import make_simulator
+
+    prof = profile("consumer-gps")
+    sim = make_simulator(city_seed=7, noise="consumer-gps", seed=5)
+    try:
+        rng = np.random.default_rng(5)
+        tr = PoseTracker(KalmanParams(sigma_xy=prof.sigma_x, sigma_z=prof.sigma_z, sigma_v=max(prof.sigma_v, 0.05)))
+        sim.reset(seed=5)
+        est, meas, truth, scan_est, scan_raw, scan_truth = [], [], [], [], [], []
+        t_off = 0.0
+        for k in range(120):
+            tel, frame = sim.step(int(rng.integers(0, 4)))  # horizontal moves: the drone keeps flying
+            if frame.collision:
+                break
+            for t, x, a, v, xt in zip(tel.t, tel.position, tel.attitude, tel.velocity, tel.truth_position):
+                tr.update(float(t) + t_off, x, a, v)
+                est.append(tr.position)
+                meas.append(x)
+                truth.append(xt)
+            pose = tr.pose_at(frame.t + t_off)
+            assert not isinstance(pose, str), pose
+            scan_est.append(pose[0])
+            scan_raw.append(frame.measured_position)
+            scan_truth.append(frame.truth_pose[:3])
+    finally:
+        sim.close()
+    assert len(est) > 2000
+
+    def rmse(a, b):
+        return float(np.sqrt(np.mean(np.sum((np.asarray(a) - np.asarray(b)) ** 2, axis=1))))
+
+    skip = 200  # the first second: the filter starts from one noisy sample
+    assert rmse(est[skip:], truth[skip:]) <= 0.5 * rmse(meas[skip:], truth[skip:])
+    assert rmse(scan_est[2:], scan_truth[2:]) <= 0.5 * rmse(scan_raw[2:], scan_truth[2:])

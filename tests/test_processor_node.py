@@ -15,7 +15,7 @@ import pytest
 import zenoh
 from conftest import REPO, bus_argv, client_session, wait_for
 
-from bus_schema import Health, MapPoints, Scan, Step, Telemetry, keys
+from bus_schema import Cmd, Health, MapPoints, Scan, Step, Telemetry, keys
 from services.common.bus import query_all
 
 GEO = (35.0456, -85.3097, 210.0)
@@ -134,6 +134,16 @@ def test_steps_map_points_and_cloud_for_two_drones_of_a_mapping_fleet(zenoh_rout
     m = cloud(s, "fm")
     assert _rows(m) == _rows(got)
     s.close()
+    # and `aerotwin export` from the running processor's map/cloud: LAZ in ECEF with the geographic zero
+    import laspy
+    import pymap3d
+
+    from services.processor.tools import export_main
+
+    assert export_main([*bus_argv(zenoh_router), "--fleet", "fm", "--store", "", str(tmp_path / "m.laz")]) == 0
+    las = laspy.read(str(tmp_path / "m.laz"))
+    enu = np.column_stack(pymap3d.ecef2enu(np.asarray(las.x), np.asarray(las.y), np.asarray(las.z), *GEO))
+    np.testing.assert_allclose(np.sort(enu, axis=0), np.sort(m.astype(np.float64), axis=0), atol=2e-3)
 
 
 def test_kill_9_then_restart_recovers_every_published_point(zenoh_router, tmp_path, proc_guard):
@@ -229,10 +239,10 @@ def test_bad_input_is_logged_counted_and_loses_nothing(zenoh_router, tmp_path, p
         assert reason in err, reason
 
 
-def test_training_fleet_maps_reset_with_each_episode(zenoh_router, proc_guard):
+def test_training_fleet_maps_reset_with_each_episode_serving_every_fleet(zenoh_router, proc_guard):
     s = client_session(zenoh_router)
     lis = Listener(s, "ft")
-    proc_guard.append(start(zenoh_router, "--fleet", "ft", "--training", "--delta-ob", "0.5", "--store", ""))
+    proc_guard.append(start(zenoh_router, "--fleet", "*", "--training", "--delta-ob", "0.5", "--store", ""))
     wait_for(lis.ready, 30, what="processor heartbeat")
     a, b = Drone(s, "ft", "a"), Drone(s, "ft", "b")
     for d in (a, b):
@@ -245,4 +255,48 @@ def test_training_fleet_maps_reset_with_each_episode(zenoh_router, proc_guard):
     wait_for(lambda: len(lis.steps) == 6, 20, what="six steps")
     with lis.lock:
         assert [st.new_points for st in lis.steps] == [100] * 6  # own maps per drone, reset per episode
+    # '*' serves fleets as they appear, map/cloud included: the current episode's map of each drone
+    chunks = [MapPoints.decode(p) for p in query_all(s, keys.map_cloud("ft"), timeout=10.0)]
+    assert sum(len(c.points) for c in chunks) == 200
+    names = chunks[0].drone_names
+    assert sorted(names[str(i)] for i in np.unique(np.concatenate([c.drone_ids for c in chunks]))) == ["a", "b"]
     s.close()
+
+
+def test_with_the_real_lock_step_sim_across_an_episode_reset(zenoh_router, tmp_path, proc_guard):
+    """The sim restarts its clock at 0 at a new start on a reset: the processor follows, rejecting nothing."""
+    pytest.importorskip("pybullet")
+    s = client_session(zenoh_router)
+    lis = Listener(s, "fs")
+    proc_guard.append(start(zenoh_router, "--fleet", "fs", "--training", "--store", "", "--c-range", "10",
+                            log=tmp_path / "proc.log"))
+    wait_for(lis.ready, 30, what="processor heartbeat")
+    sim_log = open(tmp_path / "sim.log", "wb")
+    proc_guard.append(subprocess.Popen([sys.executable, "-m", "services.sim", *bus_argv(zenoh_router), "--fleet", "fs",
+                                        "--drone", "d0", "--run", "lockstep", "--noise", "consumer-gps",
+                                        "--republish-s", "0.5"], cwd=REPO, stdout=sim_log, stderr=subprocess.STDOUT))
+    cmd = s.declare_publisher(keys.cmd("fs", "d0"), congestion_control=zenoh.CongestionControl.BLOCK)
+    plan = [0, 2, 1, 3, "reset", 0, 2]  # actions, one per step; a reset cmd in between
+    seen: list[tuple[int, int, int]] = []
+    sent, sent_at = None, 0.0
+    end = time.monotonic() + 60
+    while time.monotonic() < end and len(seen) < len(plan) + 1:
+        with lis.lock:
+            last = lis.steps[-1] if lis.steps else None
+        if last is not None and (not seen or seen[-1][:2] != (last.episode, last.step)):
+            seen.append((last.episode, last.step, last.new_points))
+            if len(seen) <= len(plan):
+                a = plan[len(seen) - 1]
+                sent = (Cmd(t=0.0, seq=len(seen), action=-1, reset=True, step=last.step) if a == "reset" else
+                        Cmd(t=0.0, seq=len(seen), action=a, step=last.step + 1)).encode()
+                cmd.put(sent)
+                sent_at = time.monotonic()
+        elif sent is not None and time.monotonic() - sent_at > 1.0:  # lost in routing: answer the re-published scan
+            cmd.put(sent)
+            sent_at = time.monotonic()
+        time.sleep(0.05)
+    assert [e for e, _, _ in seen] == [1] * 5 + [2] * 3, seen
+    assert [st for _, st, _ in seen] == [0, 1, 2, 3, 4, 0, 1, 2]
+    assert seen[0][2] > 0 and seen[5][2] > 0  # a new episode's map starts empty: its first scan is all new
+    h = lis.last_health()
+    assert h.rejected == 0, h.last_error

@@ -119,3 +119,13 @@ def test_memory_is_at_most_48_bytes_per_point():
     pts = np.column_stack([rng.uniform(0, 60, n), rng.uniform(0, 60, n), rng.normal(0, 0.02, n)]).astype(np.float32)
     nm.insert(pts, np.zeros(3))
     assert nm.nbytes / len(nm) <= 48, nm.nbytes / len(nm)
+
+
+@pytest.mark.parametrize("radius", [0.7, 3.0, 40.0])
+def test_points_within_a_radius_equal_brute_force(radius):
+    rng = np.random.default_rng(4)
+    nm = NoveltyMap(0.2, 1e9)
+    nm.insert(rng.uniform(-10, 10, (20_000, 3)).astype(np.float32), np.zeros(3))
+    for x in rng.uniform(-10, 10, (5, 3)):
+        d = nm.points.astype(np.float64) - x
+        np.testing.assert_array_equal(nm.within(x, radius), np.flatnonzero((d * d).sum(axis=1) <= radius * radius))

@@ -223,3 +223,10 @@ def test_glb_loads_in_an_independent_reader_with_geo_zero_in_extras(tmp_path):
     np.testing.assert_allclose(v2, v, atol=1e-4)
     assert extras["geo_zero"] == {"lat_deg": 35.0456, "lon_deg": -85.3097, "h_m": 210.0} and extras["tile"] == "0_0"
     assert np.isclose(np.linalg.det(ENU_TO_GLTF), 1.0)  # a rotation: windings stay counter-clockwise
+
+
+def test_oversized_tile_is_thinned_before_wlop():
+    rng = np.random.default_rng(0)
+    p = np.c_[rng.random((5000, 2)) * 20, 0.05 * rng.standard_normal(5000)]
+    x, _, n_in = process_points(p, np.broadcast_to([10.0, 10.0, 30.0], p.shape), PipelineParams(max_points=2000), rng)
+    assert n_in <= 2000 and len(x) == round(0.25 * n_in)

@@ -146,3 +146,44 @@ def test_service_fills_from_cloud_meshes_tiles_and_survives_bad_input(zenoh_rout
         s.close()
     assert "Traceback" not in out, out[-3000:]
     assert "degenerate" in out and "rejected" in out
+
+
+# ---------------------------------------------------------------- aerotwin accuracy
+
+def test_accuracy_cli_reports_table4_before_and_after(tmp_path, capsys):
+    import json
+
+    from services.recon.accuracy import main
+
+    rng = np.random.default_rng(4)
+    clean = _roof(rng, 6000, 0, 0, size=20.0, z=5.0)
+    noisy = clean + np.c_[np.zeros((6000, 2)), 0.15 * rng.standard_normal(6000)]
+    src = write_cloud(tmp_path / "roof.ply", noisy, np.broadcast_to([10.0, 10.0, 40.0], noisy.shape))
+    assert main([str(src), "--patch", "4,4,3,16,16,7", "--wlop-radius", "1.5"]) == 0
+    out = json.loads(capsys.readouterr().out.strip().splitlines()[-1])["table4"]
+    inside = (noisy[:, :2] >= 4).all(axis=1) & (noisy[:, :2] <= 16).all(axis=1)
+    assert out["n_before"] == inside.sum()
+    assert out["before"] == pytest.approx(np.abs(noisy[inside, 2] - noisy[inside, 2].mean()).mean(), rel=0.05)
+    assert out["after"] < 0.5 * out["before"] and 0 < out["n_after"] < out["n_before"]
+
+
+def test_help_of_both_entry_points():
+    for mod in ("services.recon", "services.recon.accuracy"):
+        r = subprocess.run([sys.executable, "-m", mod, "--help"], cwd=REPO, capture_output=True, text=True, timeout=60)
+        assert r.returncode == 0 and "usage" in r.stdout
+
+
+def test_file_mode_whole_object_with_automatic_radius(tmp_path):
+    from services.recon.__main__ import main
+    from services.recon.fileio import read_mesh
+
+    rng = np.random.default_rng(6)
+    d = rng.normal(size=(8000, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    pts = 0.1 * d + 0.0005 * rng.standard_normal((8000, 3))  # a 10 cm ball, 0.5 mm noise
+    src = write_cloud(tmp_path / "ball.ply", pts, 2.0 * d)    # each point seen from outside, radially
+    assert main([str(src), str(tmp_path / "ball.ply.out.ply"), "--whole", "--wlop-radius", "-1",
+                 "--poisson-depth", "6", "--min-points", "100"]) == 0
+    v, t = read_mesh(tmp_path / "ball.ply.out.ply")
+    r = np.linalg.norm(v, axis=1)
+    assert len(t) > 500 and np.abs(r - 0.1).max() < 0.01

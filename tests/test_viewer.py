@@ -13,7 +13,7 @@ import pytest
 
 from conftest import REPO, bus_argv, client_session, free_port, need_data, wait_for
 
-from bus_schema import Health, MapPoints, MeshTile, SchemaError, Telemetry, keys
+from bus_schema import Health, MapPoints, MeshTile, SchemaError, Telemetry, TrainerMetrics, keys
 from services.viewer.colors import PALETTE, _RAMP, height_colors
 from services.viewer.geo import reframe
 from services.viewer.tiles import DropChunk, PutChunk, TileCloud, tile_index
@@ -134,7 +134,8 @@ def test_height_ramp_ends_and_midpoints():
     c = height_colors(z, 0.0, 40.0)
     assert (c[0] == _RAMP[0]).all() and (c[1] == _RAMP[0]).all()  # clipped below
     assert (c[2] == _RAMP[-1]).all() and (c[3] == _RAMP[-1]).all()  # clipped above
-    assert np.abs(c[4].astype(float) - (_RAMP[0] + _RAMP[1]) / 2).max() <= 0.5  # halfway to the 2nd anchor
+    # halfway to the 2nd anchor, to the lookup table's step (1/1024 of the range: < 0.3 of a colour level here)
+    assert np.abs(c[4].astype(float) - (_RAMP[0] + _RAMP[1]) / 2).max() <= 1.0
 
 
 # ---------------------------------------------------------------- twin: sessions, meshes, bad input, bus state
@@ -173,14 +174,16 @@ def test_mesh_tile_hides_exactly_its_tile_and_the_toggle_brings_it_back():
     p = np.c_[np.random.default_rng(5).uniform(0, 60, (3000, 2)), np.full(3000, 2.0)].astype(np.float32)
     tw.add_points("city", MapPoints(t=0.0, seq=0, drone="d0", points=p, sensor_origins=p, geo_zero=GEO))
     v = np.array([[20, 0, 2], [40, 0, 2], [40, 20, 2], [20, 20, 2]], np.float32)
-    mesh = MeshTile(t=0.0, seq=0, tile="1_0", vertices=v, triangles=np.array([[0, 1, 2], [0, 2, 3]], np.uint32), geo_zero=GEO,
+    mesh = MeshTile(t=0.0, seq=0, tile="1_0", vertices=v, triangles=np.array([[0, 1, 2], [0, 2, 3]], np.uint32),
+                    geo_zero=GEO,
                     bounds=np.array([20.0, 0.0, 40.0, 20.0]))
     ops = tw.add_mesh("city", "1_0", mesh)
     assert isinstance(ops[0], PutMesh) and [o for o in ops[1:]] == [TileVisibility("1_0", False)]
     assert tw.set_meshes_replace_points(False) == [("city", TileVisibility("1_0", True))]
     assert tw.set_meshes_replace_points(True) == [("city", TileVisibility("1_0", False))]
     # an older build arriving late changes nothing; a malformed one is rejected, the good one stays
-    newer = MeshTile(t=0.0, seq=0, tile="1_0", vertices=v, triangles=mesh.triangles, geo_zero=GEO, bounds=mesh.bounds, version=3)
+    newer = MeshTile(t=0.0, seq=0, tile="1_0", vertices=v, triangles=mesh.triangles, geo_zero=GEO,
+                     bounds=mesh.bounds, version=3)
     tw.add_mesh("city", "1_0", newer)
     assert tw.add_mesh("city", "1_0", mesh) == []
     bad = MeshTile(t=0.0, seq=0, tile="1_0", vertices=v, triangles=np.array([[0, 1, 9]], np.uint32), geo_zero=GEO,
@@ -209,7 +212,8 @@ def test_bus_status_needs_a_link_and_another_services_heartbeat():
     tw = _twin()
     me = ("viewer", "v1")
     assert tw.bus_status(10.0, False, 3.0, me)[0] is False
-    tw.add_health(Health(t=0.0, seq=0, service="viewer", instance="v1", received=0, published=0, rejected=0, queue_depth=0,
+    tw.add_health(Health(t=0.0, seq=0, service="viewer", instance="v1", received=0, published=0, rejected=0,
+                         queue_depth=0,
                          uptime_s=1.0), 10.0)
     ok, why = tw.bus_status(10.0, True, 3.0, me)
     assert not ok and "no heartbeat" in why  # its own heartbeat proves nothing
@@ -222,11 +226,40 @@ def test_bus_status_needs_a_link_and_another_services_heartbeat():
 def test_trajectory_samples_by_distance():
     tw = _twin()
     for i in range(200):  # 200 Hz for 1 s along x at 2 m/s: 2 m of flight
-        tw.add_telemetry("f", "d0", Telemetry(t=0.0, seq=0, position=np.array([i * 0.01, 0, 30.0]), attitude=np.zeros(3),
+        tw.add_telemetry("f", "d0", Telemetry(t=0.0, seq=0, position=np.array([i * 0.01, 0, 30.0]),
+                                              attitude=np.zeros(3),
                                               velocity=np.zeros(3), geo_zero=GEO), float(i))
     tr = tw.fleets["f"].tracks["d0"]
     assert len(tr.vertices) == 4 and np.allclose(np.diff(tr.vertices[:, 0]), 0.5, atol=0.011)
     assert np.allclose(tr.position, [1.99, 0, 30])
+
+
+def test_page_selects_fleets_and_toggles_meshes_on_a_real_viser_server():
+    from services.viewer.scene import ALL_FLEETS, Page
+
+    page = Page("127.0.0.1", free_port(), 0.25)
+    try:
+        tw = _twin()
+        for fleet in ("a", "b"):
+            p = np.random.default_rng(0).uniform(0, 30, (500, 3)).astype(np.float32)
+            page.apply([(fleet, op) for op in tw.add_points(fleet, MapPoints(
+                t=0.0, seq=0, drone="d0", points=p, sensor_origins=p, geo_zero=GEO))])
+        v = np.array([[0, 0, 1], [20, 0, 1], [20, 20, 1]], np.float32)
+        page.apply([("a", op) for op in tw.add_mesh("a", "0_0", MeshTile(
+            t=0.0, seq=0, tile="0_0", vertices=v, triangles=np.array([[0, 1, 2]], np.uint32), geo_zero=GEO,
+            bounds=np.array([0, 0, 20, 20.0])))])
+        assert page.fleet_dd.options == (ALL_FLEETS, "a", "b")
+        assert page._frames["/f_a/t_0_0"].visible is False and page._frames["/f_b/t_0_0"].visible is True
+        page.select_fleet("b")
+        assert not page._frames["/f_a"].visible and page._frames["/f_b"].visible
+        page.select_fleet(ALL_FLEETS)
+        assert page._frames["/f_a"].visible and page._frames["/f_b"].visible
+        page.apply(tw.set_meshes_replace_points(False))
+        assert page._frames["/f_a/t_0_0"].visible is True
+        page.show_meshes(False)
+        assert page._nodes["/f_a/m_0_0"].visible is False
+    finally:
+        page.close()
 
 
 # ---------------------------------------------------------------- the node on a real bus, and the page
@@ -297,7 +330,10 @@ def test_node_counts_bad_input_and_keeps_what_it_accepted(zenoh_router, artifact
     beats = []
     s.declare_subscriber(keys.health("viewer", "test"), lambda smp: beats.append(Health.decode(smp.payload.to_bytes())))
     try:
-        wait_for(lambda: beats, 30, what="the viewer's first heartbeat")
+        # a heartbeat with the render's figures comes after every subscription is declared; then give the
+        # declarations a moment to reach the router
+        wait_for(lambda: beats and "bus_ok" in beats[-1].values, 30, what="the viewer wired to the bus")
+        time.sleep(0.5)
         pub = s.declare_publisher(keys.map_points("city"))
         pub.put(MapPoints(t=0.0, seq=0, drone="d0", points=chunks[0], sensor_origins=chunks[0], geo_zero=GEO).encode())
         pub.put(b"\x93not msgpack of a message")
@@ -339,8 +375,10 @@ def test_browser_shows_real_points_and_a_mesh_tile(live_viewer, artifacts_dir):
     viewer, s = live_viewer
     chunks = _autzen(20)
     ready = []
-    s.declare_subscriber(keys.health("viewer", "test"), lambda smp: ready.append(1))
-    wait_for(lambda: ready, 30, what="the viewer on the bus")
+    s.declare_subscriber(keys.health("viewer", "test"),
+                         lambda smp: ready.append("bus_ok" in Health.decode(smp.payload.to_bytes()).values))
+    wait_for(lambda: any(ready), 30, what="the viewer wired to the bus")
+    time.sleep(0.5)
     pub = s.declare_publisher(keys.map_points("autzen"), congestion_control=__import__("zenoh").CongestionControl.BLOCK)
     for i, c in enumerate(chunks):
         pub.put(MapPoints(t=time.time(), seq=i, drone=f"d{i % 2}", points=c, sensor_origins=c + [0, 0, 40],
@@ -350,11 +388,20 @@ def test_browser_shows_real_points_and_a_mesh_tile(live_viewer, artifacts_dir):
         for iy in (-1, 0):
             mesh = _heightfield_tile(allp, ix, iy)
             s.put(keys.map_mesh("autzen", mesh.tile), mesh.encode())
+    tel = s.declare_publisher(keys.telemetry("autzen", "d0"))
+    for k in range(40):  # a drone flying 20 m east at 40 m
+        tel.put(Telemetry(t=time.time(), seq=k, position=np.array([-10.0 + k * 0.5, 0.0, 40.0]), attitude=np.zeros(3),
+                          velocity=np.array([5.0, 0, 0]), geo_zero=GEO).encode())
+        time.sleep(0.01)
+    s.put(keys.trainer_metrics("autzen"), TrainerMetrics(t=time.time(), seq=0, global_step=12345, episodes=7,
+                                                         epsilon=0.25, steps_per_s=50.0, loss=0.01).encode())
     report = check_page(viewer.url, artifacts_dir / "viewer_browser.png", min_points=len(allp), min_meshes=4)
     print(report.summary())
     assert report.points_received == len(allp) == 110_000  # the page's own state: every real point arrived
     assert report.points_shown == len(allp)  # under the 2 M budget nothing is decimated
     assert report.mesh_tiles == 4
+    assert report.drones == 1 and "autzen/d0: (9.5, 0.0, 40.0) m" in report.panel_text  # its last position
+    assert "step 12,345" in report.panel_text and "episodes 7" in report.panel_text  # trainer metrics
     assert not report.bus_unreachable, report.bus_line
     assert report.point_pixels > 5000, "no point pixels rendered"
     assert report.mesh_pixels > 300, "no mesh pixels rendered"
@@ -373,4 +420,40 @@ def test_page_says_when_the_bus_is_unreachable(artifacts_dir):
         assert "cannot open a zenoh session" in report.bus_line
         assert viewer.proc.poll() is None
     finally:
+        assert viewer.close() == 0
+
+
+def test_page_says_so_when_the_bus_goes_away(artifacts_dir):
+    import zenoh
+
+    from services.common.bus import zenoh_config
+    from viewer_page import open_page, wait_panel
+
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    router = zenoh.open(zenoh_config("router", listen=[endpoint], no_multicast_scouting=True))
+    viewer = ViewerProcess([*bus_argv(endpoint), "--fleet", "city", "--stale-s", "2"],
+                           artifacts_dir / "viewer_bus_lost.log")
+    s = client_session(endpoint)
+    stop = threading.Event()
+    th = threading.Thread(target=_heartbeats, args=(s, stop), daemon=True)
+    th.start()
+    try:
+        with open_page(viewer.url) as page:
+            up = wait_panel(page, lambda r: r.bus_line.startswith("Bus: connected"), 40)
+            assert up.bus_line.startswith("Bus: connected"), up.bus_line
+            stop.set()
+            th.join(2)
+            s.close()
+            router.close()  # the bus is gone
+            down = wait_panel(page, lambda r: r.bus_unreachable, 30)
+            page.screenshot(path=str(artifacts_dir / "viewer_bus_lost.png"))
+            assert down.bus_unreachable, down.bus_line
+            assert viewer.proc.poll() is None
+    finally:
+        stop.set()
+        for closable in (s, router):
+            try:
+                closable.close()
+            except Exception:  # already closed above
+                pass
         assert viewer.close() == 0

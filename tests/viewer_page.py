@@ -13,6 +13,7 @@ box is unticked (the tiles' raw points stay hidden under "Meshes replace points"
 
 from __future__ import annotations
 
+import contextlib
 import re
 import time
 from dataclasses import dataclass, field
@@ -31,6 +32,7 @@ class PageReport:
     points_shown: int = 0
     points_received: int = 0
     mesh_tiles: int = 0
+    drones: int = 0
     bus_line: str = ""
     bus_unreachable: bool = False
     point_pixels: int = 0
@@ -54,6 +56,7 @@ def read_panel(text: str, report: PageReport) -> None:
     report.points_shown = _number(r"Points shown\s+([\d,]+)", text)
     report.points_received = _number(r"of\s+([\d,]+)\s+received", text)
     report.mesh_tiles = _number(r"mesh tiles\s+(\d+)", text)
+    report.drones = _number(r"drones\s+(\d+)", text)
     line = next((ln for ln in text.splitlines() if "Bus:" in ln or "BUS UNREACHABLE" in ln), "")
     report.bus_line = line.strip()
     report.bus_unreachable = "BUS UNREACHABLE" in text
@@ -123,6 +126,36 @@ def check_page(url: str, screenshot: Path, *, min_points: int = 1, min_meshes: i
                 page.get_by_label("Show mesh tiles").click()  # leave the page as it was
         finally:
             browser.close()
+    return report
+
+
+@contextlib.contextmanager
+def open_page(url: str):
+    """A chromium page on ``url`` (for tests that watch a page change over time)."""
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as pw:
+        browser = pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
+        try:
+            page = browser.new_page(viewport=VIEWPORT)
+            page.goto(url)
+            yield page
+        finally:
+            browser.close()
+
+
+def wait_panel(page, pred, timeout: float = 30.0) -> PageReport:
+    """Poll the page's panel until ``pred(report)`` holds (or the timeout); returns the last reading."""
+    report = PageReport(page.url, Path())
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        try:
+            read_panel(page.inner_text("body", timeout=5000), report)
+        except Exception:
+            pass
+        if pred(report):
+            break
+        time.sleep(0.3)
     return report
 
 

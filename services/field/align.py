@@ -98,24 +98,28 @@ def sharpness(scans_world: list[np.ndarray], cap: float = 1.0, voxel: float = 0.
             "new_ground_fraction": far / max(total, 1), "points": int(total)}
 
 
-def align_track(track, params: AlignParams | None = None):
+def align_track(track, params: AlignParams | None = None, prior_map: np.ndarray | None = None,
+                init_correction: np.ndarray | None = None):
     """(corrected Track, report). The report holds the corrections applied and the sharpness of the
-    map before and after."""
+    map before and after. ``prior_map`` (M, 3): the fleet's map from earlier sessions, always part of
+    the ICP target (a second session aligns onto the first); ``init_correction`` (4, 4): the correction
+    to start from (identity: the recorded poses are right to within ``max_correspondence``)."""
     p = params or AlignParams()
+    prior = _voxel(np.asarray(prior_map, float), p.voxel) if prior_map is not None and len(prior_map) else None
     mount = pose_matrix(track.mount_offset, track.mount_rpy)
     t_pose = track.t
     local: deque[np.ndarray] = deque(maxlen=p.local_scans)
-    T_corr = np.eye(4)
+    T_corr = np.eye(4) if init_correction is None else np.asarray(init_correction, float).copy()
     corr_t, corr_T = [], []
-    raw_world, new_world = [], []
+    raw_world, new_world, aligned_scans = [], [], []
     refused = 0
     for ts, pts in track.scans:
         k = int(np.clip(np.searchsorted(t_pose, ts), 0, len(t_pose) - 1))
         T_raw = pose_matrix(track.position[k], track.attitude[k])
         P = place(pts, T_raw, mount)
         raw_world.append(P)
-        if local and len(P) >= p.min_points:
-            target = _voxel(np.concatenate(list(local)), p.voxel)
+        if (local or prior is not None) and len(P) >= p.min_points:
+            target = _voxel(np.concatenate(list(local) + ([prior] if prior is not None else [])), p.voxel)
             T_new, fitness = _icp(P, target, T_corr, p)
             if np.linalg.norm(T_new[:3, 3] - T_corr[:3, 3]) <= p.max_step and fitness > 0.3:
                 T_corr = T_new
@@ -123,6 +127,7 @@ def align_track(track, params: AlignParams | None = None):
                 refused += 1
         Q = place(P, T_corr)
         new_world.append(Q)
+        aligned_scans.append(Q)
         local.append(_voxel(Q, p.voxel))
         corr_t.append(ts)
         corr_T.append(T_corr.copy())
@@ -139,7 +144,8 @@ def align_track(track, params: AlignParams | None = None):
     att[:, 2] = np.unwrap(att[:, 2])
     before, after = sharpness(raw_world), sharpness(new_world)
     final = corr_T[-1] if corr_T else np.eye(4)
-    report = {"sharpness_before": before["mean_m"], "sharpness_after": after["mean_m"], "before": before,
+    report = {"final_correction": final.copy(), "aligned_points": np.concatenate(aligned_scans) if aligned_scans else np.empty((0, 3)),
+              "sharpness_before": before["mean_m"], "sharpness_after": after["mean_m"], "before": before,
               "after": after, "icp_refused": refused, "scans": len(track.scans),
               "final_correction_m": float(np.linalg.norm(final[:3, 3])),
               "final_correction_deg": float(np.degrees(np.arccos(np.clip((np.trace(final[:3, :3]) - 1) / 2, -1, 1))))}
@@ -150,12 +156,18 @@ def align_track(track, params: AlignParams | None = None):
 
 def surface_distances(reference: np.ndarray, query: np.ndarray, k: int = 5, near: float = 1.0) -> np.ndarray:
     """Distance of each query point to the reference's local surface: the line (colinear neighbours,
-    as on the walls of a 2D scan) or plane through its ``k`` nearest reference points, by PCA.
+    or any neighbours of a map that lies in one plane, as from a 2D LiDAR) or the plane through its
+    ``k`` nearest reference points, by PCA.
     NaN where the nearest reference point is farther than ``near`` (outside the overlap)."""
     from scipy.spatial import cKDTree
 
     ref = np.asarray(reference, float)
     q = np.asarray(query, float)
+    # a 2D map (all points in one plane, as from a 2D LiDAR on a level robot): its surfaces are lines
+    # in that plane, and a "plane" through neighbours would be the scan plane itself (distance 0)
+    both = np.concatenate([ref, q])
+    ev = np.linalg.eigvalsh(np.cov((both - both.mean(0)).T))
+    planar_map = ev[0] < 1e-6 * max(ev[2], 1e-12)
     d, idx = cKDTree(ref).query(q, k=min(k, len(ref)))
     out = np.full(len(q), np.nan)
     ok = d[:, 0] <= near
@@ -164,7 +176,7 @@ def surface_distances(reference: np.ndarray, query: np.ndarray, k: int = 5, near
     X = nb - c[:, None, :]
     w, v = np.linalg.eigh(np.einsum("mki,mkj->mij", X, X) / k)  # ascending eigenvalues
     r = q[ok] - c
-    line = w[:, 1] < 0.1 * w[:, 2]  # neighbours on a line: distance to the line along the top eigenvector
+    line = (w[:, 1] < 0.1 * w[:, 2]) | planar_map  # on a line: distance to the line along the top eigenvector
     top = v[:, :, 2]
     d_line = np.linalg.norm(r - np.einsum("mi,mi->m", r, top)[:, None] * top, axis=1)
     d_plane = np.abs(np.einsum("mi,mi->m", r, v[:, :, 0]))
@@ -185,3 +197,20 @@ def overlap_agreement(map_a: np.ndarray, map_b: np.ndarray, near: float = 1.0) -
             "mean_m": float(d.mean()) if len(d) else float("nan"),
             "median_m": float(np.median(d)) if len(d) else float("nan"),
             "p90_m": float(np.percentile(d, 90)) if len(d) else float("nan")}
+
+
+def align_sessions(tracks, params: AlignParams | None = None, carry_correction: bool = False):
+    """Separate sessions over one site, in flight order: each is aligned onto the map of those before
+    it (what a later flight does against the fleet's map). ``carry_correction``: each session starts
+    from the previous one's final correction — right for parts of one recording, whose poses share
+    one drifting frame (odometry); for independent GNSS flights leave it off. Returns (aligned
+    tracks, reports)."""
+    out, reports, prior, init = [], [], None, None
+    for tr in tracks:
+        a, rep = align_track(tr, params, prior_map=prior, init_correction=init if carry_correction else None)
+        init = rep["final_correction"]
+        out.append(a)
+        reports.append(rep)
+        pts = rep["aligned_points"]
+        prior = pts if prior is None else np.concatenate([prior, pts])
+    return out, reports

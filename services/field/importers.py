@@ -26,7 +26,7 @@ import numpy as np
 
 from bus_schema import Scan, Telemetry, keys
 
-from .geodesy import (enu_to_geodetic, geodetic_to_enu, quaternion_to_rotation, rotation_zyx, rpy_from_rotation,
+from .geodesy import (geodetic_to_enu, quaternion_to_rotation, rotation_zyx, rpy_from_rotation,
                       utm_grid_rotation, utm_to_geodetic)
 
 log = logging.getLogger(__name__)
@@ -50,10 +50,17 @@ class Track:
     truth: str = ""  # what the poses are (for the metadata)
 
 
-def finite_difference_velocity(t: np.ndarray, p: np.ndarray) -> np.ndarray:
+def finite_difference_velocity(t: np.ndarray, p: np.ndarray, half_window: float = 0.25) -> np.ndarray:
+    """Velocity as the central difference over ±``half_window`` s (interpolated positions): logged
+    poses come with jittery stamps (two Intel ODOM lines 0.6 ms apart), where neighbour differences
+    would give absurd speeds."""
     if len(t) < 2:
         return np.zeros_like(p)
-    return np.gradient(p, t, axis=0)
+    lo = np.clip(t - half_window, t[0], t[-1])
+    hi = np.clip(t + half_window, t[0], t[-1])
+    span = np.maximum(hi - lo, 1e-9)
+    dp = np.stack([np.interp(hi, t, p[:, k]) - np.interp(lo, t, p[:, k]) for k in range(p.shape[1])], 1)
+    return dp / span[:, None]
 
 
 def strictly_increasing(t: np.ndarray) -> np.ndarray:
@@ -63,6 +70,29 @@ def strictly_increasing(t: np.ndarray) -> np.ndarray:
     keep = np.ones(len(ts), bool)
     keep[1:] = np.diff(ts) > 0
     return order[keep]
+
+
+def split_track(track: Track, t_split: float) -> tuple[Track, Track]:
+    """The part up to ``t_split`` and the part after it: two sessions from one recording."""
+    from dataclasses import replace
+
+    a = track.t <= t_split
+
+    def part(m, scans):
+        return replace(track, t=track.t[m], position=track.position[m], attitude=track.attitude[m],
+                       velocity=track.velocity[m], fix=track.fix[m], scans=scans)
+
+    return (part(a, [s for s in track.scans if s[0] <= t_split]), part(~a, [s for s in track.scans if s[0] > t_split]))
+
+
+def write_tracks(tracks: list[Track], out: str | Path, fleet: str, drone: str, source: str = "") -> None:
+    """Several tracks (sessions, in time order) into one recording."""
+    from .mcap_io import McapRecorder
+
+    with McapRecorder(out, {"source": source, "sessions": str(len(tracks))}) as rec:
+        for tr in tracks:
+            for key, ns, payload in track_messages(tr, fleet, drone):
+                rec.add(key, payload, ns)
 
 
 # ---------------------------------------------------------------- CARMEN (clf)

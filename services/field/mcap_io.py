@@ -11,7 +11,6 @@ replay republishes with those gaps, divided by ``--speed``.
 
 from __future__ import annotations
 
-import argparse
 import logging
 import threading
 import time
@@ -100,7 +99,10 @@ def remap_key(key: str, fleet: str | None = None, drone: str | None = None) -> s
     try:
         f, d, topic = keys.parse_drone_key(key)
     except keys.KeyError_:
-        f2, rest = keys.parse_fleet_key(key)
+        try:
+            f2, _ = keys.parse_fleet_key(key)
+        except keys.KeyError_:  # health and other keys stay as recorded
+            return key
         return key.replace(f"{keys.ROOT}/{f2}/", f"{keys.ROOT}/{fleet or f2}/", 1)
     return getattr(keys, topic)(fleet or f, drone or d)
 

@@ -49,36 +49,44 @@ def run(cfg: FieldConfig, session=None, ready: threading.Event | None = None, st
 
         def mavlink_loop() -> None:
             conn = connect(mav_device, cfg.mavlink_baud)
-            for s in iter_telemetry(conn, tracker, node.stopping):
-                tel_pub.put(Telemetry(t=s.t, seq=seq["tel"], position=s.position, attitude=s.attitude,
-                                      velocity=s.velocity, fix=s.fix, geo_zero=geo_zero))
-                seq["tel"] += 1
-            conn.close()
+            try:
+                for s in iter_telemetry(conn, tracker, node.stopping):
+                    tel_pub.put(Telemetry(t=s.t, seq=seq["tel"], position=s.position, attitude=s.attitude,
+                                          velocity=s.velocity, fix=s.fix, geo_zero=geo_zero))
+                    seq["tel"] += 1
+            finally:
+                conn.close()
 
         def lidar_loop() -> None:
-            lidar = devices["lidar"] = RPLidar(lidar_port, cfg.lidar_baud)
-            log.info("RPLIDAR %s, health %s", lidar.get_info(), lidar.get_health())
-            lidar.start_motor(cfg.lidar_pwm)
-            for t, angles, dists in lidar.iter_revolutions(cfg.lidar_express, node.stopping):
-                if mav_device and (tracker.stats.accepted == 0 or not tracker.fix_ok):
-                    held["scans_held"] += 1  # no placeable pose: the processor could not use it
-                    continue
-                pts = revolution_points(angles, dists, cfg.lidar_min_range, cfg.lidar_max_range)
-                scan_pub.put(Scan(t=t, seq=seq["scan"], points=pts, step=seq["scan"],
-                                  mount_offset=np.asarray(cfg.mount_offset, float),
-                                  mount_rpy=np.asarray(cfg.mount_rpy, float)))
-                seq["scan"] += 1
-            lidar.stop()
-            lidar.stop_motor()
-            lidar.close()
+            prev = devices.get("lidar")
+            lidar = devices["lidar"] = RPLidar(lidar_port, cfg.lidar_baud, stats=prev.stats if prev else None)
+            try:
+                log.info("RPLIDAR %s, health %s", lidar.get_info(), lidar.get_health())
+                lidar.start_motor(cfg.lidar_pwm)
+                for t, angles, dists in lidar.iter_revolutions(cfg.lidar_express, node.stopping):
+                    if mav_device and (tracker.stats.accepted == 0 or not tracker.fix_ok):
+                        held["scans_held"] += 1  # no placeable pose: the processor could not use it
+                        continue
+                    pts = revolution_points(angles, dists, cfg.lidar_min_range, cfg.lidar_max_range)
+                    scan_pub.put(Scan(t=t, seq=seq["scan"], points=pts, step=seq["scan"],
+                                      mount_offset=np.asarray(cfg.mount_offset, float),
+                                      mount_rpy=np.asarray(cfg.mount_rpy, float)))
+                    seq["scan"] += 1
+                lidar.stop()
+                lidar.stop_motor()
+            finally:
+                lidar.close()
 
         def guarded(fn):
+            """A device that fails (unplugged, not answering) is retried every 2 s; the node stays up."""
             def wrapper() -> None:
-                try:
-                    fn()
-                except Exception:
-                    node.counters.add("errors")
-                    log.exception("%s stopped", fn.__name__)
+                while not node.stopping.is_set():
+                    try:
+                        fn()
+                    except Exception as e:
+                        node.counters.add("errors")
+                        log.error("%s: %s: %s; retrying in 2 s", fn.__name__, type(e).__name__, e)
+                    node.stopping.wait(2.0)
             return wrapper
 
         threads = []

@@ -206,13 +206,13 @@ class RPLidar:
     """An RPLIDAR A2 on a serial port (115200 baud for the A2M8). ``port`` may be an open serial-like
     object (tests) or a device path."""
 
-    def __init__(self, port, baudrate: int = 115200, timeout: float = 1.0):
+    def __init__(self, port, baudrate: int = 115200, timeout: float = 1.0, stats: LidarStats | None = None):
         if isinstance(port, str):
             import serial
 
             port = serial.Serial(port, baudrate=baudrate, timeout=timeout)
         self.ser = port
-        self.stats = LidarStats()
+        self.stats = stats if stats is not None else LidarStats()  # kept across reconnects
 
     # -- low level
     def _read(self, n: int) -> bytes:

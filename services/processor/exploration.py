@@ -73,7 +73,8 @@ class ExplorationCore:
     def observe(self, position: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(M_d, M_c) around ``position`` over the current map."""
         p = self.params
-        counts, closest = project(self.map.points, position, p.c_range, p.n, p.m)
+        near = self.map.points[self.map.within(position, p.c_range)]  # E_t
+        counts, closest = project(near, position, p.c_range, p.n, p.m)
         return maps_from_projection(counts, closest, p.c_range, self._cmax)
 
     def step(self, points_world: np.ndarray, position: np.ndarray, collision: bool,

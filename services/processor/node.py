@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import threading
 
-from bus_schema import MapPoints, Scan, SchemaError, Step, Telemetry, keys
+from bus_schema import Scan, Telemetry, keys
 from services.common.runtime import FIFO, Node
 
 from .config import ProcessorConfig
@@ -49,13 +49,13 @@ def run(cfg: ProcessorConfig) -> int:
                 msg = Scan.decode(payload)
                 serve(fleet)
                 with lock:
-                    res = pipe.on_scan(fleet, drone, msg)
-                    # map points are in the store already; publish them, then the step (both never dropped:
-                    # a lost step stalls a lock-step trainer)
-                    if res.map_points is not None:
-                        points[fleet].put(res.map_points)
-                    step_pub(fleet, drone).put(res.step)
+                    res = pipe.on_scan(fleet, drone, msg)  # writes a mapping fleet's new points to its store
                     node.values.update(map_points=pipe.map_size(), **{f"bad/{k}": v for k, v in pipe.bad.items()})
+                # In the store already: publish the points, then the step (outside the lock, so that a
+                # congested link never stalls a map/cloud query; this thread keeps the fleet's order).
+                if res.map_points is not None:
+                    points[fleet].put(res.map_points)
+                step_pub(fleet, drone).put(res.step)
 
         def step_pub(fleet: str, drone: str):
             k = keys.step(fleet, drone)

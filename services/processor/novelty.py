@@ -53,7 +53,7 @@ def _hash(cx: int, cy: int, cz: int) -> int:
     return h
 
 
-@nb.njit(cache=True)
+@nb.njit(cache=True, inline="always")
 def _find(heads, P, cx, cy, cz, inv, mask):
     """Cell (cx, cy, cz) in the slot table: (slot, head point, fingerprint); head = -1 and slot = the
     empty slot to use when the cell is absent. A slot holds fingerprint << 26 | head (-1: empty), so
@@ -112,12 +112,16 @@ def _insert(pts, org, org_per_point, pos, c_range, check, delta, inv, start, acc
     """Run Algorithm 1 over pts[start:]; stop early when the point arrays are full or the table
     needs to grow. Returns (index reached, n, ncells)."""
     d2 = delta * delta
+    cr2_lo = c_range * c_range * (1.0 - 1e-12)
+    cr2_hi = c_range * c_range * (1.0 + 1e-12)
     r = delta * inv  # δ in cells
     r2p = r * r * _PRUNE  # a cell whose box is farther than this (squared, in cells) cannot conflict
     d2_lo = d2 * (1.0 - 1e-12)  # below this, d < δ without a square root; between, decide with sqrt
     d2_hi = d2 * (1.0 + 1e-12)
     N = pts.shape[0]
     i = start
+    big = np.int64(1) << np.int64(62)
+    lcx, lcy, lcz, lslot, lhead, lfp = big, big, big, np.int64(-1), np.int64(-1), np.int64(0)
     while i < N:
         if n >= cap or ncells >= cell_limit:
             return i, n, ncells
@@ -129,7 +133,9 @@ def _insert(pts, org, org_per_point, pos, c_range, check, delta, inv, start, acc
             ex = px - pos[0]
             ey = py - pos[1]
             ez = pz - pos[2]
-            ok = math.sqrt(ex * ex + ey * ey + ez * ez) <= c_range
+            e2 = ex * ex + ey * ey + ez * ez
+            if e2 > cr2_lo:  # near or past the edge: decide exactly as ‖p − x‖ ≤ C_range
+                ok = e2 <= cr2_hi and math.sqrt(e2) <= c_range
         if not ok:
             accepted[i] = False
             i += 1
@@ -140,8 +146,13 @@ def _insert(pts, org, org_per_point, pos, c_range, check, delta, inv, start, acc
         cx = np.int64(math.floor(tx))
         cy = np.int64(math.floor(ty))
         cz = np.int64(math.floor(tz))
-        # p's own cell first: on a surface sampled at δ it holds the conflicting point most often
-        own_slot, own_head, own_fp = _find(heads, P, cx, cy, cz, inv, mask)
+        # p's own cell first: on a surface sampled at δ it holds the conflicting point most often.
+        # Consecutive points of a scan often share a cell: reuse the last lookup then.
+        if cx == lcx and cy == lcy and cz == lcz:
+            own_slot, own_head, own_fp = lslot, lhead, lfp
+        else:
+            own_slot, own_head, own_fp = _find(heads, P, cx, cy, cz, inv, mask)
+            lcx, lcy, lcz, lslot, lhead, lfp = cx, cy, cz, own_slot, own_head, own_fp
         if check:
             ok = not _conflict(own_head, px, py, pz, P, nxt, d2_lo, d2_hi, delta)
         if ok and check:
@@ -193,10 +204,42 @@ def _insert(pts, org, org_per_point, pos, c_range, check, delta, inv, start, acc
             if own_head < 0:
                 ncells += 1
             heads[own_slot] = np.int32((own_fp << np.int64(26)) | n)
+            lhead = np.int64(n)  # the cached lookup is of this cell (set just above)
             n += 1
         accepted[i] = ok
         i += 1
     return i, n, ncells
+
+
+@nb.njit(cache=True)
+def _gather(heads, P, nxt, inv, mask, pos, radius, out):
+    """Indices of the points within ``radius`` of ``pos`` (cells of the bounding box, chains walked)."""
+    k = 0
+    r2 = radius * radius
+    rc = radius * inv * (1.0 + 1e-9) + _FACE_EPS
+    t0 = pos[0] * inv
+    t1 = pos[1] * inv
+    t2 = pos[2] * inv
+    for kx in range(np.int64(math.floor(t0 - rc)), np.int64(math.floor(t0 + rc)) + 1):
+        gx = _gap(kx, t0)
+        for ky in range(np.int64(math.floor(t1 - rc)), np.int64(math.floor(t1 + rc)) + 1):
+            gy = _gap(ky, t1)
+            if gx * gx + gy * gy > rc * rc:
+                continue
+            for kz in range(np.int64(math.floor(t2 - rc)), np.int64(math.floor(t2 + rc)) + 1):
+                gz = _gap(kz, t2)
+                if gx * gx + gy * gy + gz * gz > rc * rc:
+                    continue
+                _, j, _ = _find(heads, P, kx, ky, kz, inv, mask)
+                while j >= 0:
+                    dx = np.float64(P[j, 0]) - pos[0]
+                    dy = np.float64(P[j, 1]) - pos[1]
+                    dz = np.float64(P[j, 2]) - pos[2]
+                    if dx * dx + dy * dy + dz * dz <= r2:
+                        out[k] = j
+                        k += 1
+                    j = nxt[j]
+    return k
 
 
 class NoveltyMap:
@@ -300,6 +343,19 @@ class NoveltyMap:
                 self._P, self._O, self._S, self._next, self._heads, np.int64(self._heads.shape[0] - 1),
                 self._n, self._ncells, limit, self._P.shape[0], np.uint32(scan_id))
         return accepted
+
+    def within(self, position: np.ndarray, radius: float) -> np.ndarray:
+        """Indices of the stored points within ``radius`` of ``position`` (the points E_t of the maps):
+        from the cells around it when they are fewer than the points, else by a scan of all points."""
+        pos = np.ascontiguousarray(position, dtype=np.float64).reshape(3)
+        box_cells = (2.0 * radius / self.cell + 2.0) ** 3
+        if box_cells < self._n:
+            out = np.empty(self._n, np.int64)
+            k = _gather(self._heads, self._P, self._next, self._inv, np.int64(self._heads.shape[0] - 1), pos,
+                        float(radius), out)
+            return np.sort(out[:k])
+        d = self.points.astype(np.float64) - pos
+        return np.flatnonzero(np.einsum("ij,ij->i", d, d) <= radius * radius)
 
     def copy(self) -> "NoveltyMap":
         """An independent copy (arrays trimmed to what is used, plus the usual growth slack later)."""

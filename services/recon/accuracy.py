@@ -296,9 +296,10 @@ def main(argv: list[str] | None = None) -> int:
             rows["mesh"] = surface_distances(reference, mesh=mesh, rng=rng)
         out["reference"] = rows
         print("Against the reference surface")
-        print(f"  {'':8s}{'n':>10s}{'chamfer':>14s}{'hausdorff':>14s}")
+        print(f"  {'':8s}{'n':>10s}{'to ref':>12s}{'from ref':>12s}{'chamfer':>12s}{'hausdorff':>12s}   (means, m)")
         for k, r in rows.items():
-            print(f"  {k:8s}{r['n']:10d}{r['chamfer']:14.6g}{r['hausdorff']:14.6g}")
+            print(f"  {k:8s}{r['n']:10d}{r['to_ref_mean']:12.5g}{r['from_ref_mean']:12.5g}{r['chamfer']:12.5g}"
+                  f"{r['hausdorff']:12.5g}")
     if a.json:
         Path(a.json).write_text(json.dumps(out, indent=2))
     print(json.dumps(out))

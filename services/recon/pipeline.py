@@ -1,5 +1,14 @@
-"""The per-tile pipeline of the paper's 3.4.2: outlier removal → oriented normals (Eq. 8) → WLOP →
-screened Poisson, trimmed by density and cropped to the tile. Numpy in, numpy out; no bus."""
+"""The per-tile pipeline of the paper's 3.4.2, numpy in, numpy out, no bus:
+
+1. outlier removal (the processor's statistical filter, DESIGN.md §4.7);
+2. WLOP (§4.9) of the inliers;
+3. normals (Open3D) of the WLOP points, each oriented by Eq. 8 toward the sensor origin of its nearest
+   original point (WLOP keeps points on the surface those sensors saw, and its output is smoother, so
+   its local planes are better than the raw points');
+4. screened Poisson (§4.10), trimmed where no return lies within the WLOP radius (where the point
+   density is zero at the scale the surface was smoothed at) and optionally by Poisson density;
+5. crop to the tile (each triangle belongs to the tile holding its centroid).
+"""
 
 from __future__ import annotations
 
@@ -35,6 +44,7 @@ class PipelineParams:
     density_quantile: float = 0.0  # Poisson-density trim (quantile); the distance trim below does the work
     trim_distance: float | None = None  # m: drop surface farther than this from every return; None: wlop_radius
     min_points: int = 200
+    max_points: int = 150_000      # a bigger tile is randomly thinned first, bounding WLOP's neighbour lists
     crop_margin: float = 0.0       # m added around the bounds before cropping
     n_threads: int = 1             # Open3D Poisson threads: the machine is shared
 
@@ -85,6 +95,18 @@ def inlier_mask(points: np.ndarray, k: int, std_ratio: float) -> np.ndarray:
     return np.asarray(statistical_outlier_mask(points, mean_k=int(k), std_ratio=float(std_ratio)), dtype=bool)
 
 
+def support_radius(points: np.ndarray, radius: float) -> float:
+    """WLOP's h: ``radius`` if positive, else CGAL's own default, 8 × the mean spacing to 6 neighbours
+    (for objects of any scale in file mode)."""
+    if radius > 0:
+        return float(radius)
+    from scipy.spatial import cKDTree
+
+    pts = np.unique(np.asarray(points, dtype=np.float64), axis=0)
+    d, _ = cKDTree(pts).query(pts, k=min(7, len(pts)))
+    return 8.0 * float(d[:, 1:].mean())
+
+
 def process_points(points: np.ndarray, origins: np.ndarray, params: PipelineParams,
                    rng: np.random.Generator, return_inliers: bool = False):
     """Outlier removal, oriented normals, WLOP: the "after processing" cloud of Table 4.
@@ -99,12 +121,16 @@ def process_points(points: np.ndarray, origins: np.ndarray, params: PipelinePara
     why = degeneracy(pts, org, params.min_points)
     if why:
         raise DegenerateTile(why)
+    if len(pts) > params.max_points:  # WLOP starts from a random subset anyway; thin the input the same way
+        log.info("thinning %d points to %d before WLOP", len(pts), params.max_points)
+        pick = np.sort(rng.choice(len(pts), size=int(params.max_points), replace=False))
+        pts, org = pts[pick], org[pick]
     keep = inlier_mask(pts, params.outlier_k, params.outlier_std)
     pts, org = pts[keep], org[keep]
     why = degeneracy(pts, org, params.min_points)
     if why:
         raise DegenerateTile(f"after outlier removal: {why}")
-    x = wlop(pts, rng, fraction=params.wlop_fraction, radius=params.wlop_radius,
+    x = wlop(pts, rng, fraction=params.wlop_fraction, radius=support_radius(pts, params.wlop_radius),
              iterations=params.wlop_iterations, mu=params.wlop_mu, kernel=params.wlop_kernel)
     if len(x) < 4:
         raise DegenerateTile(f"WLOP kept {len(x)} points")
@@ -117,14 +143,15 @@ def reconstruct(points: np.ndarray, origins: np.ndarray, params: PipelineParams,
                 bounds: np.ndarray | None = None) -> TileResult:
     """The whole pipeline for one tile (or one object with ``bounds=None``). Raises DegenerateTile."""
     x, xn, n_in = process_points(points, origins, params, rng)
-    gap = params.wlop_radius if params.trim_distance is None else params.trim_distance
+    pts = np.asarray(points, dtype=np.float64)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    gap = support_radius(pts, params.wlop_radius) if params.trim_distance is None else params.trim_distance
     # The gap trim asks "was anything seen here?", so every return counts as support, outliers too:
     # they are isolated by definition and support no more than a speck, while the inliers alone would
     # also erase the sparse rims of a scan, where the surface is real.
-    pts = np.asarray(points, dtype=np.float64)
     mesh = screened_poisson(x, xn, depth=params.poisson_depth, scale=params.poisson_scale,
                             density_quantile=params.density_quantile, n_threads=params.n_threads,
-                            max_gap=gap, support=pts[np.isfinite(pts).all(axis=1)])
+                            max_gap=gap, support=pts)
     if bounds is not None:
         b = np.asarray(bounds, dtype=np.float64) + np.array([-1, -1, 1, 1]) * params.crop_margin
         mesh = crop_xy(mesh, b)

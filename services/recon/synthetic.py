@@ -75,7 +75,7 @@ def city_scan(seed: int = 0, n_viewpoints: int = 8, lidar: str = "vlp16", noise:
     """Scans of city ``seed`` from ``n_viewpoints`` free positions, yaw drawn per scan; ``tilt`` is
     the sensor's pitch (rad): π/2 mounts a spinning LiDAR vertically, sweeping ground, roofs and walls."""
     from services.sim.city import generate_city
-    from services.sim.lidar import preset, rotation_matrix
+    from services.sim.lidar import preset, rotation_matrix, unit_vectors
     from services.sim.noise import profile
 
     rng = np.random.default_rng(seed) if rng is None else rng
@@ -91,8 +91,6 @@ def city_scan(seed: int = 0, n_viewpoints: int = 8, lidar: str = "vlp16", noise:
         rpy = np.array([0.0, float(tilt), rng.uniform(-np.pi, np.pi)])
         R = rotation_matrix(*rpy)
         az, el = prof.beam_angles(rng, az0, el0)
-        from services.sim.lidar import unit_vectors
-
         true_dirs = unit_vectors(az, el) @ R.T
         t, n = _cast(scene, x[None], true_dirs)
         hit = np.isfinite(t) & (t <= pattern.range_m) & (t >= pattern.min_range_m)

@@ -73,6 +73,30 @@ class OccupancyGrid:
         occ = self.index(hits)
         g[occ[:, 0], occ[:, 1]] = OCCUPIED
 
+    def clear_sweep(self, origin: np.ndarray, hits_xy: np.ndarray, max_range: float, bins: int = 72) -> None:
+        """A 360° sweep whose beams found nothing closer than ``max_range`` in a direction clears the
+        cells out to there (max-range readings clear space, as laser-scan occupancy mapping does);
+        a direction with a hit clears only up to that hit."""
+        o = np.asarray(origin, float)[:2]
+        reach = np.full(bins, float(max_range))
+        if len(hits_xy):
+            d = hits_xy - o
+            b = ((np.arctan2(d[:, 1], d[:, 0]) + np.pi) / (2 * np.pi) * bins).astype(int) % bins
+            np.minimum.at(reach, b, np.hypot(d[:, 0], d[:, 1]))
+        r = int(np.ceil(max_range / self.cell))
+        c = self.index(o)
+        ii, jj = np.meshgrid(np.arange(c[0] - r, c[0] + r + 1), np.arange(c[1] - r, c[1] + r + 1), indexing="ij")
+        ok = (ii >= 0) & (jj >= 0) & (ii < self.shape[0]) & (jj < self.shape[1])
+        ii, jj = ii[ok], jj[ok]
+        centre = self.lo + (np.stack([ii, jj], 1) + 0.5) * self.cell
+        d = centre - o
+        dist = np.hypot(d[:, 0], d[:, 1])
+        b = ((np.arctan2(d[:, 1], d[:, 0]) + np.pi) / (2 * np.pi) * bins).astype(int) % bins
+        free = dist < reach[b] - 0.5 * self.cell
+        g = self.grid
+        sel = free & (g[ii, jj] != OCCUPIED)
+        g[ii[sel], jj[sel]] = FREE
+
     def frontier_mask(self) -> np.ndarray:
         """FREE cells with an UNKNOWN 4-neighbour (cells on the grid edge see beyond it as walls)."""
         g = self.grid
@@ -101,6 +125,10 @@ class FrontierExplorer:
         self.grid = OccupancyGrid(self.bounds, self.c_step, self.band)
         self._seen = 0
         self.altitude_lock = bool(getattr(u, "altitude_lock", False))
+        lidar = getattr(u.sim, "lidar", None)
+        self.range = float(getattr(lidar, "range_m", 10.0))
+        fov = np.radians(max(abs(getattr(lidar, "fov_down_deg", -15.0)), abs(getattr(lidar, "fov_up_deg", 15.0))))
+        self.sweep = self.range * np.cos(min(fov, np.radians(80)))  # horizontal reach of the sweep
 
     def _position(self, obs) -> np.ndarray:
         b = self.bounds
@@ -112,6 +140,8 @@ class FrontierExplorer:
         new = np.asarray(pts[self._seen:], float)
         self._seen = len(pts)
         self.grid.integrate(x, new, x[2])
+        band = new[np.abs(new[:, 2] - x[2]) <= self.band] if len(new) else new
+        self.grid.clear_sweep(x, band[:, :2] if len(band) else np.zeros((0, 2)), self.sweep)
         if not self.altitude_lock and abs(x[2] - self.altitude) > self.c_step / 2:
             return 4 if x[2] < self.altitude else 5  # +z / -z to the survey altitude first
         step = self._first_step_to_frontier(self.grid.index(x))
@@ -145,10 +175,10 @@ class FrontierExplorer:
 class DQNEvalPolicy:
     name = "dqn"
 
-    def __init__(self, path: str | Path):
+    def __init__(self, path: str | Path, epsilon: float | None = None, rng: np.random.Generator | None = None):
         from .policy import DQNPolicy
 
-        self.inner = DQNPolicy.load(path)
+        self.inner = DQNPolicy.load(path, epsilon=epsilon, rng=rng)
         self.path = str(path)
 
     def reset(self, env) -> None:

@@ -46,6 +46,12 @@ class TrainerConfig(ServiceConfig):
     max_steps: int = option(150, "episode length of in-process envs (the sim's default range is 100-200 steps)")
     area_bounds: list[float] = option([], "bus mode: xmin,ymin,zmin,xmax,ymax,zmax to scale Step.position to the "
                                           "env's [-1,1] state; empty: the sim's default city bounds")
+    guide: str = option("", "in-process only: 'frontier' = guided exploration, some exploratory actions come from "
+                            "the frontier explorer (off-policy data, better than uniform; '' = plain ε-greedy)",
+                        choices=("", "frontier"))
+    guide_fraction: float = option(0.5, "share of exploratory actions taken from the guide when --guide is set")
+    deploy_epsilon: float = option(0.05, "ε of the written policy when deployed/evaluated (Mnih 2015's evaluation "
+                                         "ε): breaks the loops of a deterministic greedy policy")
     # -- DQN (Table 2 and the rest)
     learning_rate: float = option(1e-4, "Table 2")
     batch_size: int = option(64, "Table 2")

@@ -55,20 +55,54 @@ class CityCycler(gym.Env):
         self.inner.close()
 
 
+class GuideWrapper(gym.Wrapper):
+    """Adds ``info["guide_action"]``: what a guide policy (the frontier explorer) would do from this
+    observation, for guided exploration (``Learner.guide_fraction``)."""
+
+    def __init__(self, env: gym.Env, guide_factory: Callable[[], object]):
+        super().__init__(env)
+        self.guide_factory, self.guide = guide_factory, None
+
+    def reset(self, **kw):
+        obs, info = self.env.reset(**kw)
+        self.guide = self.guide_factory()
+        self.guide.reset(self.env)
+        info["guide_action"] = int(self.guide.act(obs, self.env, info))
+        return obs, info
+
+    def step(self, action):
+        obs, r, term, trunc, info = self.env.step(action)
+        if not (term or trunc):
+            info["guide_action"] = int(self.guide.act(obs, self.env, info))
+        return obs, r, term, trunc, info
+
+
 def env_kwargs(cfg) -> dict:
     if cfg.env == "toy":
         return {}
     return {"lidar": cfg.lidar, "noise": cfg.noise, "altitude_lock": cfg.altitude_lock, "max_steps": cfg.max_steps}
 
 
-def vector_env(cfg, seeds: Sequence[int], n: int, episodes_per_city: int = 5) -> gym.vector.VectorEnv:
+def vector_env(cfg, seeds: Sequence[int], n: int, episodes_per_city: int = 5,
+               guide: str = "") -> gym.vector.VectorEnv:
     """n in-process envs, env i starting at city seeds[i·len/n] (SyncVectorEnv: the 2-core machine gains
     nothing from subprocesses, and one process keeps the learner's code path the same)."""
     kw = env_kwargs(cfg)
     seeds = list(seeds)
 
+    def one(i: int) -> gym.Env:
+        env = CityCycler(lambda s: make_env(cfg.env, s, **kw), seeds, episodes_per_city,
+                         offset=i * max(1, len(seeds) // n))
+        if guide == "frontier":
+            import numpy as np
+
+            from .baselines import FrontierExplorer
+
+            rng = np.random.default_rng(cfg.seed + 7919 * (i + 1))
+            env = GuideWrapper(env, lambda: FrontierExplorer(rng))
+        return env
+
     def thunk(i: int):
-        return lambda: CityCycler(lambda s: make_env(cfg.env, s, **kw), seeds, episodes_per_city,
-                                  offset=i * max(1, len(seeds) // n))
+        return lambda: one(i)
 
     return gym.vector.SyncVectorEnv([thunk(i) for i in range(n)])

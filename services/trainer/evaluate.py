@@ -73,7 +73,8 @@ def make_policy(spec: str, n_actions: int, seed: int):
         return baselines.SB3Policy()
     if spec.startswith("sb3:"):
         return baselines.SB3Policy(spec[4:])
-    return baselines.DQNEvalPolicy(DEFAULT_CHECKPOINT if spec == "dqn" else spec)
+    path, _, eps = spec.partition("@")  # CKPT@0.1: override the checkpoint's deploy ε
+    return baselines.DQNEvalPolicy(DEFAULT_CHECKPOINT if path == "dqn" else path, float(eps) if eps else None, rng)
 
 
 def evaluate(policy_specs: list[str], city_seeds: list[int], episodes: int, env_id: str, env_kw: dict,
@@ -135,7 +136,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="aerotwin eval", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", action="append", default=[],
-                   help="CKPT path | dqn (the committed checkpoint) | random | frontier | sb3 | sb3:PATH; repeatable")
+                   help="CKPT path | dqn (the committed checkpoint) | random | frontier | sb3 | sb3:PATH; repeatable; "
+                        "CKPT@EPS or dqn@EPS sets the DQN's ε (default: the checkpoint's deploy ε)")
     p.add_argument("--city-seeds", default="1000-1019", help="city seeds A-B (training used 0-199)")
     p.add_argument("--episodes", type=int, default=20, help="episodes per policy (spread over the city seeds)")
     p.add_argument("--env", default="aerotwin/DroneLidar-v0", help="gymnasium id ('toy': the stand-in env)")
@@ -168,3 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.json:
         print(json.dumps(res))
     return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -36,6 +36,7 @@ class StepInput:
     truncated: bool = False
     first: bool = False
     new_points: int = 0
+    guide: int | None = None  # a guide policy's action for this observation (guided exploration), if any
 
 
 @dataclass
@@ -58,6 +59,7 @@ class Learner:
         self.last_loss: float | None = None
         self.last_q: float | None = None
         self.on_episode: list[Callable[[Episode], None]] = []
+        self.guide_fraction = 0.0  # share of exploratory actions taken from a guide policy (0: plain ε-greedy)
 
     @property
     def epsilon(self) -> float:
@@ -97,11 +99,26 @@ class Learner:
             need_action.append(s)
         if need_action:
             obs = {k: np.stack([np.asarray(s.obs[k]) for s in need_action]) for k in ("density", "closeness", "state")}
-            actions = self.dqn.act(obs, self.epsilon, self.rng)
+            actions = self._explore(obs, need_action)
             for s, a in zip(need_action, actions):
                 self.pending[s.stream] = int(a)
                 out[s.stream] = int(a)
         return out
+
+    def _explore(self, obs: dict, steps: list[StepInput]) -> np.ndarray:
+        """ε-greedy; an exploratory action is the guide's (when the step has one) with probability
+        ``guide_fraction``, else uniform. Q-learning is off-policy: the guide changes which data is
+        collected, not what is learned."""
+        greedy = self.dqn.greedy(obs)
+        n = len(greedy)
+        explore = self.rng.random(n) < self.epsilon
+        random = self.rng.integers(0, self.dqn.n_actions, size=n)
+        if self.guide_fraction > 0:
+            guided = self.rng.random(n) < self.guide_fraction
+            for i, s in enumerate(steps):
+                if guided[i] and s.guide is not None:
+                    random[i] = int(s.guide)
+        return np.where(explore, random, greedy).astype(np.int64)
 
     def drop_stream(self, stream: Hashable) -> None:
         """A stream stopped answering: forget its pending action and partial episode (transitions
@@ -164,6 +181,13 @@ def make_learner(map_shape: tuple[int, int], state_dim: int, n_actions: int, par
     return Learner(dqn, ReplayBuffer(params.buffer_size, map_shape, state_dim), params, rng)
 
 
+def _guide(info: dict, i: int) -> int | None:
+    g, has = info.get("guide_action"), info.get("_guide_action")
+    if g is None or (has is not None and not has[i]):
+        return None
+    return int(g[i])
+
+
 def _unbatch(obs: dict, i: int) -> dict:
     return {k: np.asarray(v[i]) for k, v in obs.items()}
 
@@ -200,8 +224,8 @@ def run_vector_env(learner: Learner, envs, total_steps: int, seed: int,
     returns the reset observation and ignores its action) until ``learner.global_step`` reaches
     ``total_steps``. ``on_tick`` runs after every vector step (checkpoints, metrics)."""
     n = envs.num_envs
-    obs, _ = envs.reset(seed=seed)
-    steps = [StepInput(stream=i, obs=_unbatch(obs, i), first=True) for i in range(n)]
+    obs, info = envs.reset(seed=seed)
+    steps = [StepInput(stream=i, obs=_unbatch(obs, i), first=True, guide=_guide(info, i)) for i in range(n)]
     bar = Progress(total_steps, progress, learner.global_step)
     t0, s0 = time.monotonic(), learner.global_step
     try:
@@ -215,14 +239,15 @@ def run_vector_env(learner: Learner, envs, total_steps: int, seed: int,
             for i in range(n):
                 o = _unbatch(obs, i)
                 if i in restarting:  # this step was the autoreset: o opens the next episode
-                    steps.append(StepInput(stream=i, obs=o, first=True))
+                    steps.append(StepInput(stream=i, obs=o, first=True, guide=_guide(info, i)))
                 else:
                     r = float(rew[i])
                     if not math.isfinite(r):
                         log.warning("env %d returned a non-finite reward %r; the step is recorded as 0", i, r)
                         r = 0.0
                     steps.append(StepInput(stream=i, obs=o, reward=r, terminated=bool(term[i]),
-                                           truncated=bool(trunc[i]), new_points=int(np.asarray(newp)[i])))
+                                           truncated=bool(trunc[i]), new_points=int(np.asarray(newp)[i]),
+                                           guide=_guide(info, i)))
             if on_tick is not None:
                 on_tick(learner)
             bar.update(learner)

@@ -12,7 +12,7 @@ import numpy as np
 from bus_schema import ACTION_RESET, Cmd, Step, TrainerMetrics, keys
 from services.common.runtime import FIFO, Node
 
-from .streams import SIM_DEFAULT_BOUNDS, StreamTracker
+from .streams import SIM_DEFAULT_BOUNDS, StreamTracker, bus_action
 
 log = logging.getLogger(__name__)
 
@@ -33,8 +33,8 @@ def run(cfg) -> int:
 class _Cmds:
     """One declared cmd publisher per drone; a reset cmd after a done, else the action."""
 
-    def __init__(self, node: Node, seed: int):
-        self.node, self.pubs, self.rng, self.seq = node, {}, np.random.default_rng(seed), 0
+    def __init__(self, node: Node, seed: int, n_actions: int):
+        self.node, self.pubs, self.rng, self.seq, self.n_actions = node, {}, np.random.default_rng(seed), 0, n_actions
 
     def send(self, fleet: str, drone: str, action: int | None, step: int) -> Cmd:
         if (fleet, drone) not in self.pubs:  # block: a lost cmd stalls a lock-step sim
@@ -43,7 +43,7 @@ class _Cmds:
             cmd = Cmd(t=time.time(), seq=self.seq, action=ACTION_RESET, step=0, reset=True,
                       seed=int(self.rng.integers(2**31 - 1)))
         else:
-            cmd = Cmd(t=time.time(), seq=self.seq, action=int(action), step=step + 1)
+            cmd = Cmd(t=time.time(), seq=self.seq, action=bus_action(action, self.n_actions), step=step + 1)
         self.seq += 1
         self.pubs[(fleet, drone)].put(cmd)
         return cmd
@@ -56,13 +56,12 @@ class _Cmds:
 def run_deploy(cfg) -> int:
     from .policy import load_or_random
 
-    n_actions = 5 if cfg.altitude_lock else 7
-    policy = load_or_random(cfg.deploy, n_actions, np.random.default_rng(cfg.seed))
+    policy = load_or_random(cfg.deploy, 5 if cfg.altitude_lock else 7, np.random.default_rng(cfg.seed))
     bounds = cfg.area_bounds or policy.meta.get("area_bounds") or SIM_DEFAULT_BOUNDS
     shape = policy.meta.get("map_shape")
     tracker = StreamTracker((cfg.fleet,), tuple(cfg.drone), cfg.stall_timeout_s, tuple(shape) if shape else None)
     with Node("trainer", cfg) as node:
-        cmds = _Cmds(node, cfg.seed)
+        cmds = _Cmds(node, cfg.seed, policy.n_actions)
         node.values.update(mode="deploy", policy=policy.name, checkpoint=str(cfg.deploy))
 
         def on_step(msg: Step, key: str) -> None:
@@ -90,7 +89,7 @@ def run_bus_training(cfg) -> int:
     transitions: queue.Queue = queue.Queue(maxsize=cfg.queue_size)
     holder: dict = {}
     with Node("trainer", cfg) as node:
-        cmds = _Cmds(node, cfg.seed + 1)
+        cmds = _Cmds(node, cfg.seed + 1, n_actions)
         metrics = {f: node.publisher(keys.trainer_metrics(f)) for f in cfg.fleets}
 
         def on_step(msg: Step, key: str) -> None:

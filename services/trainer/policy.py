@@ -26,28 +26,36 @@ class RandomPolicy:
 
 
 class DQNPolicy:
-    """Greedy actions of a trained Q-network (one observation at a time)."""
+    """ε-greedy actions of a trained Q-network (one observation at a time). ``epsilon`` defaults to
+    the checkpoint's ``meta["deploy_epsilon"]`` (else 0.05, the Atari evaluation protocol of Mnih
+    2015): a little randomness breaks the loops a deterministic greedy policy falls into, as the
+    paper's "balanced exploitation and exploration" at deployment does."""
 
     name = "dqn"
 
-    def __init__(self, net, meta: dict):
+    def __init__(self, net, meta: dict, epsilon: float | None = None, rng: np.random.Generator | None = None):
         self.net, self.meta, self.n_actions = net, meta, net.n_actions
+        self.epsilon = float(meta.get("deploy_epsilon", 0.05) if epsilon is None else epsilon)
+        self.rng = rng if rng is not None else np.random.default_rng(0)
 
     @classmethod
-    def load(cls, path: str | Path, device: str = "cpu") -> "DQNPolicy":
+    def load(cls, path: str | Path, device: str = "cpu", epsilon: float | None = None,
+             rng: np.random.Generator | None = None) -> "DQNPolicy":
         import torch
 
         from .checkpoint import load_policy
 
         torch.set_num_threads(1)  # one small forward pass per step: threads only contend
         net, meta = load_policy(path, device)
-        return cls(net, meta)
+        return cls(net, meta, epsilon, rng)
 
     def act(self, obs: dict) -> int:
         import torch
 
         from .dqn import to_tensors
 
+        if self.epsilon > 0 and self.rng.random() < self.epsilon:
+            return int(self.rng.integers(self.n_actions))
         batched = {k: np.asarray(v)[None] for k, v in obs.items()}
         with torch.no_grad():
             maps, state = to_tensors(batched, next(self.net.parameters()).device)

@@ -22,6 +22,15 @@ SIM_DEFAULT_BOUNDS = (-60.0, -60.0, 0.0, 60.0, 60.0, 50.0)
 """The sim's default procedural city (120 m square, 50 m ceiling): services.sim.city.generate_city."""
 
 
+ALTITUDE_LOCK_ACTIONS = (0, 1, 2, 3, 6)
+"""Discrete(5) index k (altitude lock) → bus action id (``bus_schema.ACTIONS``: ±x, ±y, hover)."""
+
+
+def bus_action(k: int, n_actions: int) -> int:
+    """A policy's action index → the Cmd.action id on the bus (identity for the seven actions)."""
+    return ALTITUDE_LOCK_ACTIONS[k] if n_actions == 5 else int(k)
+
+
 def step_to_obs(step: Step, bounds) -> dict:
     """The env's observation from a Step: the two maps and the state (position scaled to [-1, 1] by
     the area bounds, then the collision flag) — the same convention as ``aerotwin/DroneLidar-v0``."""

@@ -39,17 +39,20 @@ def random_walk_rollout(envs, steps: int, seed: int) -> dict:
 
 def train_inprocess(cfg) -> int:
     seeds = parse_seed_range(cfg.city_seeds)
-    envs = vector_env(cfg, seeds, cfg.envs)
+    envs = vector_env(cfg, seeds, cfg.envs, guide=cfg.guide)
     space = envs.single_observation_space
     shape = tuple(space["density"].shape)
     n_actions = int(envs.single_action_space.n)
     meta = {"map_shape": list(shape), "n_actions": n_actions, "env": cfg.env, "lidar": cfg.lidar,
             "city_seeds": cfg.city_seeds, "max_steps": cfg.max_steps, "source": "in-process"}
-    city = getattr(getattr(envs.envs[0].inner.unwrapped, "sim", None), "city", None)
+    city = getattr(getattr(envs.envs[0].unwrapped.inner.unwrapped, "sim", None), "city", None)
     bounds = getattr(city, "bounds", None)
+    meta.update(altitude_lock=cfg.altitude_lock, guide=cfg.guide, guide_fraction=cfg.guide_fraction,
+                deploy_epsilon=cfg.deploy_epsilon)
     if bounds is not None:
         meta["area_bounds"] = [float(b) for b in np.asarray(bounds).ravel()]
     run = TrainingRun(cfg, shape, int(space["state"].shape[0]), n_actions, meta)
+    run.learner.guide_fraction = cfg.guide_fraction if cfg.guide else 0.0
     log.info("in-process training: %d × %s, city seeds %s, %d steps", cfg.envs, cfg.env, cfg.city_seeds,
              cfg.total_steps)
     stop = threading.Event()

@@ -13,13 +13,26 @@ PALETTE = np.array([[31, 119, 180], [255, 127, 14], [44, 160, 44], [214, 39, 40]
                     [140, 86, 75], [227, 119, 194], [127, 127, 127], [188, 189, 34], [23, 190, 207]], dtype=np.uint8)
 
 
-def height_colors(z: np.ndarray, z_min: float, z_max: float) -> np.ndarray:
-    """(N,3) uint8: z clipped to [z_min, z_max] and interpolated linearly along the ramp."""
-    span = max(float(z_max) - float(z_min), 1e-9)
-    s = np.clip((np.asarray(z, dtype=np.float64) - z_min) / span, 0.0, 1.0) * (len(_RAMP) - 1)
+LUT_SIZE = 1024
+"""Height steps of the ramp lookup table: 1/1024 of the height range (4 cm over 40 m), invisible on screen."""
+
+
+def _ramp_lut(n: int = LUT_SIZE) -> np.ndarray:
+    s = np.linspace(0.0, len(_RAMP) - 1, n)
     i = np.minimum(s.astype(np.int64), len(_RAMP) - 2)
     f = (s - i)[:, None]
     return np.rint(_RAMP[i] * (1.0 - f) + _RAMP[i + 1] * f).astype(np.uint8)
+
+
+_LUT = _ramp_lut()
+
+
+def height_colors(z: np.ndarray, z_min: float, z_max: float) -> np.ndarray:
+    """(N,3) uint8: z clipped to [z_min, z_max] and interpolated linearly along the ramp (via a lookup table)."""
+    span = max(float(z_max) - float(z_min), 1e-9)
+    scale = (LUT_SIZE - 1) / span
+    idx = np.clip((np.asarray(z, dtype=np.float32) - np.float32(z_min)) * np.float32(scale) + 0.5, 0, LUT_SIZE - 1)
+    return _LUT[idx.astype(np.intp)]
 
 
 def drone_colors(drone_index: np.ndarray) -> np.ndarray:

@@ -13,8 +13,8 @@ class ViewerConfig(ServiceConfig):
 
     SERVICE = "viewer"
 
-    fleet: list[str] = option(["*"], "fleets to show (repeatable or comma-separated); '*' shows every fleet on the bus, "
-                                     "selectable in the page")
+    fleet: list[str] = option(["*"], "fleets to show (repeatable or comma-separated); '*' shows every fleet on "
+                                     "the bus, selectable in the page")
     port: int = option(8080, "HTTP port of the page: 8080 is viser's own default and what `aerotwin up` opens")
     host: str = option("0.0.0.0", "interface the page listens on: all, so a laptop on the drone's network can watch")
     point_budget: int = option(2_000_000, "points sent to a browser at most, all tiles together: a software-rendered "

@@ -13,6 +13,7 @@ from bus_schema import Health, MapPoints, MeshTile, SchemaError, Telemetry, Trai
 from services.common.bus import open_session
 from services.common.runtime import FIFO, LATEST, Node
 
+from .batch import PointBatcher, release_memory
 from .config import ViewerConfig
 from .scene import Page
 from .twin import Twin
@@ -60,10 +61,33 @@ def run(cfg: ViewerConfig) -> int:
 def wire(node: Node, cfg: ViewerConfig, twin: Twin, page: Page, lock: threading.Lock) -> None:
     me = (ViewerConfig.SERVICE, node.instance)
 
+    batcher = PointBatcher(max_points=500_000)
+
     def on_points(msg: MapPoints, key: str) -> None:
-        fleet = keys.parse_fleet_key(key)[0]
+        batcher.put(keys.parse_fleet_key(key)[0], key, msg)
+
+    def update(fleet: str, items: list) -> int:
         with lock:
-            page.apply([(fleet, op) for op in twin.add_points(fleet, msg)])
+            prepared = []
+            for key, msg in items:
+                try:
+                    prepared.append(twin.prepare_points(fleet, msg))
+                except SchemaError as e:
+                    node.reject(key, "map points", str(e))
+            page.apply([(fleet, op) for op in twin.add_prepared(fleet, prepared)])
+        return sum(len(p) for p, _ in prepared)
+
+    def flush() -> None:
+        """Everything that queued up while the last update was being built goes out as one update: one message
+        at a time while the viewer keeps up (lowest latency), bigger batches when it falls behind."""
+        while not node.stopping.is_set():
+            batches = batcher.take(timeout=0.2)
+            while batches:
+                n = update(*batches.popitem())  # popped: the payloads are freed once it is done
+                if n >= 100_000:
+                    release_memory()
+
+    threading.Thread(target=flush, name="points", daemon=True).start()
 
     def on_mesh(msg: MeshTile, key: str) -> None:
         fleet, tile = keys.parse_mesh_key(key)
@@ -86,7 +110,7 @@ def wire(node: Node, cfg: ViewerConfig, twin: Twin, page: Page, lock: threading.
     fleets = ["*"] if "*" in cfg.fleet or not cfg.fleet else list(cfg.fleet)
     for f in fleets:
         # FIFO, never dropped: map points are increments; one dropped is missing from the page for good.
-        node.subscribe(keys.map_points(f), MapPoints, on_points, policy=FIFO, maxsize=1024)
+        node.subscribe(keys.map_points(f), MapPoints, on_points, policy=FIFO, maxsize=64)
         # LATEST per key: a tile's new mesh replaces its previous version, so only the newest per tile matters.
         node.subscribe(keys.map_mesh(f), MeshTile, on_mesh, policy=LATEST)
         # LATEST per drone: 200 Hz, only the current pose is drawn; the trajectory is sampled from what arrives.
@@ -116,7 +140,7 @@ def wire(node: Node, cfg: ViewerConfig, twin: Twin, page: Page, lock: threading.
             page.apply(ops)
             ok, why = twin.bus_status(now, link_up(), cfg.stale_s, me)
             page.render(twin, ok, why, now, cfg.stale_s)
-            node.values.update(twin.stats(), bus_ok=int(ok), clients=page.clients())
+            node.values.update(twin.stats(), bus_ok=int(ok), clients=page.clients(), points_waiting=batcher.waiting)
 
     node.every(1.0 / cfg.render_hz, render, name="render")
     if cfg.query_cloud:

@@ -5,14 +5,15 @@ Scene tree (every parent exists before its children, as viser's client requires)
     /f_{fleet}                       one frame per fleet; hidden when another fleet is selected
     /f_{fleet}/t_{tile}              one frame per point tile, at the tile's corner; hidden under a mesh
     /f_{fleet}/t_{tile}/c{k}         one point-cloud node per chunk, points relative to the corner (float16 is
-                                     then precise to ~1 cm over a 20 m tile, half the bytes of float32)
+                                     then precise to 1.6 cm or better over a 20 m tile, half the bytes of float32)
     /f_{fleet}/m_{tile}              one mesh per mesh tile, replaced by each new version
     /f_{fleet}/d_{drone}, tr_{drone} each drone (a sphere in its colour) and its trajectory
 
 viser keeps every node's latest state and replays it to a browser that connects later, so a late-joining
-page gets the current twin without any work here. All viser calls are made from the bus worker threads or the
-render timer; viser's own event loop only ever queues their messages. GUI callbacks only record what was asked
-(`pending`); the render timer does the work, off viser's threads.
+page gets the current twin without any work here. All viser calls are made from the viewer's own threads (the
+points update thread, the mesh subscription's worker, the render timer); viser's event loop only sends the
+messages they queue. GUI callbacks (on viser's threads) only record what was asked (`pending`); the render timer
+does the work.
 """
 
 from __future__ import annotations

@@ -114,6 +114,11 @@ class Twin:
     # ---------------------------------------------------------------- inputs
     def add_points(self, fleet: str, msg: MapPoints) -> list:
         """New map points (or a map/cloud chunk): the scene operations that show them."""
+        return self.add_prepared(fleet, [self.prepare_points(fleet, msg)])
+
+    def prepare_points(self, fleet: str, msg: MapPoints) -> tuple[np.ndarray, np.ndarray]:
+        """Validate one message and return its points in the display frame with their fleet drone indices.
+        Raises SchemaError for a message that decodes but makes no sense (drone ids without names)."""
         names: dict[int, str] = {}
         if msg.drone_ids is not None and msg.drone_names:
             try:
@@ -130,9 +135,16 @@ class Twin:
             lut = np.zeros(max(names) + 1, dtype=np.uint16)
             for i, name in names.items():
                 lut[i] = f.drone(name)
-            drones = lut[msg.drone_ids]
-        else:
-            drones = np.full(len(pts), f.drone(msg.drone or "?"), dtype=np.uint16)
+            return pts, lut[msg.drone_ids]
+        return pts, np.full(len(pts), f.drone(msg.drone or "?"), dtype=np.uint16)
+
+    def add_prepared(self, fleet: str, batch: list[tuple[np.ndarray, np.ndarray]]) -> list:
+        """Several prepared messages of one fleet as ONE update (one chunk per tile touched, not per message)."""
+        f = self.fleet(fleet)
+        if not batch:
+            return []
+        pts = np.concatenate([p for p, _ in batch]) if len(batch) > 1 else batch[0][0]
+        drones = np.concatenate([d for _, d in batch]) if len(batch) > 1 else batch[0][1]
         ops = f.cloud.add(pts, drones)
         covered = f.covered() if self.meshes_replace_points else set()
         # a tile seen for the first time under an existing mesh starts hidden
