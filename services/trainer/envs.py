@@ -37,6 +37,10 @@ class CityCycler(gym.Env):
         self.metadata = getattr(self.inner, "metadata", {})
 
     @property
+    def unwrapped(self):  # the current city's env (city_mesh, map_points, sim)
+        return self.inner.unwrapped
+
+    @property
     def city_seed(self) -> int:
         return self.seeds[self.k]
 

@@ -45,7 +45,7 @@ def train_inprocess(cfg) -> int:
     n_actions = int(envs.single_action_space.n)
     meta = {"map_shape": list(shape), "n_actions": n_actions, "env": cfg.env, "lidar": cfg.lidar,
             "city_seeds": cfg.city_seeds, "max_steps": cfg.max_steps, "source": "in-process"}
-    city = getattr(getattr(envs.envs[0].unwrapped.inner.unwrapped, "sim", None), "city", None)
+    city = getattr(getattr(envs.envs[0].unwrapped, "sim", None), "city", None)
     bounds = getattr(city, "bounds", None)
     meta.update(altitude_lock=cfg.altitude_lock, guide=cfg.guide, guide_fraction=cfg.guide_fraction,
                 deploy_epsilon=cfg.deploy_epsilon)
