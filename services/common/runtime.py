@@ -180,6 +180,7 @@ class Node:
         self._timers: list[threading.Thread] = []
         self._closers: list[Callable[[], None]] = []
         self._hb_seq = 0
+        self._ready = threading.Event()
         self._hb_pub = self.session.declare_publisher(keys.health(service, self.instance))
         if install_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
@@ -261,7 +262,14 @@ class Node:
         th.start()
         self._timers.append(th)
 
+    def ready(self) -> None:
+        """Say the node is wired (subscriptions declared): heartbeats start. :meth:`spin` calls it; a node
+        that runs its own loop calls it before the loop. Without it, heartbeats start after 5 s anyway."""
+        self._ready.set()
+
     def heartbeat(self) -> None:
+        if not self._ready.is_set() and time.monotonic() - self.started < 5.0:
+            return  # the first heartbeat means "wired": a test may publish as soon as it sees one
         c = self.counters
         with c.lock:
             msg = Health(t=time.time(), seq=self._hb_seq, service=self.service, instance=self.instance,
@@ -277,7 +285,8 @@ class Node:
         self._closers.append(fn)
 
     def spin(self, duration: float | None = None) -> None:
-        """Block until SIGINT/SIGTERM, :meth:`stop`, or ``duration`` seconds."""
+        """Say :meth:`ready`, then block until SIGINT/SIGTERM, :meth:`stop`, or ``duration`` seconds."""
+        self.ready()
         self.stopping.wait(duration)
 
     def stop(self) -> None:

@@ -74,7 +74,7 @@ def wire(node: Node, cfg: ViewerConfig, twin: Twin, page: Page, lock: threading.
                     prepared.append(twin.prepare_points(fleet, msg))
                 except SchemaError as e:
                     node.reject(key, "map points", str(e))
-            page.apply([(fleet, op) for op in twin.add_prepared(fleet, prepared)])
+            page.apply([(fleet, op) for op in twin.add_prepared(fleet, prepared, time.monotonic())])
         return sum(len(p) for p, _ in prepared)
 
     def flush() -> None:
@@ -86,6 +86,8 @@ def wire(node: Node, cfg: ViewerConfig, twin: Twin, page: Page, lock: threading.
                 n = update(*batches.popitem())  # popped: the payloads are freed once it is done
                 if n >= 100_000:
                     release_memory()
+            with lock:  # every few updates (or after a second) the inbox nodes are filed into their tiles
+                page.apply(twin.commit_due(time.monotonic()))
 
     threading.Thread(target=flush, name="points", daemon=True).start()
 

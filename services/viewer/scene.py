@@ -4,6 +4,7 @@ Scene tree (every parent exists before its children, as viser's client requires)
 
     /f_{fleet}                       one frame per fleet; hidden when another fleet is selected
     /f_{fleet}/t_{tile}              one frame per point tile, at the tile's corner; hidden under a mesh
+    /f_{fleet}/t_inbox/i{k}          the newest points, one node per update (filed into tiles a few updates later)
     /f_{fleet}/t_{tile}/c{k}         one point-cloud node per chunk, points relative to the corner (float16 is
                                      then precise to 1.6 cm or better over a 20 m tile, half the bytes of float32)
     /f_{fleet}/m_{tile}              one mesh per mesh tile, replaced by each new version
@@ -25,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from .tiles import DropChunk, PutChunk
+from .tiles import INBOX, DropChunk, PutChunk
 from .twin import PutMesh, TileVisibility, Twin
 
 log = logging.getLogger(__name__)
@@ -134,10 +135,12 @@ class Page:
                     if len(op.points):
                         self._lo = np.minimum(self._lo, op.origin + op.points.min(axis=0))
                         self._hi = np.maximum(self._hi, op.origin + op.points.max(axis=0))
-                    name = f"{self._tile_frame(fleet, op.tile, op.origin)}/{op.chunk}"
+                    inbox = op.tile == INBOX  # its frame sits at the world origin, each node at its own
+                    name = f"{self._tile_frame(fleet, op.tile, None if inbox else op.origin)}/{op.chunk}"
                     self._nodes[name] = self.server.scene.add_point_cloud(
-                        name, op.points, op.colors, point_size=self.point_size, precision="float16",
-                        point_shape="square", point_shading="flat")
+                        name, op.points, op.colors, point_size=self.point_size, precision=op.precision,
+                        point_shape="square", point_shading="flat",
+                        position=tuple(float(x) for x in op.origin) if inbox else (0.0, 0.0, 0.0))
                 elif isinstance(op, DropChunk):
                     node = self._nodes.pop(f"/f_{fleet}/t_{op.tile}/{op.chunk}", None)
                     if node is not None:

@@ -32,13 +32,20 @@ Colorize = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
 @dataclass
 class PutChunk:
-    """Show ``points`` (tile-local: world minus ``origin``) as node ``chunk`` of tile ``tile``."""
+    """Show ``points`` (local: world minus ``origin``) as node ``chunk`` of tile ``tile`` (or of the inbox)."""
 
     tile: str
     chunk: str
     origin: np.ndarray
     points: np.ndarray
     colors: np.ndarray
+    precision: str = "float16"  # tile chunks span one tile: float16 is enough; inbox chunks span a scan
+
+
+INBOX = "inbox"
+"""Pseudo tile of the fresh nodes: a message's new points go out at once as ONE node (what a bare viser script
+would send), and are moved into their tiles' chunks by :meth:`TileCloud.commit` a few messages later, so the
+browser builds one object per message instead of one per tile touched."""
 
 
 @dataclass
@@ -106,40 +113,95 @@ class TileCloud:
         self.tiles: dict[str, _Tile] = {}
         self.received = 0
         self.shown = 0
+        self.inbox: list[tuple[str, int]] = []  # fresh nodes not yet filed into tiles: (name, points shown)
+        self._pending: dict[str, int] = {}  # tile -> its first segment that is still in the inbox
+        self._next_inbox = 0
 
     # ---------------------------------------------------------------- ingest
-    def add(self, points: np.ndarray, drones: np.ndarray) -> list[PutChunk | DropChunk]:
-        """Take new world points (N,3) with their drone indices (N,); return what the browser must change."""
+    def add(self, points: np.ndarray, drones: np.ndarray, *, fresh: bool = False,
+            hidden: frozenset[str] | set[str] = frozenset()) -> list[PutChunk | DropChunk]:
+        """Take new world points (N,3) with their drone indices (N,); return what the browser must change.
+        ``fresh``: show them as one inbox node now (leaving out tiles in ``hidden``, the ones under a mesh) and
+        file them into their tiles at the next :meth:`commit`; otherwise straight into tile chunks."""
         points = np.ascontiguousarray(points, dtype=np.float32)
         drones = np.ascontiguousarray(drones, dtype=np.uint16)
         if len(points) == 0:
             return []
+        ops: list[PutChunk | DropChunk] = [] if fresh else self.commit()
         ranks = self.rng.integers(0, RANK_RANGE, size=len(points), dtype=np.uint32).astype(np.uint16)
         idx = tile_index(points, self.tile_size)
         order = np.lexsort((idx[:, 1], idx[:, 0]))
         idx, points, drones, ranks = idx[order], points[order], drones[order], ranks[order]
         starts = np.flatnonzero(np.r_[True, np.any(idx[1:] != idx[:-1], axis=1)])
         ends = np.r_[starts[1:], len(points)]
-        ops: list[PutChunk | DropChunk] = []
+        self.received += len(points)
+        if fresh:
+            keep = np.zeros(len(points), dtype=bool)
+            for s, e in zip(starts, ends):
+                tile = self._tile(int(idx[s, 0]), int(idx[s, 1]))
+                self._pending.setdefault(tile.key, len(tile.segments))
+                tile.segments.append((points[s:e], drones[s:e], ranks[s:e]))
+                tile.count += e - s
+                if tile.key not in hidden:
+                    keep[s:e] = ranks[s:e] < tile.threshold()
+            return ops + self._put_inbox(points[keep], drones[keep])
         for s, e in zip(starts, ends):
             ops += self._add_to_tile(int(idx[s, 0]), int(idx[s, 1]), points[s:e], drones[s:e], ranks[s:e])
-        self.received += len(points)
         ops += self._enforce_budget()
         return ops
 
-    def _add_to_tile(self, ix: int, iy: int, pts: np.ndarray, drn: np.ndarray, rnk: np.ndarray) -> list:
+    def _put_inbox(self, pts: np.ndarray, drn: np.ndarray) -> list[PutChunk]:
+        name = f"i{self._next_inbox}"
+        self._next_inbox += 1
+        self.inbox.append((name, len(pts)))
+        if len(pts) == 0:
+            return []
+        self.shown += len(pts)
+        origin = np.floor(pts.min(axis=0).astype(np.float64))
+        return [PutChunk(INBOX, name, origin, (pts - origin.astype(np.float32)).astype(np.float32),
+                         self.colorize(pts, drn), precision="float32")]
+
+    def commit(self) -> list[PutChunk | DropChunk]:
+        """File the inbox's points into their tiles (a chunk per tile touched, then the usual merging and
+        budget), and drop the inbox nodes, in one update."""
+        if not self.inbox and not self._pending:
+            return []
+        ops: list[PutChunk | DropChunk] = [DropChunk(INBOX, name) for name, n in self.inbox if n > 0]
+        self.shown -= sum(n for _, n in self.inbox)
+        self.inbox = []
+        for key, start in self._pending.items():
+            tile = self.tiles[key]
+            pts, drn, rnk = tile.merge_from(start)
+            keep = rnk < tile.threshold()
+            if keep.any() or not tile.chunks:  # otherwise the segment joins the last chunk's range
+                ops.append(self._put(tile, start, pts[keep], drn[keep]))
+            ops += self._settle(tile)
+        self._pending = {}
+        ops += self._enforce_budget()
+        return [op for op in ops if not (isinstance(op, PutChunk) and len(op.points) == 0)]
+
+    def _tile(self, ix: int, iy: int) -> _Tile:
         key = tile_key(ix, iy)
         tile = self.tiles.get(key)
         if tile is None:
             tile = self.tiles[key] = _Tile(key, np.array([ix * self.tile_size, iy * self.tile_size, 0.0]))
+        return tile
+
+    def _add_to_tile(self, ix: int, iy: int, pts: np.ndarray, drn: np.ndarray, rnk: np.ndarray) -> list:
+        tile = self._tile(ix, iy)
         tile.segments.append((pts, drn, rnk))
         tile.count += len(pts)
         keep = rnk < tile.threshold()
         if not keep.any() and tile.chunks:
             return []  # nothing to show: the segment joins the last chunk's range (chunks cover up to the next)
         ops: list[PutChunk | DropChunk] = [self._put(tile, len(tile.segments) - 1, pts[keep], drn[keep])]
+        ops += self._settle(tile)
+        return [op for op in ops if not (isinstance(op, PutChunk) and len(op.points) == 0)]
+
+    def _settle(self, tile: _Tile) -> list[PutChunk | DropChunk]:
         # Log-structured, tiered merging: FANOUT chunks of one tier at the tail merge into one of the next tier,
         # so a tile holds O(log n) chunks and each point is re-sent O(log n) times, never the whole cloud.
+        ops: list[PutChunk | DropChunk] = []
         while True:
             tail = tile.chunks[-FANOUT:]
             if len(tail) == FANOUT and len({c.tier for c in tail}) == 1:
@@ -147,8 +209,7 @@ class TileCloud:
             elif len(tile.chunks) > self.chunks_per_tile:
                 ops += self._merge_tail(tile, 2, max(c.tier for c in tile.chunks[-2:]))
             else:
-                break
-        return [op for op in ops if not (isinstance(op, PutChunk) and len(op.points) == 0)]
+                return ops
 
     def _put(self, tile: _Tile, seg: int, pts: np.ndarray, drn: np.ndarray) -> PutChunk:
         name = f"c{tile.next_chunk}"
@@ -198,7 +259,7 @@ class TileCloud:
     # ---------------------------------------------------------------- whole-state views
     def recolor(self) -> list[PutChunk | DropChunk]:
         """Every tile again as one chunk (after the colouring changed): the one whole resend, on request."""
-        ops: list[PutChunk | DropChunk] = []
+        ops: list[PutChunk | DropChunk] = self.commit()
         for tile in self.tiles.values():
             ops += self._rebuild(tile)
         return ops

@@ -70,6 +70,7 @@ class Fleet:
     tracks: dict[str, Track] = field(default_factory=dict)
     metrics: TrainerMetrics | None = None
     metrics_seen: float = 0.0
+    inbox_since: float = 0.0  # when the oldest inbox node went out
 
     def drone(self, name: str) -> int:
         return self.drone_index.setdefault(name, len(self.drone_index))
@@ -113,8 +114,12 @@ class Twin:
 
     # ---------------------------------------------------------------- inputs
     def add_points(self, fleet: str, msg: MapPoints) -> list:
-        """New map points (or a map/cloud chunk): the scene operations that show them."""
-        return self.add_prepared(fleet, [self.prepare_points(fleet, msg)])
+        """New map points (or a map/cloud chunk), filed straight into their tiles: the scene operations."""
+        pts, drones = self.prepare_points(fleet, msg)
+        ops = self.fleet(fleet).cloud.add(pts, drones)
+        covered = self.fleet(fleet).covered() if self.meshes_replace_points else set()
+        return ops + [TileVisibility(op.tile, False) for op in ops
+                      if isinstance(op, PutChunk) and op.tile in covered]
 
     def prepare_points(self, fleet: str, msg: MapPoints) -> tuple[np.ndarray, np.ndarray]:
         """Validate one message and return its points in the display frame with their fleet drone indices.
@@ -138,18 +143,34 @@ class Twin:
             return pts, lut[msg.drone_ids]
         return pts, np.full(len(pts), f.drone(msg.drone or "?"), dtype=np.uint16)
 
-    def add_prepared(self, fleet: str, batch: list[tuple[np.ndarray, np.ndarray]]) -> list:
-        """Several prepared messages of one fleet as ONE update (one chunk per tile touched, not per message)."""
+    def add_prepared(self, fleet: str, batch: list[tuple[np.ndarray, np.ndarray]], now: float = 0.0) -> list:
+        """Several prepared messages of one fleet as ONE update: one inbox node now (filed into the tiles at the
+        next :meth:`commit_due`)."""
         f = self.fleet(fleet)
         if not batch:
             return []
         pts = np.concatenate([p for p, _ in batch]) if len(batch) > 1 else batch[0][0]
         drones = np.concatenate([d for _, d in batch]) if len(batch) > 1 else batch[0][1]
-        ops = f.cloud.add(pts, drones)
+        if not f.cloud.inbox:
+            f.inbox_since = now
+        hidden = f.covered() if self.meshes_replace_points else set()
+        return f.cloud.add(pts, drones, fresh=True, hidden=hidden)
+
+    def commit(self, fleet: str) -> list:
+        """File a fleet's inbox into its tiles (tiles seen for the first time under a mesh start hidden)."""
+        f = self.fleet(fleet)
+        ops = f.cloud.commit()
         covered = f.covered() if self.meshes_replace_points else set()
-        # a tile seen for the first time under an existing mesh starts hidden
         return ops + [TileVisibility(op.tile, False) for op in ops
                       if isinstance(op, PutChunk) and op.tile in covered]
+
+    def commit_due(self, now: float, max_nodes: int = 4, max_age_s: float = 1.0) -> list[tuple[str, object]]:
+        """Commit every fleet whose inbox holds ``max_nodes`` nodes or is ``max_age_s`` old."""
+        out: list[tuple[str, object]] = []
+        for name, f in self.fleets.items():
+            if f.cloud.inbox and (len(f.cloud.inbox) >= max_nodes or now - f.inbox_since >= max_age_s):
+                out += [(name, op) for op in self.commit(name)]
+        return out
 
     def add_mesh(self, fleet: str, tile: str, msg: MeshTile) -> list:
         if msg.tile != tile:
@@ -160,12 +181,13 @@ class Twin:
         old = f.meshes.get(tile)
         if old is not None and msg.version < old.version:
             return []  # an older build that arrived late: the newer one stays
+        ops: list = self.commit(fleet)  # inbox points under this mesh must go into their tile, to be hidden
         verts = self._to_display(f, np.asarray(msg.vertices, dtype=np.float32), msg.geo_zero)
         mesh = f.meshes[tile] = PutMesh(tile, verts.astype(np.float32), np.asarray(msg.triangles, dtype=np.uint32),
                                         None if msg.colors is None else np.asarray(msg.colors), msg.version)
         before = f.covered()
         f.mesh_covers[tile] = self.tiles_within(msg.bounds, f.zero, msg.geo_zero)
-        ops: list = [mesh]
+        ops.append(mesh)
         if self.meshes_replace_points:
             ops += [TileVisibility(t, False) for t in sorted(f.covered() - before)]
         return ops
@@ -209,9 +231,10 @@ class Twin:
         self.color_by = mode
         return [(name, op) for name, f in self.fleets.items() for op in f.cloud.recolor()]
 
-    def set_meshes_replace_points(self, on: bool) -> list[tuple[str, TileVisibility]]:
+    def set_meshes_replace_points(self, on: bool) -> list[tuple[str, object]]:
+        ops = [(name, op) for name in self.fleets for op in self.commit(name)]
         self.meshes_replace_points = bool(on)
-        return [(name, TileVisibility(t, not on)) for name, f in self.fleets.items() for t in sorted(f.covered())]
+        return ops + [(name, TileVisibility(t, not on)) for name, f in self.fleets.items() for t in sorted(f.covered())]
 
     def drone_color(self, fleet: str, drone: str) -> tuple[int, int, int]:
         return drone_color(self.fleet(fleet).drone(drone))

@@ -1,0 +1,106 @@
+"""Evaluation metrics against geometry and scipy, the frontier explorer's occupancy grid on an
+analytic wall, the bus observation against the env's own, and `aerotwin eval --json`."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from bus_schema import Step
+from services.trainer.baselines import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
+from services.trainer.evaluate import ci95, coverage, main as eval_main, mesh_samples
+from services.trainer.streams import bus_action, step_to_obs
+
+
+def test_mesh_samples_are_area_uniform_and_clipped_to_the_area():
+    # two triangles: area 0.5 in [0,1]², area 4.5 in [1,4]×[0,3]; bounds keep x ≤ 2
+    v = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [1, 0, 0], [4, 0, 0], [1, 3, 0]], float)
+    t = np.array([[0, 1, 2], [3, 4, 5]])
+    s = mesh_samples(v, t, [-10, -10, 0, 10, 10, 10], 2000.0, np.random.default_rng(0))
+    frac_small = np.mean(s[:, 0] + s[:, 1] <= 1.0 + 1e-9) - np.mean((s[:, 0] >= 1.0) & (s[:, 0] + s[:, 1] <= 1.0))
+    assert abs(frac_small - 0.5 / 5.0) < 0.01
+    clipped = mesh_samples(v, t, [-10, -10, 0, 2, 10, 10], 2000.0, np.random.default_rng(0))
+    assert clipped[:, 0].max() <= 2.0
+    # area of the big triangle left of x = 2: 4.5 − (2/3)²·4.5 = 2.5; plus 0.5 → 3.0 of 5.0
+    assert abs(len(clipped) / len(s) - 3.0 / 5.0) < 0.01
+
+
+def test_coverage_of_a_half_covered_square():
+    v = np.array([[0, 0, 0], [10, 0, 0], [10, 10, 0], [0, 10, 0]], float)
+    t = np.array([[0, 1, 2], [0, 2, 3]])
+    s = mesh_samples(v, t, [-1, -1, -1, 11, 11, 1], 400.0, np.random.default_rng(1))
+    g = np.arange(0.0, 5.0001, 0.25)
+    pts = np.array([[x, y, 0.0] for x in g for y in np.arange(0.0, 10.0001, 0.25)])  # covers x ≤ 5 (+0.5 m rim)
+    cov = coverage(s, pts, 0.5)
+    assert abs(cov - 0.55) < 0.01  # x ≤ 5.5 of 10 m
+    assert coverage(s, np.zeros((0, 3)), 0.5) == 0.0
+
+
+def test_ci95_matches_scipy_t_interval():
+    from scipy import stats
+
+    x = np.random.default_rng(2).normal(10, 3, 25)
+    lo, hi = ci95(x)
+    want = stats.t.interval(0.95, len(x) - 1, loc=x.mean(), scale=stats.sem(x))
+    assert np.allclose([lo, hi], want)
+
+
+def test_occupancy_grid_of_a_wall():
+    grid = OccupancyGrid([0, 0, 0, 40, 40, 20], cell=2.0, band=2.0)
+    origin = np.array([11.0, 21.0, 5.0])
+    ys = np.arange(13.0, 29.0, 0.5)
+    wall = np.stack([np.full_like(ys, 19.0), ys, np.full_like(ys, 5.0)], 1)  # x = 19, in the band
+    grid.integrate(origin, wall, 5.0)
+    grid.clear_sweep(origin, wall[:, :2], 9.6)
+    g = grid.grid
+    assert g[9, 10] == OCCUPIED  # (19, 21) lies in cell (9, 10)
+    assert g[7, 10] == FREE  # between the drone and the wall
+    assert g[11, 10] == UNKNOWN  # behind the wall
+    assert g[5, 10] == FREE  # the drone's own cell
+    assert g[0, 0] == UNKNOWN  # out of reach
+    f = grid.frontier_mask()
+    assert f.any() and not f[9, 10] and (g[f] == FREE).all()
+
+
+def test_altitude_lock_actions_map_to_bus_ids():
+    assert [bus_action(k, 5) for k in range(5)] == [0, 1, 2, 3, 6]  # ±x, ±y, hover
+    assert [bus_action(k, 7) for k in range(7)] == list(range(7))
+
+
+def test_bus_observation_equals_the_envs_own():
+    gym = pytest.importorskip("gymnasium")
+    pytest.importorskip("pybullet")
+    import services.sim  # noqa: F401
+
+    env = gym.make("aerotwin/DroneLidar-v0", city_seed=3)
+    obs, info = env.reset(seed=4)
+    for a in (0, 2, 4, 6):
+        obs, r, term, trunc, info = env.step(a)
+        step = Step(t=0.0, seq=0, episode=1, step=1, density=obs["density"], closeness=obs["closeness"],
+                    position=info["position"], collision=info["collision"], reward=r, new_points=info["new_points"],
+                    done=term or trunc)
+        got = step_to_obs(step, env.unwrapped.sim.city.bounds)  # noise 'ideal': measured = true position
+        np.testing.assert_allclose(got["state"], obs["state"], atol=1e-6)
+        assert np.array_equal(got["density"], obs["density"])
+    env.close()
+
+
+def test_eval_cli_prints_json_last(tmp_path, capsys):
+    import torch
+
+    from services.trainer.checkpoint import save_policy
+    from services.trainer.dqn import DQN
+    from services.trainer.params import DQNParams
+
+    torch.manual_seed(0)
+    save_policy(DQN((16, 8), 4, 7, DQNParams()), tmp_path / "p.pt", {})
+    rc = eval_main(["--env", "toy", "--policy", "random", "--policy", str(tmp_path / "p.pt"), "--city-seeds", "1-3",
+                    "--episodes", "6", "--json"])
+    assert rc == 0
+    last = capsys.readouterr().out.strip().splitlines()[-1]
+    res = json.loads(last)
+    assert set(res) == {"random", str(tmp_path / "p.pt")}
+    for r in res.values():
+        assert r["ci95"][0] <= r["mean_reward"] <= r["ci95"][1] and r["episodes"] == 6
