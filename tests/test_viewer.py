@@ -16,7 +16,7 @@ from conftest import REPO, bus_argv, client_session, free_port, need_data, wait_
 from bus_schema import Health, MapPoints, MeshTile, SchemaError, Telemetry, TrainerMetrics, keys
 from services.viewer.colors import PALETTE, _RAMP, height_colors
 from services.viewer.geo import reframe
-from services.viewer.tiles import DropChunk, PutChunk, TileCloud, tile_index
+from services.viewer.tiles import INBOX, DropChunk, PutChunk, TileCloud, tile_index
 from services.viewer.twin import PutMesh, TileVisibility, Twin
 
 GEO = (35.0456, -85.3097, 210.0)
@@ -89,6 +89,30 @@ def test_under_budget_every_point_is_shown_exactly_once_in_its_own_tile():
     assert b.sent <= len(allp) * (1 + np.log2(60))
     assert b.sent < sum(700 * (i + 1) for i in range(60)) / 4  # vs resending the whole cloud per message
     assert max(sum(1 for (t, _) in b.nodes if t == k) for k in tc.tiles) <= 8
+
+
+def test_fresh_points_go_out_as_one_node_and_are_filed_into_their_tiles_on_commit():
+    rng = np.random.default_rng(6)
+    tc = TileCloud(20.0, 10**9, 8, np.random.default_rng(0), _nocolor)
+    b = Browser()
+    allp = []
+    for k in range(7):
+        p = np.c_[rng.uniform(0, 100, (900, 2)), rng.uniform(0, 30, 900)].astype(np.float32)
+        allp.append(p)
+        ops = tc.add(p, np.zeros(len(p), np.uint16), fresh=True, hidden={"0_0"})
+        b.apply(ops)
+        (put,) = ops  # one node per message, whatever the tiles it touches
+        outside_00 = p[~(tile_index(p, 20.0) == [0, 0]).all(axis=1)]  # tile 0_0 is under a mesh: held back
+        assert put.tile == INBOX and _same(put.points + put.origin.astype(np.float32), outside_00)
+        if k == 3:
+            b.apply(tc.commit())
+            assert not any(t == INBOX for t, _ in b.nodes)  # the inbox is emptied into the tiles
+    b.apply(tc.commit())
+    allp = np.concatenate(allp)
+    assert _same(b.points(), allp)  # every point once, now in its own tile
+    for (tile, _), pts in b.nodes.items():
+        assert tile != INBOX and (tile_index(pts, 20.0) == [int(v) for v in tile.split("_")]).all()
+    assert tc.shown == len(allp) and tc.commit() == []
 
 
 def test_budget_thins_dense_tiles_first_and_keeps_sparse_tiles_whole():

@@ -19,6 +19,11 @@ from .geo import reframe
 from .tiles import DropChunk, PutChunk, TileCloud, tile_key
 
 
+INBOX_MAX_POINTS = 100_000
+"""Updates bigger than this (about three VLP-16 scans) skip the inbox: filing them into tiles at once is cheaper
+than sending them twice, and they cannot push the page past its point budget."""
+
+
 @dataclass
 class PutMesh:
     tile: str
@@ -151,10 +156,15 @@ class Twin:
             return []
         pts = np.concatenate([p for p, _ in batch]) if len(batch) > 1 else batch[0][0]
         drones = np.concatenate([d for _, d in batch]) if len(batch) > 1 else batch[0][1]
+        covered = f.covered() if self.meshes_replace_points else set()
+        if len(pts) > INBOX_MAX_POINTS or f.cloud.shown + len(pts) > f.cloud.budget:
+            # a bulk load (a map/cloud reply, a backlog) or a full budget: straight into the tiles, budget kept
+            ops = f.cloud.add(pts, drones)
+            return ops + [TileVisibility(op.tile, False) for op in ops
+                          if isinstance(op, PutChunk) and op.tile in covered]
         if not f.cloud.inbox:
             f.inbox_since = now
-        hidden = f.covered() if self.meshes_replace_points else set()
-        return f.cloud.add(pts, drones, fresh=True, hidden=hidden)
+        return f.cloud.add(pts, drones, fresh=True, hidden=covered)
 
     def commit(self, fleet: str) -> list:
         """File a fleet's inbox into its tiles (tiles seen for the first time under a mesh start hidden)."""
@@ -164,7 +174,7 @@ class Twin:
         return ops + [TileVisibility(op.tile, False) for op in ops
                       if isinstance(op, PutChunk) and op.tile in covered]
 
-    def commit_due(self, now: float, max_nodes: int = 4, max_age_s: float = 1.0) -> list[tuple[str, object]]:
+    def commit_due(self, now: float, max_nodes: int = 10, max_age_s: float = 2.0) -> list[tuple[str, object]]:
         """Commit every fleet whose inbox holds ``max_nodes`` nodes or is ``max_age_s`` old."""
         out: list[tuple[str, object]] = []
         for name, f in self.fleets.items():
@@ -228,8 +238,9 @@ class Twin:
             raise ValueError(f"colour mode {mode!r}")
         if mode == self.color_by:
             return []
+        ops = [(name, op) for name in self.fleets for op in self.commit(name)]
         self.color_by = mode
-        return [(name, op) for name, f in self.fleets.items() for op in f.cloud.recolor()]
+        return ops + [(name, op) for name, f in self.fleets.items() for op in f.cloud.recolor()]
 
     def set_meshes_replace_points(self, on: bool) -> list[tuple[str, object]]:
         ops = [(name, op) for name in self.fleets for op in self.commit(name)]
