@@ -147,6 +147,20 @@ def wait_heartbeat(session, service: str, instance: str, pred, timeout: float):
         sub.undeclare()
 
 
+def drain(page, quiet_s: float = 3.0, max_s: float = 40.0) -> list:
+    """Every stamped batch, once the page has had no new points for ``quiet_s`` (a backlog drains first, so
+    the slowest scans count too)."""
+    frames: list = []
+    last, end = time.monotonic(), time.monotonic() + max_s
+    while time.monotonic() < end and time.monotonic() - last < quiet_s:
+        new = page.evaluate("window.__frames.splice(0)")
+        if new:
+            frames += new
+            last = time.monotonic()
+        time.sleep(0.25)
+    return frames
+
+
 def bench_latency(session, endpoint: str, browser: Browser, n_scans: int, with_processor: bool) -> dict:
     import zenoh
 
@@ -207,9 +221,8 @@ def bench_latency(session, endpoint: str, browser: Browser, n_scans: int, with_p
             t_scans.append(t)
             next_t += 1.0 / VLP16_HZ
             time.sleep(max(0.0, next_t - time.monotonic()))
-        time.sleep(3.0)
+        frames = drain(page)
         stop.set()
-        frames = page.evaluate("window.__frames.splice(0)")
         page.close()
         sub.undeclare()
         if proc is not None:
@@ -244,8 +257,7 @@ def bench_peer_latency(browser: Browser, n_scans: int) -> list[float]:
         sent.append((t, len(pts)))
         next_t += 1.0 / VLP16_HZ
         time.sleep(max(0.0, next_t - time.monotonic()))
-    time.sleep(3.0)
-    frames = page.evaluate("window.__frames.splice(0)")
+    frames = drain(page)
     page.close()
     server.stop()
     return latencies(sent, frames)

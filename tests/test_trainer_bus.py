@@ -137,3 +137,41 @@ def test_deploy_without_a_checkpoint_falls_back_to_a_random_walk(zenoh_router, t
         peer.close()
     assert "RANDOM WALK" in out
     s.close()
+
+
+def test_training_against_real_sim_and_processor_nodes(zenoh_router, tmp_path):
+    """The whole loop: two lock-step `aerotwin sim` nodes, one `aerotwin processor --training`, the
+    trainer over the router; every step the learner stores was published by the processor."""
+    pytest.importorskip("pybullet")
+    pytest.importorskip("services.sim.node")
+    pytest.importorskip("services.processor.node")
+    bus = bus_argv(zenoh_router)
+    procs = [subprocess.Popen([PY, "-m", "services.sim", *bus, "--fleet", f"t{i}", "--drone", "d0", "--city-seed",
+                               str(10 + i), "--run", "lockstep", "--episode-steps", "40"], cwd=REPO,
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for i in range(2)]
+    procs.append(subprocess.Popen([PY, "-m", "services.processor", *bus, "--fleet", "t0,t1", "--training",
+                                   "--episode-steps", "40"], cwd=REPO, stdout=subprocess.DEVNULL,
+                                  stderr=subprocess.DEVNULL))
+    s = client_session(zenoh_router)
+    steps = _Collect(s, keys.step("*", "d0"), Step)
+    try:
+        out = subprocess.run([PY, "-m", "services.trainer", *bus, "--no-progress", "--fleets", "t0,t1",
+                              "--total-steps", "250", "--learning-starts", "100", "--buffer-size", "5000",
+                              "--out", str(tmp_path / "run")], cwd=REPO, capture_output=True, text=True, timeout=150)
+        assert out.returncode == 0, out.stdout + out.stderr
+    finally:
+        for p in procs:
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                p.kill()
+    sd = torch.load(tmp_path / "run" / "state.pt", weights_only=False)
+    assert sd["global_step"] >= 250 and sd["updates"] > 0
+    published = {np.float32(m.reward) for m in steps.items}  # the buffer keeps rewards as float32
+    stored = set(sd["buffer"]["rewards"].tolist())
+    published = {float(x) for x in published}
+    assert stored <= published  # the learner stored exactly what the processor published
+    assert {m.episode for m in steps.items if m.done} and len(sd["episodes"]) >= 2
+    s.close()

@@ -104,3 +104,37 @@ def test_eval_cli_prints_json_last(tmp_path, capsys):
     assert set(res) == {"random", str(tmp_path / "p.pt")}
     for r in res.values():
         assert r["ci95"][0] <= r["mean_reward"] <= r["ci95"][1] and r["episodes"] == 6
+
+
+def test_committed_checkpoint_loads_small_and_acts():
+    from pathlib import Path
+
+    import torch
+
+    from conftest import REPO
+    from services.trainer.policy import DQNPolicy
+
+    path = Path(REPO) / "services/trainer/checkpoints/dqn.pt"
+    assert path.stat().st_size <= 5e6
+    obj = torch.load(path, weights_only=True)  # plain tensors and numbers: no code runs on load
+    meta = obj["meta"]
+    assert len(meta["area_bounds"]) == 6 and meta["n_actions"] in (5, 7) and meta["global_step"] > 0
+    pol = DQNPolicy.load(path, epsilon=0.0)
+    n, m = meta["map_shape"]
+    obs = {"density": np.zeros((n, m), np.float32), "closeness": np.ones((n, m), np.float32),
+           "state": np.zeros(4, np.float32)}
+    assert 0 <= pol.act(obs) < meta["n_actions"]
+
+
+def test_help_is_fast_to_import():
+    import subprocess
+    import sys
+
+    from conftest import REPO
+
+    out = subprocess.run([sys.executable, "-c", "import sys; import services.trainer.__main__ as m; "
+                          "m.main(['--help'])" ], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert "--deploy" in out.stdout and "--fleets" in out.stdout
+    out = subprocess.run([sys.executable, "-c", "import services.trainer.__main__, services.trainer.evaluate, sys; "
+                          "print('torch' in sys.modules)"], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert out.stdout.strip() == "False"  # torch is imported only when something runs

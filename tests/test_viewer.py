@@ -219,6 +219,23 @@ def test_mesh_tile_hides_exactly_its_tile_and_the_toggle_brings_it_back():
     assert tw.fleets["city"].meshes["1_0"].version == 3
 
 
+def test_live_updates_keep_the_budget_and_bulk_loads_skip_the_inbox():
+    tw = _twin(point_budget=10_000)
+    b = Browser()
+    rng = np.random.default_rng(7)
+    for k in range(6):
+        p = rng.uniform(0, 100, (4000, 3)).astype(np.float32)
+        prepared = tw.prepare_points("f", MapPoints(t=0.0, seq=k, drone="d0", points=p, sensor_origins=p,
+                                                    geo_zero=GEO))
+        b.apply([op for op in tw.add_prepared("f", [prepared], now=float(k)) if not isinstance(op, TileVisibility)])
+        assert len(b.points()) == tw.fleets["f"].cloud.shown <= 10_000
+    bulk = rng.uniform(0, 100, (150_000, 3)).astype(np.float32)  # a map/cloud-sized reply
+    ops = tw.add_prepared("f", [tw.prepare_points("f", MapPoints(t=0.0, seq=9, drone="d0", points=bulk,
+                                                                  sensor_origins=bulk, geo_zero=GEO))])
+    b.apply([op for op in ops if not isinstance(op, TileVisibility)])
+    assert not any(t == INBOX for t, _ in b.nodes) and len(b.points()) <= 10_000
+
+
 def test_drone_colours_and_cloud_chunks_with_drone_ids():
     tw = _twin(color_by="drone")
     p = np.zeros((4, 3), np.float32)
@@ -256,6 +273,13 @@ def test_trajectory_samples_by_distance():
     tr = tw.fleets["f"].tracks["d0"]
     assert len(tr.vertices) == 4 and np.allclose(np.diff(tr.vertices[:, 0]), 0.5, atol=0.011)
     assert np.allclose(tr.position, [1.99, 0, 30])
+    assert len(tr.segments()) == 4  # 3 between vertices + the last one to the current position
+    # a new episode starts 80 m away: a new piece (3 old segments, 2 new), no line across the city
+    for i in range(100):
+        tw.add_telemetry("f", "d0", Telemetry(t=0.0, seq=0, position=np.array([80.0 + i * 0.01, 0, 30.0]),
+                                              attitude=np.zeros(3), velocity=np.zeros(3), geo_zero=GEO), 300.0 + i)
+    seg = tr.segments()
+    assert len(seg) == 3 + 2 and np.linalg.norm(seg[:, 1] - seg[:, 0], axis=1).max() < 0.6
 
 
 def test_page_selects_fleets_and_toggles_meshes_on_a_real_viser_server():

@@ -179,7 +179,7 @@ class DQNEvalPolicy:
         from .policy import DQNPolicy
 
         self.inner = DQNPolicy.load(path, epsilon=epsilon, rng=rng)
-        self.path = str(path)
+        self.path, self.n_actions = str(path), self.inner.n_actions
 
     def reset(self, env) -> None:
         pass
@@ -203,6 +203,7 @@ class SB3Policy:
         from stable_baselines3 import DQN
 
         self.model = DQN.load(str(path), device="cpu")
+        self.n_actions = int(self.model.action_space.n)
 
     def reset(self, env) -> None:
         pass

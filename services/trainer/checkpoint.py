@@ -22,6 +22,7 @@ def atomic_torch_save(obj, path: str | os.PathLike) -> Path:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     try:
+        os.chmod(tmp, 0o644)  # a checkpoint is shared, not secret
         with os.fdopen(fd, "wb") as f:
             torch.save(obj, f)
             f.flush()
@@ -82,3 +83,40 @@ def load_policy(path: str | os.PathLike, device: str = "cpu"):
         net.load_state_dict(obj["q"])
         meta = obj.get("extra", {})
     return net.to(device).eval(), meta
+
+
+def export_policy(state_path: str | os.PathLike, out: str | os.PathLike, meta: dict | None = None) -> Path:
+    """A resumable state (any snapshot of a run) → a small policy file, its meta merged with ``meta``."""
+    sd = torch.load(state_path, map_location="cpu", weights_only=False)
+    m = dict(sd.get("extra", {}).get("meta", {}))
+    m.update(global_step=int(sd["global_step"]), episodes=len(sd["episodes"]),
+             params={k: (list(v) if isinstance(v, tuple) else v) for k, v in sd["params"].items()})
+    m.update(meta or {})
+    obj = {"format": "aerotwin-dqn-policy-1", "net_spec": sd["net_spec"],
+           "state_dict": {k: v.detach().cpu() for k, v in sd["q"].items()}, "meta": m}
+    return atomic_torch_save(obj, out)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m services.trainer.checkpoint STATE.pt OUT.pt [key=value ...]``: export a policy file."""
+    import json
+    import sys
+
+    args = list(sys.argv[1:] if argv is None else argv)
+    if len(args) < 2:
+        print(main.__doc__)
+        return 2
+    extra = {}
+    for kv in args[2:]:
+        k, _, v = kv.partition("=")
+        try:
+            extra[k] = json.loads(v)
+        except json.JSONDecodeError:
+            extra[k] = v
+    p = export_policy(args[0], args[1], extra)
+    print(f"{p}: {p.stat().st_size} bytes")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

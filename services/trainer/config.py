@@ -53,7 +53,8 @@ class TrainerConfig(ServiceConfig):
     deploy_epsilon: float = option(0.05, "ε of the written policy when deployed/evaluated (Mnih 2015's evaluation "
                                          "ε): breaks the loops of a deterministic greedy policy")
     # -- DQN (Table 2 and the rest)
-    learning_rate: float = option(1e-4, "Table 2")
+    learning_rate: float = option(1e-4, "Table 2; the committed checkpoint was trained with 5e-4 (a named "
+                                        "deviation: it learns within the ~30 CPU-minutes budget)")
     batch_size: int = option(64, "Table 2")
     buffer_size: int = option(1_000_000, "Table 2; maps are stored as uint8 and each observation once (~1.1 kB/step)")
     gamma: float = option(0.99, "Table 2 discount factor")
@@ -69,7 +70,8 @@ class TrainerConfig(ServiceConfig):
     eps_fraction: float = option(0.3, "fraction of total_steps over which ε decays linearly")
     huber_delta: float = option(1.0, "Huber loss δ (Mnih 2015's error clipping to [-1, 1])")
     max_grad_norm: float = option(10.0, "gradient norm clip (SB3's DQN default)")
-    double_dqn: bool = option(False, "double DQN targets (van Hasselt 2016); off keeps the paper's DQN")
+    double_dqn: bool = option(False, "double DQN targets (van Hasselt 2016); off keeps the paper's DQN (the committed "
+                                     "checkpoint used it: less over-estimation in short runs)")
     reward_scale: float = option(0.1, "rewards are multiplied by this before learning: O(1-100) rewards to O(0.1-10)"
                                       " where the Huber loss is quadratic")
     channels: list[int] = option([16, 32, 32], "CNN channels (3×3, stride 2 each) over the two maps: ~52k parameters, 11 ms per batch-64 update on one CPU core")

@@ -96,6 +96,10 @@ def evaluate(policy_specs: list[str], city_seeds: list[int], episodes: int, env_
             env = make_env(env_id, city, **kw)
             if policy is None:
                 policy = make_policy(spec, int(env.action_space.n), seed)
+                want = getattr(policy, "n_actions", None)
+                if want is not None and want != int(env.action_space.n):
+                    raise SystemExit(f"aerotwin eval: policy {spec} has {want} actions, the env {env.action_space.n}"
+                                     " (--altitude-lock gives 5)")
             obs, info = env.reset(seed=seed * 100_003 + k)  # episode k: same city and start for every policy
             policy.reset(env)
             total, pts, n = 0.0, 0, 0

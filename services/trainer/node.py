@@ -81,6 +81,7 @@ def run_deploy(cfg) -> int:
 
 
 def run_bus_training(cfg) -> int:
+    from .learner import Progress
     from .run import TrainingRun
 
     n_actions = 5 if cfg.altitude_lock else 7
@@ -117,6 +118,7 @@ def run_bus_training(cfg) -> int:
             node.subscribe(keys.step(fleet, "*"), Step, on_step, policy=FIFO, maxsize=cfg.queue_size)
         node.every(cfg.metrics_period_s, publish_metrics, name="metrics")
         log.info("training over the bus on fleets %s for %d steps", ",".join(cfg.fleets), cfg.total_steps)
+        bar = Progress(cfg.total_steps, cfg.progress)
         while not node.stopping.is_set():
             batch = _drain(transitions, 0.2)
             now = time.monotonic()
@@ -139,6 +141,7 @@ def run_bus_training(cfg) -> int:
                 for stream, action in run_.learner.observe(inputs).items():
                     tracker.sent(stream, cmds.send(*stream, action, last_step[stream]), time.monotonic())
                 run_.tick()
+                bar.update(run_.learner)
                 if run_.learner.global_step >= cfg.total_steps:
                     break
             for stream in tracker.stalled(now):
@@ -146,6 +149,7 @@ def run_bus_training(cfg) -> int:
                             *stream, cfg.stall_timeout_s, tracker.live())
                 if run_ is not None:
                     run_.learner.drop_stream(stream)
+        bar.close()
         if "run" in holder:
             holder["run"].finish()
             log.info("bus training done: %s", holder["run"].summary())

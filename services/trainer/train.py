@@ -48,7 +48,8 @@ def train_inprocess(cfg) -> int:
     city = getattr(getattr(envs.envs[0].unwrapped, "sim", None), "city", None)
     bounds = getattr(city, "bounds", None)
     meta.update(altitude_lock=cfg.altitude_lock, guide=cfg.guide, guide_fraction=cfg.guide_fraction,
-                deploy_epsilon=cfg.deploy_epsilon)
+                deploy_epsilon=cfg.deploy_epsilon,
+                params={k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(cfg.dqn_params()).items()})
     if bounds is not None:
         meta["area_bounds"] = [float(b) for b in np.asarray(bounds).ravel()]
     run = TrainingRun(cfg, shape, int(space["state"].shape[0]), n_actions, meta)

@@ -5,13 +5,13 @@ tiles' naming, so a mesh tile can hide exactly its own points). Each point draws
 from the passed generator; a tile at decimation level L shows the points with ``rank < 2^16 >> L`` (about
 one in 2^L), so what a tile shows is a fixed function of its points and its level, whatever the arrival order.
 
-New points go out as ONE new chunk (a point-cloud node) per tile they fall in; nothing already sent is
-sent again. Two things make a tile rebuild as one chunk (its old chunks removed), and each touches only
-that tile, never the whole cloud:
-
-- the budget: while more than ``budget`` points are shown, the tile that shows the most goes one level
-  coarser (dense tiles are thinned first; sparse ones keep every point);
-- the chunk cap: a tile with more than ``chunks_per_tile`` nodes is merged into one node.
+New points go out as ONE new chunk (a point-cloud node) per tile they fall in, or, for live updates, as one
+inbox node per update that :meth:`TileCloud.commit` later files into per-tile chunks (the browser then builds
+one object per update, not one per tile touched). Within a tile, chunks merge log-structurally (FANOUT of one
+tier become one of the next), so each point is re-sent O(log n) times and never the whole cloud. A tile is
+rebuilt as one chunk (its old chunks removed) only for the budget: while more than ``budget`` points are shown,
+the tile that shows the most goes one level coarser (dense tiles are thinned first; sparse ones keep every
+point). Each of these touches one tile.
 
 The core is numpy in, plain operations out (:class:`PutChunk`, :class:`DropChunk`); the scene module turns
 those into viser calls. No bus, no viser, no globals.

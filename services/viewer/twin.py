@@ -42,26 +42,38 @@ class TileVisibility:
 
 
 class Track:
-    """A drone's latest pose and its trajectory: a new vertex each time it has moved ``step`` metres."""
+    """A drone's latest pose and its trajectory: a new vertex each time it has moved ``step`` metres; a jump of
+    more than ``jump`` metres between two telemetry messages (a new episode's start, a GNSS glitch) starts a
+    new piece instead of drawing a line across the city."""
 
-    def __init__(self, step: float, maxlen: int):
-        self.step, self.maxlen = float(step), int(maxlen)
+    def __init__(self, step: float, maxlen: int, jump: float = 10.0):
+        self.step, self.maxlen, self.jump = float(step), int(maxlen), float(jump)
         self.vertices = np.zeros((0, 3))
+        self.joined = np.zeros(0, dtype=bool)  # vertex i is joined to vertex i-1
         self.position = np.zeros(3)
         self.attitude = np.zeros(3)
         self.seen = 0.0  # monotonic time of the last telemetry
         self.updated = False  # set on change, cleared by whoever renders it
 
     def update(self, position: np.ndarray, attitude: np.ndarray, now: float) -> None:
-        self.position, self.attitude, self.seen = np.asarray(position, float), np.asarray(attitude, float), now
-        if len(self.vertices) == 0 or np.linalg.norm(self.vertices[-1] - self.position) >= self.step:
-            self.vertices = np.vstack([self.vertices, self.position])[-self.maxlen:]
+        position = np.asarray(position, float)
+        jumped = self.seen > 0 and np.linalg.norm(position - self.position) > self.jump
+        self.position, self.attitude, self.seen = position, np.asarray(attitude, float), now
+        if jumped or len(self.vertices) == 0 or np.linalg.norm(self.vertices[-1] - position) >= self.step:
+            self.vertices = np.vstack([self.vertices, position])[-self.maxlen:]
+            self.joined = np.r_[self.joined, len(self.joined) > 0 and not jumped][-self.maxlen:]
+            if len(self.joined):
+                self.joined[0] = False
         self.updated = True
 
     def segments(self) -> np.ndarray:
-        """(K, 2, 3) line segments along the trajectory, ending at the current position."""
+        """(K, 2, 3) line segments along the trajectory (its pieces), ending at the current position."""
         v = np.vstack([self.vertices, self.position])
-        return np.stack([v[:-1], v[1:]], axis=1) if len(v) > 1 else np.zeros((0, 2, 3))
+        joined = np.r_[self.joined, True]
+        if len(v) < 2:
+            return np.zeros((0, 2, 3))
+        seg = np.stack([v[:-1], v[1:]], axis=1)
+        return seg[joined[1:]]
 
 
 @dataclass
