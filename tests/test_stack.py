@@ -52,12 +52,14 @@ def malformed(valid_scan: bytes) -> list[bytes]:
 
 
 @pytest.fixture
-def stack(tmp_path):
+def stack(tmp_path, request):
+    """``aerotwin up`` on free ports; ``@pytest.mark.parametrize("stack", [N], indirect=True)`` sets --drones."""
+    drones = getattr(request, "param", 1)
     port, http = free_port(), free_port()
     router = f"tcp/127.0.0.1:{port}"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     proc = subprocess.Popen([sys.executable, "-m", "services", "up", "--duration", "150", "--no-browser",
-                             "--drones", "1", "--port", str(http), "--router", router, "--state-dir", str(tmp_path)],
+                             "--drones", str(drones), "--port", str(http), "--router", router, "--state-dir", str(tmp_path)],
                             cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
     threading.Thread(target=lambda: lines.extend(iter(proc.stdout.readline, "")), daemon=True).start()
@@ -143,3 +145,20 @@ def test_up_exits_nonzero_naming_a_dead_service(stack):
     left = [c for c in children if c.is_running() and c.status() != psutil.STATUS_ZOMBIE]
     assert not left, f"the launcher left services running: {[c.cmdline() for c in left]}"
     s.close()
+
+
+@pytest.mark.parametrize("stack", [2], indirect=True)
+def test_up_serves_a_live_twin_with_points_and_a_mesh_tile(stack, artifacts_dir):
+    """The page `aerotwin up` serves, in Debian's chromium: points and a mesh tile appear, seen in the page's own
+    panel and in its rendered pixels; the screenshot is kept as an artifact."""
+    from viewer_page import check_page
+
+    router, http, proc, lines = stack
+    plain_session(router).close()  # the router is up
+    report = check_page(f"http://127.0.0.1:{http}/", artifacts_dir / "up_live_twin.png", min_points=500,
+                        min_meshes=1, timeout=150)
+    assert proc.poll() is None, "aerotwin up exited:\n" + "".join(lines[-40:])
+    assert not report.bus_unreachable, report.summary()
+    assert report.points_shown >= 500 and report.mesh_tiles >= 1, report.summary()
+    assert report.point_pixels > 500 and report.mesh_pixels > 500, report.summary()
+    assert report.screenshot.exists()
