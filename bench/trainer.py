@@ -99,7 +99,7 @@ def over_bus(env_id: str, steps: int) -> float:
                "--no-multicast-scouting", "--fleets", ",".join(f"bench{i}" for i in range(N_ENVS)),
                "--total-steps", str(WARM + steps), "--buffer-size", str(p.buffer_size),
                "--learning-starts", str(p.learning_starts), "--target-update-interval", str(p.target_update_interval),
-               "--area-bounds", bounds, "--metrics-period-s", "0.2", "--out", out, "--no-progress",
+               f"--area-bounds={bounds}", "--metrics-period-s", "0.2", "--out", out, "--no-progress",
                "--log-level", "WARNING"]
         proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600)
         if proc.returncode != 0:
