@@ -24,7 +24,8 @@ services:
       AEROTWIN_FLEET: city
       AEROTWIN_DRONE: auto        # each replica names itself after its container: --scale sim=N gives N drones
       AEROTWIN_CITY_SEED: "7"
-      AEROTWIN_LIDAR: paper
+      AEROTWIN_LIDAR: paper       # the committed policy was trained on the paper LiDAR with altitude lock
+      AEROTWIN_ALTITUDE_LOCK: "true"
 
   processor:
     <<: *service
@@ -41,7 +42,7 @@ services:
     environment:
       AEROTWIN_CONNECT: tcp/router:7447
       AEROTWIN_FLEET: city
-      AEROTWIN_DRONE: "*"         # serve every drone of the fleet, however many sims are scaled up
+      AEROTWIN_DRONE: ""          # empty: serve every drone of the fleet, however many sims are scaled up
     volumes: ["checkpoints:/data/checkpoints"]
 
   recon:

@@ -57,6 +57,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--fleet", default="city", help="the mapping fleet the drones share")
     p.add_argument("--city-seed", type=int, default=7, help="procedural city seed")
     p.add_argument("--lidar", default="paper", help="LiDAR preset of the sims (the policy was trained with 'paper')")
+    p.add_argument("--altitude-lock", action=argparse.BooleanOptionalAction, default=True,
+                   help="sims hold their altitude (five actions), as the committed policy was trained")
     p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), help="DQN policy the drones fly")
     p.add_argument("--state-dir", default=str(REPO / "var"), help="map store, logs")
     p.add_argument("--fresh", action="store_true", help="start with an empty map (delete the fleet's store first)")
@@ -73,7 +75,8 @@ def plan(a: argparse.Namespace) -> list[tuple[str, list[str]]]:
                             "--instance", "local"])]
     for d in drones:
         out.append((f"sim-{d}", py + ["services.sim", *bus, "--instance", d, "--fleet", a.fleet, "--drone", d,
-                                      "--city-seed", str(a.city_seed), "--lidar", a.lidar, "--run", "lockstep"]))
+                                      "--city-seed", str(a.city_seed), "--lidar", a.lidar, "--run", "lockstep",
+                                      *(["--altitude-lock"] if a.altitude_lock else [])]))
     out.append(("processor", py + ["services.processor", *bus, "--instance", "local", "--fleet", a.fleet,
                                    "--store", store]))
     deploy = ["--deploy", a.checkpoint, "--fleet", a.fleet]

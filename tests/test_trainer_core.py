@@ -184,7 +184,6 @@ def test_checkpoint_resume_is_exact(tmp_path):
     a = make_learner((16, 8), 4, 7, _params(), seed=5)
     obs, pending = _drive(a, env, None, 150, [])
     save_state(a, tmp_path / "state.pt")
-    assert pending is None or True
     env_b = copy.deepcopy(env)
     b = make_learner((16, 8), 4, 7, _params(), seed=99)  # different seed: everything must come from the file
     load_state(b, tmp_path / "state.pt")

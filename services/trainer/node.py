@@ -117,6 +117,7 @@ def run_bus_training(cfg) -> int:
         for fleet in cfg.fleets:
             node.subscribe(keys.step(fleet, "*"), Step, on_step, policy=FIFO, maxsize=cfg.queue_size)
         node.every(cfg.metrics_period_s, publish_metrics, name="metrics")
+        node.ready()  # wired: heartbeats start (this loop replaces node.spin())
         log.info("training over the bus on fleets %s for %d steps", ",".join(cfg.fleets), cfg.total_steps)
         bar = Progress(cfg.total_steps, cfg.progress)
         while not node.stopping.is_set():

@@ -3,7 +3,7 @@ publish real Step messages through a zenoh router, trainer in its own process) a
 vectorised envs; learner updates/s against Stable-Baselines3's DQN gradient steps on the same batch
 size; replay bytes per transition.
 
-    .venv/bin/python bench/trainer.py [--env toy|aerotwin/DroneLidar-v0] [--steps K]
+    .venv/bin/python bench/train.py [--env toy|aerotwin/DroneLidar-v0] [--steps K]
 
 Last line: one JSON object with bus_vs_inprocess_steps_ratio and learner_updates_per_s (and more).
 """
