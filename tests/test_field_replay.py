@@ -170,7 +170,7 @@ def merge(tracks):
 
 def _try_cloud(session, fleet):
     try:
-        from bus_schema import MapPoints, keys
+        from bus_schema import keys
         from services.common.bus import query_all
 
         return bool(list(query_all(session, keys.map_cloud(fleet), timeout=2)))
@@ -201,7 +201,6 @@ def test_record_then_replay_as_another_drone(zenoh_router, tmp_path):
         assert recorded == list(range(20))
         sub = s.declare_subscriber(keys.telemetry("rf", "e"), lambda x: got.append((time.monotonic(),
                                                                                     Telemetry.decode(x.payload.to_bytes()))))
-        t0 = time.monotonic()
         assert replay_main([str(out), *bus_argv(zenoh_router), "--drone", "e", "--speed", "2"]) == 0
         wait_for(lambda: len(got) == 20, timeout=10, what="the replayed telemetry")
         sub.undeclare()

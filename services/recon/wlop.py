@@ -148,6 +148,23 @@ def _step_kernel():
     return step
 
 
+def _start(points: np.ndarray, rng: np.random.Generator, fraction: float, radius: float, n_out: int | None,
+           kernel: str):
+    """What both implementations start from: the data, h, its k-d tree, the inverse density weights 1/v_j and
+    the initial subset drawn from ``rng``; None for no points."""
+    if kernel not in ("cgal", "huang"):
+        raise ValueError(f"kernel {kernel!r}: 'cgal' or 'huang'")
+    p = np.ascontiguousarray(points, dtype=np.float64)
+    n = len(p)
+    if n == 0:
+        return None
+    m = min(int(n_out) if n_out is not None else max(1, int(round(fraction * n))), n)
+    h = float(radius)
+    tree_p = cKDTree(p)
+    inv_v = 1.0 / density_weights(p, h, tree_p, kernel)
+    return p, h, tree_p, inv_v, p[rng.choice(n, size=m, replace=False)].copy()
+
+
 def wlop(points: np.ndarray, rng: np.random.Generator, fraction: float = 0.25, radius: float = 1.0,
          iterations: int = 20, mu: float = 0.45, n_out: int | None = None, kernel: str = "cgal") -> np.ndarray:
     """WLOP of ``points`` (N,3): returns (M,3) float64 with M = round(fraction·N) (or ``n_out``).
@@ -158,18 +175,10 @@ def wlop(points: np.ndarray, rng: np.random.Generator, fraction: float = 0.25, r
     Neighbour candidates are gathered once within 2 h (k-d tree) and gathered again only after
     some x_i has moved 0.5 h from where they were gathered, so every true neighbour within h is
     always among them; one numba pass per iteration then evaluates both sums over the candidates."""
-    if kernel not in ("cgal", "huang"):
-        raise ValueError(f"kernel {kernel!r}: 'cgal' or 'huang'")
-    p = np.ascontiguousarray(points, dtype=np.float64)
-    n = len(p)
-    if n == 0:
+    start = _start(points, rng, fraction, radius, n_out, kernel)
+    if start is None:
         return np.zeros((0, 3))
-    m = int(n_out) if n_out is not None else max(1, int(round(fraction * n)))
-    m = min(m, n)
-    h = float(radius)
-    tree_p = cKDTree(p)
-    inv_v = 1.0 / density_weights(p, h, tree_p, kernel)
-    x = p[rng.choice(n, size=m, replace=False)].copy()
+    p, h, tree_p, inv_v, x = start
     step = _step_kernel()
     anchor = None
     for _ in range(int(iterations)):
@@ -187,19 +196,12 @@ def wlop_numpy(points: np.ndarray, rng: np.random.Generator, fraction: float = 0
                iterations: int = 20, mu: float = 0.45, n_out: int | None = None, kernel: str = "cgal") -> np.ndarray:
     """The same iteration with plain numpy sums over exact neighbour lists: the reference the numba
     pass is tested against (slower, simpler to read)."""
-    if kernel not in ("cgal", "huang"):
-        raise ValueError(f"kernel {kernel!r}: 'cgal' or 'huang'")
-    l1 = kernel == "huang"
-    p = np.asarray(points, dtype=np.float64)
-    n = len(p)
-    if n == 0:
+    start = _start(points, rng, fraction, radius, n_out, kernel)
+    if start is None:
         return np.zeros((0, 3))
-    m = int(n_out) if n_out is not None else max(1, int(round(fraction * n)))
-    m = min(m, n)
-    h = float(radius)
-    tree_p = cKDTree(p)
-    inv_v = 1.0 / density_weights(p, h, tree_p, kernel)
-    x = p[rng.choice(n, size=m, replace=False)].copy()
+    p, h, tree_p, inv_v, x = start
+    m = len(x)
+    l1 = kernel == "huang"
     eps = 1e-10 * max(h, 1e-12)
     for _ in range(int(iterations)):
         tree_x = cKDTree(x)
