@@ -9,30 +9,29 @@ STAMP := $(VENV)/.installed
 DEBS_RUN := libusb-1.0-0 libgomp1 libgl1
 DEBS_TEST := chromium
 
-.PHONY: up test setup debs debs-test bench clean-state
+.PHONY: up test debs-run debs-test bench clean-state
 
-up: setup
+up: debs-run $(STAMP)
 	$(VENV)/bin/aerotwin up $(ARGS)
 
-test: setup debs-test
+test: debs-test $(STAMP)
 	$(PY) -m pytest $(PYTEST_ARGS)
-
-setup: debs $(STAMP)
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "need $(PYTHON) (Python 3.11)"; exit 1; }
+	@$(PYTHON) -c "import ensurepip" 2>/dev/null || ./.ci/debs.sh python3.11-venv  # Debian's Python splits venv out
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q -e '.[test]'
 	touch $(STAMP)
 
-debs:
+debs-run:
 	@./.ci/debs.sh $(DEBS_RUN)
 
-debs-test:
-	@./.ci/debs.sh $(DEBS_TEST)
+debs-test:  # one apt-get update at most, for everything the tests need
+	@./.ci/debs.sh $(DEBS_RUN) $(DEBS_TEST)
 
-bench: setup
+bench: debs-run $(STAMP)
 	for b in bench/*.py; do echo "== $$b"; $(PY) $$b | tail -1; done
 
 clean-state:
