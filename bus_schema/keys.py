@@ -9,7 +9,7 @@ No other module writes a literal key string: build it here, parse it here.
 | aerotwin/{fleet}/drone/{drone}/cmd           | trainer, operator | sim                       | one per RL step |
 | aerotwin/{fleet}/drone/{drone}/step          | processor         | trainer                   | one per scan    |
 | aerotwin/{fleet}/map/points                  | processor         | recon, viewer             | one per scan    |
-| aerotwin/{fleet}/map/mesh/{tile}             | recon             | viewer                    | slow (s–min)    |
+| aerotwin/{fleet}/map/mesh/{tile}             | recon (+ query)   | viewer                    | slow (s–min)    |
 | aerotwin/{fleet}/map/cloud                   | processor (query) | recon, viewer, tools      | on request      |
 | aerotwin/{fleet}/trainer/metrics             | trainer           | viewer, tools             | ~1 Hz           |
 | aerotwin/health/{service}/{instance}         | every service     | launcher, viewer, tests   | 1 Hz            |

@@ -131,6 +131,18 @@ def test_service_fills_from_cloud_meshes_tiles_and_survives_bad_input(zenoh_rout
             assert abs(np.median(m.vertices[:, 2]) - z) < 0.1
             assert (m.normals[:, 2] > 0).mean() > 0.9                      # outward: toward the sensor above
         assert (export / f"{fleet}_0_0.glb").exists() and (export / f"{fleet}_1_0.glb").exists()
+        # A late joiner asks map/mesh/* and gets every tile's newest mesh, exactly as it was published.
+        import zenoh
+
+        late = {}
+        for reply in s.get(keys.map_mesh(fleet, "*"), consolidation=zenoh.ConsolidationMode.NONE, timeout=10.0):
+            m = MeshTile.decode(reply.ok.payload.to_bytes())
+            assert str(reply.ok.key_expr) == keys.map_mesh(fleet, m.tile)
+            late[m.tile] = m
+        with lock:
+            assert late == {"0_0": meshes["0_0"], "1_0": meshes["1_0"]}
+        one = [MeshTile.decode(r.ok.payload.to_bytes()).tile for r in s.get(keys.map_mesh(fleet, "1_0"), timeout=10.0)]
+        assert one == ["1_0"]
         assert proc.poll() is None  # still serving
     finally:
         proc.terminate()

@@ -505,3 +505,29 @@ def test_page_says_so_when_the_bus_goes_away(artifacts_dir):
             except Exception:  # already closed above
                 pass
         assert viewer.close() == 0
+
+
+def test_a_late_viewer_fetches_the_meshes_built_before_it(zenoh_router, artifacts_dir):
+    """Tiles meshed before the viewer started come from recon's map/mesh/* queryable (here a stand-in answering
+    one tile, as recon does): the viewer shows the mesh without any live MeshTile being published."""
+    s = client_session(zenoh_router)
+    tile = MeshTile(t=0.0, seq=0, tile="0_0", vertices=np.array([[0, 0, 0], [10, 0, 0], [0, 10, 0]], np.float32),
+                    triangles=np.array([[0, 1, 2]], np.uint32), geo_zero=GEO, bounds=np.array([0, 0, 20, 20.0]),
+                    version=3)
+    asked = []
+
+    def on_query(query):
+        asked.append(str(query.key_expr))
+        query.reply(keys.map_mesh("city", "0_0"), tile.encode())
+
+    qbl = s.declare_queryable(keys.map_mesh("city", "*"), on_query)
+    beats = []
+    s.declare_subscriber(keys.health("viewer", "test"), lambda smp: beats.append(Health.decode(smp.payload.to_bytes())))
+    viewer = ViewerProcess([*bus_argv(zenoh_router), "--fleet", "city"], artifacts_dir / "viewer_late_mesh.log")
+    try:
+        wait_for(lambda: beats and beats[-1].values.get("mesh_tiles") == 1, 30, what="the fetched mesh tile")
+        assert asked == [keys.map_mesh("city", "*")]
+    finally:
+        qbl.undeclare()
+        s.close()
+        assert viewer.close() == 0

@@ -201,8 +201,10 @@ class Node:
         self._pubs.append(p)
         return p
 
-    def queryable(self, key: str, answer: Callable[[str, dict[str, str]], Iterable[Message]]) -> None:
-        """Answer queries on ``key``: ``answer(key, parameters)`` yields the reply messages (e.g. chunks)."""
+    def queryable(self, key: str, answer: Callable[[str, dict[str, str]], Iterable[Any]]) -> None:
+        """Answer queries on ``key``: ``answer(query_key, parameters)`` yields the reply messages (e.g. chunks),
+        each on ``key``, or ``(reply_key, message)`` pairs where ``key`` is a wildcard (a reply's key must be
+        concrete and match the query)."""
 
         def on_query(query: zenoh.Query) -> None:
             self.counters.add("received")
@@ -211,8 +213,9 @@ class Node:
             except Exception:
                 params = {}
             try:
-                for msg in answer(str(query.key_expr), params):
-                    query.reply(key, msg.encode())
+                for item in answer(str(query.key_expr), params):
+                    reply_key, msg = item if isinstance(item, tuple) else (key, item)
+                    query.reply(reply_key, msg.encode())
                     self.counters.add("published")
             except SchemaError as e:
                 self.reject(str(query.key_expr), "query", str(e))

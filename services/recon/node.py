@@ -1,4 +1,5 @@
-"""The reconstructor on the bus: map points in, one MeshTile per rebuilt tile out."""
+"""The reconstructor on the bus: map points in, one MeshTile per rebuilt tile out; a queryable on
+``map/mesh/*`` answers every tile's newest mesh to late joiners."""
 
 from __future__ import annotations
 
@@ -6,6 +7,7 @@ import logging
 import time
 
 import numpy as np
+import zenoh
 
 from bus_schema import MapPoints, MeshTile, SchemaError, keys
 from services.common.runtime import FIFO, Node
@@ -60,6 +62,14 @@ def run(cfg: ReconConfig, session=None, install_signals: bool = True) -> int:
         filled = [fill(node, recon, cfg.fleet, cfg.fill_timeout_s)]
 
         pubs = {}
+        latest: dict[str, MeshTile] = {}  # key -> the newest version of each tile, for late joiners
+
+        def meshes(query_key: str, _params: dict):
+            """Every tile's newest mesh, for a viewer that starts after the tiles were built."""
+            asked = zenoh.KeyExpr(query_key)
+            return [(k, m) for k, m in list(latest.items()) if asked.intersects(zenoh.KeyExpr(k))]
+
+        node.queryable(keys.map_mesh(cfg.fleet, "*"), meshes)
 
         def rebuild() -> None:
             if not filled[0]:
@@ -68,10 +78,11 @@ def run(cfg: ReconConfig, session=None, install_signals: bool = True) -> int:
                 key = keys.map_mesh(cfg.fleet, b.tile)
                 if key not in pubs:  # a mesh tile is replaced by the next one: dropping one is harmless
                     pubs[key] = node.publisher(key, block=False)
-                pubs[key].put(MeshTile(
+                latest[key] = MeshTile(
                     t=time.time(), seq=b.version - 1, tile=b.tile, vertices=b.vertices, triangles=b.triangles,
                     normals=b.normals, geo_zero=recon.geo_zero, bounds=b.bounds, source_points=b.source_points,
-                    version=b.version))
+                    version=b.version)
+                pubs[key].put(latest[key])
                 if cfg.export_dir:
                     recon.export(b, cfg.export_dir, cfg.fleet)
             node.values.update(recon.figures())

@@ -32,7 +32,8 @@ class ViewerConfig(ServiceConfig):
     trajectory_len: int = option(4000, "trajectory vertices kept per drone (oldest dropped): 2 km of flight at 0.5 m")
     stale_s: float = option(3.0, "no heartbeat from any other service for this long means the bus is unreachable: "
                                  "three missed 1 Hz heartbeats")
-    query_cloud: bool = option(True, "on start, fetch each fleet's whole map from the processor's map/cloud queryable "
-                                     "so a viewer started late shows what was mapped before it")
+    query_cloud: bool = option(True, "on start, fetch each fleet's whole map (the processor's map/cloud) and its "
+                                     "newest mesh tiles (recon's map/mesh/*), so a viewer started late shows what "
+                                     "was mapped before it")
     seed: int = option(0, "seed of the decimation ranks (the only randomness): one seed, one reproducible view")
     render_hz: float = option(10.0, "how often drones, trajectories and the panel are refreshed in the page")

@@ -146,16 +146,19 @@ def wire(node: Node, cfg: ViewerConfig, twin: Twin, page: Page, lock: threading.
 
     node.every(1.0 / cfg.render_hz, render, name="render")
     if cfg.query_cloud:
-        threading.Thread(target=fetch_clouds, args=(node, fleets, on_points), name="cloud", daemon=True).start()
+        def fetch_state() -> None:
+            fetch(node, [keys.map_cloud(f) for f in fleets], MapPoints, on_points)
+            fetch(node, [keys.map_mesh(f, "*") for f in fleets], MeshTile, on_mesh)
+
+        threading.Thread(target=fetch_state, name="cloud", daemon=True).start()
 
 
-def fetch_clouds(node: Node, fleets: list[str], on_points) -> None:
-    """The maps made before this viewer started, from the processor's map/cloud queryable (replies keep their key,
-    so one wildcard query serves every fleet)."""
+def fetch(node: Node, selectors: list[str], msg_type, handler) -> None:
+    """What was made before this viewer started: the processor's map/cloud chunks and recon's newest mesh tiles,
+    from their queryables (replies keep their key, so one wildcard query serves every fleet)."""
     import zenoh
 
-    for f in fleets:
-        selector = keys.map_cloud(f)
+    for selector in selectors:
         try:
             replies = list(node.session.get(selector, consolidation=zenoh.ConsolidationMode.NONE, timeout=10.0))
         except Exception as e:
@@ -168,8 +171,8 @@ def fetch_clouds(node: Node, fleets: list[str], on_points) -> None:
                 continue
             key = str(reply.ok.key_expr)
             try:
-                on_points(MapPoints.decode(reply.ok.payload.to_bytes()), key)
+                handler(msg_type.decode(reply.ok.payload.to_bytes()), key)
                 n += 1
             except SchemaError as e:
-                node.reject(key, "map/cloud reply", str(e))
-        log.info("map/cloud %s: %d chunks", selector, n)
+                node.reject(key, "query reply", str(e))
+        log.info("%s: %d replies", selector, n)
