@@ -155,12 +155,10 @@ def test_million_transition_buffer_is_bounded():
 
 # ---------------------------------------------------------------- learner + checkpoints
 
-def _drive(learner, env, obs, steps: int, log: list):
-    """Feed env steps through Learner.observe (the one code path), single stream."""
-    first = obs is None
-    if first:
+def _drive(learner, env, obs, steps: int, log: list, pending=None):
+    """Feed env steps through Learner.observe (the one code path), single stream; ``obs`` None starts afresh."""
+    if obs is None:
         obs, _ = env.reset(seed=0)
-    pending = learner.observe([StepInput(0, obs, first=True)]) if first else None
     for _ in range(steps):
         if pending is None:
             pending = learner.observe([StepInput(0, obs, first=True)])
@@ -206,19 +204,11 @@ def test_checkpoint_resume_is_exact(tmp_path):
 
 
 def _drive_cont(learner, env, obs, steps, log):
+    """Go on from a (resumed) learner's pending actions, or from a new episode if it has none."""
     pending = dict(learner.pending) if learner.pending else None
     if pending is None:
         obs, _ = env.reset()
-    for _ in range(steps):
-        if pending is None:
-            pending = learner.observe([StepInput(0, obs, first=True)])
-        a = pending[0]
-        obs, r, term, trunc, info = env.step(a)
-        log.append(a)
-        pending = learner.observe([StepInput(0, obs, r, term, trunc, new_points=info["new_points"])])
-        if pending[0] is None:
-            obs, _ = env.reset()
-            pending = None
+    _drive(learner, env, obs, steps, log, pending)
 
 
 def test_atomic_write_keeps_the_old_file_on_failure(tmp_path, monkeypatch):
