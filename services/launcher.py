@@ -94,7 +94,8 @@ def _endpoint_addr(endpoint: str) -> tuple[str, int]:
     return host.strip("[]"), int(port)
 
 
-def _wait_port(host: str, port: int, timeout: float) -> bool:
+def wait_port(host: str, port: int, timeout: float) -> bool:
+    """True once ``host:port`` accepts TCP connections, False after ``timeout`` seconds."""
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         try:
@@ -158,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     host, port = _endpoint_addr(a.router)
     router, services = children[0], children[1:]
     router.start(env)
-    if not _wait_port(host, port, 15.0):
+    if not wait_port(host, port, 15.0):
         log.error("the zenoh router did not come up on %s (port in use?):\n%s", a.router, router.tail())
         _stop_all(children)
         return 1

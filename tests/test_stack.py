@@ -23,18 +23,10 @@ SERVICES = {"sim", "processor", "trainer", "recon", "viewer"}
 
 def plain_session(endpoint: str) -> zenoh.Session:
     """A plain zenoh client, once the launcher's router accepts connections."""
-    import socket
+    from services.launcher import wait_port
 
     host, port = endpoint.split("/")[1].rsplit(":", 1)
-
-    def router_up():
-        try:
-            socket.create_connection((host, int(port)), timeout=0.5).close()
-            return True
-        except OSError:
-            return False
-
-    wait_for(router_up, timeout=30, what=f"the launcher's router on {endpoint}")
+    assert wait_port(host, int(port), 30), f"the launcher's router on {endpoint} never came up"
     conf = zenoh.Config()
     conf.insert_json5("mode", '"client"')
     conf.insert_json5("connect/endpoints", json.dumps([endpoint]))
