@@ -20,8 +20,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from bus_schema import Scan  # noqa: E402
-from services.common.bus import zenoh_config  # noqa: E402
+from aerotwin.bus_schema import Scan  # noqa: E402
+from aerotwin.common.bus import zenoh_config  # noqa: E402
 
 N_POINTS = 30_000
 ROUNDS = 300

@@ -22,17 +22,17 @@ sys.path.insert(0, str(REPO))
 
 import numpy as np  # noqa: E402
 
-from bus_schema import Scan, Telemetry, keys  # noqa: E402
-from services.field.align import overlap_agreement, surface_distances  # noqa: E402
-from services.field.importers import read_clf, write_track  # noqa: E402
-from services.field.mcap_io import read_recording, recording_span  # noqa: E402
+from aerotwin.bus_schema import Scan, Telemetry, keys  # noqa: E402
+from aerotwin.field.align import overlap_agreement, surface_distances  # noqa: E402
+from aerotwin.field.importers import read_clf, write_track  # noqa: E402
+from aerotwin.field.mcap_io import read_recording, recording_span  # noqa: E402
 
 DATA = REPO.parent / "shared" / "data" / "b_2d_laser_scans" / "intel.clf.bz2"
 
 
 def pipeline():
-    from services.processor.config import ProcessorConfig
-    from services.processor.pipeline import Pipeline
+    from aerotwin.processor.config import ProcessorConfig
+    from aerotwin.processor.pipeline import Pipeline
 
     cfg = ProcessorConfig.from_args(["--store", "", "--sigma-xy", "0.005", "--sigma-z", "0.005", "--sigma-v", "5",
                                      "--accel-q", "100"], env={})
@@ -44,7 +44,7 @@ REJECTED: dict[str, int] = {}
 
 def feed(pipe, rec, fleet, drone, from_s=None, to_s=None) -> int:
     """Messages through the pipeline as the processor node does: bad input is counted, not fatal."""
-    from services.processor.pipeline import BadInput
+    from aerotwin.processor.pipeline import BadInput
 
     n = 0
     for key, _, payload in read_recording(rec, from_s, to_s):
@@ -70,8 +70,8 @@ def cloud(pipe, fleet):
 
 def aligned_sessions(tr, rec_path):
     """Session A aligned on its own; session B aligned onto A's map (what a second flight does)."""
-    from services.field.align import align_sessions
-    from services.field.importers import split_track, write_tracks
+    from aerotwin.field.align import align_sessions
+    from aerotwin.field.importers import split_track, write_tracks
 
     parts, reps = align_sessions(split_track(tr, tr.t[0] + (tr.t[-1] - tr.t[0]) / 2), carry_correction=True)
     write_tracks(parts, rec_path, "intel", "robot", "clf:intel aligned")

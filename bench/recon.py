@@ -41,13 +41,13 @@ def timed(fn, *a, repeat: int = 1, **kw):
 def main() -> int:
     import open3d as o3d
 
-    from services.recon import normals as nrm
-    from services.recon.accuracy import point_to_surface
-    from services.recon.pipeline import reconstruct
-    from services.recon.poisson import screened_poisson
-    from services.recon.synthetic import city_scan
-    from services.recon.tiles import TileStore
-    from services.recon.wlop import cgal_wlop, wlop
+    from aerotwin.recon import normals as nrm
+    from aerotwin.recon.accuracy import point_to_surface
+    from aerotwin.recon.pipeline import reconstruct
+    from aerotwin.recon.poisson import screened_poisson
+    from aerotwin.recon.synthetic import city_scan
+    from aerotwin.recon.tiles import TileStore
+    from aerotwin.recon.wlop import cgal_wlop, wlop
 
     fig: dict = {}
 
@@ -104,7 +104,7 @@ def main() -> int:
           f"{fig['wlop_time_ratio_vs_cgal']:.2f}")
 
     # 3. Poisson per tile by depth, on the busiest tile (service defaults) of a dense ideal scan
-    from services.recon.config import ReconConfig
+    from aerotwin.recon.config import ReconConfig
 
     cfg = ReconConfig.from_args([], env={})
     dense = city_scan(seed=0, n_viewpoints=12, noise="ideal", n_azimuth=1800)

@@ -40,9 +40,9 @@ def raw_cast_gc_on(p, client, origins, ends) -> None:
 
 def busy_start(city) -> np.ndarray:
     """The collision-free start (of 40 seeds) where the paper's short-range LiDAR sees the most."""
-    from services.sim.lidar import preset
-    from services.sim.noise import profile
-    from services.sim.simulator import Simulator
+    from aerotwin.sim.lidar import preset
+    from aerotwin.sim.noise import profile
+    from aerotwin.sim.simulator import Simulator
 
     sim = Simulator(city, preset("paper"), profile("ideal"), seed=0)
     best = max((sim.reset(seed=s) for s in range(40)), key=lambda f: len(f.points))
@@ -53,9 +53,9 @@ def busy_start(city) -> np.ndarray:
 def bench_preset(name: str, repeats: int, city, start: np.ndarray) -> dict:
     import pybullet as p
 
-    from services.sim.lidar import preset, rotation_matrix
-    from services.sim.noise import profile
-    from services.sim.simulator import Simulator
+    from aerotwin.sim.lidar import preset, rotation_matrix
+    from aerotwin.sim.noise import profile
+    from aerotwin.sim.simulator import Simulator
 
     sim = Simulator(city, preset(name), profile("ideal"), seed=1)
     sim.reset(start=start)
@@ -91,7 +91,7 @@ def bench_mesh_vs_bodies(city, start: np.ndarray, repeats: int) -> dict:
     tree, pole; the ground its own body), same triangles, same vlp16 rays, same hits."""
     import pybullet as p
 
-    from services.sim.lidar import preset
+    from aerotwin.sim.lidar import preset
 
     lid = preset("vlp16")
     origin = start + np.asarray(lid.mount_offset)
@@ -133,7 +133,7 @@ def bench_mesh_vs_bodies(city, start: np.ndarray, repeats: int) -> dict:
 def bench_env(seconds: float) -> dict:
     import gymnasium as gym
 
-    import services.sim  # noqa: F401
+    import aerotwin.sim  # noqa: F401
 
     env = gym.make("aerotwin/DroneLidar-v0", lidar="paper")
     env.reset(seed=0)
@@ -159,7 +159,7 @@ def main() -> int:
     ap.add_argument("--repeats", type=int, default=20)
     ap.add_argument("--env-seconds", type=float, default=10.0)
     a = ap.parse_args()
-    from services.sim.city import generate_city
+    from aerotwin.sim.city import generate_city
 
     city = generate_city(7)
     figures: dict[str, float] = {}

@@ -34,13 +34,13 @@ WARM = 700  # steps before the timed window (learning starts at 500: the window 
 
 
 def _params(total: int):
-    from services.trainer.params import DQNParams
+    from aerotwin.trainer.params import DQNParams
 
     return DQNParams(buffer_size=50_000, learning_starts=500, total_steps=total, target_update_interval=1000)
 
 
 def _env(env_id: str, city: int):
-    from services.trainer.envs import make_env
+    from aerotwin.trainer.envs import make_env
 
     return make_env(env_id, city) if env_id == "toy" else make_env(env_id, city, lidar="paper", max_steps=150)
 
@@ -48,7 +48,7 @@ def _env(env_id: str, city: int):
 def inprocess(env_id: str, steps: int) -> float:
     import gymnasium as gym
 
-    from services.trainer.learner import make_learner, run_vector_env
+    from aerotwin.trainer.learner import make_learner, run_vector_env
 
     envs = gym.vector.SyncVectorEnv([lambda i=i: _env(env_id, i) for i in range(N_ENVS)])
     sp = envs.single_observation_space
@@ -69,9 +69,9 @@ def inprocess(env_id: str, steps: int) -> float:
 def over_bus(env_id: str, steps: int) -> float:
     import zenoh
 
-    from bus_schema import TrainerMetrics, keys
-    from services.common.bus import zenoh_config
-    from services.trainer.toy_env import LockstepPeer
+    from aerotwin.bus_schema import TrainerMetrics, keys
+    from aerotwin.common.bus import zenoh_config
+    from aerotwin.trainer.toy_env import LockstepPeer
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -95,7 +95,7 @@ def over_bus(env_id: str, steps: int) -> float:
     sub = sess.declare_subscriber(keys.trainer_metrics("bench0"), on_metrics)
     p = _params(WARM + steps)
     with tempfile.TemporaryDirectory() as out:
-        cmd = [sys.executable, "-m", "services.trainer", "--mode", "client", "--connect", ep,
+        cmd = [sys.executable, "-m", "aerotwin.trainer", "--mode", "client", "--connect", ep,
                "--no-multicast-scouting", "--fleets", ",".join(f"bench{i}" for i in range(N_ENVS)),
                "--total-steps", str(WARM + steps), "--buffer-size", str(p.buffer_size),
                "--learning-starts", str(p.learning_starts), "--target-update-interval", str(p.target_update_interval),
@@ -136,7 +136,7 @@ def sb3_updates(env_id: str, n: int = 200) -> float | None:
         env = gym.wrappers.FlattenObservation(_env(env_id, 0))
         policy = "MlpPolicy"
     else:
-        from services.trainer.envs import make_env
+        from aerotwin.trainer.envs import make_env
 
         env, policy = make_env(env_id, 0, lidar="paper", max_steps=150, flatten_maps=True), "MultiInputPolicy"
     model = DQN(policy, env, learning_starts=300, batch_size=64, buffer_size=5000, train_freq=10_000, seed=0,
@@ -157,7 +157,7 @@ def main() -> int:
     env_id = a.env
     if env_id is None:
         try:
-            import services.sim.env  # noqa: F401
+            import aerotwin.sim.env  # noqa: F401
 
             env_id = "aerotwin/DroneLidar-v0"
         except Exception:
@@ -170,7 +170,7 @@ def main() -> int:
     ups = updates(L)
     sb3 = sb3_updates(env_id)
     shape = L.buffer.map_shape
-    from services.trainer.replay import ReplayBuffer
+    from aerotwin.trainer.replay import ReplayBuffer
 
     bpt = ReplayBuffer(1_000_000, shape, 4).bytes_per_transition()
     naive = 2 * (2 * shape[0] * shape[1] * 4 + 4 * 4) + 8 + 4 + 1  # SB3-style: float32 s and s' stored apiece

@@ -34,8 +34,8 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests"))
 
-from bus_schema import Health, MapPoints, Scan, Telemetry, keys  # noqa: E402
-from services.common.bus import zenoh_config  # noqa: E402
+from aerotwin.bus_schema import Health, MapPoints, Scan, Telemetry, keys  # noqa: E402
+from aerotwin.common.bus import zenoh_config  # noqa: E402
 
 GEO = (35.0456, -85.3097, 210.0)
 VLP16_HZ = 10.0
@@ -126,7 +126,7 @@ class Browser:
 
 
 def start_viewer(endpoint: str, fleet: str, port: int, budget: int) -> subprocess.Popen:
-    return subprocess.Popen([sys.executable, "-m", "services.viewer", "--mode", "client", "--connect", endpoint,
+    return subprocess.Popen([sys.executable, "-m", "aerotwin.viewer", "--mode", "client", "--connect", endpoint,
                              "--no-multicast-scouting", "--fleet", fleet, "--port", str(port), "--host", "127.0.0.1",
                              "--instance", "bench", "--point-budget", str(budget), "--log-level", "WARNING",
                              "--no-query-cloud"], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -169,7 +169,7 @@ def bench_latency(session, endpoint: str, browser: Browser, n_scans: int, with_p
     viewer = start_viewer(endpoint, fleet, port, 5_000_000)
     proc = None
     if with_processor:
-        proc = subprocess.Popen([sys.executable, "-m", "services.processor", "--mode", "client", "--connect",
+        proc = subprocess.Popen([sys.executable, "-m", "aerotwin.processor", "--mode", "client", "--connect",
                                  endpoint, "--no-multicast-scouting", "--fleet", fleet, "--store", "",
                                  "--c-range", "100", "--instance", "bench", "--log-level", "WARNING"],
                                 cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)

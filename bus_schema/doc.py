@@ -1,4 +1,4 @@
-"""``python -m bus_schema.doc``: the field tables of bus_schema/README.md, from the message classes."""
+"""``python -m aerotwin.bus_schema.doc``: the field tables of bus_schema/README.md, from the message classes."""
 
 from __future__ import annotations
 
@@ -34,7 +34,7 @@ def tables() -> str:
     return "\n".join(out)
 
 
-MARKER = "<!-- generated below by: python -m bus_schema.doc --write -->"
+MARKER = "<!-- generated below by: python -m aerotwin.bus_schema.doc --write -->"
 
 
 def write(readme: str) -> None:

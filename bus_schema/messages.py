@@ -6,7 +6,7 @@ finiteness) and raises :class:`SchemaError` naming the field and the reason. Dec
 read-only views of the payload; copy them before writing.
 
 Each field's metadata (type, unit, frame, shape) is the source of ``bus_schema/README.md``'s
-tables (``python -m bus_schema.doc`` prints them).
+tables (``python -m aerotwin.bus_schema.doc`` prints them).
 """
 
 from __future__ import annotations

@@ -1,3 +1,3 @@
-from services.cli import main
+from aerotwin.cli import main
 
 raise SystemExit(main())

@@ -11,21 +11,21 @@ import sys
 
 # name -> (module:function, one line of help)
 COMMANDS: dict[str, tuple[str, str]] = {
-    "up": ("services.launcher:main", "run the whole stack locally (router + every service) and open the live twin"),
-    "router": ("services.common.router:main", "run a zenoh router (a Python session in router mode)"),
-    "sim": ("services.sim.__main__:main", "simulated drone: pybullet city, LiDAR, telemetry (lock-step or free)"),
-    "processor": ("services.processor.__main__:main", "Kalman smoothing, novelty filter, reward and maps, the map store"),
-    "trainer": ("services.trainer.__main__:main", "DQN training over the bus, or --deploy a checkpoint to drones"),
-    "recon": ("services.recon.__main__:main", "per-tile surface reconstruction (service), or IN OUT for files"),
-    "viewer": ("services.viewer.__main__:main", "the live twin in a browser"),
-    "field": ("services.field.__main__:main", "a real drone: RPLIDAR + MAVLink adapters onto the bus"),
-    "clean": ("services.processor.tools:clean_main", "remove outliers from a PCD/PLY/LAS/LAZ file"),
-    "export": ("services.processor.tools:export_main", "export a fleet's map to PLY/LAS/LAZ"),
-    "eval": ("services.trainer.evaluate:main", "evaluate policies (DQN, random, frontier, SB3) on unseen cities"),
-    "record": ("services.field.mcap_io:record_main", "record bus topics to MCAP"),
-    "replay": ("services.field.mcap_io:replay_main", "replay an MCAP recording onto the bus"),
-    "import": ("services.field.importers:main", "import recorded data (clf, av2, kitti-oxts, boreas) to MCAP"),
-    "accuracy": ("services.recon.accuracy:main", "accuracy analysis: Table 4 metric, Chamfer/Hausdorff, --model"),
+    "up": ("aerotwin.launcher:main", "run the whole stack locally (router + every service) and open the live twin"),
+    "router": ("aerotwin.common.router:main", "run a zenoh router (a Python session in router mode)"),
+    "sim": ("aerotwin.sim.__main__:main", "simulated drone: pybullet city, LiDAR, telemetry (lock-step or free)"),
+    "processor": ("aerotwin.processor.__main__:main", "Kalman smoothing, novelty filter, reward and maps, the map store"),
+    "trainer": ("aerotwin.trainer.__main__:main", "DQN training over the bus, or --deploy a checkpoint to drones"),
+    "recon": ("aerotwin.recon.__main__:main", "per-tile surface reconstruction (service), or IN OUT for files"),
+    "viewer": ("aerotwin.viewer.__main__:main", "the live twin in a browser"),
+    "field": ("aerotwin.field.__main__:main", "a real drone: RPLIDAR + MAVLink adapters onto the bus"),
+    "clean": ("aerotwin.processor.tools:clean_main", "remove outliers from a PCD/PLY/LAS/LAZ file"),
+    "export": ("aerotwin.processor.tools:export_main", "export a fleet's map to PLY/LAS/LAZ"),
+    "eval": ("aerotwin.trainer.evaluate:main", "evaluate policies (DQN, random, frontier, SB3) on unseen cities"),
+    "record": ("aerotwin.field.mcap_io:record_main", "record bus topics to MCAP"),
+    "replay": ("aerotwin.field.mcap_io:replay_main", "replay an MCAP recording onto the bus"),
+    "import": ("aerotwin.field.importers:main", "import recorded data (clf, av2, kitti-oxts, boreas) to MCAP"),
+    "accuracy": ("aerotwin.recon.accuracy:main", "accuracy analysis: Table 4 metric, Chamfer/Hausdorff, --model"),
 }
 
 

@@ -22,8 +22,8 @@ from pathlib import Path
 
 log = logging.getLogger("aerotwin.up")
 
-REPO = Path(__file__).resolve().parent.parent
-DEFAULT_CHECKPOINT = REPO / "services" / "trainer" / "checkpoints" / "dqn.pt"
+PACKAGE = Path(__file__).resolve().parent
+DEFAULT_CHECKPOINT = PACKAGE / "trainer" / "checkpoints" / "dqn.pt"
 
 
 @dataclass
@@ -37,7 +37,7 @@ class Child:
     def start(self, env: dict[str, str]) -> None:
         self.log_file = open(self.log_path, "ab", buffering=0)
         self.proc = subprocess.Popen(self.argv, stdout=self.log_file, stderr=subprocess.STDOUT, env=env,
-                                     cwd=REPO, start_new_session=True)
+                                     start_new_session=True)
 
     def tail(self, n: int = 15) -> str:
         try:
@@ -60,7 +60,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--altitude-lock", action=argparse.BooleanOptionalAction, default=True,
                    help="sims hold their altitude (five actions), as the committed policy was trained")
     p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), help="DQN policy the drones fly")
-    p.add_argument("--state-dir", default=str(REPO / "var"), help="map store, logs")
+    p.add_argument("--state-dir", default="var", help="map store, logs (relative to the working directory)")
     p.add_argument("--fresh", action="store_true", help="start with an empty map (delete the fleet's store first)")
     return p.parse_args(argv)
 
@@ -71,20 +71,20 @@ def plan(a: argparse.Namespace) -> list[tuple[str, list[str]]]:
     bus = ["--mode", "client", "--connect", a.router, "--no-multicast-scouting"]
     store = str(Path(a.state_dir) / "store")
     drones = [f"d{i}" for i in range(a.drones)]
-    out = [("router", py + ["services.common.router", "--listen", a.router, "--no-multicast-scouting",
+    out = [("router", py + ["aerotwin.common.router", "--listen", a.router, "--no-multicast-scouting",
                             "--instance", "local"])]
     for d in drones:
-        out.append((f"sim-{d}", py + ["services.sim", *bus, "--instance", d, "--fleet", a.fleet, "--drone", d,
+        out.append((f"sim-{d}", py + ["aerotwin.sim", *bus, "--instance", d, "--fleet", a.fleet, "--drone", d,
                                       "--city-seed", str(a.city_seed), "--lidar", a.lidar, "--run", "lockstep",
                                       *(["--altitude-lock"] if a.altitude_lock else [])]))
-    out.append(("processor", py + ["services.processor", *bus, "--instance", "local", "--fleet", a.fleet,
+    out.append(("processor", py + ["aerotwin.processor", *bus, "--instance", "local", "--fleet", a.fleet,
                                    "--store", store]))
     deploy = ["--deploy", a.checkpoint, "--fleet", a.fleet]
     for d in drones:
         deploy += ["--drone", d]
-    out.append(("trainer", py + ["services.trainer", *bus, "--instance", "local", *deploy]))
-    out.append(("recon", py + ["services.recon", *bus, "--instance", "local", "--fleet", a.fleet]))
-    out.append(("viewer", py + ["services.viewer", *bus, "--instance", "local", "--fleet", a.fleet,
+    out.append(("trainer", py + ["aerotwin.trainer", *bus, "--instance", "local", *deploy]))
+    out.append(("recon", py + ["aerotwin.recon", *bus, "--instance", "local", "--fleet", a.fleet]))
+    out.append(("viewer", py + ["aerotwin.viewer", *bus, "--instance", "local", "--fleet", a.fleet,
                                 "--port", str(a.port)]))
     return out
 
@@ -110,8 +110,8 @@ class HealthWatch:
     """Listens to every heartbeat on the router; says once when every service has been heard."""
 
     def __init__(self, router: str, expected: set[str]):
-        from bus_schema import Health, SchemaError, keys
-        from services.common.bus import zenoh_config
+        from aerotwin.bus_schema import Health, SchemaError, keys
+        from aerotwin.common.bus import zenoh_config
         import zenoh
 
         self.expected, self.seen, self.lock = set(expected), {}, threading.Lock()
@@ -149,7 +149,6 @@ def main(argv: list[str] | None = None) -> int:
         import shutil
         shutil.rmtree(state / "store" / a.fleet, ignore_errors=True)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(REPO), env.get("PYTHONPATH", "")]))
     children = [Child(name, argv_, logs / f"{name}.log") for name, argv_ in plan(a)]
 
     stop = threading.Event()

@@ -48,7 +48,7 @@ def free_port() -> int:
 def zenoh_router():
     """A zenoh router (Python session in router mode) on tcp/127.0.0.1:<free port>, multicast off.
     Yields its endpoint; connect clients with ``client_session(endpoint)``."""
-    from services.common.bus import zenoh_config
+    from aerotwin.common.bus import zenoh_config
     import zenoh
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"
@@ -60,7 +60,7 @@ def zenoh_router():
 
 
 def client_session(endpoint: str):
-    from services.common.bus import zenoh_config
+    from aerotwin.common.bus import zenoh_config
     import zenoh
 
     return zenoh.open(zenoh_config("client", connect=[endpoint], no_multicast_scouting=True))

@@ -12,9 +12,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from bus_schema import MESSAGE_TYPES, SCHEMA_VERSION, Health, Message, SchemaError, Scan, decode_any, keys
-from bus_schema.doc import tables
-from bus_schema.messages import Spec
+from aerotwin.bus_schema import MESSAGE_TYPES, SCHEMA_VERSION, Health, Message, SchemaError, Scan, decode_any, keys
+from aerotwin.bus_schema.doc import tables
+from aerotwin.bus_schema.messages import Spec
 
 SETTINGS = settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.too_slow])
 finite = st.floats(allow_nan=False, allow_infinity=False, width=32)
@@ -192,4 +192,4 @@ def test_keys_round_trip(fleet, drone):
 
 def test_readme_documents_every_field():
     readme = (Path(__file__).resolve().parent.parent / "bus_schema" / "README.md").read_text()
-    assert tables() in readme, "bus_schema/README.md is stale: regenerate with python -m bus_schema.doc --write"
+    assert tables() in readme, "bus_schema/README.md is stale: regenerate with python -m aerotwin.bus_schema.doc --write"

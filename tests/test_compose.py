@@ -14,8 +14,8 @@ import pytest
 import yaml
 
 from conftest import REPO
-from services.cli import COMMANDS
-from services.common.config import ServiceConfig
+from aerotwin.cli import COMMANDS
+from aerotwin.common.config import ServiceConfig
 
 COMPOSE = yaml.safe_load((REPO / "compose.yaml").read_text())
 SERVICES = {k: v for k, v in COMPOSE["services"].items() if k != "router"}

@@ -6,9 +6,9 @@ from __future__ import annotations
 import numpy as np
 
 from conftest import need_data
-from services.field.align import (AlignParams, align_track, overlap_agreement, pose_matrix, sharpness,
+from aerotwin.field.align import (AlignParams, align_track, overlap_agreement, pose_matrix, sharpness,
                                   surface_distances)
-from services.field.importers import Track
+from aerotwin.field.importers import Track
 
 
 def _room_scan(pose_xy_yaw, n=360, rng=None):
@@ -60,7 +60,7 @@ def test_alignment_recovers_a_drifting_pose():
 
 
 def test_alignment_sharpens_the_intel_map():
-    from services.field.importers import read_clf
+    from aerotwin.field.importers import read_clf
 
     tr = read_clf(need_data("b_2d_laser_scans", "intel.clf.bz2"), first=0, count=400)
     _, rep = align_track(tr)

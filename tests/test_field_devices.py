@@ -10,10 +10,10 @@ import numpy as np
 import pytest
 
 from conftest import bus_argv, client_session, wait_for
-from services.field import rplidar as rp
-from services.field.emulators import MavlinkEmulator, RPLidarEmulator, circle_trajectory, room_ranges
-from services.field.geodesy import AltitudeZero, geodetic_to_enu, rotation_zyx
-from services.field.mavlink import TelemetryTracker, connect, iter_telemetry
+from aerotwin.field import rplidar as rp
+from aerotwin.field.emulators import MavlinkEmulator, RPLidarEmulator, circle_trajectory, room_ranges
+from aerotwin.field.geodesy import AltitudeZero, geodetic_to_enu, rotation_zyx
+from aerotwin.field.mavlink import TelemetryTracker, connect, iter_telemetry
 
 ROOM = dict(width=6.0, depth=4.0, cx=0.5, cy=-0.3)
 GEO_ZERO = (35.0456, -85.3097, 210.0)
@@ -139,9 +139,9 @@ def test_field_node_publishes_like_the_sim(zenoh_router):
     """The node on the bus with both emulated devices, which inject bad input (bad LiDAR checksums,
     a foreign MAVLink system, a GPS fix loss): telemetry and scans keep arriving, decodable, with the
     scans' mount and geographic zero; each fault is counted in the heartbeat."""
-    from bus_schema import Health, Scan, Telemetry, keys
-    from services.field.config import FieldConfig
-    from services.field.node import run
+    from aerotwin.bus_schema import Health, Scan, Telemetry, keys
+    from aerotwin.field.config import FieldConfig
+    from aerotwin.field.node import run
 
     cfg = FieldConfig.from_args(bus_argv(zenoh_router) + ["--emulate", "--emulate-faults", "--fleet", "ft", "--drone", "d1"])
     got = {"tel": [], "scan": [], "health": []}

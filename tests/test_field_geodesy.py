@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from conftest import need_data
-from services.field import geodesy as g
+from aerotwin.field import geodesy as g
 
 ZERO = (35.0456, -85.3097, 210.0)
 
@@ -68,8 +68,8 @@ def test_altitude_zeroing():
 
 
 def test_mcap_roundtrip_and_remap(tmp_path):
-    from bus_schema import Scan, Telemetry, keys
-    from services.field.mcap_io import McapRecorder, read_recording, recording_span, remap_key
+    from aerotwin.bus_schema import Scan, Telemetry, keys
+    from aerotwin.field.mcap_io import McapRecorder, read_recording, recording_span, remap_key
 
     path = tmp_path / "r.mcap"
     msgs = []
@@ -102,9 +102,9 @@ def test_mcap_roundtrip_and_remap(tmp_path):
 
 
 def test_import_intel_clf(tmp_path):
-    from bus_schema import Scan, Telemetry
-    from services.field.importers import read_clf, write_track
-    from services.field.mcap_io import read_recording
+    from aerotwin.bus_schema import Scan, Telemetry
+    from aerotwin.field.importers import read_clf, write_track
+    from aerotwin.field.mcap_io import read_recording
 
     src = need_data("b_2d_laser_scans", "intel.clf.bz2")
     tr = read_clf(src, first=0, count=200)
@@ -125,8 +125,8 @@ def test_import_intel_clf(tmp_path):
 
 
 def test_import_boreas_attitude_follows_the_motion():
-    from services.field.geodesy import rotation_zyx
-    from services.field.importers import read_boreas
+    from aerotwin.field.geodesy import rotation_zyx
+    from aerotwin.field.importers import read_boreas
 
     tr = read_boreas(need_data("a_lidar_gnss_sequence", "boreas-2021-08-05-13-34"))
     assert len(tr.t) == 10790
@@ -144,7 +144,7 @@ def test_import_boreas_attitude_follows_the_motion():
 
 
 def test_import_kitti_oxts_packet():
-    from services.field.importers import read_kitti_oxts
+    from aerotwin.field.importers import read_kitti_oxts
 
     tr = read_kitti_oxts(need_data("a_lidar_gnss_sequence", "kitti_2011_09_26_drive_0001_oxts_calib"))
     assert len(tr.t) == 1 and tr.geo_zero[0] == pytest.approx(49.015003823272)
@@ -158,8 +158,8 @@ def test_import_kitti_oxts_packet():
 
 def test_import_av2_georeferenced_and_following_the_motion(tmp_path):
     pytest.importorskip("pyarrow", reason="the av2 importer reads Feather with pyarrow (optional dependency)")
-    from services.field.geodesy import rotation_zyx
-    from services.field.importers import read_av2, write_track
+    from aerotwin.field.geodesy import rotation_zyx
+    from aerotwin.field.importers import read_av2, write_track
 
     tr = read_av2(need_data("a_lidar_gnss_sequence", "av2_log_7fab2350"))
     # PROVENANCE.md (from av2's utm.py): the first pose of this log is ≈ 40.46303 N, 79.95162 W
@@ -175,8 +175,8 @@ def test_import_av2_georeferenced_and_following_the_motion(tmp_path):
 
 
 def test_import_and_replay_info_cli(tmp_path, capsys):
-    from services.field.importers import main as import_main
-    from services.field.mcap_io import replay_main
+    from aerotwin.field.importers import main as import_main
+    from aerotwin.field.mcap_io import replay_main
 
     out = tmp_path / "i.mcap"
     src = need_data("b_2d_laser_scans", "intel.clf.bz2")

@@ -29,7 +29,7 @@ def processor(zenoh_router):
     if not (REPO / "services" / "processor" / "__main__.py").exists():
         pytest.skip("the processor service is not in this tree")
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    cmd = [sys.executable, "-m", "services.processor", "--fleet", "intel", "--fleet", "intelb", *PROC_FLAGS,
+    cmd = [sys.executable, "-m", "aerotwin.processor", "--fleet", "intel", "--fleet", "intelb", *PROC_FLAGS,
            *bus_argv(zenoh_router), "--log-level", "WARNING"]
     proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
     try:
@@ -43,8 +43,8 @@ def processor(zenoh_router):
 
 
 def _replay(endpoint, path, **kw):
-    from services.common.runtime import Node
-    from services.field.mcap_io import ReplayConfig, replay
+    from aerotwin.common.runtime import Node
+    from aerotwin.field.mcap_io import ReplayConfig, replay
 
     argv = [str(path), *bus_argv(endpoint), "--speed", "0"]
     for k, v in kw.items():
@@ -56,8 +56,8 @@ def _replay(endpoint, path, **kw):
 
 
 def _cloud(session, fleet):
-    from bus_schema import MapPoints, keys
-    from services.common.bus import query_all
+    from aerotwin.bus_schema import MapPoints, keys
+    from aerotwin.common.bus import query_all
 
     chunks = [MapPoints.decode(p) for p in query_all(session, keys.map_cloud(fleet), timeout=10)]
     pts = np.concatenate([np.asarray(c.points) for c in chunks])
@@ -67,11 +67,11 @@ def _cloud(session, fleet):
 
 
 def test_intel_log_through_the_processor_two_sessions_one_map(zenoh_router, processor, tmp_path):
-    from bus_schema import keys
+    from aerotwin.bus_schema import keys
     from scipy.spatial import cKDTree
-    from services.field.align import align_sessions, overlap_agreement, pose_matrix, place
-    from services.field.importers import read_clf, split_track, write_tracks
-    from services.field.mcap_io import recording_span
+    from aerotwin.field.align import align_sessions, overlap_agreement, pose_matrix, place
+    from aerotwin.field.importers import read_clf, split_track, write_tracks
+    from aerotwin.field.mcap_io import recording_span
 
     raw = read_clf(need_data("b_2d_laser_scans", "intel.clf.bz2"), count=N_SCANS)
     # two sessions from one recording; the second aligned onto the first's map (raw wheel odometry
@@ -107,7 +107,7 @@ def test_intel_log_through_the_processor_two_sessions_one_map(zenoh_router, proc
         shown = _viewer_points(zenoh_router, s, "intel")
     # the viewer shows the map: it fetched every map point from map/cloud
     assert shown == len(pts)
-    assert n_a + n_b == len(list(__import__("services.field.mcap_io", fromlist=["x"]).read_recording(rec)))
+    assert n_a + n_b == len(list(__import__("aerotwin.field.mcap_io", fromlist=["x"]).read_recording(rec)))
 
     # Oracle: the scans placed directly with the recorded poses (no bus, no filter).
     placed = [place(p, pose_matrix(track.position[np.searchsorted(track.t, ts)], track.attitude[np.searchsorted(track.t, ts)]))
@@ -133,7 +133,7 @@ def test_intel_log_through_the_processor_two_sessions_one_map(zenoh_router, proc
 
 def _viewer_points(endpoint, session, fleet) -> int:
     """Start the viewer on the fleet; return the number of map points its heartbeat says it received."""
-    from bus_schema import Health, keys
+    from aerotwin.bus_schema import Health, keys
 
     if not (REPO / "services" / "viewer" / "__main__.py").exists():
         pytest.skip("the viewer service is not in this tree")
@@ -142,7 +142,7 @@ def _viewer_points(endpoint, session, fleet) -> int:
     beats = []
     sub = session.declare_subscriber(keys.health("viewer", "*"), lambda x: beats.append(Health.decode(x.payload.to_bytes())))
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    proc = subprocess.Popen([sys.executable, "-m", "services.viewer", "--fleet", fleet, "--port", str(free_port()),
+    proc = subprocess.Popen([sys.executable, "-m", "aerotwin.viewer", "--fleet", fleet, "--port", str(free_port()),
                              "--host", "127.0.0.1", *bus_argv(endpoint), "--log-level", "WARNING"],
                             cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
@@ -170,8 +170,8 @@ def merge(tracks):
 
 def _try_cloud(session, fleet):
     try:
-        from bus_schema import keys
-        from services.common.bus import query_all
+        from aerotwin.bus_schema import keys
+        from aerotwin.common.bus import query_all
 
         return bool(list(query_all(session, keys.map_cloud(fleet), timeout=2)))
     except Exception:
@@ -181,8 +181,8 @@ def _try_cloud(session, fleet):
 def test_record_then_replay_as_another_drone(zenoh_router, tmp_path):
     """``aerotwin record`` writes what is on the bus; ``aerotwin replay --drone`` republishes it in
     order, with the recorded gaps (scaled by --speed), under the new drone's keys."""
-    from bus_schema import Telemetry, keys
-    from services.field.mcap_io import read_recording, record_main, replay_main
+    from aerotwin.bus_schema import Telemetry, keys
+    from aerotwin.field.mcap_io import read_recording, record_main, replay_main
 
     out = tmp_path / "rec.mcap"
     th = threading.Thread(target=record_main, args=([str(out), *bus_argv(zenoh_router), "--duration", "3",

@@ -15,8 +15,8 @@ import pytest
 import zenoh
 from conftest import REPO, bus_argv, client_session, wait_for
 
-from bus_schema import Cmd, Health, MapPoints, Scan, Step, Telemetry, keys
-from services.common.bus import query_all
+from aerotwin.bus_schema import Cmd, Health, MapPoints, Scan, Step, Telemetry, keys
+from aerotwin.common.bus import query_all
 
 GEO = (35.0456, -85.3097, 210.0)
 
@@ -85,7 +85,7 @@ class Listener:
 def start(endpoint: str, *args: str, log=None) -> subprocess.Popen:
     """The processor as a real process; its log goes to ``log`` (a path), never to an unread pipe."""
     out = open(log, "wb") if log else subprocess.DEVNULL
-    return subprocess.Popen([sys.executable, "-m", "services.processor", *bus_argv(endpoint), "--instance", "t",
+    return subprocess.Popen([sys.executable, "-m", "aerotwin.processor", *bus_argv(endpoint), "--instance", "t",
                              "--c-range", "60", *args], cwd=REPO, stdout=out, stderr=subprocess.STDOUT)
 
 
@@ -138,7 +138,7 @@ def test_steps_map_points_and_cloud_for_two_drones_of_a_mapping_fleet(zenoh_rout
     import laspy
     import pymap3d
 
-    from services.processor.tools import export_main
+    from aerotwin.processor.tools import export_main
 
     assert export_main([*bus_argv(zenoh_router), "--fleet", "fm", "--store", "", str(tmp_path / "m.laz")]) == 0
     las = laspy.read(str(tmp_path / "m.laz"))
@@ -272,7 +272,7 @@ def test_with_the_real_lock_step_sim_across_an_episode_reset(zenoh_router, tmp_p
                             log=tmp_path / "proc.log"))
     wait_for(lis.ready, 30, what="processor heartbeat")
     sim_log = open(tmp_path / "sim.log", "wb")
-    proc_guard.append(subprocess.Popen([sys.executable, "-m", "services.sim", *bus_argv(zenoh_router), "--fleet", "fs",
+    proc_guard.append(subprocess.Popen([sys.executable, "-m", "aerotwin.sim", *bus_argv(zenoh_router), "--fleet", "fs",
                                         "--drone", "d0", "--run", "lockstep", "--noise", "consumer-gps",
                                         "--republish-s", "0.5"], cwd=REPO, stdout=sim_log, stderr=subprocess.STDOUT))
     cmd = s.declare_publisher(keys.cmd("fs", "d0"), congestion_control=zenoh.CongestionControl.BLOCK)

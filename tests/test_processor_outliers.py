@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from conftest import need_data
 
-from services.processor.outliers import (mean_neighbour_distance, statistical_outlier_mask,
+from aerotwin.processor.outliers import (mean_neighbour_distance, statistical_outlier_mask,
                                          threshold_outlier_mask)
-from services.processor.tools import clean_main, read_xyz
+from aerotwin.processor.tools import clean_main, read_xyz
 
 
 def _bun0() -> np.ndarray:

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 
-from services.processor.store import MapStore, read_records
-from services.processor.tools import export_main
+from aerotwin.processor.store import MapStore, read_records
+from aerotwin.processor.tools import export_main
 
 GEO = (35.0456, -85.3097, 210.0)
 

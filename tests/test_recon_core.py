@@ -9,18 +9,18 @@ import pytest
 
 from conftest import need_data
 
-from services.recon import normals as nrm
-from services.recon.accuracy import box_patch, load_bunny, plane_distances, surface_distances, table4
-from services.recon.gltf import ENU_TO_GLTF, read_glb, write_glb
-from services.recon.pipeline import DegenerateTile, PipelineParams, degeneracy, process_points, reconstruct
-from services.recon.tiles import TileStore
-from services.recon.wlop import cgal_wlop, wlop, wlop_numpy
+from aerotwin.recon import normals as nrm
+from aerotwin.recon.accuracy import box_patch, load_bunny, plane_distances, surface_distances, table4
+from aerotwin.recon.gltf import ENU_TO_GLTF, read_glb, write_glb
+from aerotwin.recon.pipeline import DegenerateTile, PipelineParams, degeneracy, process_points, reconstruct
+from aerotwin.recon.tiles import TileStore
+from aerotwin.recon.wlop import cgal_wlop, wlop, wlop_numpy
 
 
 # ---------------------------------------------------------------- normals (Eq. 8)
 
 def test_orientation_agrees_with_sim_ground_truth_on_multi_viewpoint_city_scan():
-    from services.recon.synthetic import city_scan
+    from aerotwin.recon.synthetic import city_scan
 
     scan = city_scan(seed=0, n_viewpoints=8, noise="ideal")
     assert len(np.unique(scan.scan_index)) == 8 and len(scan.points) > 10_000
@@ -94,7 +94,7 @@ def _plane_patches(scan, size=6.0, slab=1.5, min_points=40, purity=0.95):
 
 
 def test_table4_metric_falls_by_at_least_40_percent_on_consumer_gps_scan():
-    from services.recon.synthetic import city_scan
+    from aerotwin.recon.synthetic import city_scan
 
     scan = city_scan(seed=2, n_viewpoints=12, noise="consumer-gps", lidar="vlp16", n_azimuth=300, z_range=(10, 20),
                      city_size=60.0, max_range=40.0, tilt=np.pi / 2)
@@ -128,7 +128,7 @@ def test_chamfer_of_a_surface_to_itself_is_near_zero_and_grows_with_offset():
 
 def test_bunny_mesh_chamfer_below_raw_scans():
     folder = need_data("e_scan_and_reference_surface", "bun.conf").parent
-    from services.recon.fileio import read_mesh
+    from aerotwin.recon.fileio import read_mesh
 
     reference = read_mesh(folder / "bun_zipper.ply")
     raw_all, _ = load_bunny(folder)  # every point of the five scans, as recorded
@@ -165,7 +165,7 @@ def test_degenerate_inputs_are_named_and_planar_roofs_are_not():
 
 
 def test_reconstructor_skips_and_counts_degenerate_tiles():
-    from services.recon.reconstructor import Reconstructor
+    from aerotwin.recon.reconstructor import Reconstructor
 
     rng = np.random.default_rng(0)
     r = Reconstructor(PipelineParams(wlop_radius=1.0, poisson_depth=6), tile_size=20.0, tile_margin=0.0,

@@ -12,8 +12,8 @@ import pytest
 
 from conftest import REPO, bus_argv, client_session, wait_for
 
-from bus_schema import Health, MapPoints, MeshTile, keys
-from services.recon.fileio import origins_from_trajectory, read_cloud, sensor_origins, write_cloud
+from aerotwin.bus_schema import Health, MapPoints, MeshTile, keys
+from aerotwin.recon.fileio import origins_from_trajectory, read_cloud, sensor_origins, write_cloud
 
 GEO = (35.0456, -85.3097, 210.0)
 
@@ -25,8 +25,8 @@ def _roof(rng, n, x0, y0, size=16.0, z=5.0):
 # ---------------------------------------------------------------- file mode
 
 def test_file_mode_ply_to_glb_and_ply(tmp_path):
-    from services.recon.__main__ import main
-    from services.recon.gltf import read_glb
+    from aerotwin.recon.__main__ import main
+    from aerotwin.recon.gltf import read_glb
 
     rng = np.random.default_rng(0)
     pts = np.r_[_roof(rng, 3000, 2, 2), _roof(rng, 3000, 22, 2, z=8.0)]
@@ -103,7 +103,7 @@ def test_service_fills_from_cloud_meshes_tiles_and_survives_bad_input(zenoh_rout
     qbl = s.declare_queryable(keys.map_cloud(fleet), on_cloud)
     pub = s.declare_publisher(keys.map_points(fleet))
     export = tmp_path / "glb"
-    cmd = [sys.executable, "-m", "services.recon", *bus_argv(zenoh_router), "--fleet", fleet, "--instance", "t",
+    cmd = [sys.executable, "-m", "aerotwin.recon", *bus_argv(zenoh_router), "--fleet", fleet, "--instance", "t",
            "--tile-size", "20", "--tile-margin", "2", "--min-new-points", "500", "--rebuild-period-s", "0.5",
            "--wlop-radius", "1.0", "--poisson-depth", "6", "--fill-timeout-s", "5", "--export-dir", str(export)]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -165,7 +165,7 @@ def test_service_fills_from_cloud_meshes_tiles_and_survives_bad_input(zenoh_rout
 def test_accuracy_cli_reports_table4_before_and_after(tmp_path, capsys):
     import json
 
-    from services.recon.accuracy import main
+    from aerotwin.recon.accuracy import main
 
     rng = np.random.default_rng(4)
     clean = _roof(rng, 6000, 0, 0, size=20.0, z=5.0)
@@ -180,14 +180,14 @@ def test_accuracy_cli_reports_table4_before_and_after(tmp_path, capsys):
 
 
 def test_help_of_both_entry_points():
-    for mod in ("services.recon", "services.recon.accuracy"):
+    for mod in ("aerotwin.recon", "aerotwin.recon.accuracy"):
         r = subprocess.run([sys.executable, "-m", mod, "--help"], cwd=REPO, capture_output=True, text=True, timeout=60)
         assert r.returncode == 0 and "usage" in r.stdout
 
 
 def test_file_mode_whole_object_with_automatic_radius(tmp_path):
-    from services.recon.__main__ import main
-    from services.recon.fileio import read_mesh
+    from aerotwin.recon.__main__ import main
+    from aerotwin.recon.fileio import read_mesh
 
     rng = np.random.default_rng(6)
     d = rng.normal(size=(8000, 3))

@@ -14,10 +14,10 @@ from dataclasses import dataclass
 import msgpack
 import numpy as np
 
-from bus_schema import Health, Scan, keys
+from aerotwin.bus_schema import Health, Scan, keys
 from conftest import REPO, bus_argv, client_session, wait_for
-from services.common.config import ServiceConfig, option
-from services.common.runtime import FIFO, LATEST, Node
+from aerotwin.common.config import ServiceConfig, option
+from aerotwin.common.runtime import FIFO, LATEST, Node
 
 
 @dataclass
@@ -106,7 +106,7 @@ def test_sigterm_shuts_down_cleanly_and_runs_closers(zenoh_router, tmp_path):
     code = textwrap.dedent(f"""
         import sys; sys.path.insert(0, {str(REPO)!r}); sys.path.insert(0, {str(REPO / 'tests')!r})
         from test_runtime import DemoConfig
-        from services.common.runtime import Node
+        from aerotwin.common.runtime import Node
         cfg = DemoConfig.from_args({bus_argv(zenoh_router) + ['--instance', 't1']!r}, env={{}})
         with Node("demo", cfg) as node:
             node.on_close(lambda: open({str(out)!r}, "w").write("flushed"))

@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from services.sim.city import (BulletScene, generate_city, load_city, load_geojson, load_mesh, prism,
+from aerotwin.sim.city import (BulletScene, generate_city, load_city, load_geojson, load_mesh, prism,
                                triangulate_polygon)
 
 
@@ -136,7 +136,7 @@ def test_bad_city_files_say_why(tmp_path):
 def test_cli_exports_the_city_mesh(tmp_path):
     import trimesh
 
-    from services.sim.__main__ import main
+    from aerotwin.sim.__main__ import main
 
     out = tmp_path / "c.ply"
     assert main(["--city-seed", "4", "--export-city", str(out)]) == 0
@@ -148,7 +148,7 @@ def test_geojson_city_is_placed_around_the_fleets_geo_zero(tmp_path):
     """The service's --city-file with --geo-zero: footprints land where pymap3d puts them in that frame."""
     import pymap3d
 
-    from services.sim.simulator import make_simulator
+    from aerotwin.sim.simulator import make_simulator
 
     lat0, lon0, h0 = 35.0456, -85.3097, 210.0
     lat, lon, d = lat0 + 3e-4, lon0 - 2e-4, 1e-4

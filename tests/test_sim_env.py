@@ -9,8 +9,8 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import services.sim  # noqa: F401  (registers the id)
-from services.sim import ENV_ID
+import aerotwin.sim  # noqa: F401  (registers the id)
+from aerotwin.sim import ENV_ID
 
 
 @pytest.fixture(params=[False, True], ids=["7-actions", "altitude-lock"])
@@ -111,7 +111,7 @@ def test_same_seed_same_trajectory_and_no_shared_state():
 def test_rewards_come_from_new_points_and_collisions():
     """Reward = Σ R(p) over new points + C_col on a collision: a first scan of a wall pays, a repeat
     hover scan of the same wall pays (almost) nothing, a collision costs C_col."""
-    from services.processor.observation import information_gain
+    from aerotwin.processor.observation import information_gain
 
     e = gym.make(ENV_ID).unwrapped
     e.reset(seed=0)

@@ -6,11 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.sim.city import CityMesh, _MeshBuilder, _ground, _rect, generate_city, prism
-from services.sim.drone import ACTION_DIRECTIONS, DroneParams
-from services.sim.lidar import LidarPattern, preset
-from services.sim.noise import profile
-from services.sim.simulator import Simulator, scan_to_world
+from aerotwin.sim.city import CityMesh, _MeshBuilder, _ground, _rect, generate_city, prism
+from aerotwin.sim.drone import ACTION_DIRECTIONS, DroneParams
+from aerotwin.sim.lidar import LidarPattern, preset
+from aerotwin.sim.noise import profile
+from aerotwin.sim.simulator import Simulator, scan_to_world
 
 WALL_X = 5.0
 

@@ -10,12 +10,12 @@ import time
 import numpy as np
 import pytest
 
-from bus_schema import Cmd, Health, Scan, Telemetry, keys
+from aerotwin.bus_schema import Cmd, Health, Scan, Telemetry, keys
 from conftest import bus_argv, client_session, wait_for
-from services.common.runtime import Node
-from services.sim.config import SimConfig
-from services.sim.node import SimNode
-from services.sim.simulator import make_simulator
+from aerotwin.common.runtime import Node
+from aerotwin.sim.config import SimConfig
+from aerotwin.sim.node import SimNode
+from aerotwin.sim.simulator import make_simulator
 
 
 class Listener:
@@ -184,7 +184,7 @@ def test_episode_cap_starts_a_new_episode(bus):
 
 
 def test_service_process_runs_and_stops_cleanly(zenoh_router):
-    """`python -m services.sim` on the router: its first scan arrives; SIGINT stops it with status 0."""
+    """`python -m aerotwin.sim` on the router: its first scan arrives; SIGINT stops it with status 0."""
     import signal
     import subprocess
     import sys
@@ -194,7 +194,7 @@ def test_service_process_runs_and_stops_cleanly(zenoh_router):
     s = client_session(zenoh_router)
     lis = Listener(s, "f5", "d9")
     time.sleep(0.3)
-    proc = subprocess.Popen([sys.executable, "-m", "services.sim", *bus_argv(zenoh_router), "--fleet", "f5",
+    proc = subprocess.Popen([sys.executable, "-m", "aerotwin.sim", *bus_argv(zenoh_router), "--fleet", "f5",
                              "--drone", "d9", "--lidar", "rplidar-a2", "--noise", "consumer-gps"], cwd=REPO,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
@@ -216,6 +216,6 @@ def test_main_help_is_fast_and_works():
 
     from conftest import REPO
 
-    out = subprocess.run([sys.executable, "-m", "services.sim", "--help"], cwd=REPO, capture_output=True, text=True,
+    out = subprocess.run([sys.executable, "-m", "aerotwin.sim", "--help"], cwd=REPO, capture_output=True, text=True,
                          timeout=60)
     assert out.returncode == 0 and "--city-seed" in out.stdout and "--episode-steps" in out.stdout

@@ -6,10 +6,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from services.sim.city import CityMesh, _MeshBuilder, _ground, _rect, prism
-from services.sim.lidar import preset
-from services.sim.noise import PROFILES, profile
-from services.sim.simulator import Simulator
+from aerotwin.sim.city import CityMesh, _MeshBuilder, _ground, _rect, prism
+from aerotwin.sim.lidar import preset
+from aerotwin.sim.noise import PROFILES, profile
+from aerotwin.sim.simulator import Simulator
 
 
 def wall_sim(noise, seed=0) -> Simulator:
@@ -101,7 +101,7 @@ def test_unknown_profile_names_the_choices():
 
 
 def test_same_seed_same_noise_and_trajectory():
-    from services.sim.city import generate_city
+    from aerotwin.sim.city import generate_city
 
     def run(seed):
         sim = Simulator(generate_city(4), preset("paper"), profile("consumer-gps"), seed=seed)

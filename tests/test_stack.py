@@ -23,7 +23,7 @@ SERVICES = {"sim", "processor", "trainer", "recon", "viewer"}
 
 def plain_session(endpoint: str) -> zenoh.Session:
     """A plain zenoh client, once the launcher's router accepts connections."""
-    from services.launcher import wait_port
+    from aerotwin.launcher import wait_port
 
     host, port = endpoint.split("/")[1].rsplit(":", 1)
     assert wait_port(host, int(port), 30), f"the launcher's router on {endpoint} never came up"
@@ -50,7 +50,7 @@ def stack(tmp_path, request):
     port, http = free_port(), free_port()
     router = f"tcp/127.0.0.1:{port}"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    proc = subprocess.Popen([sys.executable, "-m", "services", "up", "--duration", "150", "--no-browser",
+    proc = subprocess.Popen([sys.executable, "-m", "aerotwin", "up", "--duration", "150", "--no-browser",
                              "--drones", str(drones), "--port", str(http), "--router", router, "--state-dir", str(tmp_path)],
                             cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
@@ -128,7 +128,7 @@ def test_up_exits_nonzero_naming_a_dead_service(stack):
     s.declare_subscriber("aerotwin/health/**", lambda smp: seen.add(msgpack.unpackb(smp.payload.to_bytes())["service"]))
     wait_for(lambda: "processor" in seen or proc.poll() is not None, timeout=30, what="the processor's heartbeat")
     children = psutil.Process(proc.pid).children()
-    victims = [c for c in children if "services.processor" in " ".join(c.cmdline())]
+    victims = [c for c in children if "aerotwin.processor" in " ".join(c.cmdline())]
     assert len(victims) == 1
     victims[0].kill()
     assert proc.wait(30) != 0

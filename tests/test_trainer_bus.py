@@ -12,16 +12,16 @@ import numpy as np
 import pytest
 import torch
 
-from bus_schema import Health, Step, TrainerMetrics, keys, pack
+from aerotwin.bus_schema import Health, Step, TrainerMetrics, keys, pack
 from conftest import REPO, bus_argv, client_session, wait_for
-from services.trainer.toy_env import ToyExploreEnv, ToyLockstepPeer
+from aerotwin.trainer.toy_env import ToyExploreEnv, ToyLockstepPeer
 
 PY = sys.executable
 TOY_BOUNDS = "0,0,0,19,19,2"
 
 
 def _trainer(endpoint: str, *args: str) -> subprocess.Popen:
-    return subprocess.Popen([PY, "-m", "services.trainer", *bus_argv(endpoint), "--no-progress", *args], cwd=REPO,
+    return subprocess.Popen([PY, "-m", "aerotwin.trainer", *bus_argv(endpoint), "--no-progress", *args], cwd=REPO,
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
@@ -90,9 +90,9 @@ def test_short_training_run_over_the_bus_survives_bad_input_and_a_dead_sim(zenoh
 
 
 def test_deploy_flies_a_drone_from_a_checkpoint(zenoh_router, tmp_path):
-    from services.trainer.checkpoint import save_policy
-    from services.trainer.dqn import DQN
-    from services.trainer.params import DQNParams
+    from aerotwin.trainer.checkpoint import save_policy
+    from aerotwin.trainer.dqn import DQN
+    from aerotwin.trainer.params import DQNParams
 
     torch.manual_seed(0)
     save_policy(DQN((16, 8), 4, 7, DQNParams()), tmp_path / "p.pt", {"area_bounds": [0, 0, 0, 19, 19, 2],
@@ -142,19 +142,19 @@ def test_training_against_real_sim_and_processor_nodes(zenoh_router, tmp_path):
     """The whole loop: two lock-step `aerotwin sim` nodes, one `aerotwin processor --training`, the
     trainer over the router; every step the learner stores was published by the processor."""
     pytest.importorskip("pybullet")
-    pytest.importorskip("services.sim.node")
-    pytest.importorskip("services.processor.node")
+    pytest.importorskip("aerotwin.sim.node")
+    pytest.importorskip("aerotwin.processor.node")
     bus = bus_argv(zenoh_router)
-    procs = [subprocess.Popen([PY, "-m", "services.sim", *bus, "--fleet", f"t{i}", "--drone", "d0", "--city-seed",
+    procs = [subprocess.Popen([PY, "-m", "aerotwin.sim", *bus, "--fleet", f"t{i}", "--drone", "d0", "--city-seed",
                                str(10 + i), "--run", "lockstep", "--episode-steps", "40"], cwd=REPO,
                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for i in range(2)]
-    procs.append(subprocess.Popen([PY, "-m", "services.processor", *bus, "--fleet", "t0,t1", "--training",
+    procs.append(subprocess.Popen([PY, "-m", "aerotwin.processor", *bus, "--fleet", "t0,t1", "--training",
                                    "--episode-steps", "40"], cwd=REPO, stdout=subprocess.DEVNULL,
                                   stderr=subprocess.DEVNULL))
     s = client_session(zenoh_router)
     steps = _Collect(s, keys.step("*", "d0"), Step)
     try:
-        out = subprocess.run([PY, "-m", "services.trainer", *bus, "--no-progress", "--fleets", "t0,t1",
+        out = subprocess.run([PY, "-m", "aerotwin.trainer", *bus, "--no-progress", "--fleets", "t0,t1",
                               "--total-steps", "250", "--learning-starts", "100", "--buffer-size", "5000",
                               "--out", str(tmp_path / "run")], cwd=REPO, capture_output=True, text=True, timeout=150)
         assert out.returncode == 0, out.stdout + out.stderr

@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import torch
 
-from services.trainer.checkpoint import atomic_torch_save, load_policy, load_state, save_policy, save_state
-from services.trainer.dqn import DQN, td_target
-from services.trainer.learner import StepInput, make_learner
-from services.trainer.params import DQNParams
-from services.trainer.replay import ReplayBuffer, dequantise, quantise
-from services.trainer.toy_env import ToyExploreEnv
+from aerotwin.trainer.checkpoint import atomic_torch_save, load_policy, load_state, save_policy, save_state
+from aerotwin.trainer.dqn import DQN, td_target
+from aerotwin.trainer.learner import StepInput, make_learner
+from aerotwin.trainer.params import DQNParams
+from aerotwin.trainer.replay import ReplayBuffer, dequantise, quantise
+from aerotwin.trainer.toy_env import ToyExploreEnv
 
 torch.set_num_threads(1)  # small networks on a shared 2-core machine: threads only contend
 
@@ -52,7 +52,7 @@ def test_update_fits_terminal_rewards_and_clips_gradients():
              "done": np.ones(4, np.float32)}
     for _ in range(300):
         dqn.update(batch)
-    from services.trainer.dqn import to_tensors
+    from aerotwin.trainer.dqn import to_tensors
 
     q = dqn.q(*to_tensors(obs)).detach().numpy()
     np.testing.assert_allclose(q[[0, 1, 2, 3], [0, 1, 2, 0]], [1.0, -2.0, 3.0, 1.0], atol=0.05)
@@ -242,8 +242,8 @@ def test_learner_beats_random_walk_on_toy_env():
     """A tiny real run through the vector-env path; oracle: the random walk on the same env."""
     import gymnasium as gym
 
-    from services.trainer.learner import run_vector_env
-    from services.trainer.train import random_walk_rollout
+    from aerotwin.trainer.learner import run_vector_env
+    from aerotwin.trainer.train import random_walk_rollout
 
     p = DQNParams(buffer_size=10000, learning_starts=300, total_steps=2500, target_update_interval=250,
                   learning_rate=5e-4, eps_fraction=0.5)

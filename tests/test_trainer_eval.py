@@ -8,10 +8,10 @@ import json
 import numpy as np
 import pytest
 
-from bus_schema import Step
-from services.trainer.baselines import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
-from services.trainer.evaluate import ci95, coverage, main as eval_main, mesh_samples
-from services.trainer.streams import bus_action, step_to_obs
+from aerotwin.bus_schema import Step
+from aerotwin.trainer.baselines import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
+from aerotwin.trainer.evaluate import ci95, coverage, main as eval_main, mesh_samples
+from aerotwin.trainer.streams import bus_action, step_to_obs
 
 
 def test_mesh_samples_are_area_uniform_and_clipped_to_the_area():
@@ -72,7 +72,7 @@ def test_altitude_lock_actions_map_to_bus_ids():
 def test_bus_observation_equals_the_envs_own():
     gym = pytest.importorskip("gymnasium")
     pytest.importorskip("pybullet")
-    import services.sim  # noqa: F401
+    import aerotwin.sim  # noqa: F401
 
     env = gym.make("aerotwin/DroneLidar-v0", city_seed=3)
     obs, info = env.reset(seed=4)
@@ -90,9 +90,9 @@ def test_bus_observation_equals_the_envs_own():
 def test_eval_cli_prints_json_last(tmp_path, capsys):
     import torch
 
-    from services.trainer.checkpoint import save_policy
-    from services.trainer.dqn import DQN
-    from services.trainer.params import DQNParams
+    from aerotwin.trainer.checkpoint import save_policy
+    from aerotwin.trainer.dqn import DQN
+    from aerotwin.trainer.params import DQNParams
 
     torch.manual_seed(0)
     save_policy(DQN((16, 8), 4, 7, DQNParams()), tmp_path / "p.pt", {})
@@ -112,7 +112,7 @@ def test_committed_checkpoint_loads_small_and_acts():
     import torch
 
     from conftest import REPO
-    from services.trainer.policy import DQNPolicy
+    from aerotwin.trainer.policy import DQNPolicy
 
     path = Path(REPO) / "services/trainer/checkpoints/dqn.pt"
     assert path.stat().st_size <= 5e6
@@ -132,9 +132,9 @@ def test_help_is_fast_to_import():
 
     from conftest import REPO
 
-    out = subprocess.run([sys.executable, "-c", "import sys; import services.trainer.__main__ as m; "
+    out = subprocess.run([sys.executable, "-c", "import sys; import aerotwin.trainer.__main__ as m; "
                           "m.main(['--help'])" ], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert "--deploy" in out.stdout and "--fleets" in out.stdout
-    out = subprocess.run([sys.executable, "-c", "import services.trainer.__main__, services.trainer.evaluate, sys; "
+    out = subprocess.run([sys.executable, "-c", "import aerotwin.trainer.__main__, aerotwin.trainer.evaluate, sys; "
                           "print('torch' in sys.modules)"], cwd=REPO, capture_output=True, text=True, timeout=60)
     assert out.stdout.strip() == "False"  # torch is imported only when something runs

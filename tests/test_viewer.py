@@ -13,11 +13,11 @@ import pytest
 
 from conftest import REPO, bus_argv, client_session, free_port, need_data, wait_for
 
-from bus_schema import Health, MapPoints, MeshTile, SchemaError, Telemetry, TrainerMetrics, keys
-from services.viewer.colors import PALETTE, _RAMP, height_colors
-from services.viewer.geo import reframe
-from services.viewer.tiles import INBOX, DropChunk, PutChunk, TileCloud, tile_index
-from services.viewer.twin import PutMesh, TileVisibility, Twin
+from aerotwin.bus_schema import Health, MapPoints, MeshTile, SchemaError, Telemetry, TrainerMetrics, keys
+from aerotwin.viewer.colors import PALETTE, _RAMP, height_colors
+from aerotwin.viewer.geo import reframe
+from aerotwin.viewer.tiles import INBOX, DropChunk, PutChunk, TileCloud, tile_index
+from aerotwin.viewer.twin import PutMesh, TileVisibility, Twin
 
 GEO = (35.0456, -85.3097, 210.0)
 
@@ -283,7 +283,7 @@ def test_trajectory_samples_by_distance():
 
 
 def test_page_selects_fleets_and_toggles_meshes_on_a_real_viser_server():
-    from services.viewer.scene import ALL_FLEETS, Page
+    from aerotwin.viewer.scene import ALL_FLEETS, Page
 
     page = Page("127.0.0.1", free_port(), 0.25)
     try:
@@ -344,7 +344,7 @@ class ViewerProcess:
     def __init__(self, argv: list[str], log_path):
         self.port = free_port()
         self.log = open(log_path, "wb")
-        self.proc = subprocess.Popen([sys.executable, "-m", "services.viewer", *argv, "--port", str(self.port),
+        self.proc = subprocess.Popen([sys.executable, "-m", "aerotwin.viewer", *argv, "--port", str(self.port),
                                       "--host", "127.0.0.1", "--instance", "test"], cwd=REPO, stdout=self.log,
                                      stderr=subprocess.STDOUT)
         self.url = f"http://127.0.0.1:{self.port}/"
@@ -474,7 +474,7 @@ def test_page_says_when_the_bus_is_unreachable(artifacts_dir):
 def test_page_says_so_when_the_bus_goes_away(artifacts_dir):
     import zenoh
 
-    from services.common.bus import zenoh_config
+    from aerotwin.common.bus import zenoh_config
     from viewer_page import open_page, wait_panel
 
     endpoint = f"tcp/127.0.0.1:{free_port()}"

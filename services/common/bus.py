@@ -7,7 +7,7 @@ from typing import Iterator
 
 import zenoh
 
-from bus_schema import SchemaError
+from aerotwin.bus_schema import SchemaError
 
 
 def zenoh_config(mode: str = "peer", connect: list[str] | tuple = (), listen: list[str] | tuple = (),

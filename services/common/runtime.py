@@ -23,7 +23,7 @@ from typing import Any, Callable, Iterable
 
 import zenoh
 
-from bus_schema import Health, Message, SchemaError, keys
+from aerotwin.bus_schema import Health, Message, SchemaError, keys
 
 from .bus import open_session, query_all
 

@@ -1,7 +1,7 @@
 """Scan-to-map alignment (optional): ICP of each scan against the local map, to correct GNSS (or
 odometry) error where scans overlap — consumer GPS errs by metres while δ_ob is centimetres.
 
-:func:`align_track` walks a recorded :class:`~services.field.importers.Track` in time order. Each scan
+:func:`align_track` walks a recorded :class:`~aerotwin.field.importers.Track` in time order. Each scan
 is placed with its recorded pose and the running correction T (a rigid transform of the world); ICP
 (Open3D's point-to-point registration, KISS-ICP-style: a voxelised local map of the last scans, a
 correspondence cap) against the local map refines T; the scan joins the map at the corrected pose.

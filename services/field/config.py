@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from services.common.config import ServiceConfig, option
+from aerotwin.common.config import ServiceConfig, option
 
 # The sim's default zero (Chattanooga, the paper's site), so a field flight and a sim share a frame by default.
 DEFAULT_GEO_ZERO = [35.0456, -85.3097, 210.0]

@@ -24,7 +24,7 @@ from typing import Iterator
 
 import numpy as np
 
-from bus_schema import Scan, Telemetry, keys
+from aerotwin.bus_schema import Scan, Telemetry, keys
 
 from .geodesy import (geodetic_to_enu, quaternion_to_rotation, rotation_zyx, rpy_from_rotation,
                       utm_grid_rotation, utm_to_geodetic)
@@ -335,7 +335,7 @@ def main(argv: list[str] | None = None) -> int:
                    "(the Intel log's 81.83)")
     p.add_argument("--height", type=float, default=0.0, help="clf: world height of the scan plane, m")
     p.add_argument("--align", action="store_true", help="correct the poses by scan-to-map ICP before writing "
-                   "(see services.field.align)")
+                   "(see aerotwin.field.align)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     zero = [float(v) for v in args.geo_zero.split(",")] if args.geo_zero else None

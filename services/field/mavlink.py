@@ -9,7 +9,7 @@
   touched);
 * GLOBAL_POSITION_INT gives lat/lon/altitude/velocity (NED), ATTITUDE gives roll/pitch/yaw (body
   FRD in NED); both are turned into our frames (ENU world, FLU body) around the geographic zero;
-* the operator's one-time altitude zeroing (:class:`~services.field.geodesy.AltitudeZero`) is done
+* the operator's one-time altitude zeroing (:class:`~aerotwin.field.geodesy.AltitudeZero`) is done
   on the first position with a good fix unless done explicitly before.
 """
 

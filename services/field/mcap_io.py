@@ -18,8 +18,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
-from bus_schema import keys
-from services.common.config import ServiceConfig, option
+from aerotwin.bus_schema import keys
+from aerotwin.common.config import ServiceConfig, option
 
 log = logging.getLogger(__name__)
 
@@ -156,7 +156,7 @@ class ReplayConfig(ServiceConfig):
 
 
 def record_main(argv: list[str] | None = None) -> int:
-    from services.common.runtime import FIFO, Node, setup_logging
+    from aerotwin.common.runtime import FIFO, Node, setup_logging
 
     cfg = RecordConfig.from_args(argv)
     setup_logging(cfg.log_level)
@@ -191,7 +191,7 @@ def replay(cfg: ReplayConfig, node) -> int:
 
 
 def replay_main(argv: list[str] | None = None) -> int:
-    from services.common.runtime import Node, setup_logging
+    from aerotwin.common.runtime import Node, setup_logging
 
     cfg = ReplayConfig.from_args(argv)
     setup_logging(cfg.log_level)

@@ -11,8 +11,8 @@ import threading
 
 import numpy as np
 
-from bus_schema import Scan, Telemetry, keys
-from services.common.runtime import Node
+from aerotwin.bus_schema import Scan, Telemetry, keys
+from aerotwin.common.runtime import Node
 
 from .config import FieldConfig
 from .geodesy import AltitudeZero

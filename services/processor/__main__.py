@@ -7,7 +7,7 @@ def main(argv: list[str] | None = None) -> int:
     from .config import ProcessorConfig
 
     cfg = ProcessorConfig.from_args(argv)
-    from services.common.runtime import setup_logging
+    from aerotwin.common.runtime import setup_logging
 
     from .node import run
 

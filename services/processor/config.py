@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from services.common.config import ServiceConfig, option
+from aerotwin.common.config import ServiceConfig, option
 
 
 @dataclass

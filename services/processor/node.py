@@ -5,8 +5,8 @@ from __future__ import annotations
 import logging
 import threading
 
-from bus_schema import Scan, Telemetry, keys
-from services.common.runtime import FIFO, Node
+from aerotwin.bus_schema import Scan, Telemetry, keys
+from aerotwin.common.runtime import FIFO, Node
 
 from .config import ProcessorConfig
 from .pipeline import Pipeline

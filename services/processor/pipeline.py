@@ -1,9 +1,9 @@
 """The processor's state machine, without a bus: telemetry and scans in, Step and MapPoints out.
 
-Per drone: a Kalman :class:`~services.processor.kalman.PoseTracker`. Per map: an
-:class:`~services.processor.exploration.ExplorationCore` — one per drone for a training fleet
+Per drone: a Kalman :class:`~aerotwin.processor.kalman.PoseTracker`. Per map: an
+:class:`~aerotwin.processor.exploration.ExplorationCore` — one per drone for a training fleet
 (reset with its episode), one shared by all drones of a mapping fleet (persisted in a
-:class:`~services.processor.store.MapStore`, rebuilt from it on start).
+:class:`~aerotwin.processor.store.MapStore`, rebuilt from it on start).
 
 Bad input (DESIGN.md §3.3) raises :class:`BadInput` (a ``SchemaError``: the node runtime logs one
 line and counts it) after counting its kind in :attr:`Pipeline.bad`; nothing accepted is touched.
@@ -20,7 +20,7 @@ from typing import Iterator
 
 import numpy as np
 
-from bus_schema import MapPoints, Scan, SchemaError, Step, Telemetry
+from aerotwin.bus_schema import MapPoints, Scan, SchemaError, Step, Telemetry
 
 from .exploration import ExplorationCore, ExplorationParams
 from .geometry import scan_to_world, sensor_origin

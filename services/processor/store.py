@@ -23,7 +23,7 @@ from typing import Iterator
 
 import numpy as np
 
-from bus_schema import SchemaError, decode_array, pack, unpack
+from aerotwin.bus_schema import SchemaError, decode_array, pack, unpack
 
 log = logging.getLogger(__name__)
 

@@ -157,7 +157,7 @@ def write_las(path: str | Path, points_enu: np.ndarray, geo_zero: tuple | None) 
 
 
 def export_main(argv: list[str] | None = None) -> int:
-    from services.common.config import ServiceConfig, option
+    from aerotwin.common.config import ServiceConfig, option
     from dataclasses import dataclass
 
     @dataclass
@@ -185,8 +185,8 @@ def export_main(argv: list[str] | None = None) -> int:
         org = np.concatenate([r.origins for r in recs] or [np.zeros((0, 3), np.float32)])
         geo = recs[0].geo_zero if recs else None
     else:
-        from bus_schema import MapPoints, keys
-        from services.common.bus import open_session, query_all
+        from aerotwin.bus_schema import MapPoints, keys
+        from aerotwin.common.bus import open_session, query_all
 
         with open_session(cfg) as s:
             chunks = sorted((MapPoints.decode(p) for p in query_all(s, keys.map_cloud(cfg.fleet))), key=lambda c: c.chunk)

@@ -9,8 +9,8 @@ import time
 import numpy as np
 import zenoh
 
-from bus_schema import MapPoints, MeshTile, SchemaError, keys
-from services.common.runtime import FIFO, Node
+from aerotwin.bus_schema import MapPoints, MeshTile, SchemaError, keys
+from aerotwin.common.runtime import FIFO, Node
 
 from .config import ReconConfig
 from .reconstructor import BadPoints, Reconstructor

@@ -1,7 +1,7 @@
 """Multi-viewpoint scans of the sim's procedural city with ground-truth normals, for tests and benches.
 
-The city and the LiDAR pattern are the sim's (``services.sim.city.generate_city``,
-``services.sim.lidar.preset``), the noise its named profiles (``services.sim.noise``). The rays are cast
+The city and the LiDAR pattern are the sim's (``aerotwin.sim.city.generate_city``,
+``aerotwin.sim.lidar.preset``), the noise its named profiles (``aerotwin.sim.noise``). The rays are cast
 with Open3D's ``RaycastingScene`` against the same triangle mesh, because it also returns the hit
 triangle's normal: the city's triangles are counter-clockwise seen from outside, so that normal is the
 ground-truth outward normal of every point.
@@ -74,9 +74,9 @@ def city_scan(seed: int = 0, n_viewpoints: int = 8, lidar: str = "vlp16", noise:
               z_range: tuple[float, float] = (8.0, 45.0), tilt: float = 0.0) -> CityScan:
     """Scans of city ``seed`` from ``n_viewpoints`` free positions, yaw drawn per scan; ``tilt`` is
     the sensor's pitch (rad): π/2 mounts a spinning LiDAR vertically, sweeping ground, roofs and walls."""
-    from services.sim.city import generate_city
-    from services.sim.lidar import preset, rotation_matrix, unit_vectors
-    from services.sim.noise import profile
+    from aerotwin.sim.city import generate_city
+    from aerotwin.sim.lidar import preset, rotation_matrix, unit_vectors
+    from aerotwin.sim.noise import profile
 
     rng = np.random.default_rng(seed) if rng is None else rng
     city = generate_city(seed, size=city_size)

@@ -11,7 +11,7 @@ def _register() -> None:
     except ImportError:  # the bus service runs without gymnasium
         return
     if ENV_ID not in gymnasium.registry:
-        gymnasium.register(id=ENV_ID, entry_point="services.sim.env:DroneLidarEnv")
+        gymnasium.register(id=ENV_ID, entry_point="aerotwin.sim.env:DroneLidarEnv")
 
 
 _register()

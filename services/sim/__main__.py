@@ -4,7 +4,7 @@ from __future__ import annotations
 
 
 def main(argv: list[str] | None = None) -> int:
-    from services.common.runtime import setup_logging
+    from aerotwin.common.runtime import setup_logging
 
     from .config import SimConfig
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from services.common.config import ServiceConfig, option
+from aerotwin.common.config import ServiceConfig, option
 
 # Chattanooga, TN (the paper's site); the field service uses the same default so both share a frame.
 DEFAULT_GEO_ZERO = [35.0456, -85.3097, 210.0]

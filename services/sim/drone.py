@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bus_schema import ACTIONS
+from aerotwin.bus_schema import ACTIONS
 
 from .city import BulletScene
 

@@ -1,7 +1,7 @@
 """``aerotwin/DroneLidar-v0``: the sim in-process plus the processor's exploration core.
 
 One step: fly the action, scan, place the scan in the world with the measured pose, run the
-processor's :class:`~services.processor.exploration.ExplorationCore` (novelty filter, Eq. 1 reward,
+processor's :class:`~aerotwin.processor.exploration.ExplorationCore` (novelty filter, Eq. 1 reward,
 Eqs. 2–7 maps — that code is the processor's; this file only calls it). The observation is the
 paper's state (Section 4.1): the density and closeness maps, and the drone's position (scaled to
 [-1, 1] by the area bounds) with the collision flag.
@@ -18,7 +18,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from services.processor.exploration import ExplorationCore, ExplorationParams
+from aerotwin.processor.exploration import ExplorationCore, ExplorationParams
 
 from .drone import ALTITUDE_LOCK_ACTIONS
 from .simulator import make_simulator

@@ -19,8 +19,8 @@ import logging
 import threading
 import time
 
-from bus_schema import ACTIONS, Cmd, Scan, SchemaError, Telemetry, keys
-from services.common.runtime import FIFO, Node
+from aerotwin.bus_schema import ACTIONS, Cmd, Scan, SchemaError, Telemetry, keys
+from aerotwin.common.runtime import FIFO, Node
 
 from .config import SimConfig
 from .drone import HOVER

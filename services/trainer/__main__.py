@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from services.common.runtime import setup_logging
+from aerotwin.common.runtime import setup_logging
 
 from .config import TrainerConfig
 

@@ -190,7 +190,7 @@ class DQNEvalPolicy:
 
 # ---------------------------------------------------------------- Stable-Baselines3
 
-SB3_CHECKPOINT = "services/trainer/checkpoints/sb3_dqn.zip"
+SB3_CHECKPOINT = str(Path(__file__).resolve().parent / "checkpoints" / "sb3_dqn.zip")
 
 
 class SB3Policy:
@@ -254,13 +254,13 @@ def train_sb3(cfg, total_steps: int, out: str | Path, n_envs: int = 4) -> Path:
 
 
 def sb3_main(argv: list[str] | None = None) -> int:
-    """``python -m services.trainer.baselines --total-steps N --save-policy OUT.zip [trainer flags]``:
+    """``python -m aerotwin.trainer.baselines --total-steps N --save-policy OUT.zip [trainer flags]``:
     train the SB3 peer with the trainer's config (same Table-2 values, schedule, cities)."""
-    from services.common.runtime import setup_logging
+    from aerotwin.common.runtime import setup_logging
 
     from .config import TrainerConfig
 
-    cfg = TrainerConfig.from_args(argv, prog="python -m services.trainer.baselines")
+    cfg = TrainerConfig.from_args(argv, prog="python -m aerotwin.trainer.baselines")
     setup_logging(cfg.log_level)
     train_sb3(cfg, cfg.total_steps, cfg.save_policy or SB3_CHECKPOINT, n_envs=max(1, cfg.envs or 4))
     return 0

@@ -98,7 +98,7 @@ def export_policy(state_path: str | os.PathLike, out: str | os.PathLike, meta: d
 
 
 def main(argv: list[str] | None = None) -> int:
-    """``python -m services.trainer.checkpoint STATE.pt OUT.pt [key=value ...]``: export a policy file."""
+    """``python -m aerotwin.trainer.checkpoint STATE.pt OUT.pt [key=value ...]``: export a policy file."""
     import json
     import sys
 

@@ -8,12 +8,13 @@ buffer 10^6, Polyak update 1 (a hard target copy), discount 0.99. The one deviat
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
-from services.common.config import ServiceConfig, option
+from aerotwin.common.config import ServiceConfig, option
 
 from .params import DQNParams
 
-DEFAULT_CHECKPOINT = "services/trainer/checkpoints/dqn.pt"
+DEFAULT_CHECKPOINT = str(Path(__file__).resolve().parent / "checkpoints" / "dqn.pt")
 
 
 @dataclass

@@ -19,7 +19,7 @@ def make_env(env_id: str, city_seed: int, **kwargs) -> gym.Env:
         from .toy_env import ToyExploreEnv
 
         return ToyExploreEnv(city_seed=city_seed)
-    import services.sim  # noqa: F401  (registers aerotwin/DroneLidar-v0)
+    import aerotwin.sim  # noqa: F401  (registers aerotwin/DroneLidar-v0)
 
     return gym.make(env_id, city_seed=city_seed, **kwargs)
 

@@ -9,8 +9,8 @@ import time
 
 import numpy as np
 
-from bus_schema import ACTION_RESET, Cmd, Step, TrainerMetrics, keys
-from services.common.runtime import FIFO, Node
+from aerotwin.bus_schema import ACTION_RESET, Cmd, Step, TrainerMetrics, keys
+from aerotwin.common.runtime import FIFO, Node
 
 from .streams import SIM_DEFAULT_BOUNDS, StreamTracker, bus_action
 

@@ -1,5 +1,5 @@
 """Lock-step drones over the bus as learner streams: a ``Step`` message → an observation and a
-:class:`~services.trainer.learner.StepInput`, duplicate detection (a lock-step sim re-publishes its
+:class:`~aerotwin.trainer.learner.StepInput`, duplicate detection (a lock-step sim re-publishes its
 latest scan when its cmd is late), and stall detection (a sim that stops answering mid-episode).
 
 No bus here: ``node.py`` feeds decoded messages in and publishes what comes out.
@@ -12,14 +12,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bus_schema import SchemaError, Step
+from aerotwin.bus_schema import SchemaError, Step
 
 from .learner import StepInput
 
 log = logging.getLogger(__name__)
 
 SIM_DEFAULT_BOUNDS = (-60.0, -60.0, 0.0, 60.0, 60.0, 50.0)
-"""The sim's default procedural city (120 m square, 50 m ceiling): services.sim.city.generate_city."""
+"""The sim's default procedural city (120 m square, 50 m ceiling): aerotwin.sim.city.generate_city."""
 
 
 ALTITUDE_LOCK_ACTIONS = (0, 1, 2, 3, 6)

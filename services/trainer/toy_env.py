@@ -102,7 +102,7 @@ class LockstepPeer:
                  republish_s: float = 2.0):
         import threading
 
-        from bus_schema import keys
+        from aerotwin.bus_schema import keys
 
         self.env = env if env is not None else ToyExploreEnv(city_seed=seed)
         self.fleet, self.drone, self.seed, self.republish_s = fleet, drone, seed, republish_s
@@ -117,7 +117,7 @@ class LockstepPeer:
         self.thread.start()
 
     def _publish(self, obs, reward, done, truncated, collision, new_points) -> None:
-        from bus_schema import Step
+        from aerotwin.bus_schema import Step
 
         pos = np.asarray(self.position, dtype=np.float64)
         msg = Step(t=float(self.steps), seq=self.seq, episode=self.episode, step=self.t,
@@ -136,7 +136,7 @@ class LockstepPeer:
         self._publish(obs, 0.0, False, False, False, 0)
 
     def _on_cmd(self, sample) -> None:
-        from bus_schema import Cmd, SchemaError
+        from aerotwin.bus_schema import Cmd, SchemaError
 
         try:
             cmd = Cmd.decode(sample.payload.to_bytes())

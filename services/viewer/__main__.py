@@ -7,7 +7,7 @@ def main(argv: list[str] | None = None) -> int:
     from .config import ViewerConfig
 
     cfg = ViewerConfig.from_args(argv)  # --help exits here, before zenoh or viser are imported
-    from services.common.runtime import setup_logging
+    from aerotwin.common.runtime import setup_logging
 
     setup_logging(cfg.log_level)
     from .node import run

@@ -6,7 +6,7 @@ import ctypes
 import ctypes.util
 import threading
 
-from bus_schema import MapPoints
+from aerotwin.bus_schema import MapPoints
 
 
 class PointBatcher:

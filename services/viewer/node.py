@@ -9,9 +9,9 @@ import time
 
 import numpy as np
 
-from bus_schema import Health, MapPoints, MeshTile, SchemaError, Telemetry, TrainerMetrics, keys
-from services.common.bus import open_session
-from services.common.runtime import FIFO, LATEST, Node
+from aerotwin.bus_schema import Health, MapPoints, MeshTile, SchemaError, Telemetry, TrainerMetrics, keys
+from aerotwin.common.bus import open_session
+from aerotwin.common.runtime import FIFO, LATEST, Node
 
 from .batch import PointBatcher, release_memory
 from .config import ViewerConfig

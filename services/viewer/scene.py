@@ -1,4 +1,4 @@
-"""The page: a viser server whose scene and panel mirror the :class:`~services.viewer.twin.Twin`.
+"""The page: a viser server whose scene and panel mirror the :class:`~aerotwin.viewer.twin.Twin`.
 
 Scene tree (every parent exists before its children, as viser's client requires):
 

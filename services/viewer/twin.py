@@ -12,7 +12,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from bus_schema import Health, MapPoints, MeshTile, SchemaError, Telemetry, TrainerMetrics
+from aerotwin.bus_schema import Health, MapPoints, MeshTile, SchemaError, Telemetry, TrainerMetrics
 
 from .colors import drone_color, drone_colors, height_colors
 from .geo import reframe
