@@ -17,7 +17,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import numpy as np  # noqa: E402
 
-from aerotwin.field.error_model import Sigmas, monte_carlo, paper_eqs, propagate  # noqa: E402
+from aerotwin.core.error_model import Sigmas, monte_carlo, paper_eqs, propagate  # noqa: E402
 
 CASES = [  # profile, θ deg, φ deg, attitude deg, mount deg
     ("consumer-gps", 30.0, 0.0, (0, 0, 0), (0, 0, 0)),

@@ -35,7 +35,7 @@ if str(ROOT) not in sys.path:
 import numpy as np  # noqa: E402
 from scipy.spatial import cKDTree  # noqa: E402
 
-from aerotwin.processor.novelty import NoveltyMap  # noqa: E402
+from aerotwin.core.novelty import NoveltyMap  # noqa: E402
 
 DELTA = 0.1
 C_RANGE = 60.0

@@ -22,7 +22,7 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "tests"))  # test material: support.doubles, support.scenes
 
 import numpy as np  # noqa: E402
 
@@ -45,7 +45,7 @@ def main() -> int:
     from aerotwin.recon.accuracy import point_to_surface
     from aerotwin.recon.pipeline import reconstruct
     from aerotwin.recon.poisson import screened_poisson
-    from aerotwin.recon.synthetic import city_scan
+    from support.scenes import city_scan
     from aerotwin.recon.tiles import TileStore
     from aerotwin.recon.wlop import cgal_wlop, wlop
 

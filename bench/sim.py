@@ -40,8 +40,8 @@ def raw_cast_gc_on(p, client, origins, ends) -> None:
 
 def busy_start(city) -> np.ndarray:
     """The collision-free start (of 40 seeds) where the paper's short-range LiDAR sees the most."""
-    from aerotwin.sim.lidar import preset
-    from aerotwin.sim.noise import profile
+    from aerotwin.core.lidar import preset
+    from aerotwin.core.noise import profile
     from aerotwin.sim.simulator import Simulator
 
     sim = Simulator(city, preset("paper"), profile("ideal"), seed=0)
@@ -53,15 +53,16 @@ def busy_start(city) -> np.ndarray:
 def bench_preset(name: str, repeats: int, city, start: np.ndarray) -> dict:
     import pybullet as p
 
-    from aerotwin.sim.lidar import preset, rotation_matrix
-    from aerotwin.sim.noise import profile
+    from aerotwin.core.frames import rotation_zyx
+    from aerotwin.core.lidar import preset
+    from aerotwin.core.noise import profile
     from aerotwin.sim.simulator import Simulator
 
     sim = Simulator(city, preset(name), profile("ideal"), seed=1)
     sim.reset(start=start)
     lid = sim.lidar
-    r = rotation_matrix(*sim.drone.attitude) @ rotation_matrix(*lid.mount_rpy)
-    origin = sim.drone.position + rotation_matrix(*sim.drone.attitude) @ np.asarray(lid.mount_offset)
+    r = rotation_zyx(sim.drone.attitude) @ rotation_zyx(lid.mount_rpy)
+    origin = sim.drone.position + rotation_zyx(sim.drone.attitude) @ np.asarray(lid.mount_offset)
     ends = origin + (lid.directions() @ r.T) * lid.range_m
     origins = np.broadcast_to(origin, ends.shape)
     t_sim, t_raw, t_raw_gc = [], [], []
@@ -91,7 +92,7 @@ def bench_mesh_vs_bodies(city, start: np.ndarray, repeats: int) -> dict:
     tree, pole; the ground its own body), same triangles, same vlp16 rays, same hits."""
     import pybullet as p
 
-    from aerotwin.sim.lidar import preset
+    from aerotwin.core.lidar import preset
 
     lid = preset("vlp16")
     origin = start + np.asarray(lid.mount_offset)

@@ -3,7 +3,7 @@ publish real Step messages through a zenoh router, trainer in its own process) a
 vectorised envs; learner updates/s against Stable-Baselines3's DQN gradient steps on the same batch
 size; replay bytes per transition.
 
-    .venv/bin/python bench/train.py [--env toy|aerotwin/DroneLidar-v0] [--steps K]
+    .venv/bin/python bench/train.py [--env aerotwin-test/Toy-v0|aerotwin/DroneLidar-v0] [--steps K]
 
 Last line: one JSON object with bus_vs_inprocess_steps_ratio and learner_updates_per_s (and more).
 """
@@ -22,10 +22,15 @@ import time
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
-sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "tests"))  # test material: support.doubles, support.scenes
 
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
+from support import register_toy_env  # noqa: E402
+
+from aerotwin.core.envs import ENV_ID  # noqa: E402
+
+TOY = register_toy_env()
 
 torch.set_num_threads(1)
 
@@ -42,7 +47,7 @@ def _params(total: int):
 def _env(env_id: str, city: int):
     from aerotwin.trainer.envs import make_env
 
-    return make_env(env_id, city) if env_id == "toy" else make_env(env_id, city, lidar="paper", max_steps=150)
+    return make_env(env_id, city) if env_id == TOY else make_env(env_id, city, lidar="paper", max_steps=150)
 
 
 def inprocess(env_id: str, steps: int) -> float:
@@ -71,7 +76,7 @@ def over_bus(env_id: str, steps: int) -> float:
 
     from aerotwin.bus_schema import TrainerMetrics, keys
     from aerotwin.common.bus import zenoh_config
-    from aerotwin.trainer.toy_env import LockstepPeer
+    from support.doubles import LockstepPeer
 
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
@@ -81,7 +86,7 @@ def over_bus(env_id: str, steps: int) -> float:
     sess = zenoh.open(zenoh_config("client", connect=[ep], no_multicast_scouting=True))
     envs = [_env(env_id, i) for i in range(N_ENVS)]
     peers = [LockstepPeer(sess, f"bench{i}", "d0", env=envs[i], seed=i) for i in range(N_ENVS)]
-    if env_id == "toy":
+    if env_id == TOY:
         bounds = "0,0,0,19,19,2"
     else:
         bounds = ",".join(str(float(b)) for b in envs[0].unwrapped.sim.city.bounds)
@@ -132,7 +137,7 @@ def sb3_updates(env_id: str, n: int = 200) -> float | None:
         return None
     import gymnasium as gym
 
-    if env_id == "toy":
+    if env_id == TOY:
         env = gym.wrappers.FlattenObservation(_env(env_id, 0))
         policy = "MlpPolicy"
     else:
@@ -159,9 +164,9 @@ def main() -> int:
         try:
             import aerotwin.sim.env  # noqa: F401
 
-            env_id = "aerotwin/DroneLidar-v0"
+            env_id = ENV_ID
         except Exception:
-            env_id = "toy"
+            env_id = TOY
     import logging
 
     logging.basicConfig(level=logging.WARNING)

@@ -20,6 +20,11 @@ from __future__ import annotations
 import re
 
 ROOT = "aerotwin"
+DEFAULT_FLEET = "city"
+"""The fleet every part uses when none is named: the launcher's mapping fleet, the sims, the field adapter, the
+deployed policy, recon. A fleet is one world and one map."""
+ANY_FLEET = "*"
+"""A fleet selector that matches every fleet (processor and viewer default: serve/show all)."""
 DRONE_TOPICS = ("telemetry", "scan", "cmd", "step")
 
 # A fleet, drone, tile, service or instance name is one key chunk: no '/', no wildcards.

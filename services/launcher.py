@@ -20,6 +20,8 @@ import webbrowser
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from aerotwin.bus_schema import keys
+
 log = logging.getLogger("aerotwin.up")
 
 PACKAGE = Path(__file__).resolve().parent
@@ -54,7 +56,7 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--no-browser", action="store_true", help="do not open the viewer in a browser")
     p.add_argument("--port", type=int, default=8080, help="viewer HTTP port")
     p.add_argument("--router", default="tcp/127.0.0.1:7447", help="endpoint the local zenoh router listens on")
-    p.add_argument("--fleet", default="city", help="the mapping fleet the drones share")
+    p.add_argument("--fleet", default=keys.DEFAULT_FLEET, help="the mapping fleet the drones share")
     p.add_argument("--city-seed", type=int, default=7, help="procedural city seed")
     p.add_argument("--lidar", default="paper", help="LiDAR preset of the sims (the policy was trained with 'paper')")
     p.add_argument("--altitude-lock", action=argparse.BooleanOptionalAction, default=True,

@@ -10,9 +10,7 @@ from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parent.parent
-if str(REPO) not in sys.path:
-    sys.path.insert(0, str(REPO))
+REPO = Path(__file__).resolve().parent.parent  # the checkout (tests import the installed aerotwin package)
 
 ARTIFACTS = Path(os.environ.get("AEROTWIN_ARTIFACTS", REPO / "artifacts"))
 

@@ -12,7 +12,8 @@ import pytest
 from conftest import bus_argv, client_session, wait_for
 from aerotwin.field import rplidar as rp
 from aerotwin.field.emulators import MavlinkEmulator, RPLidarEmulator, circle_trajectory, room_ranges
-from aerotwin.field.geodesy import AltitudeZero, geodetic_to_enu, rotation_zyx
+from aerotwin.core.frames import rotation_zyx
+from aerotwin.field.geodesy import AltitudeZero, geodetic_to_enu
 from aerotwin.field.mavlink import TelemetryTracker, connect, iter_telemetry
 
 ROOM = dict(width=6.0, depth=4.0, cx=0.5, cy=-0.3)

@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from conftest import need_data
+from aerotwin.core.frames import rotation_zyx
 from aerotwin.field import geodesy as g
 
 ZERO = (35.0456, -85.3097, 210.0)
@@ -52,11 +53,11 @@ def test_attitude_ned_to_enu():
     np.testing.assert_allclose(rpy, [0, 0, np.pi / 2], atol=1e-12)
     # nose up 10° (NED pitch +10°) is pitch −10° in ours (a positive rotation about y-left dips the nose)
     rpy = g.attitude_ned_to_enu(np.radians([0.0, 10.0, 90.0]))  # heading east, nose up
-    fwd = g.rotation_zyx(rpy)[:, 0]
+    fwd = rotation_zyx(rpy)[:, 0]
     np.testing.assert_allclose(fwd, [np.cos(np.radians(10)), 0, np.sin(np.radians(10))], atol=1e-12)
     # right wing down (NED roll +) : our left side up → body y (left) points up-ish
     rpy = g.attitude_ned_to_enu(np.radians([20.0, 0.0, 0.0]))
-    assert g.rotation_zyx(rpy)[2, 1] == pytest.approx(np.sin(np.radians(20)))
+    assert rotation_zyx(rpy)[2, 1] == pytest.approx(np.sin(np.radians(20)))
 
 
 def test_altitude_zeroing():
@@ -125,7 +126,7 @@ def test_import_intel_clf(tmp_path):
 
 
 def test_import_boreas_attitude_follows_the_motion():
-    from aerotwin.field.geodesy import rotation_zyx
+    from aerotwin.core.frames import rotation_zyx
     from aerotwin.field.importers import read_boreas
 
     tr = read_boreas(need_data("a_lidar_gnss_sequence", "boreas-2021-08-05-13-34"))
@@ -158,7 +159,7 @@ def test_import_kitti_oxts_packet():
 
 def test_import_av2_georeferenced_and_following_the_motion(tmp_path):
     pytest.importorskip("pyarrow", reason="the av2 importer reads Feather with pyarrow (optional dependency)")
-    from aerotwin.field.geodesy import rotation_zyx
+    from aerotwin.core.frames import rotation_zyx
     from aerotwin.field.importers import read_av2, write_track
 
     tr = read_av2(need_data("a_lidar_gnss_sequence", "av2_log_7fab2350"))

@@ -8,10 +8,10 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from aerotwin.processor.exploration import ExplorationCore, ExplorationParams
-from aerotwin.processor.geometry import rotation_zyx, scan_to_world, sensor_origin
+from aerotwin.core.exploration import ExplorationCore, ExplorationParams
+from aerotwin.core.frames import rotation_zyx, scan_to_world, sensor_origin
 from aerotwin.processor.kalman import KalmanParams, PoseTracker, filter_track
-from aerotwin.processor.observation import (c_max, closeness_map, density_map, information_gain, project)
+from aerotwin.core.observation import (c_max, closeness_map, density_map, information_gain, project)
 
 
 def test_information_gain_matches_the_papers_example():
@@ -109,7 +109,7 @@ def test_scan_to_world_with_mount_offset_and_rotation():
 def _noisy_track(seed: int):
     """A smooth 60 s flight at 200 Hz (ground truth) and its telemetry through the sim's
     consumer-gps white-noise profile."""
-    from aerotwin.sim.noise import profile
+    from aerotwin.core.noise import profile
 
     prof = profile("consumer-gps")
     rng = np.random.default_rng(seed)
@@ -161,7 +161,7 @@ def test_kalman_on_the_sims_own_consumer_gps_telemetry_halves_the_rmse():
     """Ground truth from the sim: its telemetry (consumer-gps white noise) over a random flight, and
     the pose of every scan at its capture time against the sim's true pose."""
     pytest.importorskip("pybullet")
-    from aerotwin.sim.noise import profile
+    from aerotwin.core.noise import profile
     from aerotwin.sim.simulator import make_simulator
 
     prof = profile("consumer-gps")

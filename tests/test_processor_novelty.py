@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from aerotwin.processor.novelty import NoveltyMap
+from aerotwin.core.novelty import NoveltyMap
 
 
 def brute_force(scans, positions, delta, c_range):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from conftest import need_data
 
-from aerotwin.processor.outliers import (mean_neighbour_distance, statistical_outlier_mask,
+from aerotwin.core.outliers import (mean_neighbour_distance, statistical_outlier_mask,
                                          threshold_outlier_mask)
 from aerotwin.processor.tools import clean_main, read_xyz
 

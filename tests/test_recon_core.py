@@ -20,7 +20,7 @@ from aerotwin.recon.wlop import cgal_wlop, wlop, wlop_numpy
 # ---------------------------------------------------------------- normals (Eq. 8)
 
 def test_orientation_agrees_with_sim_ground_truth_on_multi_viewpoint_city_scan():
-    from aerotwin.recon.synthetic import city_scan
+    from support.scenes import city_scan
 
     scan = city_scan(seed=0, n_viewpoints=8, noise="ideal")
     assert len(np.unique(scan.scan_index)) == 8 and len(scan.points) > 10_000
@@ -94,7 +94,7 @@ def _plane_patches(scan, size=6.0, slab=1.5, min_points=40, purity=0.95):
 
 
 def test_table4_metric_falls_by_at_least_40_percent_on_consumer_gps_scan():
-    from aerotwin.recon.synthetic import city_scan
+    from support.scenes import city_scan
 
     scan = city_scan(seed=2, n_viewpoints=12, noise="consumer-gps", lidar="vlp16", n_azimuth=300, z_range=(10, 20),
                      city_size=60.0, max_range=40.0, tilt=np.pi / 2)

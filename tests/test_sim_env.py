@@ -111,7 +111,7 @@ def test_same_seed_same_trajectory_and_no_shared_state():
 def test_rewards_come_from_new_points_and_collisions():
     """Reward = Σ R(p) over new points + C_col on a collision: a first scan of a wall pays, a repeat
     hover scan of the same wall pays (almost) nothing, a collision costs C_col."""
-    from aerotwin.processor.observation import information_gain
+    from aerotwin.core.observation import information_gain
 
     e = gym.make(ENV_ID).unwrapped
     e.reset(seed=0)

@@ -8,9 +8,10 @@ import pytest
 
 from aerotwin.sim.city import CityMesh, _MeshBuilder, _ground, _rect, generate_city, prism
 from aerotwin.sim.drone import ACTION_DIRECTIONS, DroneParams
-from aerotwin.sim.lidar import LidarPattern, preset
-from aerotwin.sim.noise import profile
-from aerotwin.sim.simulator import Simulator, scan_to_world
+from aerotwin.core.lidar import LidarPattern, preset
+from aerotwin.core.noise import profile
+from aerotwin.core.frames import scan_to_world, sensor_origin
+from aerotwin.sim.simulator import Simulator
 
 WALL_X = 5.0
 
@@ -215,10 +216,10 @@ def test_telemetry_samples_the_motion_at_200_hz():
 
 def test_scan_to_world_follows_zyx_convention():
     # Yaw 90°: sensor x points world +y. A point 1 m ahead lands 1 m north of the sensor.
-    w, o = scan_to_world(np.array([[1.0, 0, 0]]), np.zeros(3), np.array([0, 0, np.pi / 2]), np.array([0, 0, 1.0]),
-                         np.zeros(3))
-    np.testing.assert_allclose(o, [0, 0, 1])
+    w = scan_to_world(np.array([[1.0, 0, 0]]), np.zeros(3), np.array([0, 0, np.pi / 2]), np.array([0, 0, 1.0]),
+                      np.zeros(3))
+    np.testing.assert_allclose(sensor_origin(np.zeros(3), np.array([0, 0, np.pi / 2]), [0, 0, 1.0]), [0, 0, 1])
     np.testing.assert_allclose(w[0], [0, 1, 1], atol=1e-6)
     # Pitch +90° about y (nose down in a z-up frame with R = Rz·Ry·Rx): x fwd → -z.
-    w, _ = scan_to_world(np.array([[1.0, 0, 0]]), np.zeros(3), np.array([0, np.pi / 2, 0]), np.zeros(3), np.zeros(3))
+    w = scan_to_world(np.array([[1.0, 0, 0]]), np.zeros(3), np.array([0, np.pi / 2, 0]), np.zeros(3), np.zeros(3))
     np.testing.assert_allclose(w[0], [0, 0, -1], atol=1e-6)

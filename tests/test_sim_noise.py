@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from aerotwin.sim.city import CityMesh, _MeshBuilder, _ground, _rect, prism
-from aerotwin.sim.lidar import preset
-from aerotwin.sim.noise import PROFILES, profile
+from aerotwin.core.lidar import preset
+from aerotwin.core.noise import PROFILES, profile
 from aerotwin.sim.simulator import Simulator
 
 

@@ -14,7 +14,7 @@ import torch
 
 from aerotwin.bus_schema import Health, Step, TrainerMetrics, keys, pack
 from conftest import REPO, bus_argv, client_session, wait_for
-from aerotwin.trainer.toy_env import ToyExploreEnv, ToyLockstepPeer
+from support.doubles import ToyExploreEnv, ToyLockstepPeer
 
 PY = sys.executable
 TOY_BOUNDS = "0,0,0,19,19,2"

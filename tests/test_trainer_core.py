@@ -14,7 +14,7 @@ from aerotwin.trainer.dqn import DQN, td_target
 from aerotwin.trainer.learner import StepInput, make_learner
 from aerotwin.trainer.params import DQNParams
 from aerotwin.trainer.replay import ReplayBuffer, dequantise, quantise
-from aerotwin.trainer.toy_env import ToyExploreEnv
+from support.doubles import ToyExploreEnv
 
 torch.set_num_threads(1)  # small networks on a shared 2-core machine: threads only contend
 

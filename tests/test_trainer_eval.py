@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from aerotwin.bus_schema import Step
+from support import register_toy_env
 from aerotwin.trainer.baselines import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 from aerotwin.trainer.evaluate import ci95, coverage, main as eval_main, mesh_samples
 from aerotwin.trainer.streams import bus_action, step_to_obs
@@ -96,7 +97,7 @@ def test_eval_cli_prints_json_last(tmp_path, capsys):
 
     torch.manual_seed(0)
     save_policy(DQN((16, 8), 4, 7, DQNParams()), tmp_path / "p.pt", {})
-    rc = eval_main(["--env", "toy", "--policy", "random", "--policy", str(tmp_path / "p.pt"), "--city-seeds", "1-3",
+    rc = eval_main(["--env", register_toy_env(), "--policy", "random", "--policy", str(tmp_path / "p.pt"), "--city-seeds", "1-3",
                     "--episodes", "6", "--json"])
     assert rc == 0
     last = capsys.readouterr().out.strip().splitlines()[-1]

@@ -20,7 +20,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .geodesy import rotation_zyx, rpy_from_rotation
+from aerotwin.core.frames import rotation_zyx, rpy_from_rotation
 
 log = logging.getLogger(__name__)
 

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from aerotwin.bus_schema.keys import ANY_FLEET, DEFAULT_FLEET
 from aerotwin.common.config import ServiceConfig, option
+from aerotwin.core.scenario import SCENARIO
 
 # The sim's default zero (Chattanooga, the paper's site), so a field flight and a sim share a frame by default.
-DEFAULT_GEO_ZERO = [35.0456, -85.3097, 210.0]
 
 
 @dataclass
@@ -17,9 +18,9 @@ class FieldConfig(ServiceConfig):
 
     SERVICE = "field"
 
-    fleet: str = option("field", "fleet (one world, one map) the drone flies in; separate sessions share it to share a map")
+    fleet: str = option(DEFAULT_FLEET, "fleet (one world, one map) the drone flies in; separate sessions share it to share a map")
     drone: str = option("d0", "drone name in the keys")
-    geo_zero: list[float] = option(list(DEFAULT_GEO_ZERO),
+    geo_zero: list[float] = option(list(SCENARIO.geo_zero),
                                    "geographic zero lat,lon,h (deg, deg, m WGS84) of the world frame; the same zero puts "
                                    "separate sessions into one map")
     ground_height: float | None = option(None, "true height (m) of the take-off spot for the one-time altitude zeroing; "

@@ -14,6 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from aerotwin.core.frames import rotation_zyx, rpy_from_rotation
+
 # WGS84
 _A = 6378137.0
 _F = 1 / 298.257223563
@@ -96,33 +98,6 @@ def utm_zone_of(lon: float) -> int:
 
 
 # ---------------------------------------------------------------- attitude
-
-def rotation_zyx(rpy) -> np.ndarray:
-    """R = Rz(yaw)·Ry(pitch)·Rx(roll) for (..., 3) roll, pitch, yaw (rad) → (..., 3, 3)."""
-    rpy = np.asarray(rpy, float)
-    r, p, y = rpy[..., 0], rpy[..., 1], rpy[..., 2]
-    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
-    R = np.empty(rpy.shape[:-1] + (3, 3))
-    R[..., 0, 0] = cy * cp
-    R[..., 0, 1] = cy * sp * sr - sy * cr
-    R[..., 0, 2] = cy * sp * cr + sy * sr
-    R[..., 1, 0] = sy * cp
-    R[..., 1, 1] = sy * sp * sr + cy * cr
-    R[..., 1, 2] = sy * sp * cr - cy * sr
-    R[..., 2, 0] = -sp
-    R[..., 2, 1] = cp * sr
-    R[..., 2, 2] = cp * cr
-    return R
-
-
-def rpy_from_rotation(R) -> np.ndarray:
-    """Inverse of :func:`rotation_zyx` (pitch in [-π/2, π/2])."""
-    R = np.asarray(R, float)
-    pitch = np.arcsin(np.clip(-R[..., 2, 0], -1.0, 1.0))
-    roll = np.arctan2(R[..., 2, 1], R[..., 2, 2])
-    yaw = np.arctan2(R[..., 1, 0], R[..., 0, 0])
-    return np.stack([roll, pitch, yaw], axis=-1)
-
 
 # A vector in NED is T·(vector in ENU) and vice versa; FRD body ↔ FLU body flips y and z.
 _NED_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])

@@ -318,7 +318,7 @@ def write_track(track: Track, out: str | Path, fleet: str, drone: str, source: s
 
 
 def main(argv: list[str] | None = None) -> int:
-    from .config import DEFAULT_GEO_ZERO
+    from aerotwin.core.scenario import SCENARIO
 
     p = argparse.ArgumentParser(prog="aerotwin import", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -340,7 +340,7 @@ def main(argv: list[str] | None = None) -> int:
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     zero = [float(v) for v in args.geo_zero.split(",")] if args.geo_zero else None
     if args.kind == "clf":
-        track = read_clf(args.input, args.max_range, args.height, args.first, args.count, zero or DEFAULT_GEO_ZERO)
+        track = read_clf(args.input, args.max_range, args.height, args.first, args.count, zero or list(SCENARIO.geo_zero))
     elif args.kind == "kitti-oxts":
         track = read_kitti_oxts(args.input, zero)
     elif args.kind == "boreas":

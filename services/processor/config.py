@@ -4,7 +4,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from aerotwin.bus_schema.keys import ANY_FLEET, DEFAULT_FLEET
 from aerotwin.common.config import ServiceConfig, option
+from aerotwin.core.params import ExplorationParams
+
+from .kalman import KalmanParams  # noqa: E402
+
+EXPLORATION = ExplorationParams()
+KALMAN = KalmanParams()
 
 
 @dataclass
@@ -13,38 +20,34 @@ class ProcessorConfig(ServiceConfig):
 
     SERVICE = "processor"
 
-    fleet: list[str] = option(["*"], "fleets to serve (repeatable, comma-separated); '*' serves every fleet on the bus")
+    fleet: list[str] = option([ANY_FLEET], "fleets to serve (repeatable, comma-separated); '*' serves every fleet on the bus")
     training: bool = option(False, "the fleets are training fleets: one map per drone, reset every episode, not "
                                    "persisted (otherwise one shared, persisted map per mapping fleet)")
     store: str = option("var/store", "map store directory of mapping fleets ({store}/{fleet}/points.log); '' = none")
     fsync: bool = option(True, "fsync every record before publishing (survives power loss, not just kill -9)")
-    delta_ob: float = option(0.25, "δ_ob, m: minimum spacing of map points (about a consumer LiDAR's range noise)")
-    c_range: float = option(10.0, "C_range, m: useful range, farther points dropped; the paper LiDAR's 10 m, which the "
+    delta_ob: float = option(EXPLORATION.delta_ob, "δ_ob, m: minimum spacing of map points (about a consumer LiDAR's range noise)")
+    c_range: float = option(EXPLORATION.c_range, "C_range, m: useful range, farther points dropped; the paper LiDAR's 10 m, which the "
                                   "DQN is trained with (a deployed policy needs the maps it learned on)")
-    n: int = option(32, "azimuth bins of the observation maps (11.25° each)")
-    m: int = option(16, "Gall–Peters height bins (equal-area cells)")
-    a: float = option(1.0, "Eq. 1's reward per point a (the reward's scale)")
-    xi: float = option(2.0, "Eq. 1's regression factor ξ (the paper's example)")
-    delta_td: float = option(10.0, "Eq. 1's threshold distance δ_td, m (the paper's example)")
-    c_col: float = option(-100.0, "collision penalty C_col (< 0): ~200 new points at 10 m, more than one scan brings")
+    n: int = option(EXPLORATION.n, "azimuth bins of the observation maps (11.25° each)")
+    m: int = option(EXPLORATION.m, "Gall–Peters height bins (equal-area cells)")
+    a: float = option(EXPLORATION.a, "Eq. 1's reward per point a (the reward's scale)")
+    xi: float = option(EXPLORATION.xi, "Eq. 1's regression factor ξ (the paper's example)")
+    delta_td: float = option(EXPLORATION.delta_td, "Eq. 1's threshold distance δ_td, m (the paper's example)")
+    c_col: float = option(EXPLORATION.c_col, "collision penalty C_col (< 0): ~200 new points at 10 m, more than one scan brings")
     episode_steps: int = option(0, "a step with index ≥ this is truncated (set it to the sims' --episode-steps); "
                                    "0 = never (the sims' default: episodes end on collision or a reset cmd)")
     done_on_collision: bool = option(True, "a collision ends the episode (DESIGN.md §4.4)")
-    sigma_xy: float = option(2.1, "telemetry horizontal σ per axis, m (consumer GPS 2.5 m CEP)")
-    sigma_z: float = option(0.5, "telemetry vertical σ, m (barometer)")
-    sigma_v: float = option(0.1, "telemetry velocity σ, m/s (GNSS Doppler)")
-    accel_q: float = option(2.0, "Kalman white-acceleration density, m²/s³ (a small drone's manoeuvres)")
-    jump_m: float = option(25.0, "telemetry farther than this from the filtered track is a glitch, m (≈12σ GPS)")
+    sigma_xy: float = option(KALMAN.sigma_xy, "telemetry horizontal σ per axis, m (consumer GPS 2.5 m CEP)")
+    sigma_z: float = option(KALMAN.sigma_z, "telemetry vertical σ, m (barometer)")
+    sigma_v: float = option(KALMAN.sigma_v, "telemetry velocity σ, m/s (GNSS Doppler)")
+    accel_q: float = option(KALMAN.accel_q, "Kalman white-acceleration density, m²/s³ (a small drone's manoeuvres)")
+    jump_m: float = option(KALMAN.jump_m, "telemetry farther than this from the filtered track is a glitch, m (≈12σ GPS)")
     cloud_chunk: int = option(200_000, "points per map/cloud reply chunk (~4.8 MB messages)")
 
     def exploration(self):
-        from .exploration import ExplorationParams  # numba: imported only when the service runs
-
         return ExplorationParams(delta_ob=self.delta_ob, c_range=self.c_range, n=self.n, m=self.m, a=self.a,
                                  xi=self.xi, delta_td=self.delta_td, c_col=self.c_col)
 
     def kalman(self):
-        from .kalman import KalmanParams
-
         return KalmanParams(sigma_xy=self.sigma_xy, sigma_z=self.sigma_z, sigma_v=self.sigma_v, accel_q=self.accel_q,
                             jump_m=self.jump_m)

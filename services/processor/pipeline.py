@@ -1,7 +1,7 @@
 """The processor's state machine, without a bus: telemetry and scans in, Step and MapPoints out.
 
 Per drone: a Kalman :class:`~aerotwin.processor.kalman.PoseTracker`. Per map: an
-:class:`~aerotwin.processor.exploration.ExplorationCore` — one per drone for a training fleet
+:class:`~aerotwin.core.exploration.ExplorationCore` — one per drone for a training fleet
 (reset with its episode), one shared by all drones of a mapping fleet (persisted in a
 :class:`~aerotwin.processor.store.MapStore`, rebuilt from it on start).
 
@@ -22,8 +22,8 @@ import numpy as np
 
 from aerotwin.bus_schema import MapPoints, Scan, SchemaError, Step, Telemetry
 
-from .exploration import ExplorationCore, ExplorationParams
-from .geometry import scan_to_world, sensor_origin
+from aerotwin.core.exploration import ExplorationCore, ExplorationParams
+from aerotwin.core.frames import scan_to_world, sensor_origin
 from .kalman import KalmanParams, PoseTracker
 from .store import MapStore, store_path
 

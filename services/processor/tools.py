@@ -89,7 +89,7 @@ def clean_main(argv: list[str] | None = None) -> int:
     p.add_argument("--threshold", type=float, default=None, help="fixed Ω, m: the paper's mode (overrides the above)")
     p.add_argument("--neighbours", type=int, default=8, help="ω of the fixed-Ω mode (8: a point's ring on a surface)")
     a = p.parse_args(argv)
-    from .outliers import statistical_outlier_mask, threshold_outlier_mask
+    from aerotwin.core.outliers import statistical_outlier_mask, threshold_outlier_mask
 
     try:
         pts = read_xyz(a.input)

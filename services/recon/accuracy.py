@@ -6,7 +6,7 @@
   Chamfer and Hausdorff distances of the raw points, the WLOP points and the mesh.
 
 ``aerotwin accuracy RAW [...]`` prints both; ``aerotwin accuracy --bunny DIR`` runs the bunny case;
-``aerotwin accuracy --model ...`` hands over to the error-propagation model (``aerotwin.field.error_model``).
+``aerotwin accuracy --model ...`` hands over to the error-propagation model (``aerotwin.core.error_model``).
 """
 
 from __future__ import annotations
@@ -245,7 +245,7 @@ def _parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if "--model" in argv:  # the error-propagation model belongs to the field service
-        from aerotwin.field.error_model import main as model_main
+        from aerotwin.core.error_model import main as model_main
 
         return model_main([a for a in argv if a != "--model"])
     a = _parser().parse_args(argv)

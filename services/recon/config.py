@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from aerotwin.bus_schema.keys import DEFAULT_FLEET
 from aerotwin.common.config import ServiceConfig, option
 
 from .pipeline import PipelineParams
@@ -33,7 +34,7 @@ class ReconConfig(ServiceConfig):
     whole: bool = option(False, "file mode: reconstruct the file as one piece instead of tiles (small objects)")
 
     # -- service
-    fleet: str = option("city", "the mapping fleet whose map is reconstructed (the launcher's default fleet)")
+    fleet: str = option(DEFAULT_FLEET, "the mapping fleet whose map is reconstructed (the launcher's default fleet)")
     tile_size: float = option(20.0, "tile edge in metres: the viewer's point-tile grid (its --tile-size), so a mesh "
                                     "tile hides exactly its own points; one Poisson solve stays ≲1 s")
     tile_margin: float = option(4.0, "points this far outside a tile join its solve, so cropped tiles meet "

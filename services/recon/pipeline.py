@@ -85,11 +85,11 @@ def degeneracy(points: np.ndarray, origins: np.ndarray, min_points: int) -> str 
 def inlier_mask(points: np.ndarray, k: int, std_ratio: float) -> np.ndarray:
     """The processor's statistical outlier filter (DESIGN.md §4.7), used in-process, never copied."""
     try:
-        from aerotwin.processor.outliers import statistical_outlier_mask
+        from aerotwin.core.outliers import statistical_outlier_mask
     except ImportError as e:  # the processor package is absent from this install: say so, keep going
         global _warned_no_outliers
         if not _warned_no_outliers:
-            log.warning("outlier removal skipped: aerotwin.processor.outliers unavailable (%s)", e)
+            log.warning("outlier removal skipped: aerotwin.core.outliers unavailable (%s)", e)
             _warned_no_outliers = True
         return np.ones(len(points), dtype=bool)
     return np.asarray(statistical_outlier_mask(points, mean_k=int(k), std_ratio=float(std_ratio)), dtype=bool)

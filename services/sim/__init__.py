@@ -1,17 +1,9 @@
 """The simulator: a pybullet city, a drone, a LiDAR with the paper's error sources, telemetry, and the
-gymnasium environment ``aerotwin/DroneLidar-v0`` (registered here by entry-point string, so importing
-this package does not import pybullet, torch or the processor)."""
+gymnasium environment ``aerotwin/DroneLidar-v0`` (its id and registration are the core's:
+``aerotwin.core.envs``; importing this package imports no pybullet or torch)."""
 
-ENV_ID = "aerotwin/DroneLidar-v0"
+from aerotwin.core.envs import ENV_ID, register
 
+register()
 
-def _register() -> None:
-    try:
-        import gymnasium
-    except ImportError:  # the bus service runs without gymnasium
-        return
-    if ENV_ID not in gymnasium.registry:
-        gymnasium.register(id=ENV_ID, entry_point="aerotwin.sim.env:DroneLidarEnv")
-
-
-_register()
+__all__ = ["ENV_ID"]

@@ -20,6 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
+from aerotwin.core.scenario import SCENARIO
+
 log = logging.getLogger(__name__)
 
 
@@ -154,8 +156,8 @@ def _ground(b: _MeshBuilder, x0, y0, x1, y1) -> None:
 
 # ---------------------------------------------------------------- procedural city
 
-def generate_city(seed: int, size: float = 120.0, block: float = 30.0, street: float = 10.0,
-                  height_range: tuple[float, float] = (6.0, 40.0), ceiling: float = 50.0, open_fraction: float = 0.15,
+def generate_city(seed: int, size: float = SCENARIO.city_size, block: float = 30.0, street: float = 10.0,
+                  height_range: tuple[float, float] = (6.0, 40.0), ceiling: float = SCENARIO.ceiling, open_fraction: float = 0.15,
                   trees: bool = True, poles: bool = True, ground_margin: float = 150.0) -> CityMesh:
     """A seeded city of ``size`` × ``size`` metres centred on the world origin.
 

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from aerotwin.bus_schema import ACTIONS
+from aerotwin.core.scenario import SCENARIO
 
 from .city import BulletScene
 
@@ -31,8 +32,8 @@ ALTITUDE_LOCK_ACTIONS = (0, 1, 2, 3, HOVER)
 
 @dataclass(frozen=True)
 class DroneParams:
-    c_step: float = 2.0
-    radius: float = 0.5
+    c_step: float = SCENARIO.c_step
+    radius: float = SCENARIO.radius
     speed: float = 4.0
     telemetry_hz: float = 200.0
     start_clearance: float = 1.5

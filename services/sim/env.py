@@ -1,7 +1,7 @@
 """``aerotwin/DroneLidar-v0``: the sim in-process plus the processor's exploration core.
 
 One step: fly the action, scan, place the scan in the world with the measured pose, run the
-processor's :class:`~aerotwin.processor.exploration.ExplorationCore` (novelty filter, Eq. 1 reward,
+processor's :class:`~aerotwin.core.exploration.ExplorationCore` (novelty filter, Eq. 1 reward,
 Eqs. 2–7 maps — that code is the processor's; this file only calls it). The observation is the
 paper's state (Section 4.1): the density and closeness maps, and the drone's position (scaled to
 [-1, 1] by the area bounds) with the collision flag.
@@ -18,7 +18,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from aerotwin.processor.exploration import ExplorationCore, ExplorationParams
+from aerotwin.core.exploration import ExplorationCore, ExplorationParams
+from aerotwin.core.scenario import SCENARIO
 
 from .drone import ALTITUDE_LOCK_ACTIONS
 from .simulator import make_simulator
@@ -31,9 +32,9 @@ _PARAM_NAMES = {f.name for f in dataclasses.fields(ExplorationParams)}
 class DroneLidarEnv(gym.Env):
     metadata = {"render_modes": []}
 
-    def __init__(self, city_seed: int = 7, lidar: str = "paper", noise: str = "ideal", altitude_lock: bool = False,
-                 max_steps: int = 150, city_file: str = "", city_size: float = 120.0, c_step: float = 2.0,
-                 radius: float = 0.5, end_on_collision: bool = True, reward_scale: float = 1.0,
+    def __init__(self, city_seed: int = SCENARIO.city_seed, lidar: str = SCENARIO.lidar, noise: str = SCENARIO.noise,
+                 altitude_lock: bool = False, max_steps: int = SCENARIO.max_steps, city_file: str = "",
+                 city_size: float = SCENARIO.city_size, c_step: float = SCENARIO.c_step, radius: float = SCENARIO.radius, end_on_collision: bool = True, reward_scale: float = 1.0,
                  flatten_maps: bool = False, render_mode: str | None = None, **params):
         unknown = set(params) - _PARAM_NAMES
         if unknown:

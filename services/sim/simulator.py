@@ -14,10 +14,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from aerotwin.core.frames import rotate, rotation_zyx, scan_to_world, sensor_origin
+from aerotwin.core.lidar import LidarPattern, unit_vectors
+from aerotwin.core.noise import NoiseProfile
+
 from .city import BulletScene, CityMesh
 from .drone import Drone, DroneParams
-from .lidar import LidarPattern, RayCaster, rotate, rotation_matrix, unit_vectors
-from .noise import NoiseProfile
+from .lidar import RayCaster
 
 
 @dataclass
@@ -48,15 +51,6 @@ class Frame:
     telemetry: Telemetry | None = None  # the samples that lead up to this scan (one at a reset)
 
 
-def scan_to_world(points: np.ndarray, position: np.ndarray, attitude: np.ndarray, mount_offset: np.ndarray,
-                  mount_rpy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """World points p = x + R·(mount_offset + R_mount·s) and the sensor origin x + R·mount_offset."""
-    r = rotation_matrix(*attitude)
-    r_ws = r @ rotation_matrix(*mount_rpy)
-    origin = np.asarray(position, float) + r @ np.asarray(mount_offset, float)
-    return (rotate(np.asarray(points, float).reshape(-1, 3), r_ws) + origin).astype(np.float32), origin
-
-
 class Simulator:
     def __init__(self, city: CityMesh, lidar: LidarPattern, noise: NoiseProfile, drone: DroneParams = DroneParams(),
                  seed: int = 0, altitude_lock: bool = False, ray_threads: int = 1):
@@ -70,7 +64,7 @@ class Simulator:
         self._dirs32 = self._dirs.astype(np.float32)
         self._rays, self._rays_key = self._dirs, b""
         self._mount_offset = np.asarray(lidar.mount_offset, float)
-        self._r_mount = rotation_matrix(*lidar.mount_rpy)
+        self._r_mount = rotation_zyx(lidar.mount_rpy)
         self.episode = 0
         self.step_index = 0
         self.last_frame: Frame | None = None
@@ -108,7 +102,7 @@ class Simulator:
     def scan_points(self) -> np.ndarray:
         """One rotation from the true pose: returns in the sensor frame, (N, 3) float32, misses dropped."""
         lid, noise, rng = self.lidar, self.noise, self.rng
-        r_wb = rotation_matrix(*self.drone.attitude)
+        r_wb = rotation_zyx(self.drone.attitude)
         r_ws = r_wb @ self._r_mount
         origin = self.drone.position + r_wb @ self._mount_offset
         if noise.sigma_theta > 0.0:  # each beam leaves at its own perturbed angle
@@ -139,7 +133,8 @@ class Simulator:
         """The frame's points in the world, placed with the measured pose (or the truth)."""
         pos, att = (frame.truth_pose[:3], frame.truth_pose[3:]) if truth else (frame.measured_position,
                                                                                frame.measured_attitude)
-        return scan_to_world(frame.points, pos, att, self._mount_offset, self.lidar.mount_rpy)
+        return (scan_to_world(frame.points, pos, att, self._mount_offset, self.lidar.mount_rpy),
+                sensor_origin(pos, att, self._mount_offset))
 
     def close(self) -> None:
         self.scene.close()
@@ -153,9 +148,10 @@ def make_simulator(city_seed: int = 7, city_file: str = "", city_size: float = 1
     ``geo_zero`` places GeoJSON footprints (lon/lat) in the fleet's local frame."""
     from pathlib import Path
 
+    from aerotwin.core.lidar import preset
+    from aerotwin.core.noise import profile
+
     from .city import generate_city, load_city
-    from .lidar import preset
-    from .noise import profile
 
     if city_file:
         geo = Path(city_file).suffix.lower() in (".geojson", ".json")

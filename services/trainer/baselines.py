@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+from aerotwin.core.scenario import SCENARIO
+
 log = logging.getLogger(__name__)
 
 # bus_schema.ACTIONS order: +x, -x, +y, -y, +z, -z, hover
@@ -116,7 +118,7 @@ class FrontierExplorer:
 
     name = "frontier"
 
-    def __init__(self, rng: np.random.Generator, altitude: float = 6.0, c_step: float = 2.0, band: float = 2.0):
+    def __init__(self, rng: np.random.Generator, altitude: float = 6.0, c_step: float = SCENARIO.c_step, band: float = 2.0):
         self.rng, self.altitude, self.c_step, self.band = rng, float(altitude), float(c_step), float(band)
 
     def reset(self, env) -> None:

@@ -10,7 +10,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
+from aerotwin.bus_schema.keys import DEFAULT_FLEET
 from aerotwin.common.config import ServiceConfig, option
+from aerotwin.core.scenario import SCENARIO
+from aerotwin.core.envs import ENV_ID
 
 from .params import DQNParams
 
@@ -27,10 +30,10 @@ class TrainerConfig(ServiceConfig):
     fleets: list[str] = option([], "training fleets served over the bus, one lock-step sim each (comma-separated)")
     envs: int = option(0, "train on this many in-process gymnasium environments instead of the bus (0: off)")
     deploy: str | None = option(None, "serve actions from this checkpoint (no learning) to --fleet/--drone")
-    fleet: str = option("demo", "the fleet a deployed policy flies (the launcher's demo fleet)")
+    fleet: str = option(DEFAULT_FLEET, "the fleet a deployed policy flies")
     drone: list[str] = option([], "drones a deployed policy flies (repeatable); empty: every drone of --fleet")
     # -- run length and files
-    total_steps: int = option(60_000, "environment steps of a training run (all sims together): ~30 min on 2 CPU cores")
+    total_steps: int = option(DQNParams.total_steps, "environment steps of a training run (all sims together): ~30 min on 2 CPU cores")
     out: str = option("runs/trainer", "run folder: resumable checkpoint, TensorBoard events, metrics CSV, plots")
     save_policy: str | None = option(None, "also write a small policy-only checkpoint here at the end (e.g. the "
                                            "committed services/trainer/checkpoints/dqn.pt)")
@@ -39,12 +42,12 @@ class TrainerConfig(ServiceConfig):
     seed: int = option(0, "the one seed of the run (logged); torch and numpy are seeded from it once")
     progress: bool = option(True, "show a progress bar (steps/s, episode reward, ε) on stderr")
     # -- environment (in-process and the obs scaling of bus steps)
-    env: str = option("aerotwin/DroneLidar-v0", "gymnasium id of in-process envs ('toy': the stand-in grid env)")
+    env: str = option(ENV_ID, "gymnasium id of in-process envs (any registered env with the same spaces)")
     city_seeds: str = option("0-199", "training city seeds A-B (evaluation uses seeds training never saw: 1000+)")
-    lidar: str = option("paper", "LiDAR preset of in-process envs: the paper's Table 3 sensor, cheap to cast")
-    noise: str = option("ideal", "noise profile of in-process envs: noise-free training, noise is an eval concern")
+    lidar: str = option(SCENARIO.lidar, "LiDAR preset of in-process envs: the paper's Table 3 sensor, cheap to cast")
+    noise: str = option(SCENARIO.noise, "noise profile of in-process envs: noise-free training, noise is an eval concern")
     altitude_lock: bool = option(False, "five actions at a fixed altitude instead of seven")
-    max_steps: int = option(150, "episode length of in-process envs (the sim's default range is 100-200 steps)")
+    max_steps: int = option(SCENARIO.max_steps, "episode length of in-process envs (the sim's default range is 100-200 steps)")
     area_bounds: list[float] = option([], "bus mode: xmin,ymin,zmin,xmax,ymax,zmax to scale Step.position to the "
                                           "env's [-1,1] state; empty: the sim's default city bounds")
     guide: str = option("", "in-process only: 'frontier' = guided exploration, some exploratory actions come from "
@@ -54,29 +57,29 @@ class TrainerConfig(ServiceConfig):
     deploy_epsilon: float = option(0.05, "ε of the written policy when deployed/evaluated (Mnih 2015's evaluation "
                                          "ε): breaks the loops of a deterministic greedy policy")
     # -- DQN (Table 2 and the rest)
-    learning_rate: float = option(1e-4, "Table 2; the committed checkpoint was trained with 5e-4 (a named "
+    learning_rate: float = option(DQNParams.learning_rate, "Table 2; the committed checkpoint was trained with 5e-4 (a named "
                                         "deviation: it learns within the ~30 CPU-minutes budget)")
-    batch_size: int = option(64, "Table 2")
-    buffer_size: int = option(1_000_000, "Table 2; maps are stored as uint8 and each observation once (~1.1 kB/step)")
-    gamma: float = option(0.99, "Table 2 discount factor")
-    tau: float = option(1.0, "Table 2 'Polyak update 1': a hard copy of the online network")
-    target_update_interval: int = option(1_000, "steps between hard target copies (Table 2 gives none; SB3/CleanRL-"
+    batch_size: int = option(DQNParams.batch_size, "Table 2")
+    buffer_size: int = option(DQNParams.buffer_size, "Table 2; maps are stored as uint8 and each observation once (~1.1 kB/step)")
+    gamma: float = option(DQNParams.gamma, "Table 2 discount factor")
+    tau: float = option(DQNParams.tau, "Table 2 'Polyak update 1': a hard copy of the online network")
+    target_update_interval: int = option(DQNParams.target_update_interval, "steps between hard target copies (Table 2 gives none; SB3/CleanRL-"
                                                 "scale value for short runs)")
-    train_freq: int = option(4, "DEVIATION from Table 2's '5 episodes': one gradient step every 4 env steps "
+    train_freq: int = option(DQNParams.train_freq, "DEVIATION from Table 2's '5 episodes': one gradient step every 4 env steps "
                                 "(Mnih 2015) learns within a CPU-minutes budget; 5 episodes = ~750 steps per update")
-    gradient_steps: int = option(1, "gradient steps per update")
-    learning_starts: int = option(1_000, "random steps that fill the buffer before learning (Table 2 gives none)")
-    eps_start: float = option(1.0, "ε at the start of the linear schedule")
-    eps_end: float = option(0.05, "final ε (Mnih 2015 uses 0.1; 0.05 keeps a deployed policy's exploration small)")
-    eps_fraction: float = option(0.3, "fraction of total_steps over which ε decays linearly")
-    huber_delta: float = option(1.0, "Huber loss δ (Mnih 2015's error clipping to [-1, 1])")
-    max_grad_norm: float = option(10.0, "gradient norm clip (SB3's DQN default)")
-    double_dqn: bool = option(False, "double DQN targets (van Hasselt 2016); off keeps the paper's DQN (the committed "
+    gradient_steps: int = option(DQNParams.gradient_steps, "gradient steps per update")
+    learning_starts: int = option(DQNParams.learning_starts, "random steps that fill the buffer before learning (Table 2 gives none)")
+    eps_start: float = option(DQNParams.eps_start, "ε at the start of the linear schedule")
+    eps_end: float = option(DQNParams.eps_end, "final ε (Mnih 2015 uses 0.1; 0.05 keeps a deployed policy's exploration small)")
+    eps_fraction: float = option(DQNParams.eps_fraction, "fraction of total_steps over which ε decays linearly")
+    huber_delta: float = option(DQNParams.huber_delta, "Huber loss δ (Mnih 2015's error clipping to [-1, 1])")
+    max_grad_norm: float = option(DQNParams.max_grad_norm, "gradient norm clip (SB3's DQN default)")
+    double_dqn: bool = option(DQNParams.double_dqn, "double DQN targets (van Hasselt 2016); off keeps the paper's DQN (the committed "
                                      "checkpoint used it: less over-estimation in short runs)")
-    reward_scale: float = option(0.1, "rewards are multiplied by this before learning: O(1-100) rewards to O(0.1-10)"
+    reward_scale: float = option(DQNParams.reward_scale, "rewards are multiplied by this before learning: O(1-100) rewards to O(0.1-10)"
                                       " where the Huber loss is quadratic")
-    channels: list[int] = option([16, 32, 32], "CNN channels (3×3, stride 2 each) over the two maps: ~52k parameters, 11 ms per batch-64 update on one CPU core")
-    hidden: int = option(128, "width of the MLP head")
+    channels: list[int] = option(list(DQNParams.channels), "CNN channels (3×3, stride 2 each) over the two maps: ~52k parameters, 11 ms per batch-64 update on one CPU core")
+    hidden: int = option(DQNParams.hidden, "width of the MLP head")
     device: str = option("cpu", "torch device")
     # -- bus
     queue_size: int = option(1024, "bounded transition queue between the bus and the learner; full = back-pressure, "

@@ -1,6 +1,6 @@
-"""Environment factories for in-process training and evaluation: the real ``aerotwin/DroneLidar-v0``
-(or the ``toy`` stand-in), and a wrapper that moves to a new city every few episodes so that one
-vector env sees many cities."""
+"""Environment factories for in-process training and evaluation: ``aerotwin/DroneLidar-v0`` (or any
+registered gymnasium id with the same spaces, e.g. the tests' stand-in), and a wrapper that moves to a
+new city every few episodes so that one vector env sees many cities."""
 
 from __future__ import annotations
 
@@ -11,16 +11,12 @@ import gymnasium as gym
 
 log = logging.getLogger(__name__)
 
-ENV_ID = "aerotwin/DroneLidar-v0"
+from aerotwin.core.envs import ENV_ID, register
 
 
 def make_env(env_id: str, city_seed: int, **kwargs) -> gym.Env:
-    if env_id == "toy":
-        from .toy_env import ToyExploreEnv
-
-        return ToyExploreEnv(city_seed=city_seed)
-    import aerotwin.sim  # noqa: F401  (registers aerotwin/DroneLidar-v0)
-
+    """``gymnasium.make(env_id, city_seed=...)``; the sim's env is registered by id (no sim import)."""
+    register()
     return gym.make(env_id, city_seed=city_seed, **kwargs)
 
 
@@ -82,7 +78,8 @@ class GuideWrapper(gym.Wrapper):
 
 
 def env_kwargs(cfg) -> dict:
-    if cfg.env == "toy":
+    """The sim env's options from the trainer's config; another env id gets none."""
+    if cfg.env != ENV_ID:
         return {}
     return {"lidar": cfg.lidar, "noise": cfg.noise, "altitude_lock": cfg.altitude_lock, "max_steps": cfg.max_steps}
 

@@ -18,6 +18,8 @@ import time
 
 import numpy as np
 
+from aerotwin.core.envs import ENV_ID
+
 log = logging.getLogger(__name__)
 
 POLICIES = ("dqn", "random", "frontier", "sb3")
@@ -91,7 +93,7 @@ def evaluate(policy_specs: list[str], city_seeds: list[int], episodes: int, env_
             city = city_seeds[k % len(city_seeds)]
             kw = dict(env_kw)
             env_flat = getattr(policy, "flatten_maps", False) or spec.startswith("sb3")
-            if env_flat and env_id != "toy":
+            if env_flat and env_id == ENV_ID:
                 kw["flatten_maps"] = True
             env = make_env(env_id, city, **kw)
             if policy is None:
@@ -112,7 +114,7 @@ def evaluate(policy_specs: list[str], city_seeds: list[int], episodes: int, env_
                     collisions += int(bool(info.get("collision", term)))
                     break
             u = env.unwrapped
-            if env_id != "toy":
+            if env_id == ENV_ID:  # coverage needs the sim's city mesh
                 if city not in sample_cache:
                     v, t = u.city_mesh()
                     sample_cache[city] = mesh_samples(v, t, u.sim.city.bounds, 4.0, np.random.default_rng(city))
@@ -144,7 +146,7 @@ def main(argv: list[str] | None = None) -> int:
                         "CKPT@EPS or dqn@EPS sets the DQN's ε (default: the checkpoint's deploy ε)")
     p.add_argument("--city-seeds", default="1000-1019", help="city seeds A-B (training used 0-199)")
     p.add_argument("--episodes", type=int, default=20, help="episodes per policy (spread over the city seeds)")
-    p.add_argument("--env", default="aerotwin/DroneLidar-v0", help="gymnasium id ('toy': the stand-in env)")
+    p.add_argument("--env", default=ENV_ID, help="gymnasium id (any env with the same spaces)")
     p.add_argument("--lidar", default="paper")
     p.add_argument("--noise", default="ideal")
     p.add_argument("--max-steps", type=int, default=150, help="episode length (the training episodes' length)")
@@ -161,7 +163,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)
     specs = a.policy or ["dqn", "random"]
-    env_kw = {} if a.env == "toy" else {"lidar": a.lidar, "noise": a.noise, "max_steps": a.max_steps,
+    env_kw = {} if a.env != ENV_ID else {"lidar": a.lidar, "noise": a.noise, "max_steps": a.max_steps,
                                         "altitude_lock": a.altitude_lock}
     res = evaluate(specs, parse_seed_range(a.city_seeds), a.episodes, a.env, env_kw, a.seed, a.radius, a.progress)
     width = max(len(s) for s in res)

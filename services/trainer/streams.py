@@ -13,13 +13,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from aerotwin.bus_schema import SchemaError, Step
+from aerotwin.core.scenario import SCENARIO
 
 from .learner import StepInput
 
 log = logging.getLogger(__name__)
 
-SIM_DEFAULT_BOUNDS = (-60.0, -60.0, 0.0, 60.0, 60.0, 50.0)
-"""The sim's default procedural city (120 m square, 50 m ceiling): aerotwin.sim.city.generate_city."""
+SIM_DEFAULT_BOUNDS = SCENARIO.bounds
+"""The default procedural city's flyable box (the core's scenario: 120 m square, 50 m ceiling)."""
 
 
 ALTITUDE_LOCK_ACTIONS = (0, 1, 2, 3, 6)

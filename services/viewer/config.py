@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from aerotwin.bus_schema.keys import ANY_FLEET, DEFAULT_FLEET
 from aerotwin.common.config import ServiceConfig, option
 
 
@@ -13,7 +14,7 @@ class ViewerConfig(ServiceConfig):
 
     SERVICE = "viewer"
 
-    fleet: list[str] = option(["*"], "fleets to show (repeatable or comma-separated); '*' shows every fleet on "
+    fleet: list[str] = option([ANY_FLEET], "fleets to show (repeatable or comma-separated); '*' shows every fleet on "
                                      "the bus, selectable in the page")
     port: int = option(8080, "HTTP port of the page: 8080 is viser's own default and what `aerotwin up` opens")
     host: str = option("0.0.0.0", "interface the page listens on: all, so a laptop on the drone's network can watch")

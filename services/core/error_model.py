@@ -11,7 +11,7 @@ angles as in the sim), σ_d (range).
 
 * :func:`propagate` — first-order per-point propagation Σ_p = J · diag(σ²) · Jᵀ with the analytic
   Jacobian J = ∂p/∂(x, y, z, roll, pitch, yaw, θ, φ, d); σ_tx, σ_ty, σ_tz = √diag Σ_p.
-* :func:`monte_carlo` — the check: the sim's own noise model (``aerotwin.sim.noise``) draws
+* :func:`monte_carlo` — the check: the sim's own noise model (``aerotwin.core.noise``) draws
   measured poses, beam errors and ranges; the processor's own ``scan_to_world`` places the point;
   the spread of the placed points is measured.
 * :func:`paper_eqs` — the paper's Eqs. 13–17, a scalar approximation for a horizontal scan plane,
@@ -30,7 +30,7 @@ from dataclasses import asdict, dataclass, fields
 
 import numpy as np
 
-from .geodesy import rotation_zyx
+from .frames import rotation_zyx
 
 SOURCES = ("x", "y", "z", "roll", "pitch", "yaw", "theta", "phi", "d")
 
@@ -53,7 +53,7 @@ class Sigmas:
 
     @classmethod
     def from_profile(cls, name: str) -> "Sigmas":
-        from aerotwin.sim.noise import profile
+        from aerotwin.core.noise import profile
 
         p = profile(name)
         return cls(p.sigma_x, p.sigma_y, p.sigma_z, p.sigma_roll, p.sigma_pitch, p.sigma_yaw, p.sigma_theta, p.sigma_d)
@@ -126,8 +126,8 @@ def monte_carlo(profile_name: str, d: float, theta: float, phi: float = 0.0, n: 
     noise profile draws the measured pose, the beam's pointing error and the measured range; the
     LiDAR reports the range along the nominal beam; the processor's ``scan_to_world`` places it
     with the measured pose. Independent of :func:`propagate` (no Jacobian, no shared code path)."""
-    from aerotwin.processor.geometry import scan_to_world
-    from aerotwin.sim.noise import profile
+    from aerotwin.core.frames import scan_to_world
+    from aerotwin.core.noise import profile
 
     rng = rng if rng is not None else np.random.default_rng(0)
     prof = profile(profile_name, **overrides)

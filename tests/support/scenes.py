@@ -1,7 +1,7 @@
 """Multi-viewpoint scans of the sim's procedural city with ground-truth normals, for tests and benches.
 
 The city and the LiDAR pattern are the sim's (``aerotwin.sim.city.generate_city``,
-``aerotwin.sim.lidar.preset``), the noise its named profiles (``aerotwin.sim.noise``). The rays are cast
+``aerotwin.sim.lidar.preset``), the noise its named profiles (``aerotwin.core.noise``). The rays are cast
 with Open3D's ``RaycastingScene`` against the same triangle mesh, because it also returns the hit
 triangle's normal: the city's triangles are counter-clockwise seen from outside, so that normal is the
 ground-truth outward normal of every point.
@@ -75,8 +75,9 @@ def city_scan(seed: int = 0, n_viewpoints: int = 8, lidar: str = "vlp16", noise:
     """Scans of city ``seed`` from ``n_viewpoints`` free positions, yaw drawn per scan; ``tilt`` is
     the sensor's pitch (rad): π/2 mounts a spinning LiDAR vertically, sweeping ground, roofs and walls."""
     from aerotwin.sim.city import generate_city
-    from aerotwin.sim.lidar import preset, rotation_matrix, unit_vectors
-    from aerotwin.sim.noise import profile
+    from aerotwin.core.frames import rotation_zyx
+    from aerotwin.core.lidar import preset, unit_vectors
+    from aerotwin.core.noise import profile
 
     rng = np.random.default_rng(seed) if rng is None else rng
     city = generate_city(seed, size=city_size)
@@ -89,14 +90,14 @@ def city_scan(seed: int = 0, n_viewpoints: int = 8, lidar: str = "vlp16", noise:
     P, O, TP, TN, S = [], [], [], [], []
     for s, x in enumerate(viewpoints):
         rpy = np.array([0.0, float(tilt), rng.uniform(-np.pi, np.pi)])
-        R = rotation_matrix(*rpy)
+        R = rotation_zyx(rpy)
         az, el = prof.beam_angles(rng, az0, el0)
         true_dirs = unit_vectors(az, el) @ R.T
         t, n = _cast(scene, x[None], true_dirs)
         hit = np.isfinite(t) & (t <= pattern.range_m) & (t >= pattern.min_range_m)
         d = prof.measure_range(rng, t[hit])
         x_meas = prof.measure_position(rng, x)
-        R_meas = rotation_matrix(*prof.measure_attitude(rng, rpy))
+        R_meas = rotation_zyx(prof.measure_attitude(rng, rpy))
         nominal = unit_vectors(az0[hit], el0[hit])  # the encoder reports the nominal angles
         P.append(x_meas + (d[:, None] * nominal) @ R_meas.T)
         O.append(np.broadcast_to(x_meas, (hit.sum(), 3)))

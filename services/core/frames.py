@@ -1,0 +1,61 @@
+"""Frames: the one rotation convention and scan → world (DESIGN.md §2).
+
+Attitudes are (roll, pitch, yaw) in radians applied Z·Y·X: R = Rz(yaw) · Ry(pitch) · Rx(roll), body frame
+x forward, y left, z up, world frame local ENU. A sensor-frame point s lands at
+
+    p = x + R_body · (mount_offset + R_mount · s)
+
+and the sensor origin is x + R_body · mount_offset. The sim's LiDAR, the processor's scan placement, the
+gym environment and the field adapters all use these functions, so the convention is written once.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def rotation_zyx(rpy) -> np.ndarray:
+    """R = Rz(yaw) · Ry(pitch) · Rx(roll) for (..., 3) roll, pitch, yaw (rad) → (..., 3, 3) float64."""
+    rpy = np.asarray(rpy, np.float64)
+    r, p, y = rpy[..., 0], rpy[..., 1], rpy[..., 2]
+    cr, sr, cp, sp, cy, sy = np.cos(r), np.sin(r), np.cos(p), np.sin(p), np.cos(y), np.sin(y)
+    R = np.empty(rpy.shape[:-1] + (3, 3))
+    R[..., 0, 0] = cy * cp
+    R[..., 0, 1] = cy * sp * sr - sy * cr
+    R[..., 0, 2] = cy * sp * cr + sy * sr
+    R[..., 1, 0] = sy * cp
+    R[..., 1, 1] = sy * sp * sr + cy * cr
+    R[..., 1, 2] = sy * sp * cr - cy * sr
+    R[..., 2, 0] = -sp
+    R[..., 2, 1] = cp * sr
+    R[..., 2, 2] = cp * cr
+    return R
+
+
+def rpy_from_rotation(R) -> np.ndarray:
+    """Inverse of :func:`rotation_zyx` (pitch in [-π/2, π/2]): (..., 3, 3) → (..., 3)."""
+    R = np.asarray(R, np.float64)
+    pitch = np.arcsin(np.clip(-R[..., 2, 0], -1.0, 1.0))
+    roll = np.arctan2(R[..., 2, 1], R[..., 2, 2])
+    yaw = np.arctan2(R[..., 1, 0], R[..., 0, 0])
+    return np.stack([roll, pitch, yaw], axis=-1)
+
+
+def rotate(v: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Rows of v (N, 3) rotated by r (3, 3), i.e. v @ r.T, column by column (numpy's matmul with an
+    inner dimension of 3 is several times slower for large N)."""
+    return v[:, 0:1] * r[:, 0] + v[:, 1:2] * r[:, 1] + v[:, 2:3] * r[:, 2]
+
+
+def sensor_origin(position, attitude, mount_offset=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """World position of the sensor: x + R_body · mount_offset, (3,) float64."""
+    return np.asarray(position, np.float64).reshape(3) + rotation_zyx(attitude) @ np.asarray(mount_offset, np.float64)
+
+
+def scan_to_world(points, position, attitude, mount_offset=(0.0, 0.0, 0.0),
+                  mount_rpy=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """Sensor-frame points (N, 3) → world ENU (N, 3) float32, computed in float64."""
+    s = np.asarray(points, np.float64).reshape(-1, 3)
+    rb = rotation_zyx(attitude)
+    t = sensor_origin(position, attitude, mount_offset)
+    return (rotate(s, rb @ rotation_zyx(mount_rpy)) + t).astype(np.float32)
