@@ -3,9 +3,9 @@
 # not cross container networks, so it is off everywhere (AEROTWIN_NO_MULTICAST_SCOUTING in the image).
 name: aerotwin
 
+# Each service has its own image, built from the one Dockerfile with its extra (EXTRA): a sim image carries no
+# torch, a viewer image no open3d.
 x-service: &service
-  image: aerotwin:0.1.0
-  build: .
   restart: unless-stopped
   depends_on: [router]
 
@@ -18,6 +18,8 @@ services:
 
   sim:
     <<: *service
+    image: aerotwin-sim:0.1.0
+    build: {context: ., args: {EXTRA: sim}}
     command: ["sim", "--run", "lockstep"]
     environment:
       AEROTWIN_CONNECT: tcp/router:7447
@@ -29,6 +31,8 @@ services:
 
   processor:
     <<: *service
+    image: aerotwin-processor:0.1.0
+    build: {context: ., args: {EXTRA: processor}}
     command: ["processor"]
     environment:
       AEROTWIN_CONNECT: tcp/router:7447
@@ -38,6 +42,8 @@ services:
 
   trainer:
     <<: *service
+    image: aerotwin-trainer:0.1.0
+    build: {context: ., args: {EXTRA: trainer}}
     command: ["trainer", "--deploy", "/app/services/trainer/checkpoints/dqn.pt"]
     environment:
       AEROTWIN_CONNECT: tcp/router:7447
@@ -47,6 +53,8 @@ services:
 
   recon:
     <<: *service
+    image: aerotwin-recon:0.1.0
+    build: {context: ., args: {EXTRA: recon}}
     command: ["recon"]
     environment:
       AEROTWIN_CONNECT: tcp/router:7447
@@ -54,6 +62,8 @@ services:
 
   viewer:
     <<: *service
+    image: aerotwin-viewer:0.1.0
+    build: {context: ., args: {EXTRA: viewer}}
     command: ["viewer", "--port", "8080"]
     environment:
       AEROTWIN_CONNECT: tcp/router:7447

@@ -29,6 +29,36 @@ COMMANDS: dict[str, tuple[str, str]] = {
 }
 
 
+# name -> (the extra a command needs, modules that extra brings): checked before the command is imported, so a
+# base install (a drone: contract, runtime, router, field adapters, recording) says in one line what to add.
+# Commands not listed run on the base install.
+EXTRAS: dict[str, tuple[str, tuple[str, ...]]] = {
+    "up": ("all", ("pybullet", "torch", "viser", "open3d", "filterpy", "numba")),
+    "sim": ("sim", ("pybullet", "gymnasium", "numba")),
+    "processor": ("processor", ("numba", "filterpy", "laspy")),
+    "trainer": ("trainer", ("torch", "gymnasium", "pybullet")),
+    "recon": ("recon", ("open3d", "CGAL", "pygltflib", "numba")),
+    "viewer": ("viewer", ("viser",)),
+    "clean": ("processor", ("open3d", "scipy")),
+    "export": ("processor", ("laspy",)),
+    "eval": ("trainer", ("torch", "gymnasium", "pybullet")),
+    "import": ("field", ("scipy",)),
+    "accuracy": ("recon", ("open3d", "scipy")),
+}
+
+
+def missing_extra(name: str) -> str | None:
+    """One line naming the extra to install if a module of ``name``'s extra is absent, else None."""
+    import importlib.util
+
+    extra, modules = EXTRAS.get(name, ("", ()))
+    absent = [m for m in modules if importlib.util.find_spec(m) is None]
+    if not absent:
+        return None
+    return (f"aerotwin {name}: needs the '{extra}' extra (missing: {', '.join(absent)}); "
+            f"install it with: pip install 'aerotwin[{extra}]'")
+
+
 def usage() -> str:
     width = max(map(len, COMMANDS))
     lines = ["usage: aerotwin COMMAND [options]   (aerotwin COMMAND --help for its options)", "", "commands:"]
@@ -50,6 +80,10 @@ def main(argv: list[str] | None = None) -> int:
     name, rest = argv[0], argv[1:]
     if name not in COMMANDS:
         print(f"aerotwin: unknown command {name!r}\n\n{usage()}", file=sys.stderr)
+        return 2
+    need = missing_extra(name)
+    if need:
+        print(need, file=sys.stderr)
         return 2
     try:
         fn = resolve(name)

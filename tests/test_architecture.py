@@ -182,3 +182,47 @@ def test_every_top_level_name_in_the_wheel_starts_with_aerotwin(wheel):
 def test_the_wheel_carries_the_committed_checkpoint(wheel):
     with zipfile.ZipFile(wheel) as z:
         assert "aerotwin/trainer/checkpoints/dqn.pt" in z.namelist()
+
+
+def test_a_field_install_carries_no_heavy_parts_and_runs_from_anywhere(wheel, tmp_path):
+    """``pip install "<wheel>[field]"`` in a fresh venv: no torch, open3d, pybullet or cgal; the drone's commands
+    answer --help from any directory, and a service command says in one line which extra it needs."""
+    venv = tmp_path / "venv"
+    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
+    py = venv / "bin" / "python"
+    r = subprocess.run([str(py), "-m", "pip", "install", "-q", "--disable-pip-version-check", f"{wheel}[field]"],
+                       capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    listed = subprocess.run([str(py), "-m", "pip", "list", "--format=freeze"], capture_output=True, text=True,
+                            check=True).stdout.lower()
+    names = {ln.split("==")[0] for ln in listed.splitlines()}
+    assert not names & {"torch", "open3d", "pybullet", "cgal", "tensorboard", "viser"}, sorted(names)
+    exe = venv / "bin" / "aerotwin"
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    for cmd in (["field", "--help"], ["router", "--help"], ["record", "--help"]):
+        r = subprocess.run([str(exe), *cmd], cwd=elsewhere, capture_output=True, text=True, timeout=120)
+        assert r.returncode == 0 and "usage" in r.stdout.lower(), (cmd, r.stdout[-500:], r.stderr[-1500:])
+    r = subprocess.run([str(exe), "trainer", "--help"], cwd=elsewhere, capture_output=True, text=True, timeout=60)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 2 and len(lines) == 1 and "pip install 'aerotwin[trainer]'" in lines[0], r.stderr
+
+
+def test_no_import_cycles_between_modules_of_a_service():
+    """Module-level or lazy, an import that leads back to the importer is a cycle (trainer baselines <-> envs was one)."""
+    graph: dict[str, set[str]] = {}
+    for f in PKG.rglob("*.py"):
+        mod = _module_package(f) + ("" if f.stem == "__init__" else "." + f.stem)
+        graph[mod] = {n for _, n in _imports(f, _module_package(f)) if n.startswith("aerotwin.")}
+    cycles = []
+    for start in graph:
+        stack, seen = [(start, [start])], set()
+        while stack:
+            node, path = stack.pop()
+            for nxt in graph.get(node, ()):
+                if nxt == start and len(path) > 1:
+                    cycles.append(" -> ".join(path + [start]))
+                elif nxt not in seen and nxt in graph:
+                    seen.add(nxt)
+                    stack.append((nxt, path + [nxt]))
+    assert not cycles, "\n".join(sorted(set(cycles)))

@@ -72,4 +72,7 @@ def test_ports_and_volumes_are_consistent():
     for svc in SERVICES.values():
         for v in svc.get("volumes", []):
             assert v.split(":")[0] in declared
-    assert all(s.get("image") == SERVICES["sim"]["image"] for s in SERVICES.values())
+    for name, svc in SERVICES.items():  # one image per service, built with its own extra
+        if "build" in svc:
+            assert svc["image"].startswith(f"aerotwin-{name}:"), (name, svc["image"])
+            assert svc["build"]["args"]["EXTRA"] in {name, "all"}, name

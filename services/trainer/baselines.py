@@ -4,7 +4,7 @@
 - :class:`FrontierExplorer` — classical frontier-based exploration (Yamauchi 1997, "A frontier-based
   approach for autonomous exploration") on a 2-D occupancy grid at the flight altitude, built from
   the same scans the DQN's maps come from.
-- Stable-Baselines3's DQN on the same gymnasium env (:func:`train_sb3`, :class:`SB3Policy`).
+- Stable-Baselines3's DQN on the same gymnasium env (:class:`SB3Policy`; trained by :mod:`.sb3`).
 
 A policy here has ``reset(env)`` at the start of an episode and ``act(obs, env, info) -> int``.
 """
@@ -213,60 +213,3 @@ class SB3Policy:
     def act(self, obs, env=None, info=None) -> int:
         a, _ = self.model.predict(obs, deterministic=True)
         return int(a)
-
-
-def train_sb3(cfg, total_steps: int, out: str | Path, n_envs: int = 4) -> Path:
-    """SB3 DQN with the same Table-2 settings, schedule and training cities as ours (same env steps)."""
-    import torch
-    from stable_baselines3 import DQN
-    from stable_baselines3.common.vec_env import DummyVecEnv
-
-    from .config import parse_seed_range
-    from .envs import CityCycler, env_kwargs, make_env
-
-    torch.set_num_threads(1)
-    seeds = parse_seed_range(cfg.city_seeds)
-    kw = dict(env_kwargs(cfg), flatten_maps=True)
-    import gymnasium as gym
-
-    def one(i: int):  # the same reward scaling as ours (the Huber loss sees the same numbers)
-        env = CityCycler(lambda s: make_env(cfg.env, s, **kw), seeds, 5, offset=i * max(1, len(seeds) // n_envs))
-        return gym.wrappers.TransformReward(env, lambda r: r * cfg.reward_scale)
-
-    venv = DummyVecEnv([lambda i=i: one(i) for i in range(n_envs)])
-    model = DQN("MultiInputPolicy", venv, learning_rate=cfg.learning_rate, buffer_size=min(cfg.buffer_size, total_steps),
-                learning_starts=cfg.learning_starts, batch_size=cfg.batch_size, tau=cfg.tau, gamma=cfg.gamma,
-                train_freq=max(1, cfg.train_freq // n_envs),  # SB3 counts vector steps: same updates per env step
-                gradient_steps=cfg.gradient_steps,
-                target_update_interval=cfg.target_update_interval,  # SB3 divides this by n_envs itself
-                exploration_fraction=cfg.eps_fraction, exploration_initial_eps=cfg.eps_start,
-                exploration_final_eps=cfg.eps_end, max_grad_norm=cfg.max_grad_norm, seed=cfg.seed, device="cpu",
-                verbose=0)
-    out = Path(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    from stable_baselines3.common.callbacks import CheckpointCallback
-
-    every = CheckpointCallback(save_freq=max(1, 20_000 // n_envs), save_path=str(out.parent / "sb3_partial"),
-                               name_prefix=out.stem)  # a stopped run still leaves a model
-    model.learn(total_timesteps=total_steps, progress_bar=False, callback=every)
-    model.save(str(out))
-    venv.close()
-    log.info("SB3 DQN: %d steps, saved to %s", total_steps, out)
-    return out.with_suffix(".zip") if out.suffix != ".zip" else out
-
-
-def sb3_main(argv: list[str] | None = None) -> int:
-    """``python -m aerotwin.trainer.baselines --total-steps N --save-policy OUT.zip [trainer flags]``:
-    train the SB3 peer with the trainer's config (same Table-2 values, schedule, cities)."""
-    from aerotwin.common.runtime import setup_logging
-
-    from .config import TrainerConfig
-
-    cfg = TrainerConfig.from_args(argv, prog="python -m aerotwin.trainer.baselines")
-    setup_logging(cfg.log_level)
-    train_sb3(cfg, cfg.total_steps, cfg.save_policy or SB3_CHECKPOINT, n_envs=max(1, cfg.envs or 4))
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(sb3_main())
