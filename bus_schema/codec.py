@@ -12,7 +12,11 @@ from typing import Any
 import msgpack
 import numpy as np
 
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
+"""The version this build writes. 2: telemetry is a block of K samples (arrays over K)."""
+READABLE_VERSIONS = (1, 2)
+"""The versions this build reads: a version 1 single-sample telemetry is read as a block of one; the
+other kinds did not change."""
 
 # The dtypes that may travel on the bus: little-endian floats, ints and bytes.
 WIRE_DTYPES = frozenset({"<f4", "<f8", "<i4", "<u4", "<i8", "<u8", "|u1", "|i1", "<u2", "<i2"})
@@ -28,7 +32,9 @@ def encode_array(a: np.ndarray) -> dict[str, Any]:
     a = np.ascontiguousarray(a, dtype=dt)
     if a.dtype.str not in WIRE_DTYPES:
         raise SchemaError(f"array dtype {a.dtype.str} cannot travel on the bus")
-    return {"dtype": a.dtype.str, "shape": list(a.shape), "data": a.tobytes()}
+    # zero-copy: msgpack packs the array's own buffer as bin (a memoryview, no tobytes() copy)
+    data = memoryview(a).cast("B") if a.size else b""
+    return {"dtype": a.dtype.str, "shape": list(a.shape), "data": data}
 
 
 def decode_array(obj: Any, name: str = "array") -> np.ndarray:
@@ -69,7 +75,7 @@ def pack(obj: dict[str, Any]) -> bytes:
 def unpack(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
     """msgpack bytes to a map with string keys; arrays stay as array maps (see :func:`decode_array`)."""
     try:
-        obj = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True, use_list=True)
+        obj = msgpack.unpackb(payload, raw=False, strict_map_key=True, use_list=True)
     except Exception as e:  # msgpack raises several unrelated types (ExtraData, ValueError, ...)
         raise SchemaError(f"payload: not valid msgpack ({type(e).__name__}: {e})"[:300]) from None
     if not isinstance(obj, dict):

@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import inspect
 
+from .codec import READABLE_VERSIONS, SCHEMA_VERSION
 from .messages import MESSAGE_TYPES, Spec
 
 _WIRE = {"float": "float64", "int": "int", "bool": "bool", "str": "str", "geo": "[float64 ×3]",
@@ -20,14 +22,17 @@ def _type(spec: Spec) -> str:
 def tables() -> str:
     out = []
     for kind, cls in MESSAGE_TYPES.items():
-        out.append(f"### `{kind}` — {cls.__name__}\n\n{(cls.__doc__ or '').strip()}\n")
+        out.append(f"### `{kind}` — {cls.__name__}\n\n{inspect.cleandoc(cls.__doc__ or '')}\n")
         out.append("| field | type | unit | frame | required | meaning |")
         out.append("|---|---|---|---|---|---|")
-        out.append("| `v` | int | | | yes | schema version (1) |")
+        out.append(f"| `v` | int | | | yes | schema version ({SCHEMA_VERSION}; versions "
+                   f"{', '.join(map(str, READABLE_VERSIONS))} are read) |")
         out.append(f"| `kind` | str | | | yes | `\"{kind}\"` |")
         for f in dataclasses.fields(cls):
             spec: Spec = f.metadata["spec"]
-            required = "no" if (spec.optional or f.default is not dataclasses.MISSING
+            # a default of None on a required spec is a constructor convenience only (Telemetry.times)
+            has_default = f.default is not dataclasses.MISSING and not (f.default is None and not spec.optional)
+            required = "no" if (spec.optional or has_default
                                 or f.default_factory is not dataclasses.MISSING) else "yes"
             out.append(f"| `{f.name}` | {_type(spec)} | {spec.unit} | {spec.frame} | {required} | {spec.doc} |")
         out.append("")

@@ -5,6 +5,14 @@ Every message is a frozen dataclass. ``msg.encode()`` gives the msgpack bytes;
 finiteness) and raises :class:`SchemaError` naming the field and the reason. Decoded arrays are
 read-only views of the payload; copy them before writing.
 
+Messages are immutable values, so each is encoded at most once: ``encode()`` keeps its bytes, and a
+decoded message keeps the payload it came from (a relay re-publishes it without re-encoding). Arrays
+travel zero-copy into msgpack (a memoryview of the numpy buffer, no ``tobytes()``).
+
+Schema version 2 (this build writes it) made telemetry a block of K samples (arrays over K). Version 1
+payloads are still read: single-sample telemetry becomes a block of one, every other kind is unchanged
+(:data:`~aerotwin.bus_schema.codec.READABLE_VERSIONS`).
+
 Each field's metadata (type, unit, frame, shape) is the source of ``bus_schema/README.md``'s
 tables (``python -m aerotwin.bus_schema.doc`` prints them).
 """
@@ -18,7 +26,7 @@ from typing import Any, ClassVar
 
 import numpy as np
 
-from .codec import SCHEMA_VERSION, SchemaError, decode_array, encode_array, pack, unpack
+from .codec import READABLE_VERSIONS, SCHEMA_VERSION, SchemaError, decode_array, encode_array, pack, unpack
 
 ACTIONS = ("+x", "-x", "+y", "-y", "+z", "-z", "hover")
 """Discrete actions 0..6 (DESIGN.md §4.4): ±x, ±y, ±z by C_step in the world frame, and hover."""
@@ -117,19 +125,30 @@ class Message:
         return out
 
     def encode(self) -> bytes:
-        return pack(self.to_wire())
+        """The msgpack bytes, computed once per message (a decoded message returns its payload)."""
+        wire = self.__dict__.get("_payload")
+        if wire is None:
+            wire = pack(self.to_wire())
+            object.__setattr__(self, "_payload", wire)
+        return wire
 
     # -- decoding
     @classmethod
     def decode(cls, payload: bytes | bytearray | memoryview) -> "Message":
-        return cls.from_wire(unpack(payload))
+        payload = payload if isinstance(payload, bytes) else bytes(payload)
+        obj = unpack(payload)
+        msg = cls.from_wire(obj)
+        if obj.get("v") == SCHEMA_VERSION:  # an older version re-encodes as the current one
+            object.__setattr__(msg, "_payload", payload)
+        return msg
 
     @classmethod
     def from_wire(cls, obj: dict[str, Any]) -> "Message":
         kind = cls.KIND
         v = obj.get("v")
-        if v != SCHEMA_VERSION or isinstance(v, bool):
-            raise SchemaError(f"{kind}.v: schema version {v!r}, this build reads {SCHEMA_VERSION}")
+        if isinstance(v, bool) or v not in READABLE_VERSIONS:
+            raise SchemaError(f"{kind}.v: schema version {v!r}, this build reads versions "
+                              f"{', '.join(map(str, READABLE_VERSIONS))} (writes {SCHEMA_VERSION})")
         if obj.get("kind") != kind:
             raise SchemaError(f"{kind}.kind: got {obj.get('kind')!r}, expected {kind!r}")
         values: dict[str, Any] = {}
@@ -221,16 +240,70 @@ def _shape_str(shape: tuple) -> str:
 
 @dataclass(frozen=True, eq=False, kw_only=True)
 class Telemetry(Message):
-    """Drone state as measured (noisy), ~200 Hz, on ``aerotwin/{fleet}/drone/{drone}/telemetry``."""
+    """A block of K ≥ 1 consecutive telemetry samples of one drone (as measured, noisy) on
+    ``aerotwin/{fleet}/drone/{drone}/telemetry``: the fields are arrays over the K samples, ``times``
+    strictly increasing and ``t`` = ``times[-1]`` (the newest sample). The sim sends one block per
+    step (the samples of its motion), the field adapter one per ``--telemetry-block-s`` (~20 Hz), so
+    the bus carries tens of messages per second at a 200 Hz sensor rate.
+
+    A block is validated whole: non-increasing times, arrays of different lengths, NaN or infinite
+    values, or another schema version reject the whole block (DESIGN.md §3.3). Version 1 payloads (one
+    sample: ``position`` [3], no ``times``) are read as a block of one. Constructing with one sample's
+    arrays ([3], ``times`` omitted) gives a block of one at ``t``, too."""
 
     KIND: ClassVar[str] = "telemetry"
-    position: np.ndarray = A("measured position (GNSS x/y, barometer z)", "<f8", (3,), "m", "world ENU")
-    attitude: np.ndarray = A("measured roll, pitch, yaw (applied Z·Y·X)", "<f8", (3,), "rad", "world ENU")
-    velocity: np.ndarray = A("measured velocity", "<f8", (3,), "m/s", "world ENU")
-    fix: int = I("GNSS fix quality: 0 none, 1 GPS, 2 DGPS/SBAS, 4 RTK fixed, 5 RTK float (NMEA GGA codes)", default=1)
+    times: np.ndarray = A("sample times, strictly increasing; the last equals t", "<f8", ("K",), "s",
+                          default=None)
+    position: np.ndarray = A("measured positions (GNSS x/y, barometer z)", "<f8", ("K", 3), "m", "world ENU")
+    attitude: np.ndarray = A("measured roll, pitch, yaw (applied Z·Y·X)", "<f8", ("K", 3), "rad", "world ENU")
+    velocity: np.ndarray = A("measured velocities", "<f8", ("K", 3), "m/s", "world ENU")
+    fix: int = I("GNSS fix quality of the block: 0 none, 1 GPS, 2 DGPS/SBAS, 4 RTK fixed, 5 RTK float (NMEA GGA "
+                 "codes)", default=1)
     geo_zero: tuple = GEO()
-    eval_truth_position: np.ndarray | None = A("EVALUATION ONLY (sim): ground-truth position; never used by processing",
-                                               "<f8", (3,), "m", "world ENU", optional=True)
+    eval_truth_position: np.ndarray | None = A("EVALUATION ONLY (sim): ground-truth positions; never used by "
+                                               "processing", "<f8", ("K", 3), "m", "world ENU", optional=True)
+
+    def __post_init__(self) -> None:
+        if self.times is None:  # one sample at t
+            object.__setattr__(self, "times", np.array([self.t], dtype=np.float64))
+        for name in ("position", "attitude", "velocity", "eval_truth_position"):
+            a = getattr(self, name)
+            if a is not None and np.ndim(a) == 1:
+                object.__setattr__(self, name, np.asarray(a, dtype=np.float64).reshape(1, -1))
+
+    def __len__(self) -> int:
+        return len(self.times)
+
+    @classmethod
+    def from_wire(cls, obj: dict[str, Any]) -> "Telemetry":
+        if obj.get("v") == 1 and not isinstance(obj.get("v"), bool) and "times" not in obj:
+            obj = _telemetry_v1_as_block(obj)
+        elif "times" not in obj or obj["times"] is None:
+            raise SchemaError("telemetry.times: missing (a version 2 telemetry block carries its sample times)")
+        msg = super().from_wire(obj)
+        ts = msg.times
+        if len(ts) == 0:
+            raise SchemaError("telemetry.times: an empty block")
+        if len(ts) > 1 and not bool(np.all(ts[1:] > ts[:-1])):
+            k = int(np.argmin(ts[1:] > ts[:-1])) + 1
+            raise SchemaError(f"telemetry.times: not strictly increasing (sample {k}: {ts[k]!r} after {ts[k - 1]!r})")
+        if msg.t != ts[-1]:
+            raise SchemaError(f"telemetry.t: {msg.t!r} is not the newest sample time {ts[-1]!r}")
+        return msg
+
+
+def _telemetry_v1_as_block(obj: dict[str, Any]) -> dict[str, Any]:
+    """A version 1 single-sample telemetry map as a version 2 block of one (the same bytes, one more dim)."""
+    out = dict(obj)
+    for name in ("position", "attitude", "velocity", "eval_truth_position"):
+        a = out.get(name)
+        if isinstance(a, dict) and isinstance(a.get("shape"), list) and len(a["shape"]) == 1:
+            out[name] = {**a, "shape": [1, *a["shape"]]}
+    t = out.get("t")
+    if isinstance(t, (int, float)) and not isinstance(t, bool):
+        out["times"] = {"dtype": "<f8", "shape": [1], "data": np.array([t], "<f8").tobytes()}
+    out["v"] = SCHEMA_VERSION
+    return out
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)

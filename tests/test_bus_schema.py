@@ -12,7 +12,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from aerotwin.bus_schema import MESSAGE_TYPES, SCHEMA_VERSION, Health, Message, SchemaError, Scan, decode_any, keys
+from aerotwin.bus_schema import (MESSAGE_TYPES, SCHEMA_VERSION, Health, Message, SchemaError, Scan, Telemetry, decode_any,
+                                 keys)
 from aerotwin.bus_schema.doc import tables
 from aerotwin.bus_schema.messages import Spec
 
@@ -51,6 +52,8 @@ def value_for(spec: Spec, dims: dict[str, int]) -> st.SearchStrategy:
 
 @st.composite
 def messages(draw, cls: type[Message]):
+    if cls is Telemetry:
+        return draw(telemetry_blocks())
     dims = {"N": draw(st.integers(0, 6)), "V": draw(st.integers(0, 5)), "_free": draw(st.integers(0, 4))}
     kwargs = {}
     for f in dataclasses.fields(cls):
@@ -60,6 +63,26 @@ def messages(draw, cls: type[Message]):
             continue
         kwargs[f.name] = draw(value_for(spec, dims))
     return cls(**kwargs)
+
+
+@st.composite
+def telemetry_blocks(draw, max_k: int = 40):
+    """A valid block: K ≥ 1 samples, strictly increasing times (any start, any positive steps), t = times[-1]."""
+    k = draw(st.integers(1, max_k))
+    t0 = draw(st.floats(-1e6, 2e9))
+    steps = draw(st.lists(st.floats(1e-3, 10.0), min_size=k - 1, max_size=k - 1))
+    times = t0 + np.concatenate([[0.0], np.cumsum(steps)])
+    assert np.all(np.diff(times) > 0)
+    kwargs = {"t": float(times[-1]), "seq": draw(st.integers(0, 2**62)), "times": times}
+    dims = {"K": k}
+    for f in dataclasses.fields(Telemetry):
+        spec: Spec = f.metadata["spec"]
+        if f.name in kwargs or (spec.optional and draw(st.booleans())):
+            continue
+        if f.name == "fix" and draw(st.booleans()):
+            continue
+        kwargs[f.name] = draw(value_for(spec, dims))
+    return Telemetry(**kwargs)
 
 
 @pytest.mark.parametrize("cls", list(MESSAGE_TYPES.values()), ids=list(MESSAGE_TYPES))
@@ -193,3 +216,72 @@ def test_keys_round_trip(fleet, drone):
 def test_readme_documents_every_field():
     readme = (Path(__file__).resolve().parent.parent / "bus_schema" / "README.md").read_text()
     assert tables() in readme, "bus_schema/README.md is stale: regenerate with python -m aerotwin.bus_schema.doc --write"
+
+
+# ---------------------------------------------------------------- telemetry blocks (schema version 2)
+
+@SETTINGS
+@given(telemetry_blocks())
+def test_telemetry_block_round_trips_sample_for_sample(msg):
+    back = Telemetry.decode(msg.encode())
+    assert back == msg and len(back) == len(msg.times)
+    for name in ("times", "position", "attitude", "velocity"):  # bit for bit, every sample
+        np.testing.assert_array_equal(getattr(back, name), getattr(msg, name))
+    plain = msgpack.unpackb(msg.encode())  # an outside client: arrays over K with plain msgpack + numpy
+    k = len(msg.times)
+    assert plain["times"]["shape"] == [k] and plain["position"]["shape"] == [k, 3]
+    np.testing.assert_array_equal(np.frombuffer(plain["position"]["data"], "<f8").reshape(k, 3), msg.position)
+
+
+def test_a_decoded_message_re_encodes_to_its_own_payload():
+    msg = Scan(t=1.0, seq=2, points=np.ones((5, 3), np.float32))
+    payload = msg.encode()
+    assert msg.encode() is payload  # encoded once
+    assert Scan.decode(payload).encode() == payload
+
+
+def v1_telemetry(**over):
+    """Version 1's single-sample telemetry, written by hand as a v1 publisher wrote it."""
+    def arr(x):
+        return {"dtype": "<f8", "shape": [3], "data": np.asarray(x, "<f8").tobytes()}
+    w = {"v": 1, "kind": "telemetry", "t": 4.5, "seq": 9, "position": arr([1, 2, 3]), "attitude": arr([0, 0, 0.5]),
+         "velocity": arr([0.1, 0, 0]), "fix": 4, "geo_zero": [35.0, -85.0, 200.0]}
+    w.update(over)
+    return msgpack.packb(w, use_bin_type=True)
+
+
+def test_version_1_single_sample_telemetry_reads_as_a_block_of_one():
+    msg = Telemetry.decode(v1_telemetry())
+    assert msg.times.tolist() == [4.5] and msg.position.tolist() == [[1.0, 2.0, 3.0]] and msg.fix == 4
+    assert msgpack.unpackb(msg.encode())["v"] == SCHEMA_VERSION  # re-published as the current version
+
+
+def block_wire(k: int = 5, **over):
+    w = Telemetry(t=float(k - 1) * 0.005, seq=0, times=np.arange(k) * 0.005, position=np.zeros((k, 3)),
+                  attitude=np.zeros((k, 3)), velocity=np.zeros((k, 3)), geo_zero=(35.0, -85.0, 200.0)).to_wire()
+    w.update(over)
+    return msgpack.packb(w, use_bin_type=True)
+
+
+def f8(a):
+    a = np.asarray(a, "<f8")
+    return {"dtype": "<f8", "shape": list(a.shape), "data": a.tobytes()}
+
+
+@pytest.mark.parametrize("payload, words", [
+    (block_wire(times=f8([0.0, 0.005, 0.005, 0.01, 0.02]), t=0.02), "telemetry.times: not strictly increasing"),
+    (block_wire(times=f8([0.0, 0.005, 0.004, 0.01, 0.02]), t=0.02), "telemetry.times: not strictly increasing"),
+    (block_wire(position=f8(np.zeros((4, 3)))), "telemetry.position: dimension K=4 disagrees with 5"),
+    (block_wire(velocity=f8(np.zeros((6, 3)))), "telemetry.velocity: dimension K=6"),
+    (block_wire(position=f8([[0, 0, 0]] * 4 + [[0, np.nan, 0]])), "telemetry.position: contains NaN"),
+    (block_wire(v=3), "telemetry.v: schema version 3"),
+    (block_wire(v=0), "telemetry.v: schema version 0"),
+    (block_wire(t=1.0), "telemetry.t: 1.0 is not the newest sample time"),
+    (block_wire(times=None), "telemetry.times: missing"),
+    (v1_telemetry(position={"dtype": "<f8", "shape": [3], "data": np.array([0, np.inf, 0], "<f8").tobytes()}),
+     "telemetry.position: contains NaN or infinite"),
+])
+def test_a_bad_block_is_rejected_whole_with_its_reason(payload, words):
+    with pytest.raises(SchemaError) as e:
+        Telemetry.decode(payload)
+    assert words in str(e.value)
