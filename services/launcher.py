@@ -2,7 +2,9 @@
 
 One zenoh router (a Python session in router mode) and every service as a child process connected
 to it as a client. Prints where the viewer is, watches the heartbeats, stops everything cleanly on
-Ctrl-C or after ``--duration``, and exits non-zero naming the service that died.
+Ctrl-C or after ``--duration``. A child that dies is restarted with exponential backoff (:class:`Supervision`);
+only a crash loop, or any death under ``--no-restart``, stops the stack with a non-zero exit naming it.
+The launcher heartbeats too (``aerotwin/health/launcher/local``, ``values``: ``restarts/{service}/{instance}``).
 """
 
 from __future__ import annotations
@@ -29,17 +31,62 @@ DEFAULT_CHECKPOINT = PACKAGE / "trainer" / "checkpoints" / "dqn.pt"
 
 
 @dataclass
+class Supervision:
+    """How ``aerotwin up`` treats a child that dies: restarted after ``backoff_s`` · 2^(k−1) seconds (k: its
+    deaths in a row, capped at ``backoff_max_s``; a child that stayed up ``stable_s`` starts again at k = 1),
+    unless it died ``loop_deaths`` times within ``loop_window_s`` seconds, a crash loop, which stops the stack.
+    ``restart=False`` is the fail-fast mode: the first death stops the stack."""
+
+    restart: bool = True
+    backoff_s: float = 0.5  # a router or service killed once is back before the clients' 1 s retry period ends
+    backoff_max_s: float = 30.0  # a dependency that stays away (a full disk, a lost device) is retried twice a minute
+    stable_s: float = 30.0  # up this long after a restart: the next death is a new incident, not the same one
+    loop_deaths: int = 5  # the issue's crash loop: 5 deaths within 60 s
+    loop_window_s: float = 60.0
+
+
+@dataclass
 class Child:
     name: str
     argv: list[str]
     log_path: Path
     proc: subprocess.Popen | None = None
     log_file: object = field(default=None, repr=False)
+    restarts: int = 0
+    deaths: list[float] = field(default_factory=list)  # monotonic times of its deaths
+    in_a_row: int = 0  # deaths since it last stayed up ``stable_s``
+    started: float = 0.0
+    due: float | None = None  # when a dead child is started again
+
+    @property
+    def health_key(self) -> str:
+        """``{service}/{instance}`` as the child heartbeats (the launcher's ``restarts/...`` values use it)."""
+        inst = self.argv[self.argv.index("--instance") + 1] if "--instance" in self.argv else "local"
+        return f"{self.name.split('-', 1)[0]}/{inst}"
 
     def start(self, env: dict[str, str]) -> None:
+        if self.log_file is not None:
+            self.log_file.close()
         self.log_file = open(self.log_path, "ab", buffering=0)
         self.proc = subprocess.Popen(self.argv, stdout=self.log_file, stderr=subprocess.STDOUT, env=env,
                                      start_new_session=True)
+        self.started, self.due = time.monotonic(), None
+
+    def exit_status(self) -> str:
+        rc = self.proc.returncode if self.proc is not None else None
+        if rc is not None and rc < 0:
+            try:
+                return f"killed by {signal.Signals(-rc).name}"
+            except ValueError:
+                return f"killed by signal {-rc}"
+        return f"exit code {rc}"
+
+    def died(self, now: float, sup: Supervision) -> bool:
+        """Record a death and schedule the restart; True when it makes a crash loop."""
+        self.in_a_row = 1 if now - self.started >= sup.stable_s else self.in_a_row + 1
+        self.deaths = [t for t in self.deaths if now - t < sup.loop_window_s] + [now]
+        self.due = now + min(sup.backoff_max_s, sup.backoff_s * 2 ** (self.in_a_row - 1))
+        return len(self.deaths) >= sup.loop_deaths
 
     def tail(self, n: int = 15) -> str:
         try:
@@ -64,6 +111,13 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), help="DQN policy the drones fly")
     p.add_argument("--state-dir", default="var", help="map store, logs (relative to the working directory)")
     p.add_argument("--fresh", action="store_true", help="start with an empty map (delete the fleet's store first)")
+    sup = Supervision()
+    p.add_argument("--no-restart", action="store_true",
+                   help="fail fast: the first child that dies stops the stack (non-zero exit naming it)")
+    p.add_argument("--crash-loop", default=f"{sup.loop_deaths}/{sup.loop_window_s:g}", metavar="DEATHS/SECONDS",
+                   help="a child that dies this often stops the stack (non-zero exit naming it)")
+    p.add_argument("--backoff", default=f"{sup.backoff_s:g}/{sup.backoff_max_s:g}", metavar="FIRST/MAX",
+                   help="restart delay in seconds: the first, doubled per death in a row up to the max")
     return p.parse_args(argv)
 
 
@@ -109,7 +163,8 @@ def wait_port(host: str, port: int, timeout: float) -> bool:
 
 
 class HealthWatch:
-    """Listens to every heartbeat on the router; says once when every service has been heard."""
+    """Listens to every heartbeat on the router; says when every service has been heard (again, after a
+    restart); publishes the launcher's own heartbeat (``launcher/local``: the ``restarts`` per child)."""
 
     def __init__(self, router: str, expected: set[str]):
         from aerotwin.bus_schema import Health, SchemaError, keys
@@ -117,7 +172,9 @@ class HealthWatch:
         import zenoh
 
         self.expected, self.seen, self.lock = set(expected), {}, threading.Lock()
-        self.announced = False
+        self.heard: dict[str, float] = {}  # service -> monotonic time of its last heartbeat
+        self.since: float | None = 0.0  # announce once every service was heard after this time
+        self.received, self.seq, self.started = 0, 0, time.monotonic()
 
         def on(sample: zenoh.Sample) -> None:
             try:
@@ -126,24 +183,94 @@ class HealthWatch:
                 return
             with self.lock:
                 self.seen[h.service] = h
+                self.heard[h.service] = time.monotonic()
+                self.received += 1
 
         self.session = zenoh.open(zenoh_config("client", connect=[router], no_multicast_scouting=True))
         self.sub = self.session.declare_subscriber(keys.ALL_HEALTH, on)
+        self.pub = self.session.declare_publisher(keys.health("launcher", "local"))
+
+    def restarted(self) -> None:
+        """A child was restarted: say again when every service heartbeats."""
+        self.since = time.monotonic()
 
     def check(self) -> None:
+        if self.since is None:
+            return
         with self.lock:
-            missing = self.expected - set(self.seen)
-        if not missing and not self.announced:
-            self.announced = True
-            log.info("every service heartbeats: %s", ", ".join(sorted(self.expected)))
+            missing = {s for s in self.expected if self.heard.get(s, -1.0) < self.since}
+        if not missing:
+            log.info("every service heartbeats%s: %s", " again" if self.since else "", ", ".join(sorted(self.expected)))
+            self.since = None
+
+    def beat(self, children: list[Child]) -> None:
+        """The launcher's heartbeat (bus_schema ``health``; its ``values`` are this documented extension):
+        ``restarts`` (all children), ``restarts/{service}/{instance}`` per child, ``running`` children."""
+        from aerotwin.bus_schema import Health
+
+        values = {"restarts": sum(c.restarts for c in children),
+                  "running": sum(c.proc is not None and c.proc.poll() is None for c in children)}
+        values.update({f"restarts/{c.health_key}": c.restarts for c in children})
+        with self.lock:
+            received = self.received
+        msg = Health(t=time.time(), seq=self.seq, service="launcher", instance="local", received=received,
+                     published=self.seq, rejected=0, queue_depth=0, uptime_s=time.monotonic() - self.started,
+                     values=values)
+        self.seq += 1
+        try:
+            self.pub.put(msg.encode())
+        except Exception as e:  # the router is away: the next beat goes out once the session reconnects
+            log.debug("launcher heartbeat not sent: %s", e)
 
     def close(self) -> None:
         self.session.close()
 
 
+def supervision(a: argparse.Namespace) -> Supervision:
+    """The ``--no-restart``, ``--crash-loop`` and ``--backoff`` flags as a :class:`Supervision`."""
+    try:
+        deaths, window = a.crash_loop.split("/")
+        first, most = a.backoff.split("/")
+        sup = Supervision(restart=not a.no_restart, backoff_s=float(first), backoff_max_s=float(most),
+                          loop_deaths=int(deaths), loop_window_s=float(window))
+    except ValueError:
+        raise SystemExit(f"aerotwin up: --crash-loop DEATHS/SECONDS and --backoff FIRST/MAX, not "
+                         f"{a.crash_loop!r} and {a.backoff!r}") from None
+    if sup.loop_deaths < 1 or sup.backoff_s < 0 or sup.backoff_max_s < sup.backoff_s:
+        raise SystemExit("aerotwin up: --crash-loop needs at least 1 death; --backoff needs 0 <= FIRST <= MAX")
+    return sup
+
+
+def supervise(children: list[Child], sup: Supervision, env: dict[str, str], now: float) -> tuple[int, str | None]:
+    """One pass over the children: restart those whose backoff ran out, schedule those that just died.
+    Returns (restarted, why the stack must stop or None)."""
+    restarted = 0
+    for c in children:
+        if c.proc is None or c.proc.poll() is None:
+            continue
+        if c.due is None:  # it just died
+            if not sup.restart:
+                log.error("%s exited (%s); its last lines:\n%s", c.name, c.exit_status(), c.tail())
+                return restarted, f"{c.name} exited ({c.exit_status()})"
+            loop = c.died(now, sup)
+            if loop:
+                log.error("%s exited (%s): %d deaths within %.0f s, a crash loop; its last lines:\n%s", c.name,
+                          c.exit_status(), len(c.deaths), sup.loop_window_s, c.tail())
+                return restarted, f"{c.name} is crash-looping ({len(c.deaths)} deaths within {sup.loop_window_s:.0f} s)"
+            log.error("%s exited (%s); restart %d in %.1f s; its last lines:\n%s", c.name, c.exit_status(),
+                      c.restarts + 1, c.due - now, c.tail())
+        elif now >= c.due:
+            c.start(env)
+            c.restarts += 1
+            restarted += 1
+            log.info("%s restarted (restart %d, pid %d)", c.name, c.restarts, c.proc.pid)
+    return restarted, None
+
+
 def main(argv: list[str] | None = None) -> int:
     a = parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    sup = supervision(a)
     state = Path(a.state_dir)
     logs = state / "logs"
     logs.mkdir(parents=True, exist_ok=True)
@@ -168,29 +295,37 @@ def main(argv: list[str] | None = None) -> int:
         c.start(env)
     watch = HealthWatch(a.router, {"sim", "processor", "trainer", "recon", "viewer"})
     url = f"http://127.0.0.1:{a.port}"
-    log.info("aerotwin is up: %d drones in fleet %r; router %s; logs in %s", a.drones, a.fleet, a.router, logs)
+    log.info("aerotwin is up: %d drones in fleet %r; router %s; logs in %s; %s", a.drones, a.fleet, a.router, logs,
+             f"children restarted after {sup.backoff_s:g} s doubling to {sup.backoff_max_s:g} s, a crash loop "
+             f"({sup.loop_deaths} deaths in {sup.loop_window_s:g} s) stops the stack" if sup.restart
+             else "--no-restart: the first child that dies stops the stack")
     log.info("live twin: %s", url)
     if not a.no_browser:
         threading.Timer(3.0, lambda: webbrowser.open(url)).start()
 
-    rc, end = 0, (time.monotonic() + a.duration) if a.duration else None
+    rc, why, end = 0, None, (time.monotonic() + a.duration) if a.duration else None
+    next_beat = time.monotonic()
     try:
         while not stop.is_set():
-            dead = [c for c in children if c.proc.poll() is not None]
-            if dead:
-                for c in dead:
-                    log.error("%s exited with code %s; its last lines:\n%s", c.name, c.proc.returncode, c.tail())
+            now = time.monotonic()
+            restarted, why = supervise(children, sup, env, now)
+            if why is not None:
                 rc = 1
                 break
+            if restarted:
+                watch.restarted()
             watch.check()
-            if end is not None and time.monotonic() >= end:
+            if now >= next_beat:
+                watch.beat(children)
+                next_beat = now + 1.0
+            if end is not None and now >= end:
                 log.info("--duration %.0fs reached", a.duration)
                 break
-            stop.wait(0.5)
+            stop.wait(0.2)
     finally:
         watch.close()
         _stop_all(children)
-    log.info("stopped%s", "" if rc == 0 else f" (a service died: exit {rc})")
+    log.info("stopped%s", "" if rc == 0 else f": {why} (exit {rc})")
     return rc
 
 

@@ -50,8 +50,10 @@ def stack(tmp_path, request):
     port, http = free_port(), free_port()
     router = f"tcp/127.0.0.1:{port}"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    # --no-restart: these tests want today's fail-fast launcher (tests/test_healing.py covers supervision)
     proc = subprocess.Popen([sys.executable, "-m", "aerotwin", "up", "--duration", "150", "--no-browser",
-                             "--drones", str(drones), "--port", str(http), "--router", router, "--state-dir", str(tmp_path)],
+                             "--no-restart", "--drones", str(drones), "--port", str(http), "--router", router,
+                             "--state-dir", str(tmp_path)],
                             cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     lines: list[str] = []
     threading.Thread(target=lambda: lines.extend(iter(proc.stdout.readline, "")), daemon=True).start()

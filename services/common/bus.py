@@ -10,6 +10,13 @@ import zenoh
 from aerotwin.bus_schema import SchemaError
 
 
+RECONNECT = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
+"""How a session retries a lost endpoint (a killed router, a downed link): every 250 ms, backing off to once a
+second. zenoh's default backs off to 4 s, which alone could use up the 10 s a restarted router gives the stack
+to heartbeat again; a retry a second costs one TCP SYN. Subscriptions, queryables and liveliness come back with
+the session by themselves; what was published meanwhile is not replayed (consumers re-query, see runtime)."""
+
+
 def zenoh_config(mode: str = "peer", connect: list[str] | tuple = (), listen: list[str] | tuple = (),
                  config_file: str | None = None, no_multicast_scouting: bool = False) -> zenoh.Config:
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
@@ -20,6 +27,8 @@ def zenoh_config(mode: str = "peer", connect: list[str] | tuple = (), listen: li
         conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
     if no_multicast_scouting:
         conf.insert_json5("scouting/multicast/enabled", "false")
+    if not config_file:  # a config file keeps its own retry settings
+        conf.insert_json5("connect/retry", json.dumps(RECONNECT))
     return conf
 
 

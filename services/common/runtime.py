@@ -33,6 +33,9 @@ FIFO = "fifo"
 """Keep every message in order; when the queue is full the bus callback blocks (back-pressure)."""
 LATEST = "latest"
 """Keep only the newest message per key; older ones waiting are replaced (viewers, reconstruction)."""
+LINK_WATCH_S = 0.5
+"""How often a node looks at its session's links (to see a lost router come back): a zenoh client retries every
+second at most (bus.RECONNECT), so a re-sync starts at most half a second after the link is back."""
 
 
 def setup_logging(level: str = "INFO") -> None:
@@ -181,11 +184,16 @@ class Node:
         self._closers: list[Callable[[], None]] = []
         self._hb_seq = 0
         self._ready = threading.Event()
+        self._on_reconnect: list[Callable[[], None]] = []
+        self._links: set[str] | None = None  # zids of the routers (and peers) last seen; None: not looked yet
+        self.reconnects = 0
         self._hb_pub = self.session.declare_publisher(keys.health(service, self.instance))
         if install_signals and threading.current_thread() is threading.main_thread():
             for sig in (signal.SIGINT, signal.SIGTERM):
                 signal.signal(sig, lambda *_: self.stop())
         self.every(heartbeat_period, self.heartbeat, name="heartbeat")
+        if getattr(cfg, "mode", "peer") != "router":
+            self.every(LINK_WATCH_S, self._watch_link, name="link-watch")
         log.info("%s/%s up (%s mode)", service, self.instance, getattr(cfg, "mode", "?"))
 
     # -- bus
@@ -239,6 +247,36 @@ class Node:
         except SchemaError as e:
             log.warning("query %s: %s", selector, e)
         return out
+
+    def on_reconnect(self, fn: Callable[[], None]) -> None:
+        """Call ``fn()`` (on the link-watch thread) each time the session has a link again after having none, or
+        (a client) a different router than before (a restarted router): zenoh re-declares subscriptions and
+        queryables by itself, but what was published meanwhile never arrives, so a consumer re-queries it here."""
+        self._on_reconnect.append(fn)
+
+    def _watch_link(self) -> None:
+        info = self.session.info
+        links = {str(z) for z in info.routers_zid()}
+        client = getattr(self.cfg, "mode", "peer") == "client"
+        if not client:
+            links |= {str(z) for z in info.peers_zid()}
+        prev, self._links = self._links, links
+        if prev is None or links == prev:
+            return
+        if prev and not links:
+            log.warning("%s/%s: bus link lost (no router%s); zenoh retries by itself", self.service, self.instance,
+                        "" if client else " or peer")
+        elif links and (not prev or (client and not links & prev)):
+            self.reconnects += 1
+            self.values["reconnects"] = self.reconnects
+            log.info("%s/%s: bus link back (%s %s); re-syncing", self.service, self.instance,
+                     "router" if client else "routers/peers", ", ".join(sorted(z[:8] for z in links)))
+            for fn in list(self._on_reconnect):
+                try:
+                    fn()
+                except Exception:
+                    self.counters.add("errors")
+                    log.exception("re-sync after reconnect failed")
 
     def reject(self, key: str, publisher: str, reason: str) -> None:
         with self.counters.lock:

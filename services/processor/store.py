@@ -9,10 +9,17 @@ with the payload ``{"drone", "t", "episode", "geo_zero", "points" (N×3 <f4), "o
 fsynced when asked) before its points are published, so everything published survives ``kill -9``.
 On opening, the records are read back in order; the first record that is short (a torn write) or
 fails its checksum ends the log: it is logged, the file is truncated there, and writing goes on.
+
+A full disk (ENOSPC, EDQUOT, or EFBIG past a file-size limit) or any other write error is not fatal: the
+partly written record is cut off again (the file ends on a record boundary), one error line says so, and
+the record waits in memory, in order, with every later one; each :meth:`MapStore.append` first retries the
+backlog, and the first that succeeds writes it all and says so in one line. The caller's map keeps serving
+every point meanwhile; only a ``kill -9`` during the outage loses what was waiting (``pending_records``).
 """
 
 from __future__ import annotations
 
+import errno
 import logging
 import os
 import struct
@@ -85,7 +92,10 @@ def _decode(payload: bytes) -> Record:
 
 
 class MapStore:
-    """The append-only log of one fleet's accepted points."""
+    """The append-only log of one fleet's accepted points.
+
+    ``pending_records``/``pending_bytes``: records accepted but not yet on disk (a write failed; retried on
+    each append); ``write_errors``: failed write attempts; ``full``: the last write failed."""
 
     def __init__(self, path: str | os.PathLike, fsync: bool = True):
         self.path = Path(path)
@@ -98,28 +108,87 @@ class MapStore:
         if good == 0:  # new, or not even the magic survived
             with open(self.path, "wb") as f:
                 f.write(MAGIC)
+            good = len(MAGIC)
         elif torn:
             os.truncate(self.path, good)
-        self._f = open(self.path, "ab")
+        self._fd = os.open(self.path, os.O_WRONLY | os.O_APPEND)
+        self._size = good  # bytes of intact log on disk: where a failed write is cut back to
+        self._pending: list[bytes] = []
+        self.pending_bytes = 0
+        self.write_errors = 0
+        self.full = False
         self.records = len(self.recovered)
 
     def __iter__(self) -> Iterator[Record]:
         return iter(self.recovered)
 
+    @property
+    def pending_records(self) -> int:
+        return len(self._pending)
+
     def append(self, drone: str, t: float, episode: int, geo_zero: tuple, points: np.ndarray,
-               origins: np.ndarray) -> None:
-        """Write one scan's accepted points; returns once the OS has them (and the disk, with fsync)."""
-        payload = pack({"drone": drone, "t": float(t), "episode": int(episode), "geo_zero": [float(x) for x in geo_zero],
+               origins: np.ndarray) -> bool:
+        """Write one scan's accepted points after any backlog; True once the OS has them all (and the disk,
+        with fsync), False when they wait in memory because the disk refused them (see the module docstring)."""
+        payload = pack({"drone": drone, "t": float(t), "episode": int(episode),
+                        "geo_zero": [float(x) for x in geo_zero],
                         "points": np.ascontiguousarray(points, np.float32),
                         "origins": np.ascontiguousarray(origins, np.float32)})
-        self._f.write(_HEAD.pack(len(payload), zlib.crc32(payload)) + payload)
-        self._f.flush()
-        if self.fsync:
-            os.fsync(self._f.fileno())
+        self._pending.append(_HEAD.pack(len(payload), zlib.crc32(payload)) + payload)
+        self.pending_bytes += len(self._pending[-1])
         self.records += 1
+        return self.flush_pending()
+
+    def flush_pending(self) -> bool:
+        """Write the backlog in order; True when nothing is left waiting."""
+        written = 0
+        try:
+            while self._pending:
+                rec = self._pending[0]
+                self._write(rec)
+                self._pending.pop(0)
+                self.pending_bytes -= len(rec)
+                written += 1
+        except OSError as e:
+            self.write_errors += 1
+            if not self.full:
+                kind = "the disk is full" if e.errno in (errno.ENOSPC, errno.EDQUOT, errno.EFBIG) else "a write failed"
+                log.error("store %s: %s (%s); %d records (%d bytes) wait in memory and are retried at each append",
+                          self.path, kind, e.strerror or e, len(self._pending), self.pending_bytes)
+            self.full = True
+            return False
+        if self.full:
+            log.info("store %s: writing again: %d waiting records written, %d failed attempts",
+                     self.path, written, self.write_errors)
+            self.full = False
+        return True
+
+    def _write(self, rec: bytes) -> None:
+        """One record, whole or not at all: a short or failed write (or fsync) is cut back to the last record."""
+        try:
+            if os.fstat(self._fd).st_size != self._size:  # an earlier failed write could not be cut back
+                os.ftruncate(self._fd, self._size)
+            view, done = memoryview(rec), 0
+            while done < len(rec):
+                done += os.write(self._fd, view[done:])
+            if self.fsync:
+                os.fsync(self._fd)
+        except OSError:
+            try:
+                os.ftruncate(self._fd, self._size)  # shrinking needs no space; the log ends on a record again
+            except OSError as e:
+                log.error("store %s: cannot cut a failed write back to %d bytes (%s); the next open drops it",
+                          self.path, self._size, e.strerror or e)
+            raise
+        self._size += len(rec)
 
     def close(self) -> None:
+        if self._pending:
+            self.flush_pending()
+        if self._pending:
+            log.error("store %s: closing with %d records (%d bytes) never written: the disk stayed full",
+                      self.path, len(self._pending), self.pending_bytes)
         try:
-            self._f.close()
+            os.close(self._fd)
         except OSError:
             pass

@@ -60,6 +60,9 @@ def run(cfg: ReconConfig, session=None, install_signals: bool = True) -> int:
         # between; a point in both is removed as a duplicate at rebuild). A processor that is not up
         # yet answers nothing: ask again each rebuild round until one does.
         filled = [fill(node, recon, cfg.fleet, cfg.fill_timeout_s)]
+        # A lost router (or link) that comes back: points published meanwhile never arrive, so the next round
+        # fills again from map/cloud (a point filed twice is removed as a duplicate at rebuild).
+        node.on_reconnect(lambda: filled.__setitem__(0, False))
 
         pubs = {}
         latest: dict[str, MeshTile] = {}  # key -> the newest version of each tile, for late joiners

@@ -151,6 +151,8 @@ def wire(node: Node, cfg: ViewerConfig, twin: Twin, page: Page, lock: threading.
             fetch(node, [keys.map_mesh(f, "*") for f in fleets], MeshTile, on_mesh)
 
         threading.Thread(target=fetch_state, name="cloud", daemon=True).start()
+        # A lost router (or link) that comes back: what was published meanwhile never arrives; ask again.
+        node.on_reconnect(lambda: threading.Thread(target=fetch_state, name="cloud", daemon=True).start())
 
 
 def fetch(node: Node, selectors: list[str], msg_type, handler) -> None:

@@ -256,12 +256,16 @@ class Page:
                 parts.append(f"loss {m.loss:.4f}")
             lines.append(f"- **{fname}**: " + ", ".join(parts))
         self._set(self.trainer_md, "\n".join(lines) or "no metrics yet")
-        lines = ["| service | rx | tx | rejected | queue | age |", "|---|---|---|---|---|---|"]
+        # restarts: the launcher's heartbeat counts them per child, as values restarts/{service}/{instance}
+        restarts = {k[len("restarts/"):]: v for (svc, _), (h, _) in twin.health.items() if svc == "launcher"
+                    for k, v in h.values.items() if k.startswith("restarts/")}
+        lines = ["| service | rx | tx | rejected | queue | restarts | age |", "|---|---|---|---|---|---|---|"]
         for (svc, inst), (h, seen) in sorted(twin.health.items()):
             age = now - seen
             flag = " ⚠" if age > stale_s else ""
+            n = h.values.get("restarts", "") if svc == "launcher" else restarts.get(f"{svc}/{inst}", "")
             lines.append(f"| {svc}/{inst} | {h.received} | {h.published} | {h.rejected} | {h.queue_depth} | "
-                         f"{age:.0f} s{flag} |")
+                         f"{n} | {age:.0f} s{flag} |")
         self._set(self.health_md, "\n".join(lines) if twin.health else "no heartbeats yet")
 
     @staticmethod
