@@ -5,17 +5,24 @@ PYTHON ?= python3.11
 VENV ?= .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
-# Debian packages: open3d needs libusb-1.0-0, libgomp1 and libgl1; the browser tests need chromium.
+# Debian packages: open3d needs libusb-1.0-0, libgomp1 and libgl1; the browser tests need chromium; the glTF /
+# 3D Tiles tests run the ecosystem's own readers (tests/js/package-lock.json, from the npm registry) under node.
 DEBS_RUN := libusb-1.0-0 libgomp1 libgl1
-DEBS_TEST := chromium
+DEBS_TEST := chromium nodejs
+JS := tests/js
 
 .PHONY: up test debs-run debs-test bench clean-state
 
 up: debs-run $(STAMP)
 	$(VENV)/bin/aerotwin up $(ARGS)
 
-test: debs-test $(STAMP)
+test: debs-test $(STAMP) $(JS)/node_modules/.installed
 	$(PY) -m pytest $(PYTEST_ARGS)
+
+$(JS)/node_modules/.installed: $(JS)/package-lock.json  # pinned; --ignore-scripts: no package fetches anything
+	@command -v npm >/dev/null || ./.ci/debs.sh npm  # Debian splits npm out; nodesource's nodejs bundles it
+	npm ci --prefix $(JS) --no-audit --no-fund --ignore-scripts --loglevel=error
+	touch $@
 
 $(STAMP): pyproject.toml
 	@command -v $(PYTHON) >/dev/null || { echo "need $(PYTHON) (Python 3.11)"; exit 1; }

@@ -211,12 +211,14 @@ def test_tile_store_matches_brute_force_assignment_and_margin():
 def test_glb_loads_in_an_independent_reader_with_geo_zero_in_extras(tmp_path):
     import trimesh
 
+    from scipy.spatial import Delaunay
+
     rng = np.random.default_rng(0)
     v = rng.normal(size=(30, 3)) * 10
-    t = rng.integers(0, 30, size=(40, 3))
+    t = Delaunay(v[:, :2]).simplices  # every vertex used, no degenerate triangle: the GLB keeps them all
     path = write_glb(tmp_path / "tile.glb", v, t, geo_zero=(35.0456, -85.3097, 210.0), extras={"tile": "0_0"})
     scene = trimesh.load(path, process=False)
-    geom = list(scene.geometry.values())[0]
+    geom = scene.to_mesh()  # node translation applied: positions are stored around the node's origin
     np.testing.assert_allclose(geom.vertices, v @ ENU_TO_GLTF.T, atol=1e-4)  # y up: (east, up, −north)
     np.testing.assert_array_equal(geom.faces, t)
     v2, t2, extras = read_glb(path)

@@ -12,40 +12,87 @@ log = logging.getLogger(__name__)
 
 
 def convert(cfg: ReconConfig) -> int:
-    """File mode: IN (PLY/PCD/LAS/LAZ + sensor origins) → OUT (PLY or GLB), whole or tile by tile."""
+    """File mode: IN (PLY/PCD/LAS/LAZ + sensor origins) → OUT (PLY or GLB, whole or tile by tile; or a 3D
+    Tiles folder: one GLB per tile, a degenerate tile as its points)."""
     import numpy as np
 
-    from .fileio import read_cloud, sensor_origins, write_mesh
+    from aerotwin.core.tiles3d import TileInput, write_tileset
+
+    from .fileio import CrsError, SceneFrame, read_cloud, read_crs, sensor_origins, write_mesh
     from .pipeline import DegenerateTile, reconstruct
     from .poisson import Mesh
     from .tiles import TileStore
 
+    tiles3d = cfg.format == "3dtiles"
+    if not tiles3d and cfg.output.lower().endswith("/"):
+        raise ValueError(f"{cfg.output}: a folder; add --format 3dtiles for a tileset")
     pts, cols = read_cloud(cfg.input)
+    try:
+        crs = read_crs(cfg.input)
+    except CrsError as e:
+        log.warning("%s; coordinates used as given, without a CRS", e)
+        crs = None
+    geo = None
+    if cfg.geo_zero:
+        geo = tuple(float(v) for v in str(cfg.geo_zero).split(","))
+        if len(geo) != 3 or not np.isfinite(geo).all():
+            raise ValueError(f"--geo-zero {cfg.geo_zero!r}: expected lat,lon,h")
     origins = sensor_origins(pts, cols, cfg.sensor_origin, cfg.trajectory, cfg.origin_columns, cfg.time_column)
+    frame = SceneFrame.choose(pts, crs, geo, enu=tiles3d)
+    if tiles3d and frame.geo_zero is None:
+        log.warning("%s: no CRS and no --geo-zero: the tileset is in the file's own coordinates, not on the globe",
+                    cfg.input)
+    pts, origins = frame.to_scene(pts), frame.to_scene(origins)
     params = cfg.pipeline_params()
     rng = np.random.default_rng(cfg.seed)
-    log.info("%s: %d points; seed %d", cfg.input, len(pts), cfg.seed)
+    log.info("%s: %d points; scene frame %s%s; seed %d", cfg.input, len(pts), frame.kind,
+             f" ({crs.name})" if crs else "", cfg.seed)
+    results = []  # (tile id, its own points, Mesh or None)
     if cfg.whole:
-        pieces = [reconstruct(pts, origins, params, rng).mesh]
+        try:
+            results.append(("whole", pts, reconstruct(pts, origins, params, rng).mesh))
+        except DegenerateTile as e:
+            if not tiles3d:
+                raise ValueError(f"{cfg.input}: degenerate: {e}") from None
+            log.warning("%s: degenerate (%s): written as points", cfg.input, e)
+            results.append(("whole", pts, None))
     else:
         store = TileStore(cfg.tile_size, cfg.tile_margin)
         store.add(pts, origins)
-        pieces, skipped = [], 0
         for tile in store.tiles:
             p, o = store.gather(tile)
+            b = store.bounds(tile)
+            own = p[(p[:, 0] >= b[0]) & (p[:, 0] < b[2]) & (p[:, 1] >= b[1]) & (p[:, 1] < b[3])]
             try:
-                pieces.append(reconstruct(p, o, params, rng, bounds=store.bounds(tile)).mesh)
+                results.append((tile, own, reconstruct(p, o, params, rng, bounds=b).mesh))
             except DegenerateTile as e:
-                skipped += 1
-                log.warning("tile %s skipped (%d points): degenerate: %s", tile, len(p), e)
-        if not pieces:
-            log.error("no tile could be reconstructed (%d skipped)", skipped)
-            return 1
+                log.warning("tile %s (%d points): degenerate: %s: %s", tile, len(p), e,
+                            "written as points" if tiles3d else "skipped")
+                results.append((tile, own, None))
+    built = [(t, m) for t, _, m in results if m is not None]
+    extras = frame.extras()
+    if tiles3d:
+        ts = write_tileset(cfg.output, [
+            TileInput(t, m.vertices if m is not None else own, m.triangles if m is not None else None,
+                      m.normals if m is not None else None, points=own)
+            for t, own, m in results], geo_zero=frame.geo_zero, extras=extras, offset=frame.offset)
+        kinds = [v["extras"]["content"] for v in ts.leaves.values()]
+        log.info("%s/tileset.json: %d tiles (%d meshes, %d as points, %d left out)", cfg.output, len(kinds),
+                 kinds.count("mesh"), kinds.count("points"), len(ts.skipped))
+        return 0
+    if not built:
+        log.error("no tile could be reconstructed (%d skipped)", len(results))
+        return 1
+    pieces = [m for _, m in built]
     offsets = np.cumsum([0] + [len(m.vertices) for m in pieces])[:-1]
     mesh = Mesh(np.concatenate([m.vertices for m in pieces]),
                 np.concatenate([m.triangles + off for m, off in zip(pieces, offsets)]),
                 np.concatenate([m.normals for m in pieces]))
-    write_mesh(cfg.output, mesh.vertices, mesh.triangles, mesh.normals)
+    if cfg.output.lower().endswith(".glb"):
+        write_mesh(cfg.output, frame.glb_vertices(mesh.vertices), mesh.triangles, mesh.normals, frame.geo_zero,
+                   extras)
+    else:  # PLY: the input's own coordinates (float64 in Open3D's PLY), normals unchanged by a scale
+        write_mesh(cfg.output, frame.from_scene(mesh.vertices), mesh.triangles, mesh.normals)
     log.info("%s: %d vertices, %d triangles", cfg.output, len(mesh.vertices), len(mesh.triangles))
     return 0
 
@@ -60,7 +107,7 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         try:
             return convert(cfg)
-        except (OSError, ValueError) as e:
+        except (OSError, ValueError) as e:  # CrsError, DegenerateMesh are ValueErrors: one line, no traceback
             log.error("%s", e)
             return 1
     from .node import run

@@ -16,6 +16,7 @@ class ReconConfig(ServiceConfig):
 
     Service:   aerotwin recon --fleet city
     File mode: aerotwin recon IN OUT [--sensor-origin x,y,z | --trajectory FILE | --origin-columns a,b,c]
+               aerotwin recon IN OUT_DIR --format 3dtiles
     """
 
     SERVICE = "recon"
@@ -23,7 +24,8 @@ class ReconConfig(ServiceConfig):
     # -- file mode (both positionals given)
     input: str | None = option(None, "file mode: input cloud (PLY, PCD, LAS, LAZ)", positional=True,
                                env="AEROTWIN_RECON_IN")
-    output: str | None = option(None, "file mode: output mesh (.ply or .glb)", positional=True,
+    output: str | None = option(None, "file mode: output mesh (.ply or .glb), or a folder with --format 3dtiles",
+                                positional=True,
                                 env="AEROTWIN_RECON_OUT")
     sensor_origin: str | None = option(None, "file mode: one sensor origin 'x,y,z' for every point (a static scanner)")
     trajectory: str | None = option(None, "file mode: CSV/whitespace file 't x y z' of sensor positions; each point's "
@@ -32,6 +34,10 @@ class ReconConfig(ServiceConfig):
                                  "file mode: per-point origin columns (what `aerotwin export` writes)")
     time_column: str = option("gps_time", "file mode: per-point time column used with --trajectory (LAS's own name)")
     whole: bool = option(False, "file mode: reconstruct the file as one piece instead of tiles (small objects)")
+    format: str = option("auto", "file mode: output format; auto: by OUT's extension (.ply, .glb); 3dtiles: OUT is a "
+                                 "folder that gets tileset.json and one GLB per tile", choices=("auto", "3dtiles"))
+    geo_zero: str | None = option(None, "file mode: 'lat,lon,h' (WGS84) when IN is in local ENU metres around it "
+                                        "(what `aerotwin export` writes to PLY); a LAS/LAZ CRS is read from its VLRs")
 
     # -- service
     fleet: str = option(DEFAULT_FLEET, "the mapping fleet whose map is reconstructed (the launcher's default fleet)")
