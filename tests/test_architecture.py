@@ -117,7 +117,7 @@ def test_service_configs_take_the_cores_defaults():
         mine = _fields(cfg)
         for owner, params in core.items():
             for k, v in params.items():
-                if k in mine and not _same(mine[k], v):
+                if k in mine and mine[k] is not None and not _same(mine[k], v):  # None: resolved at run time
                     mismatches.append(f"{cfg.__name__}.{k} = {mine[k]!r} but {owner}.{k} = {v!r}")
     assert not mismatches, "\n".join(mismatches)
 
