@@ -111,6 +111,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), help="DQN policy the drones fly")
     p.add_argument("--state-dir", default="var", help="map store, logs (relative to the working directory)")
     p.add_argument("--fresh", action="store_true", help="start with an empty map (delete the fleet's store first)")
+    p.add_argument("--secure", action="store_true", help="mutual TLS on every link (the router on tls/, the --router "
+                   "port) and access control by certificate, default deny (README, \"Secure bus\")")
+    p.add_argument("--certs", default=None, help="with --secure: the `aerotwin certs` folder (default: STATE_DIR/certs, "
+                   "made on first use; missing drone certificates are added)")
     sup = Supervision()
     p.add_argument("--no-restart", action="store_true",
                    help="fail fast: the first child that dies stops the stack (non-zero exit naming it)")
@@ -118,7 +122,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="a child that dies this often stops the stack (non-zero exit naming it)")
     p.add_argument("--backoff", default=f"{sup.backoff_s:g}/{sup.backoff_max_s:g}", metavar="FIRST/MAX",
                    help="restart delay in seconds: the first, doubled per death in a row up to the max")
-    return p.parse_args(argv)
+    a = p.parse_args(argv)
+    if a.secure:  # the same host and port, scheme tls
+        a.router = "tls/" + a.router.split("/", 1)[-1]
+        a.certs = a.certs or str(Path(a.state_dir) / "certs")
+    return a
 
 
 def plan(a: argparse.Namespace) -> list[tuple[str, list[str]]]:
@@ -142,7 +150,28 @@ def plan(a: argparse.Namespace) -> list[tuple[str, list[str]]]:
     out.append(("recon", py + ["aerotwin.recon", *bus, "--instance", "local", "--fleet", a.fleet]))
     out.append(("viewer", py + ["aerotwin.viewer", *bus, "--instance", "local", "--fleet", a.fleet,
                                 "--port", str(a.port)]))
-    return out
+    return [(name, argv_ + _identity_args(a, name)) for name, argv_ in out] if a.secure else out
+
+
+def _identity_args(a: argparse.Namespace, child: str) -> list[str]:
+    """``--certs --identity`` of one child: the router as ``router``, ``sim-{d}`` as ``drone-{d}``, a service (and a
+    second instance of it, ``processor-policy``) by its name."""
+    if child.startswith("sim-"):
+        ident = "drone-" + child[len("sim-"):]
+    else:
+        ident = child.split("-", 1)[0]
+    return ["--certs", a.certs, "--identity", ident]
+
+
+def ensure_certs(a: argparse.Namespace) -> None:
+    """``--secure``: the certificates of every identity this stack runs, made (or completed) in ``a.certs``."""
+    from aerotwin.common.certs import CertError, ensure
+
+    try:
+        issued = ensure(a.certs, [f"d{i}" for i in range(a.drones)])
+    except CertError as e:
+        raise SystemExit(f"aerotwin up: {e}") from None
+    log.info("secure bus: certificates in %s%s", a.certs, f" (issued {', '.join(issued)})" if issued else "")
 
 
 def _endpoint_addr(endpoint: str) -> tuple[str, int]:
@@ -166,7 +195,7 @@ class HealthWatch:
     """Listens to every heartbeat on the router; says when every service has been heard (again, after a
     restart); publishes the launcher's own heartbeat (``launcher/local``: the ``restarts`` per child)."""
 
-    def __init__(self, router: str, expected: set[str]):
+    def __init__(self, router: str, expected: set[str], certs: str | None = None):
         from aerotwin.bus_schema import Health, SchemaError, keys
         from aerotwin.common.bus import zenoh_config
         import zenoh
@@ -186,7 +215,8 @@ class HealthWatch:
                 self.heard[h.service] = time.monotonic()
                 self.received += 1
 
-        self.session = zenoh.open(zenoh_config("client", connect=[router], no_multicast_scouting=True))
+        self.session = zenoh.open(zenoh_config("client", connect=[router], no_multicast_scouting=True, certs=certs,
+                                               identity="router" if certs else None))
         self.sub = self.session.declare_subscriber(keys.ALL_HEALTH, on)
         self.pub = self.session.declare_publisher(keys.health("launcher", "local"))
 
@@ -271,6 +301,8 @@ def main(argv: list[str] | None = None) -> int:
     a = parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     sup = supervision(a)
+    if a.secure:
+        ensure_certs(a)
     state = Path(a.state_dir)
     logs = state / "logs"
     logs.mkdir(parents=True, exist_ok=True)
@@ -293,7 +325,7 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     for c in services:
         c.start(env)
-    watch = HealthWatch(a.router, {"sim", "processor", "trainer", "recon", "viewer"})
+    watch = HealthWatch(a.router, {"sim", "processor", "trainer", "recon", "viewer"}, a.certs if a.secure else None)
     url = f"http://127.0.0.1:{a.port}"
     log.info("aerotwin is up: %d drones in fleet %r; router %s; logs in %s; %s", a.drones, a.fleet, a.router, logs,
              f"children restarted after {sup.backoff_s:g} s doubling to {sup.backoff_max_s:g} s, a crash loop "

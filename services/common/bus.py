@@ -18,7 +18,10 @@ the session by themselves; what was published meanwhile is not replayed (consume
 
 
 def zenoh_config(mode: str = "peer", connect: list[str] | tuple = (), listen: list[str] | tuple = (),
-                 config_file: str | None = None, no_multicast_scouting: bool = False) -> zenoh.Config:
+                 config_file: str | None = None, no_multicast_scouting: bool = False,
+                 certs: str | None = None, identity: str | None = None) -> zenoh.Config:
+    """``certs`` (a folder from ``aerotwin certs``) with ``identity`` makes every link mutual TLS as that identity
+    (:func:`secure`); a ``tcp/`` endpoint then is an error, never a plain link."""
     conf = zenoh.Config.from_file(config_file) if config_file else zenoh.Config()
     conf.insert_json5("mode", json.dumps(mode))
     if connect:
@@ -29,12 +32,47 @@ def zenoh_config(mode: str = "peer", connect: list[str] | tuple = (), listen: li
         conf.insert_json5("scouting/multicast/enabled", "false")
     if not config_file:  # a config file keeps its own retry settings
         conf.insert_json5("connect/retry", json.dumps(RECONNECT))
+    if certs:
+        secure(conf, certs, identity or "", [*connect, *listen])
+    return conf
+
+
+TLS_ONLY = ["tls"]
+"""The link protocols of a secure session: zenoh itself then opens and accepts nothing but TLS."""
+
+
+def secure(conf: zenoh.Config, certs: str, identity: str, endpoints: list[str] | tuple = ()) -> zenoh.Config:
+    """Mutual TLS as ``identity`` (zenoh 1.x ``transport/link/tls``): the CA ``ca.pem`` verifies the other side,
+    ``{identity}.pem``/``.key`` are presented both when listening and when connecting, ``enable_mtls`` makes a
+    listener require a client certificate signed by the CA, ``verify_name_on_connect`` checks the router's name
+    against its certificate, ``close_link_on_expiration`` drops a link when the peer's certificate expires, and
+    ``protocols: ["tls"]`` refuses every other link. The files are checked first
+    (:func:`aerotwin.common.certs.check_identity`); any problem, or an endpoint that is not ``tls/``, raises
+    :class:`~aerotwin.common.certs.CertError` (one line)."""
+    from .certs import CertError, check_identity
+
+    if not identity:
+        raise CertError(f"--certs {certs} needs an --identity (the certificate to present)")
+    plain = [e for e in endpoints if not str(e).startswith("tls/")]
+    if plain:
+        raise CertError(f"secure bus (--certs {certs}): endpoint {plain[0]} is not tls/; refusing a plain link "
+                        f"(use {'tls/' + str(plain[0]).split('/', 1)[-1]})")
+    p = check_identity(certs, identity)
+    tls = {"root_ca_certificate": str(p.ca.resolve()), "listen_private_key": str(p.key.resolve()),
+           "listen_certificate": str(p.cert.resolve()), "connect_private_key": str(p.key.resolve()),
+           "connect_certificate": str(p.cert.resolve()), "enable_mtls": True, "verify_name_on_connect": True,
+           "close_link_on_expiration": True}
+    for k, v in tls.items():
+        conf.insert_json5(f"transport/link/tls/{k}", json.dumps(v))
+    conf.insert_json5("transport/link/protocols", json.dumps(TLS_ONLY))
     return conf
 
 
 def open_session(cfg) -> zenoh.Session:
-    """A session from any :class:`ServiceConfig` (or object with the same bus fields)."""
-    return zenoh.open(zenoh_config(cfg.mode, cfg.connect, cfg.listen, cfg.zenoh_config, cfg.no_multicast_scouting))
+    """A session from any :class:`ServiceConfig` (or object with the same bus fields); with ``cfg.certs`` a
+    mutual-TLS one as ``cfg.identity``."""
+    return zenoh.open(zenoh_config(cfg.mode, cfg.connect, cfg.listen, cfg.zenoh_config, cfg.no_multicast_scouting,
+                                   getattr(cfg, "certs", None) or None, getattr(cfg, "identity", None) or None))
 
 
 def query_all(session: zenoh.Session, selector: str, timeout: float = 10.0) -> Iterator[bytes]:

@@ -189,8 +189,14 @@ def ensure(certs_dir: str | os.PathLike, drones: list[str] | tuple[str, ...] = D
     issue more: that is a :class:`CertError`."""
     d = Path(certs_dir)
     d.mkdir(parents=True, exist_ok=True)
-    if (d / "ca.pem").exists() != (d / "ca.key").exists():
-        raise CertError(f"{d} holds one of ca.pem and ca.key but not the other; new certificates need both")
+    todo = [ident for ident in identities(list(drones))
+            if force or not (Paths.of(d, ident).cert.exists() and Paths.of(d, ident).key.exists())
+            or (ident == "router" and _lacks_sans(Paths.of(d, ident).cert, list(sans)))]
+    if not todo:
+        return []
+    if (d / "ca.pem").exists() and not (d / "ca.key").exists():
+        raise CertError(f"{d} has ca.pem but no ca.key: it cannot issue {', '.join(todo)} (run aerotwin certs where "
+                        f"the CA key is)")
     if (d / "ca.pem").exists():
         ca_key, ca_cert = _load_ca(d)
     else:
@@ -199,11 +205,8 @@ def ensure(certs_dir: str | os.PathLike, drones: list[str] | tuple[str, ...] = D
         _write(d / "ca.pem", _cert_pem(ca_cert), private=False)
         log.info("new CA %s", d / "ca.pem")
     issued = []
-    for ident in identities(list(drones)):
-        p = Paths.of(d, ident)
+    for ident in todo:
         extra = list(sans) if ident == "router" else []
-        if not force and p.cert.exists() and p.key.exists() and not _lacks_sans(p.cert, extra):
-            continue
         names = [*ROUTER_NAMES, *extra] if ident == "router" else [ident]
         key, cert = make_leaf(ident, ca_key, ca_cert, names, days)
         write_leaf(d, ident, key, cert)

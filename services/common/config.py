@@ -81,6 +81,10 @@ class ServiceConfig:
     zenoh_config: str | None = option(None, "a zenoh JSON5 config file; the flags above override it",
                                       flag="--config", env="AEROTWIN_ZENOH_CONFIG")
     no_multicast_scouting: bool = option(False, "disable zenoh multicast scouting (needed inside containers and in tests)")
+    certs: str = option("", "secure bus: a folder from `aerotwin certs` (ca.pem, IDENTITY.pem/.key); every link is then "
+                            "mutual TLS (tls/ endpoints only) as --identity")
+    identity: str = option("", "secure bus: the certificate to present; default: the service's name, drone-{drone} for "
+                               "sim and field")
     instance: str = option("", "instance name in health keys; default: hostname-pid")
     log_level: str = option("INFO", "logging level", choices=("DEBUG", "INFO", "WARNING", "ERROR"))
 
@@ -135,7 +139,36 @@ class ServiceConfig:
         cfg = cls(**values)
         if not cfg.instance:
             cfg.instance = f"{socket.gethostname()}-{os.getpid()}".replace("/", "_")
+        if cfg.certs:
+            cfg.check_secure()
         return cfg
+
+    def default_identity(self) -> str:
+        """The certificate a service presents when ``--identity`` is not given: a drone's own for the programs that
+        speak for one drone (``sim``, ``field``), else the service's name."""
+        drone = getattr(self, "drone", "")
+        if self.SERVICE in ("sim", "field") and isinstance(drone, str) and drone and drone != "auto":
+            return f"drone-{drone}"
+        return self.SERVICE
+
+    def check_secure(self) -> None:
+        """With ``--certs``: settle the identity and check its files and endpoints now, so a bad setup is one line
+        at start (``aerotwin X: error: ...``, exit 2), never a plain-TCP session."""
+        import sys
+
+        from .certs import CertError, check_identity
+
+        if not self.identity:
+            self.identity = self.default_identity()
+        try:
+            check_identity(self.certs, self.identity)
+            plain = [e for e in [*self.connect, *self.listen] if not e.startswith("tls/")]
+            if plain:
+                raise CertError(f"secure bus (--certs {self.certs}): endpoint {plain[0]} is not tls/; refusing a "
+                                f"plain link")
+        except CertError as e:
+            print(f"aerotwin {self.SERVICE}: error: {e}", file=sys.stderr)
+            raise SystemExit(2) from None
 
     @classmethod
     def env_vars(cls) -> set[str]:
@@ -155,4 +188,6 @@ class ServiceConfig:
             out += ["--config", self.zenoh_config]
         if self.no_multicast_scouting:
             out.append("--no-multicast-scouting")
+        if self.certs:
+            out += ["--certs", self.certs, "--identity", self.identity]
         return out
