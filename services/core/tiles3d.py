@@ -131,8 +131,9 @@ class Tileset:
     vertex) is logged in one line and written as its points if it has any, else left out."""
 
     def __init__(self, folder: str | Path, geo_zero: tuple | None = None, params: TilesetParams | None = None,
-                 extras: dict | None = None, offset: np.ndarray | None = None):
+                 extras: dict | None = None, offset: np.ndarray | None = None, content: str = "tiles/{tile}.glb"):
         self.folder = Path(folder)
+        self.content = content  # each tile's GLB, relative to the folder
         self.offset = np.zeros(3) if offset is None else np.asarray(offset, np.float64).reshape(3)
         self.params = params or TilesetParams()
         self.geo_zero = None if geo_zero is None else tuple(float(v) for v in geo_zero)
@@ -167,7 +168,7 @@ class Tileset:
 
         v, _, _ = read_glb(data)  # the box holds exactly what a client reads back
         pad = self.params.box_pad_m
-        uri = f"tiles/{t.tile}.glb"
+        uri = self.content.format(tile=t.tile)
         write_atomic(self.folder / uri, data)
         self.leaves[t.tile] = {
             "_lo": v.min(axis=0) - pad, "_hi": v.max(axis=0) + pad,
@@ -206,6 +207,37 @@ class Tileset:
                                     **self.extras}},
                "geometricError": root["geometricError"], "root": root}
         return write_atomic(self.folder / "tileset.json", json.dumps(doc, indent=1).encode())
+
+
+def map_tiles(points: np.ndarray, meshes: list[dict], tile_size: float = TilesetParams.point_tile_size) -> list[TileInput]:
+    """The twin as tiles: every mesh tile, plus the map points no mesh covers as point tiles.
+
+    ``meshes``: dicts with ``tile``, ``vertices``, ``triangles``, optional ``normals``, and ``bounds``
+    [xmin, ymin, xmax, ymax] (recon's MeshTile fields). A point inside a mesh tile's bounds belongs to
+    that mesh (the viewer hides those points under the mesh) and counts for its spacing; the others are
+    cut into point tiles on the meshes' grid (their bounds' width) or, without meshes, ``tile_size``,
+    named ``ix_iy`` as recon names its tiles."""
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    pts = pts[np.isfinite(pts).all(axis=1)]
+    out, free = [], np.ones(len(pts), bool)
+    for m in meshes:
+        b = np.asarray(m["bounds"], dtype=np.float64)
+        inside = (pts[:, 0] >= b[0]) & (pts[:, 0] < b[2]) & (pts[:, 1] >= b[1]) & (pts[:, 1] < b[3])
+        free &= ~inside
+        out.append(TileInput(str(m["tile"]), np.asarray(m["vertices"]), np.asarray(m["triangles"]),
+                             m.get("normals"), points=pts[inside] if inside.any() else None,
+                             extras={k: m[k] for k in ("version", "source_points") if k in m}))
+    if meshes:
+        tile_size = float(np.median([m["bounds"][2] - m["bounds"][0] for m in meshes]))
+    rest = pts[free]
+    if len(rest):
+        ij = np.floor(rest[:, :2] / tile_size).astype(np.int64)
+        keys, inv = np.unique(ij, axis=0, return_inverse=True)
+        taken = {t.tile for t in out}
+        for k, key in enumerate(keys):
+            name = f"{int(key[0])}_{int(key[1])}"
+            out.append(TileInput(name if name not in taken else f"{name}_points", rest[inv.ravel() == k]))
+    return out
 
 
 def write_tileset(folder: str | Path, tiles: list[TileInput], geo_zero: tuple | None = None,

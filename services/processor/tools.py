@@ -166,12 +166,17 @@ def export_main(argv: list[str] | None = None) -> int:
 
         SERVICE = "export"
         fleet: str = option("default", "the fleet whose map to export")
-        out: str = option("map.ply", "output file: .ply, .las or .laz", positional=True)
+        out: str = option("map.ply", "output file: .ply, .las or .laz; a folder with --format 3dtiles",
+                          positional=True)
         store: str = option("var/store", "the processor's store directory; '' = ask the running processor")
+        format: str = option("auto", "auto: by OUT's extension; 3dtiles: OUT_DIR gets tileset.json with recon's "
+                                     "mesh tiles (asked on map/mesh/*) and the points no mesh covers",
+                             choices=("auto", "3dtiles"))
+        mesh_timeout_s: float = option(10.0, "3dtiles: how long recon's map/mesh/* answer may take")
 
     cfg = ExportConfig.from_args(argv, prog="aerotwin export")
-    if _ext(cfg.out) not in (".ply", ".las", ".laz"):
-        print(f"aerotwin export: {cfg.out}: use .ply, .las or .laz", file=sys.stderr)
+    if cfg.format != "3dtiles" and _ext(cfg.out) not in (".ply", ".las", ".laz"):
+        print(f"aerotwin export: {cfg.out}: use .ply, .las or .laz (or --format 3dtiles OUT_DIR)", file=sys.stderr)
         return 2
     if cfg.store:
         from .store import read_records, store_path
@@ -193,10 +198,49 @@ def export_main(argv: list[str] | None = None) -> int:
         pts = np.concatenate([c.points for c in chunks] or [np.zeros((0, 3), np.float32)])
         org = np.concatenate([c.sensor_origins for c in chunks] or [np.zeros((0, 3), np.float32)])
         geo = chunks[0].geo_zero if chunks else None
+    if cfg.format == "3dtiles":
+        return export_tiles(cfg, pts, geo)
     if _ext(cfg.out) == ".ply":
         write_ply(cfg.out, pts, org)
     else:
         write_las(cfg.out, pts, geo)
     print(f"fleet {cfg.fleet}: exported {len(pts)} points to {cfg.out}"
           + (f" (ECEF, geo zero {geo})" if geo and _ext(cfg.out) != ".ply" else ""))
+    return 0
+
+
+def export_tiles(cfg, points: np.ndarray, geo_zero: tuple | None) -> int:
+    """``--format 3dtiles``: recon's newest mesh of every tile (its ``map/mesh/*`` queryable) plus the map
+    points no mesh covers, as a 3D Tiles 1.1 tileset placed on the globe by the geographic zero."""
+    from aerotwin.bus_schema import MeshTile, SchemaError, keys
+    from aerotwin.common.bus import open_session, query_all
+    from aerotwin.core.tiles3d import DegenerateMesh, map_tiles, write_tileset
+
+    meshes, bad = {}, 0
+    with open_session(cfg) as s:
+        for payload in query_all(s, keys.map_mesh(cfg.fleet, "*"), timeout=cfg.mesh_timeout_s):
+            try:
+                m = MeshTile.decode(payload)
+            except SchemaError as e:
+                bad += 1
+                print(f"aerotwin export: a map/mesh reply rejected: {e}", file=sys.stderr)
+                continue
+            if m.tile not in meshes or m.version > meshes[m.tile].version:
+                meshes[m.tile] = m
+    if not meshes:
+        print(f"aerotwin export: no mesh tiles from recon on {keys.map_mesh(cfg.fleet, '*')}: "
+              "the tileset holds the points only", file=sys.stderr)
+    geo = geo_zero if geo_zero is not None else next((m.geo_zero for m in meshes.values()), None)
+    tiles = map_tiles(points, [{"tile": m.tile, "vertices": m.vertices, "triangles": m.triangles,
+                                "normals": m.normals, "bounds": m.bounds, "version": m.version,
+                                "source_points": m.source_points} for m in meshes.values()])
+    try:
+        ts = write_tileset(cfg.out, tiles, geo, extras={"fleet": cfg.fleet})
+    except DegenerateMesh:
+        print(f"aerotwin export: fleet {cfg.fleet}: nothing to export (no points, no mesh tiles)", file=sys.stderr)
+        return 1
+    kinds = [v["extras"]["content"] for v in ts.leaves.values()]
+    print(f"fleet {cfg.fleet}: {cfg.out}/tileset.json: {kinds.count('mesh')} mesh tiles, {kinds.count('points')} "
+          f"point tiles ({len(points)} map points), {len(ts.skipped)} left out"
+          + (f", geo zero {tuple(geo)}" if geo else ", no geo zero: not on the globe"))
     return 0

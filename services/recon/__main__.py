@@ -27,11 +27,13 @@ def convert(cfg: ReconConfig) -> int:
     if not tiles3d and cfg.output.lower().endswith("/"):
         raise ValueError(f"{cfg.output}: a folder; add --format 3dtiles for a tileset")
     pts, cols = read_cloud(cfg.input)
+    crs, crs_failed = None, False
     try:
         crs = read_crs(cfg.input)
     except CrsError as e:
-        log.warning("%s; coordinates used as given, without a CRS", e)
-        crs = None
+        crs_failed = True
+        log.warning("%s; coordinates used as given, without a CRS%s", e,
+                    " (the tileset is not placed on the globe)" if tiles3d and not cfg.geo_zero else "")
     geo = None
     if cfg.geo_zero:
         geo = tuple(float(v) for v in str(cfg.geo_zero).split(","))
@@ -39,7 +41,7 @@ def convert(cfg: ReconConfig) -> int:
             raise ValueError(f"--geo-zero {cfg.geo_zero!r}: expected lat,lon,h")
     origins = sensor_origins(pts, cols, cfg.sensor_origin, cfg.trajectory, cfg.origin_columns, cfg.time_column)
     frame = SceneFrame.choose(pts, crs, geo, enu=tiles3d)
-    if tiles3d and frame.geo_zero is None:
+    if tiles3d and frame.geo_zero is None and not crs_failed:
         log.warning("%s: no CRS and no --geo-zero: the tileset is in the file's own coordinates, not on the globe",
                     cfg.input)
     pts, origins = frame.to_scene(pts), frame.to_scene(origins)

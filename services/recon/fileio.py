@@ -5,9 +5,10 @@ The reconstruction runs in a *scene frame* of metres whose axes are east, north,
 
 - ``enu``: local ENU around a geographic zero (WGS84). An input already in local ENU (``--geo-zero``)
   is used as it is; a CRS input written as 3D Tiles is converted point by point (pyproj to WGS84
-  latitude, longitude; pymap3d to ENU around the WGS84 position of the data's centre);
-- ``crs``: a projected CRS's easting, northing, height around ``offset`` (the centre of the data,
-  rounded to whole CRS units), scaled from the CRS's units to metres:
+  latitude, longitude; pymap3d to ENU around the WGS84 position of ``offset`` below);
+- ``crs``: a projected CRS's easting, northing, height around ``offset`` (the data's minimum rounded
+  down to whole thousands of CRS units, so a tile grid of whole metres in a metre CRS stays the CRS's
+  grid), scaled from the CRS's units to metres:
   ``scene = (crs − offset) · [unit_m, unit_m, vertical_unit_m]``; the GLB extras carry the CRS
   (name, EPSG code where it has one, WKT), the offset and the units, and the geographic zero of the
   offset with the grid convergence there (the angle from grid north to true north), so an engine can
@@ -100,7 +101,7 @@ class SceneFrame:
         """``geo_zero`` given: the input is local ENU around it. A CRS: ``crs`` frame, or ``enu`` when asked
         (3D Tiles) or when the CRS is geographic. Else ``local``."""
         pts = np.asarray(points, dtype=np.float64)
-        centre = np.round(0.5 * (pts.min(axis=0) + pts.max(axis=0))) if len(pts) else np.zeros(3)
+        centre = np.floor(pts.min(axis=0) / 1000.0) * 1000.0 if len(pts) else np.zeros(3)  # see the module doc
         if geo_zero is not None:
             return SceneFrame("enu", np.zeros(3), None, tuple(float(v) for v in geo_zero))
         if crs is None:

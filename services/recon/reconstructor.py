@@ -45,6 +45,7 @@ class Reconstructor:
         self.geo_zero: tuple | None = None
         self.built = 0
         self.degenerate = 0
+        self._tileset = None  # the export folder's 3D Tiles, once export() is used
         self._lock = threading.Lock()
 
     def add(self, points: np.ndarray, origins: np.ndarray, geo_zero: tuple) -> int:
@@ -88,11 +89,21 @@ class Reconstructor:
         return out
 
     def export(self, built: BuiltTile, folder: str | Path, fleet: str) -> Path:
-        from .gltf import write_glb
+        """Write the tile as ``folder/<fleet>_<tile>.glb`` (for game engines) and keep ``folder/tileset.json``
+        (3D Tiles 1.1, those same GLBs as content) current. A mesh that degenerates is one log line."""
+        from aerotwin.core.tiles3d import TileInput, Tileset
 
-        return write_glb(Path(folder) / f"{fleet}_{built.tile}.glb", built.vertices, built.triangles, built.normals,
-                         self.geo_zero, name=f"{fleet}_{built.tile}",
-                         extras={"tile": built.tile, "version": built.version, "bounds": built.bounds.tolist()})
+        if self._tileset is None or self._tileset.folder != Path(folder):
+            self._tileset = Tileset(folder, self.geo_zero, extras={"fleet": fleet}, content=f"{fleet}_{{tile}}.glb")
+        with self._lock:
+            pts, _ = self.store.gather(built.tile)
+        b = built.bounds
+        own = pts[(pts[:, 0] >= b[0]) & (pts[:, 0] < b[2]) & (pts[:, 1] >= b[1]) & (pts[:, 1] < b[3])]
+        self._tileset.put(TileInput(built.tile, built.vertices, built.triangles, built.normals, points=own,
+                                    extras={"version": built.version, "bounds": [float(x) for x in b]}))
+        if self._tileset.leaves:
+            self._tileset.write()
+        return Path(folder) / f"{fleet}_{built.tile}.glb"
 
     def figures(self) -> dict:
         return {"points": len(self.store), "tiles": len(self.store.tiles), "tiles_built": self.built,
