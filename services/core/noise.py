@@ -40,6 +40,8 @@ class NoiseProfile:
     sigma_theta: float = 0.0
     sigma_d: float = 0.0
     sigma_v: float = 0.0
+    drift_t: float = 0.0  # odometry: σ of the position error added per metre travelled (fraction), see OdometryDrift
+    drift_yaw: float = 0.0  # odometry: heading random walk, rad per √m travelled
     fix: int = 4
     name: str = "custom"
 
@@ -109,7 +111,46 @@ PROFILES: dict[str, NoiseProfile] = {
                                  sigma_roll=_deg(0.5), sigma_pitch=_deg(0.5), sigma_yaw=_deg(2.0),
                                  sigma_theta=_deg(0.45) / np.sqrt(12), sigma_d=0.05, sigma_v=0.05, fix=1,
                                  name="consumer-gps"),
+    # Dead reckoning without a GNSS fix (fix 0): positions and heading integrate the motion with errors
+    # that grow with the distance travelled — the "odometry drift" of wheel or visual-inertial odometry.
+    #  - VIO class: ~1 % of the distance travelled (the drift figures of the EuRoC/TUM-VI evaluations,
+    #    Delmerico & Scaramuzza, ICRA 2018), as drift_t 0.01 per metre;
+    #  - heading random walk 0.3° per √m (a gyro-integrated heading without a magnetometer);
+    #  - the LiDAR and the AHRS roll/pitch as consumer-gps (RPLIDAR A2 class, Xsens MTi-3).
+    "odometry-drift": NoiseProfile(sigma_roll=_deg(0.5), sigma_pitch=_deg(0.5),
+                                   sigma_theta=_deg(0.45) / np.sqrt(12), sigma_d=0.05, sigma_v=0.05,
+                                   drift_t=0.01, drift_yaw=_deg(0.3), fix=0, name="odometry-drift"),
 }
+
+
+class OdometryDrift:
+    """The drift part of a profile, as dead reckoning measures it: each step's true motion (in the
+    previous true body frame) is measured with a translation error of σ = ``drift_t`` · |step| per
+    axis and a heading error of σ = ``drift_yaw`` · √|step|, and integrated. ``measure(truth)``
+    takes true poses in order and returns the measured ones (position, attitude); the first equals
+    the truth. State lives in the object; draws come from the caller's generator."""
+
+    def __init__(self, noise: NoiseProfile, rng: np.random.Generator):
+        self.noise, self.rng = noise, rng
+        self._truth: tuple[np.ndarray, float] | None = None
+        self._meas: tuple[np.ndarray, float] | None = None
+
+    def measure(self, position: np.ndarray, yaw: float) -> tuple[np.ndarray, float]:
+        position = np.asarray(position, float)
+        if self._truth is None:
+            self._truth, self._meas = (position.copy(), float(yaw)), (position.copy(), float(yaw))
+            return position.copy(), float(yaw)
+        (p0, y0), (m0, my0) = self._truth, self._meas
+        step = position - p0
+        c, s = np.cos(y0), np.sin(y0)
+        local = np.array([c * step[0] + s * step[1], -s * step[0] + c * step[1], step[2]])  # previous true body axes
+        d = float(np.linalg.norm(step))
+        local = local + self.rng.normal(size=3) * self.noise.drift_t * d
+        dyaw = float(yaw - y0) + self.rng.normal() * self.noise.drift_yaw * np.sqrt(d)
+        c, s = np.cos(my0), np.sin(my0)
+        m = m0 + np.array([c * local[0] - s * local[1], s * local[0] + c * local[1], local[2]])
+        self._truth, self._meas = (position.copy(), float(yaw)), (m, my0 + dyaw)
+        return m.copy(), my0 + dyaw
 
 
 def profile(name: str, **overrides) -> NoiseProfile:

@@ -1,0 +1,241 @@
+"""Field SLAM against the sim's ground truth, and the Intel log's sharpness.
+
+Flies a 2D (``rplidar-a2``) and a 3D (``vlp16``) LiDAR preset twice round a block of a sim city
+(the in-process simulator, ``aerotwin.sim.simulator.make_simulator``), once with the
+``consumer-gps`` profile (GNSS fixes with metre-level white error, the AHRS attitude) and once with
+``odometry-drift`` (no fix: dead reckoning whose heading random-walks), and places every scan with
+
+* **raw**: the telemetry pose at the scan;
+* **ours**: ``aerotwin.field.slam.FieldSlam`` scan by scan, as live (KISS-ICP odometry, loop
+  closure, GTSAM pose graph with the GNSS prior); the trajectory is the estimate at the end;
+* **KISS-ICP alone**: its ``KissICP`` pipeline (constant-velocity guess, no graph);
+* **today's aligner**: ``aerotwin.field.align.align_track`` (Open3D ICP against the last 100 scans).
+
+Score: the relative-pose metric of Kümmerle et al. 2009 — mean |translation| and |rotation| of
+δ_est ⊖ δ_true over relations (i, j) — on two sets of relations from the sim's truth: every scan
+with the one 1 s later, and revisits (true poses within 2 m, at least 20 m apart along the path).
+Speed: scans per second of ``FieldSlam.add_scan`` (the sim's ray casting not counted); the
+real-time factor is that over the LiDAR's 10 Hz.
+
+    .venv/bin/python bench/field_slam.py [--laps 2] [--intel-scans 13631] [--skip-peer-aligner]
+
+The last line is one JSON object; ``rel_trans_err_m`` / ``rel_rot_err_deg`` are the worst of the
+four flights, ``scans_per_s`` / ``realtime_factor`` those of the 2D preset.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO))
+
+import numpy as np  # noqa: E402
+
+from aerotwin.core.frames import rotation_zyx  # noqa: E402
+from aerotwin.core.noise import OdometryDrift, profile  # noqa: E402
+from aerotwin.field.slam import (FieldSlam, SlamParams, _transform, pose_matrix,  # noqa: E402
+                                 relative_pose_error)
+
+DATA = REPO.parent / "shared" / "data" / "b_2d_laser_scans" / "intel.clf.bz2"
+LIDAR_HZ = 10.0
+SIDE_STEPS = 100  # 40 m a side at 0.4 m a scan: the street round the central block of a 120 m city
+
+
+def fly(lidar: str, noise: str, laps: int, seed: int):
+    """Scans, truth and telemetry priors of ``laps`` laps round the block at 4 m/s, a scan every 0.4 m."""
+    from aerotwin.sim.simulator import make_simulator
+
+    sim = make_simulator(city_seed=7, lidar=lidar, noise=noise, c_step=0.4, speed=4.0, seed=seed,
+                         altitude_lock=True)
+    prof = profile(noise)
+    rng = np.random.default_rng(seed + 1)
+    drift = OdometryDrift(prof, rng) if prof.drift_t or prof.drift_yaw else None
+    frames = [sim.reset(seed=seed, start=np.array([-20.0, -20.0, 3.0]))]
+    for _ in range(laps):
+        for action in (0, 2, 1, 3):  # +x, +y, -x, -y
+            for _ in range(SIDE_STEPS):
+                frames.append(sim.step(action)[1])
+    out = dict(t=[], points=[], truth=[], prior=[], velocity=[], fix=[])
+    for f in frames:
+        truth = pose_matrix(f.truth_pose[:3], f.truth_pose[3:])
+        pos, att = f.measured_position.copy(), f.measured_attitude.copy()
+        if drift is not None:
+            pos, att[2] = drift.measure(f.truth_pose[:3], f.truth_pose[5])
+        out["t"].append(f.t)
+        out["points"].append(f.points)
+        out["truth"].append(truth)
+        out["prior"].append(pose_matrix(pos, att))
+        # the mean of the samples since the last scan: their integral is the dead-reckoned motion
+        out["velocity"].append(f.telemetry.velocity.mean(axis=0) if f.telemetry is not None else np.zeros(3))
+        out["fix"].append(prof.fix)
+    mount = pose_matrix(sim.lidar.mount_offset, sim.lidar.mount_rpy)
+    sim.close()
+    return out, mount, prof
+
+
+def relations(truth: np.ndarray, rng: np.random.Generator, step: int = 10, max_revisits: int = 2000) -> dict:
+    pos = truth[:, :3, 3]
+    n = len(pos)
+    seq = np.stack([np.arange(n - step), np.arange(step, n)], 1)
+    travel = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(pos, axis=0), axis=1))])
+    from scipy.spatial import cKDTree
+
+    pairs = np.asarray(sorted(cKDTree(pos).query_pairs(2.0)), int).reshape(-1, 2)
+    rev = pairs[np.abs(travel[pairs[:, 1]] - travel[pairs[:, 0]]) >= 20.0] if len(pairs) else pairs
+    if len(rev) > max_revisits:
+        rev = rev[rng.choice(len(rev), max_revisits, replace=False)]
+    return {"sequential": seq, "revisit": rev}
+
+
+def score(est: np.ndarray, truth: np.ndarray, rel: dict) -> dict:
+    out = {}
+    for name, pairs in rel.items():
+        r = relative_pose_error(est, truth, pairs)
+        out[name] = {"trans_m": r["trans_m"], "rot_deg": r["rot_deg"], "relations": r["relations"]}
+    both = np.concatenate([rel["sequential"], rel["revisit"]])
+    r = relative_pose_error(est, truth, both)
+    out["all"] = {"trans_m": r["trans_m"], "rot_deg": r["rot_deg"], "relations": r["relations"]}
+    return out
+
+
+def run_ours(run, mount, prof, params: SlamParams):
+    slam = FieldSlam(params)
+    t0 = time.perf_counter()
+    for t, pts, prior, vel, fix in zip(run["t"], run["points"], run["prior"], run["velocity"], run["fix"]):
+        slam.add_scan(t, pts, prior, vel, fix, mount)
+    _, poses = slam.trajectory()
+    return poses, time.perf_counter() - t0, dict(slam.counters)
+
+
+def run_kiss(run, mount, voxel: float, max_range: float):
+    from kiss_icp.config import KISSConfig
+    from kiss_icp.kiss_icp import KissICP
+
+    cfg = KISSConfig()
+    cfg.mapping.voxel_size = voxel
+    cfg.data.max_range, cfg.data.min_range, cfg.data.deskew = max_range, 0.1, False
+    odom = KissICP(cfg)
+    poses = []
+    t0 = time.perf_counter()
+    for pts in run["points"]:
+        body = _transform(pts, mount)
+        odom.register_frame(body, np.zeros(len(body)))
+        poses.append(odom.last_pose.copy())
+    return np.stack(poses), time.perf_counter() - t0
+
+
+def run_today(run, mount):
+    from aerotwin.field.align import align_track
+    from aerotwin.field.importers import Track
+    from aerotwin.core.frames import rpy_from_rotation
+
+    P = np.stack(run["prior"])
+    t = np.asarray(run["t"])
+    tr = Track((0.0, 0.0, 0.0), t, P[:, :3, 3].copy(), rpy_from_rotation(P[:, :3, :3]), np.stack(run["velocity"]),
+               np.asarray(run["fix"]), list(zip(t.tolist(), run["points"])), mount[:3, 3].copy(),
+               rpy_from_rotation(mount[:3, :3]))
+    t0 = time.perf_counter()
+    out, _ = align_track(tr)
+    dt = time.perf_counter() - t0
+    poses = np.stack([pose_matrix(p, a) for p, a in zip(out.position, out.attitude)])
+    return poses, dt
+
+
+def intel(n_scans: int) -> dict:
+    from aerotwin.field.align import sharpness
+    from aerotwin.field.importers import read_clf
+    from aerotwin.field.slam import slam_track
+
+    tr = read_clf(DATA, count=n_scans)
+    mount = pose_matrix(tr.mount_offset, tr.mount_rpy)
+    raw = []
+    for ts, p in tr.scans:
+        k = int(np.searchsorted(tr.t, ts))
+        raw.append(_transform(p, pose_matrix(tr.position[k], tr.attitude[k]) @ mount))
+    t0 = time.perf_counter()
+    _, rep = slam_track(tr, SlamParams(positions_are_gnss=False))
+    t_ours = time.perf_counter() - t0
+    ours = [_transform(p, T @ mount) for (_, p), T in zip(tr.scans, rep["poses"])]
+    run = {"points": [p for _, p in tr.scans]}
+    kposes, t_kiss = run_kiss(run, mount, 0.1, 40.0)
+    kiss = [_transform(p, T) for (_, p), T in zip(tr.scans, kposes)]
+    s = {name: sharpness(w) for name, w in (("raw", raw), ("ours", ours), ("kiss_icp", kiss))}
+    return {"scans": len(tr.scans), "seconds_of_log": float(tr.t[-1] - tr.t[0]),
+            "sharpness_m": {k: v["mean_m"] for k, v in s.items()}, "counters": rep["counters"],
+            "scans_per_s": len(tr.scans) / t_ours, "kiss_icp_scans_per_s": len(tr.scans) / t_kiss,
+            "realtime_factor": (len(tr.scans) / t_ours) / (len(tr.scans) / float(tr.t[-1] - tr.t[0]))}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--laps", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=3)
+    ap.add_argument("--intel-scans", type=int, default=13631, help="0: skip the Intel log")
+    ap.add_argument("--skip-peer-aligner", action="store_true", help="leave out today's Open3D aligner (slow)")
+    ap.add_argument("--presets", default="rplidar-a2,vlp16")
+    args = ap.parse_args()
+    logging.basicConfig(level=logging.ERROR)
+    rng = np.random.default_rng(args.seed)
+    runs = {}
+    for lidar in args.presets.split(","):
+        for noise in ("consumer-gps", "odometry-drift"):
+            run, mount, prof = fly(lidar, noise, args.laps, args.seed)
+            truth = np.stack(run["truth"])
+            rel = relations(truth, rng)
+            params = SlamParams(positions_are_gnss=prof.fix > 0, max_range=40.0 if lidar == "rplidar-a2" else 60.0)
+            ours, t_ours, counters = run_ours(run, mount, prof, params)
+            voxel = 0.1 if lidar == "rplidar-a2" else 0.6
+            kiss, t_kiss = run_kiss(run, mount, voxel, params.max_range)
+            res = {"scans": len(truth), "points_per_scan": float(np.mean([len(p) for p in run["points"]])),
+                   "raw": score(np.stack(run["prior"]), truth, rel), "ours": score(ours, truth, rel),
+                   "kiss_icp": score(kiss, truth, rel), "counters": counters,
+                   "scans_per_s": len(truth) / t_ours, "kiss_icp_scans_per_s": len(truth) / t_kiss}
+            if not args.skip_peer_aligner:
+                today, t_today = run_today(run, mount)
+                res["today_aligner"] = score(today, truth, rel)
+                res["today_aligner_scans_per_s"] = len(truth) / t_today
+            runs[f"{lidar}/{noise}"] = res
+            line = "  ".join(f"{k} {res[k]['all']['trans_m']:.3f} m {res[k]['all']['rot_deg']:.2f}°"
+                             for k in ("raw", "ours", "kiss_icp", "today_aligner") if k in res)
+            print(f"{lidar:11s} {noise:15s} {res['scans']} scans: {line}; ours {res['scans_per_s']:.0f} scans/s "
+                  f"(loops {counters['loops_closed']})", flush=True)
+    out = {"runs": runs}
+    if args.intel_scans:
+        out["intel"] = intel(args.intel_scans)
+        s = out["intel"]["sharpness_m"]
+        print(f"Intel log, {out['intel']['scans']} scans: sharpness raw {s['raw'] * 100:.2f} cm, ours "
+              f"{s['ours'] * 100:.2f} cm, KISS-ICP {s['kiss_icp'] * 100:.2f} cm; ours "
+              f"{out['intel']['scans_per_s']:.0f} scans/s", flush=True)
+    two_d = [r for k, r in runs.items() if k.startswith("rplidar")]
+    sps = min(r["scans_per_s"] for r in two_d) if two_d else float("nan")
+    summary = {
+        "rel_trans_err_m": max(r["ours"]["all"]["trans_m"] for r in runs.values()),
+        "rel_rot_err_deg": max(r["ours"]["all"]["rot_deg"] for r in runs.values()),
+        "raw_rel_trans_err_m": max(r["raw"]["all"]["trans_m"] for r in runs.values()),
+        "kiss_icp_rel_trans_err_m": max(r["kiss_icp"]["all"]["trans_m"] for r in runs.values()),
+        "today_aligner_rel_trans_err_m": (max(r["today_aligner"]["all"]["trans_m"] for r in runs.values())
+                                          if not args.skip_peer_aligner else None),
+        "scans_per_s": sps, "realtime_factor": sps / LIDAR_HZ,
+        "per_run": {k: {"ours_m": r["ours"]["all"]["trans_m"], "ours_deg": r["ours"]["all"]["rot_deg"],
+                        "raw_m": r["raw"]["all"]["trans_m"], "kiss_icp_m": r["kiss_icp"]["all"]["trans_m"],
+                        "today_aligner_m": r.get("today_aligner", {}).get("all", {}).get("trans_m"),
+                        "ours_revisit_m": r["ours"]["revisit"]["trans_m"],
+                        "kiss_icp_revisit_m": r["kiss_icp"]["revisit"]["trans_m"],
+                        "scans_per_s": r["scans_per_s"], "loops": r["counters"]["loops_closed"]}
+                    for k, r in runs.items()},
+    }
+    if "intel" in out:
+        summary["intel_sharpness_m"] = out["intel"]["sharpness_m"]
+        summary["intel_scans_per_s"] = out["intel"]["scans_per_s"]
+    print(json.dumps(summary))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

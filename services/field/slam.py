@@ -1,0 +1,655 @@
+"""Live SLAM for field scans: LiDAR odometry, loop closure and a pose graph with a GNSS prior.
+
+Definitions the code meets (poses are 4 × 4 body → world transforms, Z·Y·X attitude as everywhere):
+
+* **Odometry** (KISS-ICP's registration and voxel hash map, Vizzo et al. 2023): each scan, in the
+  body frame (through its mount), is registered point-to-point with KISS-ICP's robust kernel and
+  adaptive threshold against the local voxel map, from the guess O_{k-1} · Δ_prior. Δ_prior is the
+  telemetry's motion between the two scans — position differences for odometry-grade positions
+  (wheels, VIO), velocity × dt for GNSS positions (metre-level white noise: their differences are no
+  motion prior) — and its rotation from the telemetry attitudes. The odometry frame O is never
+  corrected; the graph carries the correction.
+* **Pose graph** (GTSAM's iSAM2, Kaess et al. 2012): one node X_i per keyframe (every
+  ``kf_distance`` m, ``kf_angle_deg`` or ``kf_max_scans`` scans), a between-factor O_{i-1}⁻¹ O_i
+  per odometry step, a GNSS position factor on X_i with σ from the fix quality (``gnss_sigma``; none
+  without a fix), the first node held at its telemetry pose (tight without GNSS, AHRS σ with it).
+* **Loop closure**: a new keyframe is compared with older keyframes (at least ``loop_min_travel`` m of
+  path before it) whose estimate lies within ``loop_radius``. The candidate's submap (the keyframes
+  around it) and the current submap are registered with KISS-ICP's registration, coarse to fine,
+  from the graph's relative estimate; the match is accepted when at least
+  ``loop_min_inlier_fraction`` of the current submap lies within ``loop_inlier_m`` of the candidate's
+  and the registration moved the guess by less than ``loop_radius``; it enters the graph behind a
+  Cauchy kernel (a wrong match that passes is down-weighted, not obeyed).
+* **A map from earlier sessions** (the Fig. 14 merge): with ``prior_map`` (world points of the
+  fleet's map) each keyframe's submap is registered onto it from the current estimate; an accepted
+  match is a pose prior on the keyframe, so a second session lands on the first.
+* **Bad input** is counted and placed by the prior, never by a false match: a scan with fewer than
+  ``min_points`` returns (``no_returns``), a telemetry motion faster than ``max_speed`` /
+  ``max_turn_rate_deg`` (``odometry_jumps``: the guess falls back to constant velocity), an ICP
+  update that moves the guess by more than ``max_icp_correction`` m (``icp_refused``: the scan is
+  placed by the guess and its edge gets the prior's σ), a fix that is lost (``fix_lost``: no GNSS
+  factor until it comes back).
+
+The corrected pose of scan s is X_{kf(s)} · O_{kf(s)}⁻¹ · O_s. Numpy in, numpy out; no bus.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from aerotwin.core.frames import rotation_zyx, rpy_from_rotation
+
+log = logging.getLogger(__name__)
+
+_CEP = 1.1774  # CEP / σ of a circular 2D Gaussian (as aerotwin.core.noise)
+
+
+@dataclass
+class SlamParams:
+    """Every default of the field SLAM, with its reason."""
+
+    voxel: float | None = None
+    """KISS-ICP map voxel, m; None: 0.1 for planar (2D) scans, max_range/100 clipped to [0.25, 1] for 3D
+    (KISS-ICP's own rule for 3D; a 2D scan has ~20× fewer points and needs finer cells)."""
+    max_range: float = 40.0
+    """returns farther than this are dropped (the Intel log's valid ranges; the far field is noise)."""
+    min_range: float = 0.1
+    max_points_per_voxel: int = 20
+    kf_distance: float = 0.5
+    """a new keyframe (graph node) after this much motion, m."""
+    kf_angle_deg: float = 10.0
+    kf_max_scans: int = 20
+    odom_sigma_t: float = 0.02
+    """σ of an odometry edge's translation per metre travelled (plus ``odom_sigma_floor``), m/m."""
+    odom_sigma_r_deg: float = 0.5
+    """σ of an odometry edge's rotation per metre travelled (plus a fixed 0.1°), deg/m."""
+    odom_sigma_floor: float = 0.005
+    motion_sigma_t: float = 0.01
+    """σ of the telemetry's own motion between keyframes, a second factor beside ICP's, per metre
+    (1 %: VIO/wheel-odometry class; a GNSS velocity of 0.05 m/s at 4 m/s is 1.25 %)."""
+    motion_sigma_r_deg: float = 1.0
+    """its rotation σ per metre for odometry-grade telemetry (plus 0.2°); with an AHRS its heading
+    differences carry the AHRS noise, so 3 · ``ahrs_sigma_deg``."""
+    prior_sigma_t: float = 0.05
+    """σ of an edge that comes from the telemetry motion alone (scan refused or without returns), m
+    per scan (0.05 m/s velocity error over 0.1 s, or wheel odometry's per-step error, with margin)."""
+    prior_sigma_r_deg: float = 1.0
+    gnss_sigma: dict = field(default_factory=lambda: {1: 2.5 / _CEP, 2: 2.0 / _CEP, 4: 0.02, 5: 0.3})
+    """horizontal σ (m) of a GNSS fix by its NMEA GGA quality (1 GPS, 2 SBAS, 4 RTK fixed, 5 RTK float;
+    the u-blox figures of aerotwin.core.noise); no factor for 0 (no fix) or an unknown code."""
+    gnss_vertical_factor: float = 1.0
+    """vertical σ = factor × horizontal σ (a barometer is at least as good as the fix)."""
+    ahrs_sigma_deg: float = 2.0
+    """σ of the first node's attitude when the positions are GNSS (the AHRS heading class)."""
+    loop_radius: float = 5.0
+    """candidates for a loop lie within this of the new keyframe's estimate, m (drift plus GNSS error)."""
+    loop_min_travel: float = 12.0
+    """a candidate is at least this far back along the path (closer ones are plain odometry), m."""
+    loop_submap_kfs: int = 12
+    """keyframes either side that make a submap for loop registration."""
+    loop_max_move: float = 2.0
+    """a loop registration that moves the graph's guess farther than this is refused (a street or
+    corridor lets ICP slide along it), m."""
+    loop_inlier_m: float = 0.15
+    loop_min_inlier_fraction: float = 0.6
+    loop_sigma_t: float = 0.05
+    loop_sigma_r_deg: float = 1.0
+    loop_every_kf: int = 2
+    """check for a loop at every n-th keyframe (each check registers two submaps)."""
+    prior_map_every_kf: int = 2
+    prior_map_sigma_t: float = 0.05
+    min_points: int = 20
+    """a scan with fewer returns is placed by the prior (too little to register)."""
+    max_speed: float = 20.0
+    """telemetry motion faster than this between scans is an odometry jump, m/s."""
+    max_turn_rate_deg: float = 360.0
+    max_icp_correction: float = 0.5
+    """an ICP update that moves the guess farther than this is refused as a false match, m (the
+    telemetry's motion between two scans errs by centimetres: 0.05 m/s velocity, wheel odometry)."""
+    max_icp_rotation_deg: float = 5.0
+    """an ICP update that turns the guess more than this is refused as a false match."""
+    attitude_prior: bool | None = None
+    """a factor on each keyframe's attitude from the telemetry (σ ``ahrs_sigma_deg``): an AHRS is
+    gravity- and magnetometer-referenced; None: with GNSS positions (odometry's heading drifts)."""
+    positions_are_gnss: bool = True
+    """the telemetry positions are GNSS fixes (False: wheel/visual odometry, as the CARMEN logs)."""
+
+
+def pose_matrix(position, attitude) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = rotation_zyx(np.asarray(attitude, float))
+    T[:3, 3] = np.asarray(position, float)
+    return T
+
+
+def pose_parts(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(position, roll-pitch-yaw) of a pose matrix."""
+    return T[:3, 3].copy(), rpy_from_rotation(T[:3, :3])
+
+
+def inv(T: np.ndarray) -> np.ndarray:
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
+def rotation_angle(R: np.ndarray) -> float:
+    """The angle (rad) of a rotation matrix."""
+    return float(np.arccos(np.clip((np.trace(R[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def relative_pose_error(est: np.ndarray, truth: np.ndarray, pairs: np.ndarray) -> dict:
+    """The metric of Kümmerle et al. 2009 ("On measuring the accuracy of SLAM algorithms"): for each
+    relation (i, j), ε = δ_est ⊖ δ_true with δ = T_i⁻¹ T_j; the mean |translation of ε| (m) and the
+    mean |rotation angle of ε| (deg) over the relations. ``est``/``truth`` (S, 4, 4), ``pairs`` (R, 2)."""
+    pairs = np.asarray(pairs, int)
+    if len(pairs) == 0:
+        return {"trans_m": float("nan"), "rot_deg": float("nan"), "relations": 0}
+    tr, rot = [], []
+    for i, j in pairs:
+        d_est = inv(est[i]) @ est[j]
+        d_true = inv(truth[i]) @ truth[j]
+        e = inv(d_true) @ d_est
+        tr.append(np.linalg.norm(e[:3, 3]))
+        rot.append(np.degrees(rotation_angle(e[:3, :3])))
+    return {"trans_m": float(np.mean(tr)), "rot_deg": float(np.mean(rot)), "relations": len(pairs)}
+
+
+def _voxel(points: np.ndarray, size: float) -> np.ndarray:
+    """One point per cubic cell of side ``size`` (the first in order)."""
+    if len(points) == 0:
+        return points
+    keys = np.floor(points / size).astype(np.int64)
+    _, idx = np.unique(keys, axis=0, return_index=True)
+    return points[np.sort(idx)]
+
+
+def _ortho(T: np.ndarray) -> np.ndarray:
+    """T with its rotation made exactly orthonormal (products of poses drift by 1e-10; KISS-ICP's
+    Sophus aborts the process on a rotation that is not orthogonal to its tolerance)."""
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    out = np.array(T, float)
+    out[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    out[3] = (0.0, 0.0, 0.0, 1.0)
+    return out
+
+
+def _transform(points: np.ndarray, T: np.ndarray) -> np.ndarray:
+    return np.asarray(points, float) @ T[:3, :3].T + T[:3, 3]
+
+
+def _tilt(T: np.ndarray) -> np.ndarray:
+    """Ry(pitch)·Rx(roll) of a pose (its rotation without the yaw: R = Rz(yaw) · tilt, Z·Y·X)."""
+    roll, pitch, _ = rpy_from_rotation(T[:3, :3])
+    out = np.eye(4)
+    out[:3, :3] = rotation_zyx(np.array([roll, pitch, 0.0]))
+    return out
+
+
+def _planar(T: np.ndarray, z: float) -> np.ndarray:
+    """The level pose with T's x, y and yaw at height ``z``."""
+    yaw = float(np.arctan2(T[1, 0], T[0, 0]))
+    out = np.eye(4)
+    out[:3, :3] = rotation_zyx(np.array([0.0, 0.0, yaw]))
+    out[:2, 3] = T[:2, 3]
+    out[2, 3] = z
+    return out
+
+
+@dataclass
+class ScanResult:
+    """What the SLAM made of one scan: its world pose now, how it was placed and whether a loop closed."""
+
+    pose: np.ndarray
+    status: str  # 'icp', 'first', 'no_returns', 'icp_refused'
+    keyframe: bool
+    loop_closed: bool
+
+
+class FieldSlam:
+    """Scan by scan: :meth:`add_scan` → the scan's world pose; :meth:`trajectory` → every scan's
+    current (corrected) pose; :meth:`correction` → the world correction at the latest scan."""
+
+    def __init__(self, params: SlamParams | None = None, prior_map: np.ndarray | None = None):
+        import gtsam
+
+        self.p = params or SlamParams()
+        self._gtsam = gtsam
+        isam_params = gtsam.ISAM2Params()
+        isam_params.setRelinearizeThreshold(0.01)
+        isam_params.relinearizeSkip = 1
+        self.isam = gtsam.ISAM2(isam_params)
+        self.counters = dict(scans=0, keyframes=0, no_returns=0, odometry_jumps=0, icp_refused=0, fix_lost=0,
+                             gnss_factors=0, loops_closed=0, loops_rejected=0, prior_map_matches=0)
+        self._prior_map_points = None if prior_map is None or len(prior_map) == 0 else np.asarray(prior_map, float)
+        self._prior_map = None
+        self._prior_tree = None
+        self._voxel: float | None = self.p.voxel
+        self._planar = False
+        self._map = None  # KISS-ICP voxel hash map, odometry frame
+        self._reg = None
+        self._threshold = None
+        # per scan
+        self.t: list[float] = []
+        self.scan_kf: list[int] = []
+        self.scan_rel: list[np.ndarray] = []  # O_kf⁻¹ O_s
+        self.prior: list[np.ndarray] = []
+        self.tilt: list[np.ndarray] = []  # roll and pitch of a planar scan (identity for 3D)
+        # per keyframe
+        self.kf_odom: list[np.ndarray] = []  # O_kf
+        self.kf_points: list[np.ndarray] = []  # voxelised points of its scans, keyframe frame
+        self.kf_travel: list[float] = []
+        self.kf_est: list[np.ndarray] = []  # X_kf, refreshed after each update
+        self._last_odom: np.ndarray | None = None
+        self._last_delta = np.eye(4)
+        self._last_prior: np.ndarray | None = None
+        self._last_t: float | None = None
+        self._last_fix = 0
+        self._edge_sigma_extra = 0.0  # prior-only motion accumulated since the last keyframe
+        self._motion, self._motion_ok, self._motion_dist = np.eye(4), True, 0.0  # telemetry motion since the keyframe
+        self._travel = 0.0
+
+    # ------------------------------------------------------------ set-up on the first scan
+    def _setup(self, body_points: np.ndarray) -> None:
+        from kiss_icp.config import KISSConfig
+        from kiss_icp.config.config import AdaptiveThresholdConfig, DataConfig, MappingConfig
+        from kiss_icp.mapping import VoxelHashMap
+        from kiss_icp.registration import Registration
+        from kiss_icp.threshold import AdaptiveThreshold
+
+        planar = len(body_points) == 0 or float(np.ptp(body_points[:, 2])) < 1e-3
+        self._planar = planar
+        if self._voxel is None:
+            self._voxel = 0.1 if planar else float(np.clip(self.p.max_range / 100.0, 0.25, 1.0))
+        cfg = KISSConfig(data=DataConfig(max_range=self.p.max_range, min_range=self.p.min_range, deskew=False),
+                         mapping=MappingConfig(voxel_size=self._voxel, max_points_per_voxel=self.p.max_points_per_voxel),
+                         adaptive_threshold=AdaptiveThresholdConfig(initial_threshold=2.0, min_motion_th=0.1))
+        self._kiss_cfg = cfg
+        self._map = VoxelHashMap(self._voxel, self.p.max_range, self.p.max_points_per_voxel)
+        self._reg = Registration(max_num_iterations=500, convergence_criterion=1e-4, max_num_threads=1)
+        self._threshold = AdaptiveThreshold(cfg)
+        if self._prior_map_points is not None:
+            from scipy.spatial import cKDTree
+
+            pts = _voxel(self._prior_map_points, self._voxel * 0.5)
+            self._prior_map = VoxelHashMap(self._voxel, 1e9, self.p.max_points_per_voxel)
+            self._prior_map.add_points(pts)
+            self._prior_tree = cKDTree(pts)
+
+    @property
+    def voxel(self) -> float:
+        return float(self._voxel or 0.1)
+
+    # ------------------------------------------------------------ the motion prior
+    def _prior_delta(self, t: float, prior: np.ndarray, velocity) -> tuple[np.ndarray, bool]:
+        """(Δ_prior in the previous body frame, whether it is an odometry jump). Odometry-grade
+        telemetry gives both parts by differences. With GNSS, the translation is the velocity's
+        integral turned into the previous scan's frame by our own estimate of its heading, and the
+        rotation is none (the heading held): an AHRS heading's sample-to-sample noise (2° for the
+        consumer class) is a worse guess; ICP finds the turn and the AHRS checks it."""
+        last = self._last_prior
+        dt = max(t - self._last_t, 1e-6)
+        delta = np.eye(4)
+        if self.p.positions_are_gnss and velocity is not None:
+            R_prev = self._last_world[:3, :3]
+            delta[:3, 3] = R_prev.T @ (np.asarray(velocity, float) * dt)
+        else:
+            R_prev = last[:3, :3]
+            delta[:3, :3] = R_prev.T @ prior[:3, :3]
+            delta[:3, 3] = R_prev.T @ (prior[:3, 3] - last[:3, 3])
+        dt_j = max(dt, 0.1)  # logged stamps jitter (two Intel lines 0.6 ms apart): judge over 0.1 s at least
+        jump = (np.linalg.norm(delta[:3, 3]) > self.p.max_speed * dt_j
+                or np.degrees(rotation_angle(delta)) > self.p.max_turn_rate_deg * dt_j)
+        return delta, bool(jump)
+
+    def _turn_error(self, odom: np.ndarray, guess: np.ndarray, prior: np.ndarray) -> float:
+        """How far (deg) the ICP result turned from the reference: the guess for odometry-grade
+        telemetry; with an absolute AHRS, its heading in the world (beyond 4σ of its noise)."""
+        if not self._use_attitude:
+            return float(np.degrees(rotation_angle(inv(guess) @ odom)))
+        world = self._last_world @ inv(self._last_odom) @ odom
+        err = float(np.degrees(rotation_angle(world[:3, :3].T @ prior[:3, :3])))
+        return err - max(0.0, 4.0 * self.p.ahrs_sigma_deg - self.p.max_icp_rotation_deg)
+
+    @property
+    def _use_attitude(self) -> bool:
+        return self.p.positions_are_gnss if self.p.attitude_prior is None else bool(self.p.attitude_prior)
+
+    # ------------------------------------------------------------ one scan
+    def add_scan(self, t: float, points, prior: np.ndarray, velocity=None, fix: int = 0,
+                 mount: np.ndarray | None = None) -> ScanResult:
+        """Register one scan. ``points`` (N, 3) sensor frame; ``prior`` the telemetry pose (4, 4) at
+        the scan's time; ``velocity`` the mean telemetry velocity since the previous scan (world, m/s: its integral is
+        the dead-reckoned motion); ``fix`` its GGA quality;
+        ``mount`` the sensor → body transform."""
+        p = self.p
+        pts = np.asarray(points, float).reshape(-1, 3)
+        if mount is not None:
+            pts = _transform(pts, mount)
+        if len(pts):
+            r = np.linalg.norm(pts - (mount[:3, 3] if mount is not None else 0.0), axis=1)
+            pts = pts[(r >= p.min_range) & (r <= p.max_range)]
+        if self._map is None:
+            self._setup(pts)
+        prior_full = np.asarray(prior, float)
+        # a planar (2D) scan sees x, y and yaw only: it is levelled by the telemetry's roll and pitch
+        # (the AHRS, gravity-referenced) and registered as a level pose whose height is the telemetry's
+        tilt = _tilt(prior_full) if self._planar else np.eye(4)
+        prior = prior_full @ inv(tilt)
+        if self._planar and len(pts):
+            pts = _transform(pts, tilt)
+        self.counters["scans"] += 1
+        if self._last_fix > 0 and fix == 0 and p.positions_are_gnss:
+            self.counters["fix_lost"] += 1
+            log.warning("GNSS fix lost at t=%.3f: odometry only until it returns", t)
+        status = "icp"
+        if self._last_odom is None:  # the first scan: the odometry frame starts at the telemetry pose
+            odom = prior.copy()
+            status = "first"
+            step = 0.0
+        else:
+            delta, jump = self._prior_delta(t, prior, velocity)
+            if jump:
+                self.counters["odometry_jumps"] += 1
+                log.warning("odometry jump at t=%.3f (%.2f m): guessing by constant velocity", t,
+                            float(np.linalg.norm(delta[:3, 3])))
+                delta = self._last_delta
+            guess = self._last_odom @ delta
+            self._motion = self._motion @ delta
+            self._motion_ok &= not jump
+            self._motion_dist += float(np.linalg.norm(delta[:3, 3]))
+            if len(pts) < p.min_points:
+                self.counters["no_returns"] += 1
+                log.warning("scan at t=%.3f has %d returns: placed by the prior", t, len(pts))
+                odom, status = guess, "no_returns"
+            else:
+                odom = self._register(pts, guess)
+                if self._planar:
+                    odom = _planar(odom, guess[2, 3])
+                dev = inv(guess) @ odom
+                if (np.linalg.norm(dev[:3, 3]) > p.max_icp_correction
+                        or self._turn_error(odom, guess, prior) > p.max_icp_rotation_deg):
+                    self.counters["icp_refused"] += 1
+                    log.warning("ICP at t=%.3f moved the guess by %.2f m: refused, placed by the prior", t,
+                                float(np.linalg.norm(dev[:3, 3])))
+                    odom, status = guess, "icp_refused"
+                else:
+                    self._threshold.update_model_deviation(_ortho(dev))
+            step = float(np.linalg.norm((inv(self._last_odom) @ odom)[:3, 3]))
+            if status != "icp":
+                self._edge_sigma_extra += 1.0
+            self._last_delta = inv(self._last_odom) @ odom
+        odom = _ortho(odom)
+        if len(pts) >= p.min_points and status in ("icp", "first"):
+            self._map.update(self._downsample(pts, 0.5), _ortho(odom))
+        self._travel += step
+        self._last_odom, self._last_prior, self._last_t = odom, prior, t
+        self._last_fix = int(fix)
+
+        # keyframe?
+        loop = False
+        is_kf = not self.kf_odom
+        if not is_kf:
+            d = inv(self.kf_odom[-1]) @ odom
+            is_kf = (np.linalg.norm(d[:3, 3]) >= p.kf_distance or np.degrees(rotation_angle(d)) >= p.kf_angle_deg
+                     or (len(self.scan_kf) - self._kf_first_scan) >= p.kf_max_scans)
+        if is_kf:
+            loop = self._add_keyframe(odom, prior, fix)
+        kf = len(self.kf_odom) - 1
+        rel = inv(self.kf_odom[kf]) @ odom
+        self.t.append(float(t))
+        self.scan_kf.append(kf)
+        self.scan_rel.append(rel)
+        self.prior.append(prior_full)
+        self.tilt.append(tilt)
+        if len(pts) and status in ("icp", "first"):
+            self.kf_points[kf] = _voxel(np.concatenate([self.kf_points[kf], _transform(pts, rel)]), self.voxel)
+        self._last_world = self.kf_est[kf] @ rel
+        return ScanResult(self._last_world @ tilt, status, is_kf, loop)
+
+    def _downsample(self, pts: np.ndarray, factor: float) -> np.ndarray:
+        from kiss_icp.voxelization import voxel_down_sample
+
+        return voxel_down_sample(pts, self.voxel * factor)
+
+    def _register(self, pts: np.ndarray, guess: np.ndarray) -> np.ndarray:
+        """KISS-ICP's step: the scan (downsampled twice, as KissICP.voxelize) onto the local map."""
+        if self._map.empty():
+            return guess
+        source = self._downsample(self._downsample(pts, 0.5), 1.5)
+        sigma = self._threshold.get_threshold()
+        return self._reg.align_points_to_map(points=source, voxel_map=self._map, initial_guess=_ortho(guess),
+                                             max_correspondance_distance=3.0 * sigma, kernel=sigma)
+
+    # ------------------------------------------------------------ the graph
+    def _noise(self, sigma_t: float, sigma_r_deg: float, robust: bool = False):
+        g = self._gtsam
+        s = np.array([np.radians(sigma_r_deg)] * 3 + [sigma_t] * 3)
+        n = g.noiseModel.Diagonal.Sigmas(s)
+        if robust:
+            n = g.noiseModel.Robust.Create(g.noiseModel.mEstimator.Cauchy.Create(1.0), n)
+        return n
+
+    def _add_keyframe(self, odom: np.ndarray, prior: np.ndarray, fix: int) -> bool:
+        g, p = self._gtsam, self.p
+        X = g.symbol("x", len(self.kf_odom))
+        graph, values = g.NonlinearFactorGraph(), g.Values()
+        k = len(self.kf_odom)
+        if k == 0:
+            guess = prior
+            if p.positions_are_gnss and self._gnss_sigma(fix) is not None:
+                s = self._gnss_sigma(fix)
+                noise = self._noise(s, p.ahrs_sigma_deg)
+            else:
+                noise = self._noise(1e-4, 1e-3)
+            graph.add(g.PriorFactorPose3(X, g.Pose3(prior), noise))
+        else:
+            d = inv(self.kf_odom[-1]) @ odom
+            dist = float(np.linalg.norm(d[:3, 3]))
+            st = p.odom_sigma_floor + p.odom_sigma_t * dist + p.prior_sigma_t * self._edge_sigma_extra
+            sr = 0.1 + p.odom_sigma_r_deg * dist + p.prior_sigma_r_deg * self._edge_sigma_extra
+            graph.add(g.BetweenFactorPose3(g.symbol("x", k - 1), X, g.Pose3(d), self._noise(st, sr)))
+            if self._motion_ok:  # the telemetry's own motion: a second, independent measurement of the step
+                mt = p.odom_sigma_floor / 5 + p.motion_sigma_t * self._motion_dist
+                mr = 3.0 * p.ahrs_sigma_deg if p.positions_are_gnss else 0.2 + p.motion_sigma_r_deg * self._motion_dist
+                graph.add(g.BetweenFactorPose3(g.symbol("x", k - 1), X, g.Pose3(_ortho(self._motion)),
+                                               self._noise(mt, mr)))
+            guess = self.kf_est[-1] @ d
+        self._edge_sigma_extra = 0.0
+        self._motion, self._motion_ok, self._motion_dist = np.eye(4), True, 0.0
+        if self._use_attitude and k > 0:
+            sig = np.array([np.radians(p.ahrs_sigma_deg)] * 3 + [1e4] * 3)
+            graph.add(g.PriorFactorPose3(X, g.Pose3(prior), g.noiseModel.Diagonal.Sigmas(sig)))
+        s = self._gnss_sigma(fix) if p.positions_are_gnss else None
+        if s is not None and k > 0:
+            sig = np.array([s, s, s * p.gnss_vertical_factor])
+            # Huber: a multipath jump of the fix pulls linearly, not quadratically
+            noise = g.noiseModel.Robust.Create(g.noiseModel.mEstimator.Huber.Create(1.345),
+                                               g.noiseModel.Diagonal.Sigmas(sig))
+            graph.add(g.GPSFactor(X, g.Point3(prior[:3, 3]), noise))
+            self.counters["gnss_factors"] += 1
+        values.insert(X, g.Pose3(guess))
+        self.kf_odom.append(odom.copy())
+        self.kf_points.append(np.empty((0, 3)))
+        self.kf_travel.append(self._travel)
+        self.kf_est.append(guess.copy())
+        self._kf_first_scan = len(self.scan_kf)
+        self.counters["keyframes"] += 1
+        self.isam.update(graph, values)
+        self.kf_est[-1] = self.isam.calculateEstimatePose3(X).matrix()
+        loop = False
+        # loops and the prior map use the previous keyframe: its scans are all in
+        if k >= 1 and (k - 1) % p.loop_every_kf == 0:
+            loop = self._try_loop(k - 1)
+        if self._prior_map is not None and k >= 1 and (k - 1) % p.prior_map_every_kf == 0:
+            loop = self._try_prior_map(k - 1) or loop
+        if loop:
+            self._refresh()
+        return loop
+
+    def _gnss_sigma(self, fix: int) -> float | None:
+        return self.p.gnss_sigma.get(int(fix))
+
+    def _refresh(self) -> None:
+        for _ in range(3):
+            self.isam.update()
+        est = self.isam.calculateEstimate()
+        g = self._gtsam
+        for i in range(len(self.kf_est)):
+            self.kf_est[i] = est.atPose3(g.symbol("x", i)).matrix()
+
+    def _submap(self, k: int, half: int, up_to: int | None = None) -> np.ndarray:
+        """Points of the keyframes around ``k`` (±``half``, not past ``up_to``) in k's frame, by odometry."""
+        hi = min(len(self.kf_odom) - 1 if up_to is None else up_to, k + half)
+        lo = max(0, k - half)
+        Oi = inv(self.kf_odom[k])
+        parts = [_transform(self.kf_points[j], Oi @ self.kf_odom[j]) for j in range(lo, hi + 1) if len(self.kf_points[j])]
+        return _voxel(np.concatenate(parts), self.voxel) if parts else np.empty((0, 3))
+
+    def _align_submaps(self, source: np.ndarray, target_map, target_tree, guess: np.ndarray):
+        """Coarse-to-fine KISS-ICP registration; (pose, inlier fraction)."""
+        T = guess
+        for corr in (2.0, 0.8, 0.3):
+            T = self._reg.align_points_to_map(points=source, voxel_map=target_map, initial_guess=_ortho(T),
+                                              max_correspondance_distance=corr * max(1.0, self.voxel / 0.1) ** 0.5,
+                                              kernel=corr / 3.0)
+        d, _ = target_tree.query(_transform(source, T), distance_upper_bound=self.p.loop_inlier_m)
+        return T, float(np.isfinite(d).mean()) if len(d) else 0.0
+
+    def _try_loop(self, k: int) -> bool:
+        from kiss_icp.mapping import VoxelHashMap
+        from scipy.spatial import cKDTree
+
+        p = self.p
+        travel = np.asarray(self.kf_travel)
+        older = np.nonzero(travel[: k + 1] <= travel[k] - p.loop_min_travel)[0]
+        if len(older) == 0:
+            return False
+        pos = np.asarray([self.kf_est[i][:3, 3] for i in older])
+        dist = np.linalg.norm(pos - self.kf_est[k][:3, 3], axis=1)
+        near = older[dist <= p.loop_radius]
+        if len(near) == 0:
+            return False
+        i = int(near[np.argmin(dist[dist <= p.loop_radius])])
+        # the candidate's submap must not reach into the path that leads up to k
+        last_old = int(older[-1])
+        target = self._submap(i, p.loop_submap_kfs, up_to=last_old)
+        source = self._submap(k, p.loop_submap_kfs, up_to=k)
+        if len(target) < 3 * p.min_points or len(source) < 3 * p.min_points:
+            return False
+        tmap = VoxelHashMap(self.voxel, 1e9, p.max_points_per_voxel)
+        tmap.add_points(target)
+        guess = inv(self.kf_est[i]) @ self.kf_est[k]
+        T, frac = self._align_submaps(source, tmap, cKDTree(target), guess)
+        if self._planar:
+            T = _planar(T, guess[2, 3])
+        moved = float(np.linalg.norm((inv(guess) @ T)[:3, 3]))
+        if frac < p.loop_min_inlier_fraction or moved > p.loop_max_move:
+            self.counters["loops_rejected"] += 1
+            log.debug("loop %d → %d rejected: %.0f%% inliers, moved %.2f m", k, i, 100 * frac, moved)
+            return False
+        g = self._gtsam
+        graph = g.NonlinearFactorGraph()
+        graph.add(g.BetweenFactorPose3(g.symbol("x", i), g.symbol("x", k), g.Pose3(T),
+                                       self._noise(p.loop_sigma_t, p.loop_sigma_r_deg, robust=True)))
+        self.isam.update(graph, g.Values())
+        self.counters["loops_closed"] += 1
+        log.info("loop closed: keyframe %d onto %d (%.0f%% inliers, moved %.2f m)", k, i, 100 * frac, moved)
+        return True
+
+    def _try_prior_map(self, k: int) -> bool:
+        p = self.p
+        source = self._submap(k, p.loop_submap_kfs, up_to=k)
+        if len(source) < 3 * p.min_points:
+            return False
+        T, frac = self._align_submaps(source, self._prior_map, self._prior_tree, self.kf_est[k])
+        if self._planar:
+            T = _planar(T, self.kf_est[k][2, 3])
+        moved = float(np.linalg.norm((inv(self.kf_est[k]) @ T)[:3, 3]))
+        if frac < p.loop_min_inlier_fraction or moved > p.loop_radius:
+            return False
+        g = self._gtsam
+        graph = g.NonlinearFactorGraph()
+        graph.add(g.PriorFactorPose3(g.symbol("x", k), g.Pose3(T),
+                                     self._noise(p.prior_map_sigma_t, p.loop_sigma_r_deg, robust=True)))
+        self.isam.update(graph, g.Values())
+        self.counters["prior_map_matches"] += 1
+        return True
+
+    # ------------------------------------------------------------ results
+    def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
+        """(t (S,), poses (S, 4, 4)): every scan's current world pose."""
+        if not self.t:
+            return np.empty(0), np.empty((0, 4, 4))
+        self._refresh()
+        poses = np.stack([self.kf_est[k] @ r @ w for k, r, w in zip(self.scan_kf, self.scan_rel, self.tilt)])
+        return np.asarray(self.t), poses
+
+    def keyframes(self) -> tuple[np.ndarray, np.ndarray]:
+        """(t (K,), poses (K, 4, 4)): the keyframes' current world poses (what a correction publishes)."""
+        first = {}
+        for s, k in enumerate(self.scan_kf):
+            first.setdefault(k, s)
+        ts = np.asarray([self.t[first[k]] for k in range(len(self.kf_est)) if k in first])
+        poses = np.stack([self.kf_est[k] @ self.scan_rel[first[k]] @ self.tilt[first[k]] for k in range(len(self.kf_est)) if k in first])
+        return ts, poses
+
+    def correction(self) -> np.ndarray:
+        """World correction C = X_s · P_s⁻¹ at the latest scan: applied to a raw telemetry pose it
+        gives the corrected one."""
+        if not self.t:
+            return np.eye(4)
+        s = len(self.t) - 1
+        return self.kf_est[self.scan_kf[s]] @ self.scan_rel[s] @ self.tilt[s] @ inv(self.prior[s])
+
+    def map_points(self) -> np.ndarray:
+        """The map: every keyframe's points at its current pose, world frame."""
+        parts = [_transform(pts, X) for pts, X in zip(self.kf_points, self.kf_est) if len(pts)]
+        return np.concatenate(parts) if parts else np.empty((0, 3))
+
+
+# ---------------------------------------------------------------- a recorded track
+
+def slam_track(track, params: SlamParams | None = None, prior_map: np.ndarray | None = None):
+    """Run :class:`FieldSlam` over a recorded :class:`~aerotwin.field.importers.Track` (scan by scan,
+    as live) and return (the track with corrected telemetry, report). Telemetry at a scan's time
+    becomes the scan's final corrected pose; every other sample gets the correction of the nearest
+    scan in time. The report holds the counters, the scans' world poses and the map."""
+    from dataclasses import replace
+
+    slam = FieldSlam(params, prior_map)
+    mount = pose_matrix(track.mount_offset, track.mount_rpy)
+    tp = track.t
+    prev = None
+    for ts, pts in track.scans:
+        k = int(np.clip(np.searchsorted(tp, ts), 0, len(tp) - 1))
+        if k > 0 and abs(tp[k - 1] - ts) < abs(tp[k] - ts):
+            k -= 1
+        lo = k if prev is None else min(prev + 1, k)
+        slam.add_scan(ts, pts, pose_matrix(track.position[k], track.attitude[k]),
+                      track.velocity[lo:k + 1].mean(axis=0), int(track.fix[k]), mount)
+        prev = k
+    st, poses = slam.trajectory()
+    if len(st) == 0:
+        return track, {"counters": slam.counters, "poses": poses, "t": st, "map": np.empty((0, 3))}
+    C = np.stack([X @ inv(P) for X, P in zip(poses, slam.prior)])
+    nearest = np.clip(np.searchsorted(st, tp), 0, len(st) - 1)
+    lower = np.clip(nearest - 1, 0, len(st) - 1)
+    nearest = np.where(np.abs(st[lower] - tp) < np.abs(st[nearest] - tp), lower, nearest)
+    pos = np.empty_like(track.position)
+    att = np.empty_like(track.attitude)
+    vel = np.empty_like(track.velocity)
+    for i, j in enumerate(nearest):
+        T = C[j] @ pose_matrix(track.position[i], track.attitude[i])
+        pos[i], att[i] = pose_parts(T)
+        vel[i] = C[j][:3, :3] @ track.velocity[i]
+    att[:, 2] = np.unwrap(att[:, 2])
+    report = {"counters": dict(slam.counters), "poses": poses, "t": st, "map": slam.map_points(), "slam": slam}
+    log.info("field SLAM: %d scans, %d keyframes, %d loops closed, %d refused, %d without returns, %d jumps",
+             slam.counters["scans"], slam.counters["keyframes"], slam.counters["loops_closed"],
+             slam.counters["icp_refused"], slam.counters["no_returns"], slam.counters["odometry_jumps"])
+    return replace(track, position=pos, attitude=att, velocity=vel), report
