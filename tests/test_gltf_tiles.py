@@ -125,6 +125,20 @@ def test_las_crs_from_its_vlrs_appears_in_the_extras_of_file_mode_glb(tmp_path):
 
     crs = read_crs(src2)
     assert "Lambert_Conformal_Conic" in crs.name and crs.unit_m == pytest.approx(0.3048)
+    # The README's placement of a `crs`-frame model: origin at geo_zero, north turned by grid_convergence_deg
+    # clockwise of true north. Against the exact conversion (pyproj to WGS84, pymap3d to ENU) it is off only by
+    # the projection's scale factor and the Earth's curvature over the scan: decimetres, not tens of metres.
+    from aerotwin.recon.fileio import SceneFrame, read_cloud
+
+    pts, _ = read_cloud(src2)
+    frame = SceneFrame.choose(pts, crs)
+    extras = frame.extras()
+    g = np.radians(extras["grid_convergence_deg"])
+    grid = frame.to_scene(pts[::50])
+    placed = np.c_[grid[:, 0] * np.cos(g) + grid[:, 1] * np.sin(g), -grid[:, 0] * np.sin(g) + grid[:, 1] * np.cos(g),
+                   grid[:, 2]]
+    exact = SceneFrame("enu", frame.offset, crs, frame.geo_zero).to_scene(pts[::50])
+    assert np.abs(placed - exact)[:, :2].max() < 0.5 < np.abs(grid - exact)[:, :2].max()
 
 
 # ---------------------------------------------------------------- 3D Tiles from a real map
