@@ -13,6 +13,7 @@ No other module writes a literal key string: build it here, parse it here.
 | aerotwin/{fleet}/map/cloud                   | processor (query) | recon, viewer, tools      | on request      |
 | aerotwin/{fleet}/trainer/metrics             | trainer           | viewer, tools             | ~1 Hz           |
 | aerotwin/health/{service}/{instance}         | every service     | launcher, viewer, tests   | 1 Hz            |
+| aerotwin/{fleet}/processor/claim/{rank}      | processor (token) | processors                | liveliness      |
 """
 
 from __future__ import annotations
@@ -85,6 +86,20 @@ def trainer_metrics(fleet: str = "*") -> str:
     return f"{ROOT}/{_chunk('fleet', fleet)}/trainer/metrics"
 
 
+def processor_claim(fleet: str = "*", claim: str = "*") -> str:
+    """A processor's liveliness token saying it serves ``fleet`` (``claim``: its rank, the claim time in ns
+    and its session id): the lowest rank alive serves the fleet, every other processor leaves it alone."""
+    return f"{ROOT}/{_chunk('fleet', fleet)}/processor/claim/{_chunk('claim', claim)}"
+
+
+def parse_claim_key(key: str) -> tuple[str, str]:
+    """'aerotwin/f/processor/claim/c' -> ('f', 'c')."""
+    m = _CLAIM_RE.match(str(key))
+    if not m:
+        raise KeyError_(f"{key!r} is not a processor claim key")
+    return m.group(1), m.group(2)
+
+
 def health(service: str = "*", instance: str = "*") -> str:
     return f"{ROOT}/health/{_chunk('service', service)}/{_chunk('instance', instance)}"
 
@@ -104,6 +119,7 @@ _DRONE_RE = re.compile(rf"^{ROOT}/([^/]+)/drone/([^/]+)/({'|'.join(DRONE_TOPICS)
 _MESH_RE = re.compile(rf"^{ROOT}/([^/]+)/map/mesh/([^/]+)$")
 _FLEET_RE = re.compile(rf"^{ROOT}/([^/]+)/(map/points|map/cloud|trainer/metrics)$")
 _HEALTH_RE = re.compile(rf"^{ROOT}/health/([^/]+)/([^/]+)$")
+_CLAIM_RE = re.compile(rf"^{ROOT}/([^/]+)/processor/claim/([^/]+)$")
 
 
 def parse_drone_key(key: str) -> tuple[str, str, str]:

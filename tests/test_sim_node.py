@@ -85,17 +85,19 @@ def test_lockstep_steps_rejects_and_resets(bus):
         wait_for(lambda: len(lis.scans) >= 2, what="the scan of step 1")
         s1 = lis.scans[1]
         assert s1.step == 1 and not s1.reset and s1.episode == 1
-        wait_for(lambda: len(lis.tel) >= n_tel + 100, what="telemetry of the step")
-        tel = lis.tel[n_tel:]
-        ts = np.array([m.t for m in tel])
+        wait_for(lambda: len(lis.tel) >= n_tel + 1, what="telemetry of the step")
+        assert len(lis.tel) == n_tel + 1  # one block per step, not a message per sample
+        tel = lis.tel[n_tel]
+        ts = tel.times
+        assert len(ts) >= 100  # C_step at the cruise speed: 0.5 s of motion
         np.testing.assert_allclose(np.diff(ts), 1 / 200, atol=1e-9)  # 200 Hz of sim time
-        assert ts[-1] == pytest.approx(s1.t)
-        truth = np.array([m.eval_truth_position for m in tel])
+        assert ts[-1] == pytest.approx(s1.t) and tel.t == ts[-1]
+        truth = tel.eval_truth_position
         np.testing.assert_allclose(truth[-1], s1.eval_truth_pose[:3])
         np.testing.assert_allclose(s1.eval_truth_pose[:3] - first.eval_truth_pose[:3], [cfg.c_step, 0, 0])
-        meas = np.array([m.position for m in tel])
+        meas = tel.position
         assert np.abs(meas - truth).max() > 0  # sbas: telemetry is the noisy measurement
-        assert tel[-1].fix == 2 and tel[-1].geo_zero == tuple(cfg.geo_zero)
+        assert tel.fix == 2 and tel.geo_zero == tuple(cfg.geo_zero)
 
         # Bad cmds: garbage, unknown actions, out-of-order steps. None moves the drone.
         before = node.counters.rejected

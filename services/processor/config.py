@@ -21,6 +21,9 @@ class ProcessorConfig(ServiceConfig):
     SERVICE = "processor"
 
     fleet: list[str] = option([ANY_FLEET], "fleets to serve (repeatable, comma-separated); '*' serves every fleet on the bus")
+    shard: str = option("", "I/M: of the fleets seen, serve only those with crc32(fleet) mod M = I (M processors, "
+                            "I = 0..M-1, split the fleets; '' = all). A fleet another live processor claimed first "
+                            "is never served twice either way")
     training: bool = option(False, "the fleets are training fleets: one map per drone, reset every episode, not "
                                    "persisted (otherwise one shared, persisted map per mapping fleet)")
     store: str = option("var/store", "map store directory of mapping fleets ({store}/{fleet}/points.log); '' = none")

@@ -47,6 +47,7 @@ class _Drone:
     episode: int | None = None
     last_scan: tuple | None = None  # (t, episode, step) of the last scan processed
     last_step: Step | None = None
+    last_telemetry: tuple | None = None  # (seq, t) of the last telemetry block
 
 
 @dataclass
@@ -123,15 +124,21 @@ class Pipeline:
 
     # ------------------------------------------------------------------ input
     def on_telemetry(self, fleet: str, drone: str, msg: Telemetry) -> None:
+        """One telemetry block (K samples, validated whole by ``Telemetry.decode``): all K samples through
+        the drone's Kalman filter in one call."""
         f = self.fleet(fleet)
         d = self.drone(fleet, drone)
         if f.geo_zero is None:
             f.geo_zero = tuple(msg.geo_zero)
-        status = d.tracker.update(msg.t, msg.position, msg.attitude, msg.velocity)
+        if d.last_telemetry == (msg.seq, msg.t):  # a lock-step sim re-publishing its last block for late joiners
+            self.bad["telemetry_repeated"] += 1
+            return
+        d.last_telemetry = (msg.seq, msg.t)
+        status = d.tracker.update_block(msg.times, msg.position, msg.attitude, msg.velocity)
         if status == "relocated":
             self.bad["telemetry_restarted"] += 1
             log.info("%s/%s: telemetry restarted at t=%.3f, %s; Kalman track restarted there", fleet, drone, msg.t,
-                     np.round(msg.position, 2).tolist())
+                     np.round(d.tracker.position, 2).tolist())
         self._raise_strays(fleet, drone, d)
 
     def _raise_strays(self, fleet: str, drone: str, d: _Drone) -> None:

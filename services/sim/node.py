@@ -1,6 +1,7 @@
 """The sim on the bus: telemetry and scans out, cmds in (bus wiring only; the core is simulator.py).
 
-Lock-step (training, deployed policies): the first scan of episode 1 goes out at start, then one
+Each step publishes one telemetry block (the K samples of its motion, arrays over K) and then its
+scan. Lock-step (training, deployed policies): the first scan of episode 1 goes out at start, then one
 step per cmd; with no cmd for ``republish_s`` the latest scan is re-published unchanged (same seq,
 so consumers can tell), after the telemetry sample at its capture time, for late joiners.
 Free-running (mapping): one step per 1/rate s with the latest cmd's action, hover when none came.
@@ -19,12 +20,14 @@ import logging
 import threading
 import time
 
+import numpy as np
+
 from aerotwin.bus_schema import ACTIONS, Cmd, Scan, SchemaError, Telemetry, keys
 from aerotwin.common.runtime import FIFO, Node
 
 from .config import SimConfig
 from .drone import HOVER
-from .simulator import Frame, Simulator, make_simulator
+from .simulator import Frame, LidarScanner, Simulator, make_simulator
 
 log = logging.getLogger(__name__)
 
@@ -44,6 +47,9 @@ class SimNode:
         # Telemetry precedes the scan it places; both block rather than drop: the processor needs the pose at capture.
         self.tel_pub = node.publisher(keys.telemetry(cfg.fleet, cfg.drone), block=True)
         self.scan_pub = node.publisher(keys.scan(cfg.fleet, cfg.drone), block=True)
+        self.mapping = MappingStream(node, sim, cfg) if cfg.map_lidar else None
+        if self.mapping is not None:  # the same telemetry, byte for byte, places the mapping scans too
+            self.tel_pub = Tee(self.tel_pub, self.mapping.tel_pub)
         with self.lock:
             first = sim.reset(seed=cfg.seed)
             # Every cmd is one RL step: FIFO, never dropped, in order. Declared before the first scan goes
@@ -58,19 +64,20 @@ class SimNode:
     # -- publishing
     def _publish(self, frame: Frame) -> None:
         eval_, tel = self.cfg.eval_truth, frame.telemetry
-        for k in range(len(tel.t)):
-            self.last_tel = Telemetry(t=float(tel.t[k]), seq=self.tel_seq, position=tel.position[k],
-                                      attitude=tel.attitude[k], velocity=tel.velocity[k], fix=self.sim.noise.fix,
-                                      geo_zero=self.geo,
-                                      eval_truth_position=tel.truth_position[k] if eval_ else None).encode()
-            self.tel_pub.put(self.last_tel)
-            self.tel_seq += 1
+        # one telemetry block per step: the motion's K samples (200 Hz of sim time) as arrays in one message
+        self.last_tel = Telemetry(t=float(tel.t[-1]), seq=self.tel_seq, times=tel.t, position=tel.position,
+                                  attitude=tel.attitude, velocity=tel.velocity, fix=self.sim.noise.fix,
+                                  geo_zero=self.geo, eval_truth_position=tel.truth_position if eval_ else None).encode()
+        self.tel_pub.put(self.last_tel)
+        self.tel_seq += 1
         scan = Scan(t=frame.t, seq=self.scan_seq, points=frame.points, episode=frame.episode, step=frame.step,
                     mount_offset=self.mount[0], mount_rpy=self.mount[1], reset=frame.reset,
                     collision=frame.collision, eval_truth_pose=frame.truth_pose if eval_ else None)
         self.scan_seq += 1
         self.last_scan = scan.encode()
         self.scan_pub.put(self.last_scan)
+        if self.mapping is not None:
+            self.mapping.publish(frame)
         self.last_put = time.monotonic()
         self.node.values.update(episode=frame.episode, step=frame.step, scans=self.scan_seq,
                                 points=int(len(frame.points)))
@@ -131,6 +138,43 @@ class SimNode:
                 self.last_put = time.monotonic()
 
 
+class Tee:
+    """Two publishers as one: each payload goes to both (the telemetry of the policy's and the twin's fleets)."""
+
+    def __init__(self, *pubs):
+        self.pubs = pubs
+
+    def put(self, payload) -> None:
+        for p in self.pubs:
+            p.put(payload)
+
+
+class MappingStream:
+    """A second LiDAR (``--map-lidar``) cast at each step's pose and published on ``--map-fleet``: the twin maps
+    with a mapping sensor while the policy's scans stay those it was trained with. Its own noise generator, so
+    the policy's stream draws exactly what it would without it."""
+
+    def __init__(self, node: Node, sim: Simulator, cfg: SimConfig):
+        from aerotwin.core.lidar import preset
+
+        if not cfg.map_fleet or cfg.map_fleet == cfg.fleet:
+            raise ValueError("--map-lidar needs its own --map-fleet (one fleet, one map)")
+        self.scanner = LidarScanner(sim, preset(cfg.map_lidar))
+        self.rng = np.random.default_rng([cfg.seed, 1])
+        lid = self.scanner.lidar
+        self.mount = (lid.mount_offset, lid.mount_rpy)
+        self.seq = 0
+        # Block, as the primary stream: the twin's processor needs every scan with the pose before it.
+        self.tel_pub = node.publisher(keys.telemetry(cfg.map_fleet, cfg.drone), block=True)
+        self.scan_pub = node.publisher(keys.scan(cfg.map_fleet, cfg.drone), block=True)
+
+    def publish(self, frame: Frame) -> None:
+        self.scan_pub.put(Scan(t=frame.t, seq=self.seq, points=self.scanner.scan(self.rng), episode=frame.episode,
+                               step=frame.step, mount_offset=self.mount[0], mount_rpy=self.mount[1],
+                               reset=frame.reset, collision=frame.collision))
+        self.seq += 1
+
+
 def run(cfg: SimConfig) -> int:
     log.info("sim %s/%s: city seed %d%s, lidar %s, noise %s, %s, seed %d", cfg.fleet, cfg.drone, cfg.city_seed,
              f" ({cfg.city_file})" if cfg.city_file else "", cfg.lidar, cfg.noise, cfg.run, cfg.seed)
@@ -142,7 +186,8 @@ def run(cfg: SimConfig) -> int:
         log.error("--rate %s: free-running needs a positive rate", cfg.rate)
         return 2
     sim = make_simulator(cfg.city_seed, cfg.city_file, cfg.city_size, cfg.lidar, cfg.noise, cfg.c_step, cfg.speed,
-                         cfg.radius, cfg.telemetry_hz, cfg.seed, cfg.altitude_lock, cfg.ray_threads, tuple(g))
+                         cfg.radius, cfg.telemetry_hz, cfg.seed, cfg.altitude_lock, cfg.ray_threads, tuple(g),
+                         start_altitude=tuple(cfg.start_altitude))
     if cfg.export_city:
         path = sim.city.export_ply(cfg.export_city)
         log.info("city mesh written to %s (%d triangles)", path, len(sim.city.triangles))
