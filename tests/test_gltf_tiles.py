@@ -148,7 +148,8 @@ def autzen_tileset(tmp_path_factory) -> Path:
     src = need_data("d_airborne_lidar", "autzen_trim.laz")
     out = tmp_path_factory.mktemp("autzen") / "tiles"
     r = recon(str(src), str(out), "--format", "3dtiles", "--sensor-origin", SENSOR_AUTZEN, "--tile-size", "100",
-              "--tile-margin", "3", "--wlop-radius", "3", "--wlop-iterations", "10", "--poisson-depth", "7")
+              "--tile-margin", "3", "--wlop-radius", "3", "--wlop-iterations", "10", "--wlop-fraction", "0.1",
+              "--poisson-depth", "6")   # ~1.7 m cells: a coarse twin, enough for the clients to read and show
     assert r.returncode == 0, r.stderr[-2000:]
     return out / "tileset.json"
 
@@ -323,7 +324,7 @@ def _las_with(path: Path, pts: np.ndarray, wkt: str | None) -> Path:
 def test_unreadable_crs_and_a_degenerate_tile_give_one_line_each_and_the_rest_is_written(tmp_path):
     rng = np.random.default_rng(3)
     base = np.array([500_000.0, 4_100_000.0, 0.0])
-    roof = lambda x0, z: np.c_[rng.random((2500, 2)) * 18 + [x0 + 1, 1], z + 0.01 * rng.standard_normal(2500)]
+    roof = lambda x0, z: np.c_[rng.random((1500, 2)) * 18 + [x0 + 1, 1], z + 0.01 * rng.standard_normal(1500)]
     line = np.outer(np.linspace(0, 10, 400), [1.0, 0.0, 0.0]) + [65.0, 5.0, 3.0]      # tile 3_0: collinear
     pts = np.r_[roof(0, 5.0), roof(20, 8.0), line] + base
     src = _las_with(tmp_path / "bad_crs.las", pts, 'PROJCS["broken",GEOGCS[')

@@ -95,4 +95,5 @@ if __name__ == "__main__":  # python tests/tiles_page.py OUT/tileset.json [shot.
     import json
     import sys
 
-    print(json.dumps(show_tileset(Path(sys.argv[1]), Path(sys.argv[2] if len(sys.argv) > 2 else "artifacts/tiles.png"))))
+    shot = Path(sys.argv[2] if len(sys.argv) > 2 else "artifacts/tiles.png")
+    print(json.dumps(show_tileset(Path(sys.argv[1]), shot)))

@@ -30,7 +30,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .gltf import DegenerateMesh, glb_bytes, write_atomic
+from .gltf import DegenerateMesh, glb_bytes, read_glb, write_atomic
 
 log = logging.getLogger(__name__)
 
@@ -164,8 +164,6 @@ class Tileset:
             except DegenerateMesh as e:
                 self._skip(t.tile, str(e))
                 return None
-        from .gltf import read_glb
-
         v, _, _ = read_glb(data)  # the box holds exactly what a client reads back
         pad = self.params.box_pad_m
         uri = self.content.format(tile=t.tile)
@@ -209,7 +207,8 @@ class Tileset:
         return write_atomic(self.folder / "tileset.json", json.dumps(doc, indent=1).encode())
 
 
-def map_tiles(points: np.ndarray, meshes: list[dict], tile_size: float = TilesetParams.point_tile_size) -> list[TileInput]:
+def map_tiles(points: np.ndarray, meshes: list[dict],
+              tile_size: float = TilesetParams.point_tile_size) -> list[TileInput]:
     """The twin as tiles: every mesh tile, plus the map points no mesh covers as point tiles.
 
     ``meshes``: dicts with ``tile``, ``vertices``, ``triangles``, optional ``normals``, and ``bounds``
