@@ -334,8 +334,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--max-range", type=float, default=40.0, help="clf: ranges at or past this are no-returns "
                    "(the Intel log's 81.83)")
     p.add_argument("--height", type=float, default=0.0, help="clf: world height of the scan plane, m")
-    p.add_argument("--align", action="store_true", help="correct the poses by scan-to-map ICP before writing "
-                   "(see aerotwin.field.align)")
+    p.add_argument("--align", action="store_true", help="correct the poses by the field SLAM before writing: "
+                   "KISS-ICP odometry, loop closure, pose graph with the GNSS prior (see aerotwin.field.slam)")
     args = p.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
     zero = [float(v) for v in args.geo_zero.split(",")] if args.geo_zero else None
@@ -348,10 +348,15 @@ def main(argv: list[str] | None = None) -> int:
     else:
         track = read_av2(args.input, geo_zero=zero)
     if args.align:
-        from .align import align_track
+        # the live field SLAM, scan by scan (aerotwin.field.slam); the CARMEN logs' poses are wheel
+        # odometry, the others' are GNSS/INS
+        from .slam import SlamParams, slam_track
 
-        track, report = align_track(track)
-        print(f"alignment: sharpness {report['sharpness_before']:.4f} m → {report['sharpness_after']:.4f} m")
+        track, report = slam_track(track, SlamParams(positions_are_gnss=args.kind != "clf",
+                                                     max_range=args.max_range if args.kind == "clf" else 100.0))
+        c = report["counters"]
+        print(f"alignment: {c['scans']} scans, {c['keyframes']} keyframes, {c['loops_closed']} loops closed, "
+              f"{c['icp_refused']} ICP updates refused, {c['no_returns']} scans without returns")
     n_tel, n_scan = write_track(track, args.output, args.fleet, args.drone, f"{args.kind}:{Path(args.input).name}")
     print(f"{args.output}: {n_tel} telemetry + {n_scan} scans, {track.t[-1] - track.t[0]:.1f} s, "
           f"geo zero {track.geo_zero}")

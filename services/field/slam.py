@@ -19,7 +19,7 @@ Definitions the code meets (poses are 4 × 4 body → world transforms, Z·Y·X 
   from the graph's relative estimate; the match is accepted when at least
   ``loop_min_inlier_fraction`` of the current submap lies within ``loop_inlier_m`` of the candidate's
   and the registration moved the guess by less than ``loop_radius``; it enters the graph behind a
-  Cauchy kernel (a wrong match that passes is down-weighted, not obeyed).
+  Cauchy kernel scaled to ``loop_max_move`` (a wrong match that passes is down-weighted, not obeyed).
 * **A map from earlier sessions** (the Fig. 14 merge): with ``prior_map`` (world points of the
   fleet's map) each keyframe's submap is registered onto it from the current estimate; an accepted
   match is a pose prior on the keyframe, so a second session lands on the first.
@@ -106,6 +106,9 @@ class SlamParams:
     max_speed: float = 20.0
     """telemetry motion faster than this between scans is an odometry jump, m/s."""
     max_turn_rate_deg: float = 360.0
+    max_blind_m: float = 2.0
+    """after this much motion without a registered scan the local map is dropped: the prior's error
+    since is unknown, so re-finding the old map is the loop closure's job (verified, robust), m."""
     max_icp_correction: float = 0.5
     """an ICP update that moves the guess farther than this is refused as a false match, m (the
     telemetry's motion between two scans errs by centimetres: 0.05 m/s velocity, wheel odometry)."""
@@ -224,7 +227,7 @@ class FieldSlam:
         isam_params.relinearizeSkip = 1
         self.isam = gtsam.ISAM2(isam_params)
         self.counters = dict(scans=0, keyframes=0, no_returns=0, odometry_jumps=0, icp_refused=0, fix_lost=0,
-                             gnss_factors=0, loops_closed=0, loops_rejected=0, prior_map_matches=0)
+                             gnss_factors=0, odometry_restarts=0, loops_closed=0, loops_rejected=0, prior_map_matches=0)
         self._prior_map_points = None if prior_map is None or len(prior_map) == 0 else np.asarray(prior_map, float)
         self._prior_map = None
         self._prior_tree = None
@@ -252,6 +255,7 @@ class FieldSlam:
         self._edge_sigma_extra = 0.0  # prior-only motion accumulated since the last keyframe
         self._motion, self._motion_ok, self._motion_dist = np.eye(4), True, 0.0  # telemetry motion since the keyframe
         self._travel = 0.0
+        self._blind = 0.0  # motion since the last registered scan, m
 
     # ------------------------------------------------------------ set-up on the first scan
     def _setup(self, body_points: np.ndarray) -> None:
@@ -276,8 +280,7 @@ class FieldSlam:
             from scipy.spatial import cKDTree
 
             pts = _voxel(self._prior_map_points, self._voxel * 0.5)
-            self._prior_map = VoxelHashMap(self._voxel, 1e9, self.p.max_points_per_voxel)
-            self._prior_map.add_points(pts)
+            self._prior_map = self._pyramid(pts)
             self._prior_tree = cKDTree(pts)
 
     @property
@@ -379,9 +382,15 @@ class FieldSlam:
                     odom, status = guess, "icp_refused"
                 else:
                     self._threshold.update_model_deviation(_ortho(dev))
+                    self._blind = 0.0
             step = float(np.linalg.norm((inv(self._last_odom) @ odom)[:3, 3]))
             if status != "icp":
                 self._edge_sigma_extra += 1.0
+                self._blind += step
+                if self._blind > p.max_blind_m and not self._map.empty():
+                    log.warning("%.1f m without a registered scan: the local map starts afresh", self._blind)
+                    self._map.clear()
+                    self.counters["odometry_restarts"] += 1
             self._last_delta = inv(self._last_odom) @ odom
         odom = _ortho(odom)
         if len(pts) >= p.min_points and status in ("icp", "first"):
@@ -431,7 +440,9 @@ class FieldSlam:
         s = np.array([np.radians(sigma_r_deg)] * 3 + [sigma_t] * 3)
         n = g.noiseModel.Diagonal.Sigmas(s)
         if robust:
-            n = g.noiseModel.Robust.Create(g.noiseModel.mEstimator.Cauchy.Create(1.0), n)
+            # Cauchy, scaled so a verified match within loop_max_move keeps at least half its weight
+            c = self.p.loop_max_move / max(sigma_t, 1e-6)
+            n = g.noiseModel.Robust.Create(g.noiseModel.mEstimator.Cauchy.Create(c), n)
         return n
 
     def _add_keyframe(self, odom: np.ndarray, prior: np.ndarray, fix: int) -> bool:
@@ -441,7 +452,9 @@ class FieldSlam:
         k = len(self.kf_odom)
         if k == 0:
             guess = prior
-            if p.positions_are_gnss and self._gnss_sigma(fix) is not None:
+            if self._prior_map_points is not None:  # the earlier sessions' map anchors this one
+                noise = self._noise(p.loop_radius, 10.0)
+            elif p.positions_are_gnss and self._gnss_sigma(fix) is not None:
                 s = self._gnss_sigma(fix)
                 noise = self._noise(s, p.ahrs_sigma_deg)
             else:
@@ -510,13 +523,32 @@ class FieldSlam:
         parts = [_transform(self.kf_points[j], Oi @ self.kf_odom[j]) for j in range(lo, hi + 1) if len(self.kf_points[j])]
         return _voxel(np.concatenate(parts), self.voxel) if parts else np.empty((0, 3))
 
-    def _align_submaps(self, source: np.ndarray, target_map, target_tree, guess: np.ndarray):
-        """Coarse-to-fine KISS-ICP registration; (pose, inlier fraction)."""
+    def _pyramid(self, points: np.ndarray) -> list:
+        """KISS-ICP voxel maps of ``points`` for coarse-to-fine registration: its neighbour search
+        looks in the 27 voxels around a point, so a map reaches about one voxel; the coarse levels
+        reach the drift a loop must bridge."""
+        from kiss_icp.mapping import VoxelHashMap
+
+        out = []
+        for size in self._pyramid_sizes():
+            m = VoxelHashMap(size, 1e9, self.p.max_points_per_voxel)
+            m.add_points(points)
+            out.append((size, m))
+        return out
+
+    def _pyramid_sizes(self) -> list[float]:
+        sizes, s = [], max(self.voxel, self.p.loop_max_move)
+        while s > self.voxel * 1.5:
+            sizes.append(s)
+            s /= 2.0
+        return sizes + [self.voxel]
+
+    def _align_submaps(self, source: np.ndarray, pyramid: list, target_tree, guess: np.ndarray):
+        """Coarse-to-fine KISS-ICP registration over a map pyramid; (pose, inlier fraction)."""
         T = guess
-        for corr in (2.0, 0.8, 0.3):
+        for size, target_map in pyramid:
             T = self._reg.align_points_to_map(points=source, voxel_map=target_map, initial_guess=_ortho(T),
-                                              max_correspondance_distance=corr * max(1.0, self.voxel / 0.1) ** 0.5,
-                                              kernel=corr / 3.0)
+                                              max_correspondance_distance=size, kernel=size / 3.0)
         d, _ = target_tree.query(_transform(source, T), distance_upper_bound=self.p.loop_inlier_m)
         return T, float(np.isfinite(d).mean()) if len(d) else 0.0
 
@@ -541,8 +573,7 @@ class FieldSlam:
         source = self._submap(k, p.loop_submap_kfs, up_to=k)
         if len(target) < 3 * p.min_points or len(source) < 3 * p.min_points:
             return False
-        tmap = VoxelHashMap(self.voxel, 1e9, p.max_points_per_voxel)
-        tmap.add_points(target)
+        tmap = self._pyramid(target)
         guess = inv(self.kf_est[i]) @ self.kf_est[k]
         T, frac = self._align_submaps(source, tmap, cKDTree(target), guess)
         if self._planar:
@@ -571,7 +602,9 @@ class FieldSlam:
             T = _planar(T, self.kf_est[k][2, 3])
         moved = float(np.linalg.norm((inv(self.kf_est[k]) @ T)[:3, 3]))
         if frac < p.loop_min_inlier_fraction or moved > p.loop_radius:
+            log.debug("keyframe %d not on the prior map: %.0f%% inliers, moved %.2f m", k, 100 * frac, moved)
             return False
+        log.debug("keyframe %d on the prior map: %.0f%% inliers, moved %.2f m", k, 100 * frac, moved)
         g = self._gtsam
         graph = g.NonlinearFactorGraph()
         graph.add(g.PriorFactorPose3(g.symbol("x", k), g.Pose3(T),
