@@ -232,6 +232,71 @@ def test_every_glb_the_live_reconstructor_exports_validates_and_its_tileset_read
     assert {rec["extras"]["tile"] for rec in records} == {b.tile for b in built}
 
 
+def test_the_recon_service_keeps_a_valid_tileset_current_as_tiles_are_rebuilt(zenoh_router, tmp_path, fullwave_built):
+    """The real service (`aerotwin recon --export-dir`) on a real router: map points of one tile, then of a
+    second; tileset.json follows each rebuild, and every GLB the service wrote is 0/0 in the validator."""
+    from aerotwin.bus_schema import MapPoints, keys
+
+    from conftest import wait_for
+
+    _, built, pts, origin, geo = fullwave_built
+    a, b = built[0].bounds, built[1].bounds
+    in_a = (pts[:, 0] >= a[0]) & (pts[:, 0] < a[2]) & (pts[:, 1] >= a[1]) & (pts[:, 1] < a[3])
+    in_b = (pts[:, 0] >= b[0]) & (pts[:, 0] < b[2]) & (pts[:, 1] >= b[1]) & (pts[:, 1] < b[3])
+    fleet, out = "live", tmp_path / "live"
+    cmd = [sys.executable, "-m", "aerotwin.recon", *bus_argv(zenoh_router), "--fleet", fleet, "--instance", "t",
+           "--tile-size", "20", "--tile-margin", "2", "--min-new-points", "200", "--rebuild-period-s", "0.5",
+           "--wlop-radius", "1.0", "--poisson-depth", "6", "--fill-timeout-s", "1", "--export-dir", str(out)]
+    s = client_session(zenoh_router)
+    beats = []
+    hb = s.declare_subscriber(keys.health("recon", "t"), lambda sample: beats.append(1))
+    pub = s.declare_publisher(keys.map_points(fleet))
+    proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+
+    def tiles_listed() -> set:
+        try:
+            doc = json.loads((out / "tileset.json").read_text())
+        except (OSError, ValueError):
+            return set()
+        stack, found = [doc["root"]], set()
+        while stack:
+            t = stack.pop()
+            stack += t.get("children", [])
+            if "content" in t:
+                found.add(t["extras"]["tile"])
+        return found
+
+    def send(mask, seq):
+        p = pts[mask].astype(np.float32)
+        pub.put(MapPoints(t=0.0, seq=seq, drone="d0", points=p, geo_zero=geo,
+                          sensor_origins=np.broadcast_to(origin, p.shape).astype(np.float32)).encode())
+
+    try:
+        wait_for(lambda: beats, timeout=60, period=0.2, what="the recon service's first heartbeat (it is wired)")
+        send(in_a, 0)
+        wait_for(lambda: tiles_listed() == {built[0].tile}, timeout=60, period=0.5,
+                 what=f"tileset.json listing tile {built[0].tile}")
+        send(in_b, 1)
+        wait_for(lambda: tiles_listed() == {built[0].tile, built[1].tile}, timeout=60, period=0.5,
+                 what=f"tileset.json listing {built[1].tile} too")
+    finally:
+        proc.terminate()
+        try:
+            log, _ = proc.communicate(timeout=15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            log, _ = proc.communicate()
+        pub.undeclare()
+        hb.undeclare()
+        s.close()
+    assert "Traceback" not in log, log[-3000:]
+    glbs = sorted(out.glob("*.glb"))
+    assert {p.name for p in glbs} == {f"{fleet}_{built[0].tile}.glb", f"{fleet}_{built[1].tile}.glb"}
+    assert_valid(glbs)
+    records, summary = read_tileset(out / "tileset.json")
+    assert summary["parsed"] == 2 and not summary["errors"] and summary["worst_outside_m"] == 0.0
+
+
 def test_export_tool_writes_the_twin_as_3d_tiles_from_the_bus(zenoh_router, tmp_path, fullwave_built):
     """`aerotwin export --format 3dtiles` against a real router: a stand-in processor serves map/cloud
     (fullwave's points), a stand-in recon serves map/mesh/* (real meshes of some tiles, one degenerate).
