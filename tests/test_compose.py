@@ -24,7 +24,7 @@ SERVICES = {k: v for k, v in COMPOSE["services"].items() if k != "router"}
 def config_class(command: str) -> type[ServiceConfig]:
     module, _ = COMMANDS[command][0].split(":")
     package = module.rsplit(".", 1)[0] if module.endswith("__main__") else module
-    mod = importlib.import_module(package + ".config")
+    mod = importlib.import_module(module if command == "router" else package + ".config")  # the router's is inline
     found = [c for _, c in inspect.getmembers(mod, inspect.isclass)
              if issubclass(c, ServiceConfig) and c is not ServiceConfig and c.__module__ == mod.__name__]
     assert found, f"no ServiceConfig in {mod.__name__}"
@@ -54,8 +54,11 @@ def test_service_environment_is_read(name):
     cls = config_class(svc["command"][0])
     unknown = set(env) - cls.env_vars()
     assert not unknown, f"{name} sets {sorted(unknown)}, which {cls.__name__} never reads"
-    # Containers reach the router by explicit endpoint (multicast does not cross container networks).
-    assert env.get("AEROTWIN_CONNECT") == "tcp/router:7447"
+    # Containers reach the router by explicit endpoint (multicast does not cross container networks); the secure
+    # profile's over mutual TLS (tests/test_secure.py checks that profile further).
+    if svc["command"][0] != "router":
+        want = "tls/router-secure:7447" if "secure" in svc.get("profiles", []) else "tcp/router:7447"
+        assert env.get("AEROTWIN_CONNECT") == want
 
 
 def test_image_defaults_are_read_by_every_service():

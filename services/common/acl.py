@@ -39,7 +39,7 @@ _DRONE_SLOT = "DRONESLOT"  # stands for {d} while a drone row is rendered for th
 
 @dataclass(frozen=True)
 class Grant:
-    """One identity's row. ``runs``: the programs that connect with it (``aerotwin X``)."""
+    """One identity's row. ``runs``: the programs that connect with it (``aerotwin X``; ``launcher``: ``up``)."""
 
     identity: str
     what: str
@@ -74,7 +74,7 @@ SERVICE_GRANTS: tuple[Grant, ...] = (
           serve=(keys.map_cloud(),), token=(keys.processor_claim(),), watch=(keys.processor_claim(),)),
     Grant("trainer", "DQN training or a deployed policy", runs=("trainer",),
           put=(keys.cmd(), keys.trainer_metrics(), keys.health("trainer")),
-          sub=(keys.step(),)),
+          sub=(keys.step(), keys.map_points())),
     Grant("recon", "surface reconstruction", runs=("recon",),
           put=(keys.map_mesh(), keys.health("recon")),
           sub=(keys.map_points(),), query=(keys.map_cloud(),), serve=(keys.map_mesh(),)),
@@ -85,9 +85,9 @@ SERVICE_GRANTS: tuple[Grant, ...] = (
     Grant("field", "a ground gateway for several drones (and `aerotwin replay` of field recordings); a drone "
                    "flying by itself uses its own drone-{d}", runs=("field", "replay"),
           put=(keys.ALL_TELEMETRY, keys.ALL_SCANS, keys.health("field"), keys.health("replay"))),
-    Grant("router", "the router, and `aerotwin up` watching the heartbeats", runs=("launcher",),
-          put=(keys.health("launcher"), keys.health("router")), sub=(keys.ALL_HEALTH,)),
-    Grant("observer", "read-only outside tools (`aerotwin export`, `record`, your own subscribers)",
+    Grant("router", "the router, and `aerotwin up` watching the heartbeats", runs=("router", "launcher"),
+          put=(keys.health("launcher"),), sub=(keys.ALL_HEALTH,)),
+    Grant("observer", "read-only outside tools (`aerotwin export`, `record`, your own subscribers); puts nothing",
           runs=("export", "record"),
           sub=(EVERYTHING,), query=(EVERYTHING,), watch=(EVERYTHING,)),
 )
@@ -156,12 +156,13 @@ def _cell(ks) -> str:
 
 def markdown() -> str:
     """The README's "what each identity may do" table (keys relative to ``aerotwin/{fleet}/``, any fleet)."""
-    rows = ["| identity | runs | may put | may subscribe to (is delivered) | may query | answers queries on |",
-            "|---|---|---|---|---|---|"]
+    rows = ["| identity | who | may put | may subscribe to (is delivered) | may query | answers queries on | "
+            "liveliness: declares / watches |",
+            "|---|---|---|---|---|---|---|"]
     for g in [*SERVICE_GRANTS, drone_grant(_DRONE_SLOT)]:
         ident = g.identity.replace(_DRONE_SLOT, "{d}")
         sub = _cell(g.sub) + (f" ({_cell(g.receive)} only)" if g.receive is not None else "")
-        watch = f"; liveliness {_cell(g.token)}" if g.token else ""
-        rows.append(f"| `{ident}` | {', '.join(f'`{r}`' for r in g.runs)} | {_cell(g.put)} | {sub} | "
-                    f"{_cell(g.query)} | {_cell(g.serve)}{watch} |")
+        live = "—" if not (g.token or g.watch) else f"{_cell(g.token)} / {_cell(g.watch)}"
+        rows.append(f"| `{ident}` | {g.what} | {_cell(g.put)} | {sub} | {_cell(g.query)} | {_cell(g.serve)} | "
+                    f"{live} |")
     return "\n".join(rows)

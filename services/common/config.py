@@ -137,10 +137,10 @@ class ServiceConfig:
                 v = [item for s in v for item in _convert(hints[k], s)] if v and isinstance(v[0], str) else v
             values[k] = v
         cfg = cls(**values)
-        if not cfg.instance:
-            cfg.instance = f"{socket.gethostname()}-{os.getpid()}".replace("/", "_")
         if cfg.certs:
             cfg.check_secure()
+        if not cfg.instance:
+            cfg.instance = f"{socket.gethostname()}-{os.getpid()}".replace("/", "_")
         return cfg
 
     def default_identity(self) -> str:
@@ -160,6 +160,8 @@ class ServiceConfig:
 
         if not self.identity:
             self.identity = self.default_identity()
+        if not self.instance and self.identity.startswith("drone-"):
+            self.instance = self.identity[len("drone-"):]  # a drone's row allows health/{service}/{drone} only
         try:
             check_identity(self.certs, self.identity)
             plain = [e for e in [*self.connect, *self.listen] if not e.startswith("tls/")]
