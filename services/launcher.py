@@ -164,11 +164,15 @@ def _identity_args(a: argparse.Namespace, child: str) -> list[str]:
 
 
 def ensure_certs(a: argparse.Namespace) -> None:
-    """``--secure``: the certificates of every identity this stack runs, made (or completed) in ``a.certs``."""
-    from aerotwin.common.certs import CertError, ensure
+    """``--secure``: the certificates of every identity this stack runs, made (or completed) in ``a.certs``, then
+    checked as each child will check its own (a bad one stops ``up`` here, in one line)."""
+    from aerotwin.common.certs import CertError, check_identity, ensure, identities
 
+    drones = [f"d{i}" for i in range(a.drones)]
     try:
-        issued = ensure(a.certs, [f"d{i}" for i in range(a.drones)])
+        issued = ensure(a.certs, drones)
+        for ident in identities(drones):
+            check_identity(a.certs, ident)
     except CertError as e:
         raise SystemExit(f"aerotwin up: {e}") from None
     log.info("secure bus: certificates in %s%s", a.certs, f" (issued {', '.join(issued)})" if issued else "")
