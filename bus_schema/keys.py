@@ -8,6 +8,7 @@ No other module writes a literal key string: build it here, parse it here.
 | aerotwin/{fleet}/drone/{drone}/scan          | sim, field        | processor                 | LiDAR frame rate|
 | aerotwin/{fleet}/drone/{drone}/cmd           | trainer, operator | sim                       | one per RL step |
 | aerotwin/{fleet}/drone/{drone}/step          | processor         | trainer                   | one per scan    |
+| aerotwin/{fleet}/drone/{drone}/trajectory    | field, replay     | processor, recon, viewer  | after each loop |
 | aerotwin/{fleet}/map/points                  | processor         | recon, viewer             | one per scan    |
 | aerotwin/{fleet}/map/mesh/{tile}             | recon (+ query)   | viewer                    | slow (s–min)    |
 | aerotwin/{fleet}/map/cloud                   | processor (query) | recon, viewer, tools      | on request      |
@@ -26,7 +27,7 @@ DEFAULT_FLEET = "city"
 deployed policy, recon. A fleet is one world and one map."""
 ANY_FLEET = "*"
 """A fleet selector that matches every fleet (processor and viewer default: serve/show all)."""
-DRONE_TOPICS = ("telemetry", "scan", "cmd", "step")
+DRONE_TOPICS = ("telemetry", "scan", "cmd", "step", "trajectory")
 
 # A fleet, drone, tile, service or instance name is one key chunk: no '/', no wildcards.
 _NAME = re.compile(r"^[A-Za-z0-9_.\-]+$")
@@ -63,6 +64,11 @@ def cmd(fleet: str = "*", drone: str = "*") -> str:
 
 def step(fleet: str = "*", drone: str = "*") -> str:
     return _drone_key(fleet, drone, "step")
+
+
+def trajectory(fleet: str = "*", drone: str = "*") -> str:
+    """The field SLAM's corrections of the past: a drone's whole corrected trajectory after a loop closed."""
+    return _drone_key(fleet, drone, "trajectory")
 
 
 def drone_all(fleet: str = "*", drone: str = "*") -> str:
@@ -109,6 +115,7 @@ ALL_TELEMETRY = telemetry()
 ALL_SCANS = scan()
 ALL_CMDS = cmd()
 ALL_STEPS = step()
+ALL_TRAJECTORIES = trajectory()
 ALL_MAP_POINTS = map_points()
 ALL_MESHES = map_mesh()
 ALL_METRICS = trainer_metrics()

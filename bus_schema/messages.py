@@ -401,6 +401,23 @@ class TrainerMetrics(Message):
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)
+class Trajectory(Message):
+    """A drone's corrected trajectory on ``aerotwin/{fleet}/drone/{drone}/trajectory``: the field SLAM
+    (``aerotwin.field.slam``) sends it after a loop closes or the session lands on an earlier map, so
+    the points already placed with the telemetry of those times can be placed again. Poses at the
+    SLAM's keyframes, times strictly increasing; between two, interpolate. Each message replaces the
+    last (``revision`` counts them)."""
+
+    KIND: ClassVar[str] = "trajectory"
+    times: np.ndarray = A("keyframe times (the scans' capture times), increasing", "<f8", ("N",), "s")
+    position: np.ndarray = A("corrected body positions", "<f8", ("N", 3), "m", "world ENU")
+    attitude: np.ndarray = A("corrected roll, pitch, yaw (applied Z·Y·X)", "<f8", ("N", 3), "rad", "world ENU")
+    revision: int = I("corrections sent by this session so far, from 1")
+    loops: int = I("loop closures (and matches to earlier sessions' map) so far", default=0)
+    geo_zero: tuple = GEO()
+
+
+@dataclass(frozen=True, eq=False, kw_only=True)
 class Health(Message):
     """A service's heartbeat, 1 Hz, on ``aerotwin/health/{service}/{instance}``."""
 
@@ -417,7 +434,7 @@ class Health(Message):
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {
-    c.KIND: c for c in (Telemetry, Scan, Cmd, Step, MapPoints, MeshTile, TrainerMetrics, Health)
+    c.KIND: c for c in (Telemetry, Scan, Cmd, Step, MapPoints, MeshTile, TrainerMetrics, Trajectory, Health)
 }
 
 
