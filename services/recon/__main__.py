@@ -40,7 +40,11 @@ def convert(cfg: ReconConfig) -> int:
         if len(geo) != 3 or not np.isfinite(geo).all():
             raise ValueError(f"--geo-zero {cfg.geo_zero!r}: expected lat,lon,h")
     origins = sensor_origins(pts, cols, cfg.sensor_origin, cfg.trajectory, cfg.origin_columns, cfg.time_column)
-    frame = SceneFrame.choose(pts, crs, geo, enu=tiles3d)
+    try:
+        frame = SceneFrame.choose(pts, crs, geo, enu=tiles3d)
+    except CrsError as e:  # a CRS that parses but does not transform to WGS84 here
+        log.warning("%s: %s; coordinates used as given, without a CRS", cfg.input, e)
+        frame, crs, crs_failed = SceneFrame.choose(pts, None, geo, enu=tiles3d), None, True
     if tiles3d and frame.geo_zero is None and not crs_failed:
         log.warning("%s: no CRS and no --geo-zero: the tileset is in the file's own coordinates, not on the globe",
                     cfg.input)
