@@ -511,11 +511,12 @@ def test_up_secure_end_to_end(tmp_path):
     receive everything, gets none, and sim d1 rejects nothing), while drone-d0's own scan topic works (the second
     observer gets those payloads and the processor counts them as rejected: they are not scans); a plain tcp/
     session to the same port gets nothing."""
-    from aerotwin.launcher import wait_port
+    from aerotwin.launcher import parse_args, wait_port
 
     port, http = free_port(), free_port()
+    one_fleet = ["--map-lidar", ""] if "map_lidar" in vars(parse_args([])) else []  # every topic in fleet city
     proc = subprocess.Popen([sys.executable, "-m", "aerotwin", "up", "--secure", "--duration", "150", "--no-browser",
-                             "--drones", "2", "--map-lidar", "", "--no-restart", "--port", str(http),
+                             "--drones", "2", *one_fleet, "--no-restart", "--port", str(http),
                              "--router", f"tcp/127.0.0.1:{port}", "--state-dir", str(tmp_path)],
                             cwd=REPO, env={**os.environ, "PYTHONUNBUFFERED": "1"}, stdout=subprocess.PIPE,
                             stderr=subprocess.STDOUT, text=True)
