@@ -424,11 +424,11 @@ def test_a_mesh_that_degenerates_in_the_tileset_writer_is_one_line_and_its_point
     p = rng.random((50, 3)) * 10
     flat = np.zeros((3, 3))
     tiles = [TileInput("good", p, None), TileInput("flat", flat, np.array([[0, 1, 2]]), points=p + [20, 0, 0]),
-             TileInput("empty", np.full((4, 3), np.nan), None)]
+             TileInput("empty", np.full((4, 3), np.nan), None), TileInput("bare", flat, np.array([[0, 1, 2]]))]
     with caplog.at_level(logging.WARNING, logger="aerotwin.core.tiles3d"):
         ts = write_tileset(tmp_path, tiles, geo_zero=(35.0, -85.0, 200.0))
     lines = [rec.getMessage() for rec in caplog.records]
-    assert len([ln for ln in lines if "flat" in ln]) == 1 and len([ln for ln in lines if "empty" in ln]) == 1, lines
+    assert all(len([ln for ln in lines if name in ln]) == 1 for name in ("flat", "empty", "bare")), lines
     assert {k: v["extras"]["content"] for k, v in ts.leaves.items()} == {"good": "points", "flat": "points"}
     records, summary = read_tileset(tmp_path / "tileset.json")
     assert summary["parsed"] == 2 and summary["points"] == 100 and summary["worst_outside_m"] == 0.0

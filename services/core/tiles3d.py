@@ -151,8 +151,10 @@ class Tileset:
                 data, kind = glb_bytes(t.vertices, t.triangles, t.normals, self.geo_zero, t.tile,
                                        {**meta, "content": "mesh"}, t.colors), "mesh"
             except DegenerateMesh as e:
-                fallback = "written as its points" if t.points is not None and len(t.points) else "left out"
-                log.warning("3D Tiles: tile %s: degenerate mesh (%s): %s", t.tile, e, fallback)
+                if t.points is None or not len(t.points):
+                    self._skip(t.tile, f"degenerate mesh ({e}) and no points")
+                    return None
+                log.warning("3D Tiles: tile %s: degenerate mesh (%s): written as its points", t.tile, e)
         if data is None:
             pts = t.points if t.triangles is not None else t.vertices
             if pts is None or not len(pts):
