@@ -1,5 +1,7 @@
 """aerotwin/DroneLidar-v0: both environment checkers without warnings, determinism under a seed,
-no state shared between two environments in one process, and the contract's observation/info."""
+no state shared between two environments in one process, and the contract's observation/info; the
+explorer observation's coverage map against a brute-force count of the map's points; the shield's
+mask against a brute-force capsule test of the points the closeness map is made of."""
 
 from __future__ import annotations
 
@@ -20,31 +22,19 @@ def env(request):
     e.close()
 
 
-def test_gymnasium_checker_without_warnings(env):
-    from gymnasium.utils.env_checker import check_env
+@pytest.mark.parametrize("kw", [{}, {"altitude_lock": True}, {"observation": "paper"}, {"shield": True}],
+                         ids=["default", "altitude-lock", "paper-state", "shield"])
+def test_both_checkers_without_warnings(kw):
+    """The issue's configuration: city seed, paper LiDAR, consumer GPS noise; the default (explorer)
+    observation, the paper's state and the 5-action env all pass both checkers silently."""
+    from gymnasium.utils.env_checker import check_env as gym_check
+    from stable_baselines3.common.env_checker import check_env as sb3_check
 
+    env = gym.make(ENV_ID, city_seed=5, lidar="paper", noise="consumer-gps", max_steps=30, **kw)
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        check_env(env.unwrapped, skip_render_check=True)
-
-
-@pytest.mark.parametrize("lock", [False, True])
-def test_sb3_checker_without_warnings(lock):
-    """With flatten_maps (n·m vectors) SB3's checker has nothing to say. With the contract's (n, m)
-    maps its one remark is the advisory that a 2-D Box is neither an image nor a vector."""
-    from stable_baselines3.common.env_checker import check_env
-
-    flat = gym.make(ENV_ID, altitude_lock=lock, max_steps=40, flatten_maps=True)
-    with warnings.catch_warnings():
-        warnings.simplefilter("error")
-        check_env(flat.unwrapped, warn=True)
-    flat.close()
-    env = gym.make(ENV_ID, altitude_lock=lock, max_steps=40)
-    with warnings.catch_warnings(record=True) as caught:
-        warnings.simplefilter("always")
-        check_env(env.unwrapped, warn=True)
-    assert {str(w.message).split(" has ")[0] for w in caught} <= {"Your observation density",
-                                                                  "Your observation closeness"}
+        gym_check(env.unwrapped, skip_render_check=True)
+        sb3_check(env.unwrapped, warn=True)
     env.close()
 
 
@@ -53,18 +43,26 @@ def test_spaces_follow_the_contract(env):
     assert env.action_space.n == (5 if lock else 7)
     p = env.unwrapped.params
     obs, info = env.reset(seed=3)
-    assert obs["density"].shape == obs["closeness"].shape == (p.n, p.m)
-    assert obs["state"].shape == (4,) and obs["state"].dtype == np.float32
-    assert {"new_points", "collision", "position"} <= set(info)
+    assert obs["density"].shape == obs["closeness"].shape == (p.n * p.m,)
+    assert obs["state"].shape == (4 + env.action_space.n + 7,) and obs["state"].dtype == np.float32
+    assert obs["topdown"].shape == (5, 48, 48) and obs["topdown"].dtype == np.uint8
+    assert {"new_points", "collision", "position", "action_mask"} <= set(info)
+    assert info["action_mask"].shape == (env.action_space.n,) and info["action_mask"][-1]  # hover always allowed
     z0 = info["position"][2]
     for a in range(env.action_space.n):
         obs, r, term, trunc, info = env.step(a)
         assert env.observation_space.contains(obs)
+        assert obs["state"][4 + a] == 1.0 and (obs["state"][4:4 + env.action_space.n] == 1.0).sum() == 1  # heading
         if lock:
             assert info["position"][2] == pytest.approx(z0)
         if term:
             assert info["collision"] and obs["state"][3] == 1.0
             break
+    paper = gym.make(ENV_ID, observation="paper", flatten_maps=False)
+    obs, _ = paper.reset(seed=3)
+    assert set(obs) == {"density", "closeness", "state"} and obs["density"].shape == (p.n, p.m)
+    assert obs["state"].shape == (4,)
+    paper.close()
 
 
 def rollout(env, seed, n=60):
@@ -74,7 +72,8 @@ def rollout(env, seed, n=60):
     rewards = []
     for _ in range(n):
         obs, r, term, trunc, info = env.step(int(rng.integers(env.action_space.n)))
-        out.append(np.concatenate([obs["state"], obs["density"].ravel(), obs["closeness"].ravel()]))
+        out.append(np.concatenate([obs["state"], obs["density"].ravel(), obs["closeness"].ravel(),
+                                   obs["topdown"].ravel()]))
         rewards.append(r)
         if term or trunc:
             obs, _ = env.reset()
@@ -94,7 +93,8 @@ def test_same_seed_same_trajectory_and_no_shared_state():
     for _ in range(60):
         c.step(0)
         obs, r, term, trunc, _ = b.step(int(rng.integers(7)))
-        tb.append(np.concatenate([obs["state"], obs["density"].ravel(), obs["closeness"].ravel()]))
+        tb.append(np.concatenate([obs["state"], obs["density"].ravel(), obs["closeness"].ravel(),
+                                  obs["topdown"].ravel()]))
         rb.append(r)
         if term or trunc:
             b.reset()
@@ -142,3 +142,95 @@ def test_unknown_kwargs_and_actions_are_refused():
     with pytest.raises(ValueError):
         e.step(5)
     e.close()
+
+
+# ---------------------------------------------------------------- beyond the paper: coverage and shield
+
+def test_coverage_map_is_the_count_of_the_accepted_points():
+    """After each step the env's coverage grid equals a brute-force count of its map's points (every
+    accepted point, nothing else), and the egocentric view is the grid read around the drone's cell."""
+    from aerotwin.core.coverage import CoverageParams
+
+    e = gym.make(ENV_ID, city_seed=11, noise="consumer-gps").unwrapped
+    e.reset(seed=2)
+    rng = np.random.default_rng(2)
+    cov, cell = e.coverage, CoverageParams().cell
+    lo = np.asarray(e.sim.city.bounds[:3], float)
+    nx, ny, nz = cov.shape
+    for _ in range(12):
+        obs, r, term, trunc, info = e.step(int(rng.integers(7)))
+        pts = e.map_points().astype(np.float64)
+        counts, voxels, top = np.zeros((nx, ny), int), np.zeros((nx, ny, nz), int), np.full((nx, ny), -np.inf)
+        for p in pts:  # one point at a time, clamped to the border cells
+            i, j, k = (min(max(int(np.floor((p[d] - lo[d]) / cell)), 0), (nx, ny, nz)[d] - 1) for d in range(3))
+            counts[i, j] += 1
+            voxels[i, j, k] += 1
+            top[i, j] = max(top[i, j], p[2])
+        assert counts.sum() == len(pts)
+        np.testing.assert_array_equal(cov.counts, counts)
+        np.testing.assert_array_equal(cov.voxels, voxels)
+        np.testing.assert_array_equal(cov.top, top)
+        x = e.sim.last_frame.measured_position
+        i0, j0, _ = (min(max(int(np.floor((x[d] - lo[d]) / cell)), 0), (nx, ny, nz)[d] - 1) for d in range(3))
+        assert cov.visited[i0, j0]
+        view, s = obs["topdown"], cov.params.size
+        for a, b in ((s // 2, s // 2), (0, 0), (s - 1, 7), (20, 30)):
+            i, j = i0 + a - s // 2, j0 + b - s // 2
+            inside = 0 <= i < nx and 0 <= j < ny
+            assert view[4, a, b] == (0 if inside else 255)
+            want = min(255, counts[i, j] * 255 // cov.params.saturate) if inside else 0
+            assert view[0, a, b] == want
+        if term or trunc:
+            break
+    e.close()
+
+
+def _segment_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    d = b - a
+    t = np.clip(((p - a) @ d) / max(float(d @ d), 1e-12), 0.0, 1.0)
+    return np.linalg.norm(p - (a + t[:, None] * d), axis=1)
+
+
+def test_the_mask_never_allows_a_move_the_closeness_map_shows_would_collide():
+    """Oracle: brute force over the points the closeness map is made of. For every allowed move, no
+    point within C_range lies closer than radius + margin to the swept segment of one C_step; and the
+    mask is not vacuous (a lone point far ahead allows the move, the same point near masks it)."""
+    from aerotwin.core.observation import closeness_map
+    from aerotwin.core.safety import DIRECTIONS, ActionShield, SafetyParams
+
+    sp = SafetyParams()
+    shield, rho = ActionShield(sp, 32, 16), sp.radius + sp.margin
+    rng = np.random.default_rng(0)
+    x = np.zeros(3)
+    allowed_moves = 0
+    for trial in range(400):
+        k = int(rng.integers(1, 6))
+        r = rng.uniform(0.3, 6.0, k) if trial % 2 else rng.uniform(0.3, 10.0, k)
+        u = rng.normal(size=(k, 3))
+        pts = (u / np.linalg.norm(u, axis=1, keepdims=True)) * r[:, None]
+        if trial % 3 == 0:  # a wall: a dense patch of a plane somewhere near
+            n = rng.normal(size=3)
+            n /= np.linalg.norm(n)
+            e1 = np.cross(n, [0.3, 0.5, 0.8])
+            e1 /= np.linalg.norm(e1)
+            e2 = np.cross(n, e1)
+            g = rng.uniform(-3, 3, (200, 2))
+            pts = np.concatenate([pts, rng.uniform(1.0, 4.0) * n + g[:, :1] * e1 + g[:, 1:] * e2])
+        c = closeness_map(pts.astype(np.float32), x, 32, 16, sp.c_range)
+        mask = shield.mask(c)
+        assert mask[6]
+        near = pts[np.linalg.norm(pts, axis=1) <= sp.c_range]
+        for a in range(6):
+            if mask[a]:
+                allowed_moves += 1
+                d = _segment_distance(near, x, x + DIRECTIONS[a] * sp.c_step)
+                assert d.min() >= rho if len(d) else True, (trial, a, d.min())
+    assert allowed_moves > 300  # the oracle was exercised
+    ahead = lambda dist: shield.mask(closeness_map(np.array([[dist, 0, 0]], np.float32), x, 32, 16, sp.c_range))
+    assert ahead(6.0)[0] and not ahead(2.5)[0] and ahead(2.5)[1]
+    # the bounds count as walls along the move's own axis
+    b = (-10, -10, 0, 10, 10, 20)
+    m = shield.mask(np.ones((32, 16)), np.array([9.0, 0, 5]), b)
+    assert not m[0] and m[1] and m[2] and m[3]
+    m = shield.mask(np.ones((32, 16)), np.array([0.0, 0, 1.0]), b)
+    assert not m[5] and m[4]

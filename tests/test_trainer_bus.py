@@ -51,7 +51,8 @@ def test_short_training_run_over_the_bus_survives_bad_input_and_a_dead_sim(zenoh
     proc = _trainer(zenoh_router, "--fleets", "f0,f1,f2", "--drone", "d0", "--total-steps", "100000",
                     "--learning-starts", "100", "--batch-size", "16", "--buffer-size", "5000",
                     "--target-update-interval", "100", "--out", str(tmp_path / "run"), "--area-bounds", TOY_BOUNDS,
-                    "--stall-timeout-s", "2", "--metrics-period-s", "0.3", "--instance", "bus-test")
+                    "--stall-timeout-s", "2", "--metrics-period-s", "0.3", "--instance", "bus-test",
+                    "--observation", "paper")  # the toy peer publishes steps only (no map/points)
     try:
         wait_for(lambda: sum(p.steps for p in peers) >= 150, 60, what="the trainer to drive the peers")
         peers[2].stop()  # a sim that stops answering mid-episode

@@ -253,3 +253,49 @@ def test_learner_beats_random_walk_on_toy_env():
     rw = random_walk_rollout(envs, 1500, seed=1)
     dqn_mean = np.mean([e.reward for e in L.episodes[-30:]])
     assert dqn_mean > 2 * np.mean(rw["episode_rewards"]), (dqn_mean, np.mean(rw["episode_rewards"]))
+
+
+class _MaskedToy(ToyExploreEnv):
+    """The toy env with ``info["action_mask"]``: a move into a block (a collision) is masked."""
+
+    def _mask(self) -> np.ndarray:
+        from support.doubles import _MOVES
+
+        ok = np.ones(7, bool)
+        for a, d in enumerate(_MOVES[:6]):
+            x, y, z = self.pos + d
+            ok[a] = 0 <= x < self.size and 0 <= y < self.size and 0 <= z <= 2 and not self.blocks[x, y]
+        return ok
+
+    def reset(self, **kw):
+        obs, info = super().reset(**kw)
+        info["action_mask"] = self._mask()
+        return obs, info
+
+    def step(self, action):
+        obs, r, term, trunc, info = super().step(action)
+        info["action_mask"] = self._mask()
+        return obs, r, term, trunc, info
+
+
+def test_short_training_run_improves_over_its_own_start():
+    """The kept Rainbow parts together (3-step returns, dueling, double DQN, masked acting and targets):
+    the last episodes of a short run earn more than its first (ε = 1) episodes, and a masked
+    learner never takes a masked action."""
+    import gymnasium as gym
+
+    from aerotwin.trainer.learner import run_vector_env
+
+    p = DQNParams(buffer_size=10000, learning_starts=300, total_steps=2500, target_update_interval=250,
+                  learning_rate=5e-4, eps_fraction=0.5, n_step=3, dueling=True, double_dqn=True)
+    envs = gym.vector.SyncVectorEnv([lambda i=i: _MaskedToy(city_seed=i) for i in range(2)])
+    L = make_learner((16, 8), 4, 7, p, seed=0, mask=True)
+    run_vector_env(L, envs, p.total_steps, seed=0)
+    first = np.mean([e.reward for e in L.episodes[:20]])
+    last = np.mean([e.reward for e in L.episodes[-20:]])
+    assert last > 1.2 * first, (first, last)  # masked random (the start) already avoids every collision
+    n = min(L.buffer.written, L.buffer.capacity)
+    b = L.buffer
+    allowed = b.masks[b.s_seq[:n] % b.obs_capacity, b.actions[:n]]
+    assert allowed.all()  # every stored action was allowed in the state it was taken in
+    assert set(np.unique(b.nsteps[:n])) <= {1, 2, 3} and (b.nsteps[:n] == 3).mean() > 0.5

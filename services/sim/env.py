@@ -2,9 +2,28 @@
 
 One step: fly the action, scan, place the scan in the world with the measured pose, run the
 processor's :class:`~aerotwin.core.exploration.ExplorationCore` (novelty filter, Eq. 1 reward,
-Eqs. 2–7 maps — that code is the processor's; this file only calls it). The observation is the
-paper's state (Section 4.1): the density and closeness maps, and the drone's position (scaled to
-[-1, 1] by the area bounds) with the collision flag.
+Eqs. 2–7 maps — that code is the processor's; this file only calls it).
+
+Observations (``observation=``):
+
+- ``"paper"`` — the reference configuration, the paper's state (Section 4.1): the density and
+  closeness maps, and the drone's position (scaled to [-1, 1] by the area bounds) with the collision
+  flag (``state``, 4 values).
+- ``"explorer"`` (default) — the paper's maps plus what an explorer needs beyond the paper:
+  ``topdown``, the drone-centred coverage/occupancy view of :mod:`aerotwin.core.coverage` (uint8,
+  channel-first (5, 48, 48)), and a longer ``state``: position, collision flag, the heading (one-hot
+  of the last action; the drone never yaws, so its motion is its heading), the distance to each of
+  the six bounds (min(1, d / C_range) scaled to [-1, 1]) and the episode's elapsed fraction
+  (2·t/max_steps − 1).
+
+The maps are ``(n·m,)`` vectors by default (azimuth-major: index i·m + j is cell (i, j)) — the one
+shape both gymnasium's and Stable-Baselines3's checkers accept silently for a float map (SB3 warns
+on a 2-D Box, and on a 3-D one smaller than 36 × 36); ``flatten_maps=False`` gives the bus
+contract's (n, m).
+
+Safety (beyond the paper): ``info["action_mask"]`` is :class:`aerotwin.core.safety.ActionShield`'s
+mask over this env's actions from the closeness map and the bounds (True = allowed), also
+``action_masks()``; with ``shield=True`` a masked action is replaced by hover (``info["shielded"]``).
 
 A collision ends the episode by default (DESIGN.md §4.4); ``max_steps`` truncates it.
 """
@@ -18,10 +37,12 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
+from aerotwin.core.coverage import CHANNELS, CoverageMap, CoverageParams, state_tail
 from aerotwin.core.exploration import ExplorationCore, ExplorationParams
+from aerotwin.core.safety import ActionShield, SafetyParams
 from aerotwin.core.scenario import SCENARIO
 
-from .drone import ALTITUDE_LOCK_ACTIONS
+from .drone import ALTITUDE_LOCK_ACTIONS, HOVER
 from .simulator import make_simulator
 
 log = logging.getLogger(__name__)
@@ -35,7 +56,8 @@ class DroneLidarEnv(gym.Env):
     def __init__(self, city_seed: int = SCENARIO.city_seed, lidar: str = SCENARIO.lidar, noise: str = SCENARIO.noise,
                  altitude_lock: bool = False, max_steps: int = SCENARIO.max_steps, city_file: str = "",
                  city_size: float = SCENARIO.city_size, c_step: float = SCENARIO.c_step, radius: float = SCENARIO.radius, end_on_collision: bool = True, reward_scale: float = 1.0,
-                 flatten_maps: bool = False, render_mode: str | None = None, **params):
+                 flatten_maps: bool = True, observation: str = "explorer", shield: bool = False,
+                 safety_margin: float = SafetyParams.margin, render_mode: str | None = None, **params):
         unknown = set(params) - _PARAM_NAMES
         if unknown:
             raise TypeError(f"unknown DroneLidarEnv arguments {sorted(unknown)}; ExplorationParams has {sorted(_PARAM_NAMES)}")
@@ -49,21 +71,37 @@ class DroneLidarEnv(gym.Env):
         b = self.sim.city.bounds
         self._center, self._half = (b[:3] + b[3:]) / 2.0, (b[3:] - b[:3]) / 2.0
         n, m = self.params.n, self.params.m
-        # (n, m) is the contract; flatten_maps gives (n·m,) vectors, the only shape SB3's checker accepts
-        # silently for a float map (it warns on any 2-D Box, advising to flatten).
+        if observation not in ("explorer", "paper"):
+            raise ValueError(f"observation must be 'explorer' or 'paper', got {observation!r}")
+        self.observation, self.shield = observation, bool(shield)
+        self.actions = ALTITUDE_LOCK_ACTIONS if altitude_lock else tuple(range(7))
+        self.n_actions = len(self.actions)
         self._map_shape = (n * m,) if flatten_maps else (n, m)
-        self.observation_space = spaces.Dict({
-            "density": spaces.Box(0.0, 1.0, self._map_shape, np.float32),
-            "closeness": spaces.Box(0.0, 1.0, self._map_shape, np.float32),
-            "state": spaces.Box(-1.0, 1.0, (4,), np.float32),
-        })
-        self.action_space = spaces.Discrete(5 if altitude_lock else 7)
+        spaces_ = {"density": spaces.Box(0.0, 1.0, self._map_shape, np.float32),
+                   "closeness": spaces.Box(0.0, 1.0, self._map_shape, np.float32)}
+        self._shield = ActionShield(SafetyParams(radius=radius, margin=safety_margin, c_step=c_step,
+                                                 c_range=self.params.c_range), n, m)
+        self.coverage = None
+        if observation == "explorer":
+            self.coverage = CoverageMap(b, CoverageParams())
+            s = self.coverage.params.size
+            spaces_["topdown"] = spaces.Box(0, 255, (len(CHANNELS), s, s), np.uint8)
+            spaces_["state"] = spaces.Box(-1.0, 1.0, (4 + self.n_actions + 7,), np.float32)
+        else:
+            spaces_["state"] = spaces.Box(-1.0, 1.0, (4,), np.float32)
+        self.observation_space = spaces.Dict(spaces_)
+        self.action_space = spaces.Discrete(self.n_actions)
+        self._last_action = None
+        self._mask = np.ones(self.n_actions, bool)
         self._steps = 0
 
     # -- gymnasium API
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)
         self.core.reset()
+        if self.coverage is not None:
+            self.coverage.reset()
+        self._last_action = None
         start = None if not options else options.get("start")
         frame = self.sim.reset(seed=int(self.np_random.integers(2**63 - 1)), start=start)
         self._steps = 0
@@ -74,12 +112,22 @@ class DroneLidarEnv(gym.Env):
         a = int(action)
         if not self.action_space.contains(a):
             raise ValueError(f"action {action!r} is not in {self.action_space}")
-        _, frame = self.sim.step(ALTITUDE_LOCK_ACTIONS[a] if self.altitude_lock else a)
+        shielded = self.shield and not self._mask[a]
+        if shielded:
+            a = self.actions.index(HOVER)
+        _, frame = self.sim.step(self.actions[a])
         self._steps += 1
+        self._last_action = a
         obs, res = self._process(frame)
         terminated = bool(frame.collision and self.end_on_collision)
         truncated = bool(self._steps >= self.max_steps and not terminated)
-        return obs, float(res.reward) * self.reward_scale, terminated, truncated, self._info(res, frame)
+        info = self._info(res, frame)
+        info["shielded"] = bool(shielded)
+        return obs, float(res.reward) * self.reward_scale, terminated, truncated, info
+
+    def action_masks(self) -> np.ndarray:
+        """The current observation's mask over this env's actions (sb3-contrib's MaskablePPO name)."""
+        return self._mask.copy()
 
     def close(self) -> None:
         self.sim.close()
@@ -97,13 +145,24 @@ class DroneLidarEnv(gym.Env):
     def _process(self, frame):
         pts, origin = self.sim.world_points(frame)
         res = self.core.step(pts, frame.measured_position, frame.collision, sensor_origin=origin)
-        state = np.empty(4, np.float32)
-        state[:3] = np.clip((frame.measured_position - self._center) / self._half, -1.0, 1.0)
+        x = frame.measured_position
+        self._mask = self._shield.mask(res.closeness, x, self.sim.city.bounds, self.actions)
+        state = np.empty(self.observation_space["state"].shape, np.float32)
+        state[:3] = np.clip((x - self._center) / self._half, -1.0, 1.0)
         state[3] = float(frame.collision)
         obs = {"density": res.density.astype(np.float32, copy=False).reshape(self._map_shape),
-               "closeness": res.closeness.astype(np.float32, copy=False).reshape(self._map_shape), "state": state}
+               "closeness": res.closeness.astype(np.float32, copy=False).reshape(self._map_shape)}
+        if self.coverage is not None:
+            self.coverage.add(pts[res.accepted])
+            self.coverage.visit(x)
+            obs["topdown"] = self.coverage.egocentric(x)
+            state[4:] = state_tail(x, self.sim.city.bounds, self._last_action, self.n_actions,
+                                            self._steps, self.max_steps, self.params.c_range)
+        obs["state"] = state
         return obs, res
 
     def _info(self, res, frame) -> dict:
         return {"new_points": int(res.new_points), "collision": bool(frame.collision),
-                "position": frame.truth_pose[:3].copy(), "scan_points": int(len(frame.points))}
+                "position": frame.truth_pose[:3].copy(), "scan_points": int(len(frame.points)),
+                "action_mask": self._mask.copy()}
+

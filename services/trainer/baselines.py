@@ -182,11 +182,17 @@ class DQNEvalPolicy:
 
         self.inner = DQNPolicy.load(path, epsilon=epsilon, rng=rng)
         self.path, self.n_actions = str(path), self.inner.n_actions
+        meta = self.inner.meta
+        # the env this checkpoint was trained on: its observation and action set
+        self.env_kwargs = {"observation": meta.get("observation", "paper"),
+                           "altitude_lock": bool(meta.get("altitude_lock", self.n_actions == 5))}
 
     def reset(self, env) -> None:
         pass
 
     def act(self, obs, env=None, info=None) -> int:
+        if info is not None and "action_mask" in info:
+            obs = dict(obs, mask=info["action_mask"])
         return self.inner.act(obs)
 
 
@@ -196,10 +202,12 @@ SB3_CHECKPOINT = str(Path(__file__).resolve().parent / "checkpoints" / "sb3_dqn.
 
 
 class SB3Policy:
-    """SB3's DQN, greedy. Its env has flattened maps (the only map shape SB3's checker accepts silently)."""
+    """SB3's DQN, greedy, on the default (explorer) env with the shield on. The maps are (n·m,) vectors and
+    the top-down view a (C, 48, 48) uint8 image: SB3's MultiInputPolicy takes them as they are."""
 
     name = "sb3"
     flatten_maps = True
+    env_kwargs = {"shield": True}  # trained on the shielded env (the same safety the DQN's mask gives)
 
     def __init__(self, path: str | Path = SB3_CHECKPOINT):
         from stable_baselines3 import DQN

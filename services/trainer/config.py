@@ -32,6 +32,9 @@ class TrainerConfig(ServiceConfig):
     deploy: str | None = option(None, "serve actions from this checkpoint (no learning) to --fleet/--drone")
     fleet: str = option(DEFAULT_FLEET, "the fleet a deployed policy flies")
     drone: list[str] = option([], "drones a deployed policy flies (repeatable); empty: every drone of --fleet")
+    shared_map: bool = option(False, "deploy, explorer observation: each drone's coverage view holds every point of the "
+                                     "fleet and keeps it across episodes (a processor without --training); off: its own "
+                                     "points of its episode (a --training processor, as the policy was trained)")
     # -- run length and files
     total_steps: int = option(DQNParams.total_steps, "environment steps of a training run (all sims together): ~30 min on 2 CPU cores")
     out: str = option("runs/trainer", "run folder: resumable checkpoint, TensorBoard events, metrics CSV, plots")
@@ -47,6 +50,11 @@ class TrainerConfig(ServiceConfig):
     lidar: str = option(SCENARIO.lidar, "LiDAR preset of in-process envs: the paper's Table 3 sensor, cheap to cast")
     noise: str = option(SCENARIO.noise, "noise profile of in-process envs: noise-free training, noise is an eval concern")
     altitude_lock: bool = option(False, "five actions at a fixed altitude instead of seven")
+    observation: str = option("explorer", "env observation: 'explorer' = the paper's maps + the egocentric top-down "
+                                          "coverage view, heading and bound distances (beyond the paper); 'paper' = "
+                                          "the paper's state only (the ablation)", choices=("explorer", "paper"))
+    mask: bool = option(True, "act and bootstrap only over the actions the closeness-map shield allows "
+                              "(aerotwin.core.safety); off = the paper's unmasked DQN")
     max_steps: int = option(SCENARIO.max_steps, "episode length of in-process envs (the sim's default range is 100-200 steps)")
     area_bounds: list[float] = option([], "bus mode: xmin,ymin,zmin,xmax,ymax,zmax to scale Step.position to the "
                                           "env's [-1,1] state; empty: the sim's default city bounds")
@@ -76,6 +84,8 @@ class TrainerConfig(ServiceConfig):
     max_grad_norm: float = option(DQNParams.max_grad_norm, "gradient norm clip (SB3's DQN default)")
     double_dqn: bool = option(DQNParams.double_dqn, "double DQN targets (van Hasselt 2016); off keeps the paper's DQN (the committed "
                                      "checkpoint used it: less over-estimation in short runs)")
+    dueling: bool = option(DQNParams.dueling, "dueling head Q = V + A − mean A (Wang 2016)")
+    n_step: int = option(DQNParams.n_step, "n-step returns (1 = the paper's one-step target)")
     reward_scale: float = option(DQNParams.reward_scale, "rewards are multiplied by this before learning: O(1-100) rewards to O(0.1-10)"
                                       " where the Huber loss is quadratic")
     channels: list[int] = option(list(DQNParams.channels), "CNN channels (3×3, stride 2 each) over the two maps: ~52k parameters, 11 ms per batch-64 update on one CPU core")
@@ -93,7 +103,8 @@ class TrainerConfig(ServiceConfig):
                          train_freq=self.train_freq, gradient_steps=self.gradient_steps,
                          learning_starts=self.learning_starts, eps_start=self.eps_start, eps_end=self.eps_end,
                          eps_fraction=self.eps_fraction, total_steps=self.total_steps, huber_delta=self.huber_delta,
-                         max_grad_norm=self.max_grad_norm, double_dqn=self.double_dqn,
+                         max_grad_norm=self.max_grad_norm, double_dqn=self.double_dqn, dueling=self.dueling,
+                         n_step=self.n_step,
                          reward_scale=self.reward_scale, channels=tuple(self.channels), hidden=self.hidden)
 
 

@@ -81,7 +81,22 @@ def env_kwargs(cfg) -> dict:
     """The sim env's options from the trainer's config; another env id gets none."""
     if cfg.env != ENV_ID:
         return {}
-    return {"lidar": cfg.lidar, "noise": cfg.noise, "altitude_lock": cfg.altitude_lock, "max_steps": cfg.max_steps}
+    return {"lidar": cfg.lidar, "noise": cfg.noise, "altitude_lock": cfg.altitude_lock, "max_steps": cfg.max_steps,
+            "observation": getattr(cfg, "observation", "explorer")}
+
+
+def obs_layout(space, env=None) -> dict:
+    """What the learner needs to know of an observation space: the (n, m) of the maps (flat maps
+    take it from the env's exploration params), the state length, the top-down view's shape."""
+    shape = tuple(space["density"].shape)
+    if len(shape) == 1:
+        p = getattr(getattr(env, "unwrapped", env), "params", None)
+        if p is None:
+            raise ValueError(f"flat maps {shape} and no env params to unflatten them")
+        shape = (int(p.n), int(p.m))
+    td = space.spaces.get("topdown") if hasattr(space, "spaces") else None
+    return {"map_shape": shape, "state_dim": int(space["state"].shape[0]),
+            "topdown_shape": tuple(td.shape) if td is not None else None}
 
 
 def vector_env(cfg, seeds: Sequence[int], n: int, episodes_per_city: int = 5,

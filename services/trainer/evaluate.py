@@ -88,20 +88,20 @@ def evaluate(policy_specs: list[str], city_seeds: list[int], episodes: int, env_
     for spec in policy_specs:
         t0 = time.monotonic()
         rewards, new_points, covs, lengths, collisions = [], [], [], [], 0
-        policy = None
+        policy = make_policy(spec, 5 if env_kw.get("altitude_lock") else 7, seed)
+        kw = dict(env_kw)
+        if env_id == ENV_ID:  # the env the policy was trained for (a checkpoint's observation and actions)
+            own = dict(getattr(policy, "env_kwargs", {}) or {})
+            if env_kw.get("altitude_lock") and own.get("altitude_lock") is False:
+                raise SystemExit(f"aerotwin eval: policy {spec} has {policy.n_actions} actions; --altitude-lock gives 5")
+            kw.update(own)
         for k in range(episodes):
             city = city_seeds[k % len(city_seeds)]
-            kw = dict(env_kw)
-            env_flat = getattr(policy, "flatten_maps", False) or spec.startswith("sb3")
-            if env_flat and env_id == ENV_ID:
-                kw["flatten_maps"] = True
             env = make_env(env_id, city, **kw)
-            if policy is None:
-                policy = make_policy(spec, int(env.action_space.n), seed)
-                want = getattr(policy, "n_actions", None)
-                if want is not None and want != int(env.action_space.n):
-                    raise SystemExit(f"aerotwin eval: policy {spec} has {want} actions, the env {env.action_space.n}"
-                                     " (--altitude-lock gives 5)")
+            want = getattr(policy, "n_actions", None)
+            if want is not None and want != int(env.action_space.n):
+                raise SystemExit(f"aerotwin eval: policy {spec} has {want} actions, the env {env.action_space.n}"
+                                 " (--altitude-lock gives 5)")
             obs, info = env.reset(seed=seed * 100_003 + k)  # episode k: same city and start for every policy
             policy.reset(env)
             total, pts, n = 0.0, 0, 0

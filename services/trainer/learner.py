@@ -59,6 +59,7 @@ class Learner:
         self.last_q: float | None = None
         self.on_episode: list[Callable[[Episode], None]] = []
         self.guide_fraction = 0.0  # share of exploratory actions taken from a guide policy (0: plain ε-greedy)
+        self.windows: dict[Hashable, list] = {}  # stream → its last < n steps [s_seq, action, reward] (n-step returns)
 
     @property
     def epsilon(self) -> float:
@@ -79,11 +80,12 @@ class Learner:
                 if not s.first:  # a stream we never sent an action to (joined mid-episode): start here
                     log.info("stream %s: no pending action, its step opens a new history", s.stream)
                 self.buffer.start(s.stream, s.obs)
+                self.windows[s.stream] = []
                 self.running[s.stream] = [0.0, 0, 0]
             else:
                 action = self.pending.pop(s.stream)
                 reward = float(s.reward)
-                self.buffer.add(s.stream, action, reward, s.obs, bool(s.terminated))
+                self._store(s.stream, action, reward, s.obs, bool(s.terminated), bool(s.terminated or s.truncated))
                 run = self.running.setdefault(s.stream, [0.0, 0, 0])
                 run[0] += reward
                 run[1] += 1
@@ -97,21 +99,48 @@ class Learner:
                     continue
             need_action.append(s)
         if need_action:
-            obs = {k: np.stack([np.asarray(s.obs[k]) for s in need_action]) for k in ("density", "closeness", "state")}
+            keys = need_action[0].obs.keys()
+            obs = {k: np.stack([np.asarray(s.obs[k]) for s in need_action]) for k in keys}
             actions = self._explore(obs, need_action)
             for s, a in zip(need_action, actions):
                 self.pending[s.stream] = int(a)
                 out[s.stream] = int(a)
         return out
 
+    def _store(self, stream: Hashable, action: int, reward: float, next_obs: dict, terminated: bool,
+               ended: bool) -> None:
+        """n-step returns (Sutton 1988; Hessel 2018): the transition from s_t is stored once s_{t+n} is
+        known, with Σ_{i<n} γ^i r_{t+i}; at an episode's end the last < n steps are stored with what is
+        left (k < n steps, bootstrapping from the last observation unless the episode terminated)."""
+        s_seq = self.buffer.last[stream]
+        s2 = self.buffer.store(next_obs)
+        self.buffer.last[stream] = s2
+        win = self.windows.setdefault(stream, [])
+        win.append([s_seq, action, reward])
+        n, g = max(1, self.params.n_step), self.params.gamma
+
+        def emit(i: int) -> None:
+            ret = sum(g ** j * win[i + j][2] for j in range(len(win) - i))
+            self.buffer.add_transition(win[i][0], win[i][1], ret, s2, terminated, len(win) - i)
+
+        if ended:
+            for i in range(len(win)):
+                emit(i)
+            win.clear()
+        elif len(win) >= n:
+            emit(0)
+            win.pop(0)
+
     def _explore(self, obs: dict, steps: list[StepInput]) -> np.ndarray:
         """ε-greedy; an exploratory action is the guide's (when the step has one) with probability
         ``guide_fraction``, else uniform. Q-learning is off-policy: the guide changes which data is
         collected, not what is learned."""
+        from .dqn import random_allowed
+
         greedy = self.dqn.greedy(obs)
         n = len(greedy)
         explore = self.rng.random(n) < self.epsilon
-        random = self.rng.integers(0, self.dqn.n_actions, size=n)
+        random = random_allowed(obs.get("mask"), n, self.dqn.n_actions, self.rng)
         if self.guide_fraction > 0:
             guided = self.rng.random(n) < self.guide_fraction
             for i, s in enumerate(steps):
@@ -124,6 +153,7 @@ class Learner:
         already stored stay)."""
         self.pending.pop(stream, None)
         self.running.pop(stream, None)
+        self.windows.pop(stream, None)
         self.buffer.end(stream)
 
     def _learn_if_due(self) -> None:
@@ -149,6 +179,7 @@ class Learner:
         return {"global_step": self.global_step, "episodes": [vars(e) for e in self.episodes],
                 "step_rewards": np.asarray(self.step_rewards, dtype=np.float64), "pending": dict(self.pending),
                 "running": {k: list(v) for k, v in self.running.items()}, "last_loss": self.last_loss,
+                "windows": {k: [list(w) for w in v] for k, v in self.windows.items()},
                 "rng": self.rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
                 "q": self.dqn.q.state_dict(), "q_target": self.dqn.q_target.state_dict(),
                 "optimizer": self.dqn.optimizer.state_dict(), "updates": self.dqn.updates,
@@ -161,6 +192,7 @@ class Learner:
         self.step_rewards = [float(x) for x in sd["step_rewards"]]
         self.pending, self.running = dict(sd["pending"]), {k: list(v) for k, v in sd["running"].items()}
         self.last_loss = sd["last_loss"]
+        self.windows = {k: [list(w) for w in v] for k, v in sd.get("windows", {}).items()}
         self.rng.bit_generator.state = sd["rng"]
         torch.set_rng_state(sd["torch_rng"])
         self.dqn.q.load_state_dict(sd["q"])
@@ -171,13 +203,15 @@ class Learner:
 
 
 def make_learner(map_shape: tuple[int, int], state_dim: int, n_actions: int, params: DQNParams, seed: int,
-                 device: str = "cpu") -> Learner:
+                 device: str = "cpu", topdown_shape: tuple | None = None, mask: bool = False) -> Learner:
     """Seed once (torch for the network's initialisation, numpy for everything drawn later)."""
     torch.set_num_threads(1)  # a small network: more threads only contend (measured 12× slower with 2 on 2 cores)
     torch.manual_seed(seed)
     rng = np.random.default_rng(seed)
-    dqn = DQN(map_shape, state_dim, n_actions, params, device)
-    return Learner(dqn, ReplayBuffer(params.buffer_size, map_shape, state_dim), params, rng)
+    dqn = DQN(map_shape, state_dim, n_actions, params, device, topdown_shape)
+    buf = ReplayBuffer(params.buffer_size, map_shape, state_dim, topdown_shape=topdown_shape,
+                       mask_dim=n_actions if mask else 0)
+    return Learner(dqn, buf, params, rng)
 
 
 def _guide(info: dict, i: int) -> int | None:
@@ -187,8 +221,12 @@ def _guide(info: dict, i: int) -> int | None:
     return int(g[i])
 
 
-def _unbatch(obs: dict, i: int) -> dict:
-    return {k: np.asarray(v[i]) for k, v in obs.items()}
+def _unbatch(obs: dict, i: int, info: dict | None = None) -> dict:
+    """One env's observation; with the env's ``info["action_mask"]`` under the key ``mask``."""
+    o = {k: np.asarray(v[i]) for k, v in obs.items()}
+    if info is not None and "action_mask" in info:
+        o["mask"] = np.asarray(info["action_mask"][i], bool)
+    return o
 
 
 class Progress:
@@ -224,7 +262,7 @@ def run_vector_env(learner: Learner, envs, total_steps: int, seed: int,
     ``total_steps``. ``on_tick`` runs after every vector step (checkpoints, metrics)."""
     n = envs.num_envs
     obs, info = envs.reset(seed=seed)
-    steps = [StepInput(stream=i, obs=_unbatch(obs, i), first=True, guide=_guide(info, i)) for i in range(n)]
+    steps = [StepInput(stream=i, obs=_unbatch(obs, i, info), first=True, guide=_guide(info, i)) for i in range(n)]
     bar = Progress(total_steps, progress, learner.global_step)
     t0, s0 = time.monotonic(), learner.global_step
     try:
@@ -236,7 +274,7 @@ def run_vector_env(learner: Learner, envs, total_steps: int, seed: int,
             newp = info.get("new_points", np.zeros(n, dtype=np.int64))
             steps = []
             for i in range(n):
-                o = _unbatch(obs, i)
+                o = _unbatch(obs, i, info)
                 if i in restarting:  # this step was the autoreset: o opens the next episode
                     steps.append(StepInput(stream=i, obs=o, first=True, guide=_guide(info, i)))
                 else:

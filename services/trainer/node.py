@@ -5,12 +5,15 @@ from __future__ import annotations
 
 import logging
 import queue
+import threading
 import time
 
 import numpy as np
 
-from aerotwin.bus_schema import ACTION_RESET, Cmd, Step, TrainerMetrics, keys
+from aerotwin.bus_schema import ACTION_RESET, Cmd, MapPoints, Step, TrainerMetrics, keys
 from aerotwin.common.runtime import FIFO, Node
+
+from aerotwin.core.scenario import SCENARIO
 
 from .streams import SIM_DEFAULT_BOUNDS, StreamTracker, bus_action
 
@@ -59,21 +62,33 @@ def run_deploy(cfg) -> int:
     policy = load_or_random(cfg.deploy, 5 if cfg.altitude_lock else 7, np.random.default_rng(cfg.seed))
     bounds = cfg.area_bounds or policy.meta.get("area_bounds") or SIM_DEFAULT_BOUNDS
     shape = policy.meta.get("map_shape")
-    tracker = StreamTracker((cfg.fleet,), tuple(cfg.drone), cfg.stall_timeout_s, tuple(shape) if shape else None)
+    observation = policy.meta.get("observation", "paper")
+    tracker = StreamTracker((cfg.fleet,), tuple(cfg.drone), cfg.stall_timeout_s, tuple(shape) if shape else None,
+                            observation=observation, bounds=tuple(bounds), n_actions=policy.n_actions,
+                            max_steps=int(policy.meta.get("max_steps", SCENARIO.max_steps)),
+                            shared_map=cfg.shared_map)
+    lock = threading.Lock()  # the points worker and the step worker share the views
     with Node("trainer", cfg) as node:
         cmds = _Cmds(node, cfg.seed, policy.n_actions)
-        node.values.update(mode="deploy", policy=policy.name, checkpoint=str(cfg.deploy))
+        node.values.update(mode="deploy", policy=policy.name, checkpoint=str(cfg.deploy), observation=observation)
 
         def on_step(msg: Step, key: str) -> None:
             fleet, drone, _ = keys.parse_drone_key(key)
-            inp = tracker.accept(fleet, drone, msg, time.monotonic(), bounds)  # SchemaError: unknown drone
-            if inp is None:  # a lock-step sim re-published: our cmd was lost or late
-                cmds.resend(fleet, drone, tracker.last_cmd((fleet, drone)))
-                return
-            action = None if msg.done else policy.act(inp.obs)
-            tracker.sent((fleet, drone), cmds.send(fleet, drone, action, msg.step), time.monotonic())
+            with lock:
+                inp = tracker.accept(fleet, drone, msg, time.monotonic(), bounds)  # SchemaError: unknown drone
+                if inp is None:  # a lock-step sim re-published: our cmd was lost or late
+                    cmds.resend(fleet, drone, tracker.last_cmd((fleet, drone)))
+                    return
+                action = None if msg.done else policy.act(inp.obs)
+                tracker.sent((fleet, drone), cmds.send(fleet, drone, action, msg.step), time.monotonic())
             node.values["actions"] = node.values.get("actions", 0) + 1
 
+        def on_points(msg: MapPoints, key: str) -> None:
+            with lock:
+                tracker.add_points(cfg.fleet, msg.drone, msg.points, msg.episode)
+
+        if observation == "explorer":  # FIFO: the coverage view must see every accepted point
+            node.subscribe(keys.map_points(cfg.fleet), MapPoints, on_points, policy=FIFO)
         # FIFO: every step gets its action, in order (a lock-step drone waits for it)
         node.subscribe(keys.step(cfg.fleet, "*"), Step, on_step, policy=FIFO)
         node.spin()
@@ -86,7 +101,8 @@ def run_bus_training(cfg) -> int:
 
     n_actions = 5 if cfg.altitude_lock else 7
     bounds = cfg.area_bounds or SIM_DEFAULT_BOUNDS
-    tracker = StreamTracker(tuple(cfg.fleets), tuple(cfg.drone), cfg.stall_timeout_s)
+    tracker = StreamTracker(tuple(cfg.fleets), tuple(cfg.drone), cfg.stall_timeout_s, observation=cfg.observation,
+                            bounds=tuple(bounds), n_actions=n_actions, max_steps=cfg.max_steps)
     transitions: queue.Queue = queue.Queue(maxsize=cfg.queue_size)
     holder: dict = {}
     with Node("trainer", cfg) as node:
@@ -98,6 +114,10 @@ def run_bus_training(cfg) -> int:
             tracker.check(fleet, drone, msg)  # SchemaError: unknown drone or wrong map shape
             # never drop: a full queue blocks this worker, then the bus (congestion Block)
             transitions.put((fleet, drone, msg))
+
+        def on_points(msg: MapPoints, key: str) -> None:  # in the same queue: in order with the steps
+            fleet = key.split("/")[1]
+            transitions.put((fleet, msg.drone, msg))
 
         def publish_metrics() -> None:
             run_ = holder.get("run")
@@ -116,6 +136,8 @@ def run_bus_training(cfg) -> int:
 
         for fleet in cfg.fleets:
             node.subscribe(keys.step(fleet, "*"), Step, on_step, policy=FIFO, maxsize=cfg.queue_size)
+            if cfg.observation == "explorer":
+                node.subscribe(keys.map_points(fleet), MapPoints, on_points, policy=FIFO, maxsize=cfg.queue_size)
         node.every(cfg.metrics_period_s, publish_metrics, name="metrics")
         node.ready()  # wired: heartbeats start (this loop replaces node.spin())
         log.info("training over the bus on fleets %s for %d steps", ",".join(cfg.fleets), cfg.total_steps)
@@ -123,20 +145,29 @@ def run_bus_training(cfg) -> int:
         while not node.stopping.is_set():
             batch = _drain(transitions, 0.2)
             now = time.monotonic()
-            inputs, last_step = [], {}
+            inputs, last_step, batch_shape = [], {}, {}
             for fleet, drone, msg in batch:
+                if isinstance(msg, MapPoints):
+                    tracker.add_points(fleet, drone, msg.points, msg.episode)
+                    continue
                 inp = tracker.accept(fleet, drone, msg, now, bounds)
                 if inp is None:
                     cmds.resend(fleet, drone, tracker.last_cmd((fleet, drone)))
                     continue
                 inputs.append(inp)
                 last_step[inp.stream] = msg.step
+                batch_shape[inp.stream] = msg.density.shape
             if inputs and "run" not in holder:  # the network's shape comes from the first step
-                shape = tuple(inputs[0].obs["density"].shape)
+                shape = tuple(batch_shape[inputs[0].stream])
                 tracker.map_shape = shape
-                holder["run"] = TrainingRun(cfg, shape, len(inputs[0].obs["state"]), n_actions,
+                o = inputs[0].obs
+                td = tuple(o["topdown"].shape) if "topdown" in o else None
+                holder["run"] = TrainingRun(cfg, shape, len(o["state"]), n_actions,
                                             {"area_bounds": list(bounds), "map_shape": list(shape),
-                                             "n_actions": n_actions, "source": "bus", "fleets": list(cfg.fleets)})
+                                             "n_actions": n_actions, "source": "bus", "fleets": list(cfg.fleets),
+                                             "observation": cfg.observation, "mask": bool(cfg.mask),
+                                             "max_steps": cfg.max_steps, "altitude_lock": cfg.altitude_lock,
+                                             "deploy_epsilon": cfg.deploy_epsilon}, td, cfg.mask)
             run_ = holder.get("run")
             if run_ is not None and inputs:
                 for stream, action in run_.learner.observe(inputs).items():

@@ -25,6 +25,8 @@ class DQNParams:
     huber_delta: float = 1.0
     max_grad_norm: float = 10.0
     double_dqn: bool = False
+    dueling: bool = False
+    n_step: int = 1
     reward_scale: float = 0.1
     channels: tuple = (16, 32, 32)
     hidden: int = 128

@@ -49,17 +49,28 @@ class DQNPolicy:
         net, meta = load_policy(path, device)
         return cls(net, meta, epsilon, rng)
 
+    @property
+    def masked(self) -> bool:
+        """The policy was trained with the shield's mask (and acts only over allowed actions)."""
+        return bool(self.meta.get("mask", False))
+
     def act(self, obs: dict) -> int:
+        """ε-greedy; with a ``mask`` in ``obs`` (and a masked policy) both the greedy and the random
+        choice are among the allowed actions."""
         import torch
 
-        from .dqn import to_tensors
+        from .dqn import _NEG, to_tensors
 
+        mask = np.asarray(obs["mask"], bool) if (self.masked and "mask" in obs) else None
         if self.epsilon > 0 and self.rng.random() < self.epsilon:
-            return int(self.rng.integers(self.n_actions))
-        batched = {k: np.asarray(v)[None] for k, v in obs.items()}
+            allowed = np.flatnonzero(mask) if mask is not None and mask.any() else np.arange(self.n_actions)
+            return int(allowed[self.rng.integers(len(allowed))])
+        batched = {k: np.asarray(v)[None] for k, v in obs.items() if k != "mask"}
         with torch.no_grad():
-            maps, state = to_tensors(batched, next(self.net.parameters()).device)
-            return int(self.net(maps, state).argmax(dim=1).item())
+            q = self.net(*to_tensors(batched, next(self.net.parameters()).device, self.net.map_shape))[0]
+            if mask is not None:
+                q = q.masked_fill(~torch.as_tensor(mask), _NEG)
+            return int(q.argmax().item())
 
     def reset(self) -> None:
         pass

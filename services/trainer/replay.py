@@ -1,6 +1,7 @@
 """Experience replay in bounded memory: a preallocated ring of transitions over a ring of
 observations, each observation stored once (as the s' of one transition and the s of the next),
-maps quantised to uint8.
+maps quantised to uint8 (a ``topdown`` view is uint8 already; an action mask is stored as bools).
+A transition may span k steps (n-step returns): it stores the discounted reward sum and k.
 
 Transitions from several streams (sims, vectorised envs) interleave freely: each stream remembers
 the sequence number of its latest observation, and a transition stores the sequence numbers of its
@@ -30,7 +31,12 @@ def dequantise(q: np.ndarray) -> np.ndarray:
 
 
 class ReplayBuffer:
-    def __init__(self, capacity: int, map_shape: tuple[int, int], state_dim: int, obs_capacity: int | None = None):
+    """``map_shape``: the (n, m) of the two Gall–Peters maps (observations may carry them flat, n·m);
+    ``topdown_shape``: (C, H, W) of a uint8 ``topdown`` view, if the observations have one;
+    ``mask_dim``: the length of an action mask stored with each observation (0: none)."""
+
+    def __init__(self, capacity: int, map_shape: tuple[int, int], state_dim: int, obs_capacity: int | None = None,
+                 topdown_shape: tuple | None = None, mask_dim: int = 0):
         if capacity < 1:
             raise ValueError("capacity must be ≥ 1")
         self.capacity = int(capacity)
@@ -38,43 +44,64 @@ class ReplayBuffer:
         if self.obs_capacity < 2:
             raise ValueError("obs_capacity must be ≥ 2")
         self.map_shape, self.state_dim = tuple(map_shape), int(state_dim)
+        self.topdown_shape = tuple(topdown_shape) if topdown_shape else None
+        self.mask_dim = int(mask_dim)
         self.maps = np.zeros((self.obs_capacity, 2, *self.map_shape), dtype=np.uint8)
         self.states = np.zeros((self.obs_capacity, self.state_dim), dtype=np.float32)
+        self.topdown = np.zeros((self.obs_capacity, *self.topdown_shape), np.uint8) if self.topdown_shape else None
+        self.masks = np.ones((self.obs_capacity, self.mask_dim), np.bool_) if self.mask_dim else None
         self.s_seq = np.zeros(self.capacity, dtype=np.int64)
         self.next_seq = np.zeros(self.capacity, dtype=np.int64)
         self.actions = np.zeros(self.capacity, dtype=np.uint8)
         self.rewards = np.zeros(self.capacity, dtype=np.float32)
         self.dones = np.zeros(self.capacity, dtype=np.bool_)
+        self.nsteps = np.ones(self.capacity, dtype=np.uint8)  # k of a k-step transition (the target uses γ^k)
         self.obs_written = 0  # observations ever stored (sequence number of the next one)
         self.written = 0  # transitions ever stored
         self.last: dict[Hashable, int] = {}  # stream → sequence number of its latest observation
 
     # -- writing
-    def _store_obs(self, obs: dict) -> int:
+    def store(self, obs: dict) -> int:
+        """Store one observation; returns its sequence number."""
         seq = self.obs_written
         i = seq % self.obs_capacity
-        self.maps[i, 0] = quantise(obs["density"])
-        self.maps[i, 1] = quantise(obs["closeness"])
+        self.maps[i, 0] = quantise(np.asarray(obs["density"]).reshape(self.map_shape))
+        self.maps[i, 1] = quantise(np.asarray(obs["closeness"]).reshape(self.map_shape))
         self.states[i] = np.asarray(obs["state"], dtype=np.float32)
+        if self.topdown is not None:
+            self.topdown[i] = obs["topdown"]
+        if self.masks is not None:
+            m = obs.get("mask")
+            self.masks[i] = True if m is None else np.asarray(m, bool)
         self.obs_written += 1
         return seq
 
-    def start(self, stream: Hashable, obs: dict) -> None:
-        """The first observation of an episode of ``stream``."""
-        self.last[stream] = self._store_obs(obs)
+    _store_obs = store
 
-    def add(self, stream: Hashable, action: int, reward: float, next_obs: dict, done: bool) -> None:
+    def start(self, stream: Hashable, obs: dict) -> int:
+        """The first observation of an episode of ``stream``; returns its sequence number."""
+        self.last[stream] = self.store(obs)
+        return self.last[stream]
+
+    def add_transition(self, s_seq: int, action: int, reward: float, next_seq: int, done: bool, k: int = 1) -> None:
+        """A k-step transition between two stored observations: ``reward`` = Σ_{i<k} γ^i r_i, ``done``:
+        the episode terminated within the k steps (no bootstrap)."""
+        j = self.written % self.capacity
+        self.s_seq[j], self.next_seq[j] = s_seq, next_seq
+        self.actions[j], self.rewards[j], self.dones[j], self.nsteps[j] = action, reward, done, k
+        self.written += 1
+
+    def add(self, stream: Hashable, action: int, reward: float, next_obs: dict, done: bool) -> int:
         """One transition of ``stream``: from its latest observation, by ``action``, to ``next_obs``.
-        ``done`` is termination (no bootstrap); after a truncation call ``start`` with the reset obs."""
+        ``done`` is termination (no bootstrap); after a truncation call ``start`` with the reset obs.
+        Returns the sequence number of ``next_obs``."""
         if stream not in self.last:
             raise KeyError(f"stream {stream!r} has no first observation (call start)")
         s = self.last[stream]
-        s2 = self._store_obs(next_obs)
-        j = self.written % self.capacity
-        self.s_seq[j], self.next_seq[j] = s, s2
-        self.actions[j], self.rewards[j], self.dones[j] = action, reward, done
-        self.written += 1
+        s2 = self.store(next_obs)
+        self.add_transition(s, action, reward, s2, done)
         self.last[stream] = s2
+        return s2
 
     def end(self, stream: Hashable) -> None:
         """Forget a stream's latest observation (it stalled or left)."""
@@ -91,7 +118,12 @@ class ReplayBuffer:
     def _obs(self, seq: np.ndarray) -> dict:
         i = seq % self.obs_capacity
         m = self.maps[i]
-        return {"density": m[:, 0], "closeness": m[:, 1], "state": self.states[i]}
+        out = {"density": m[:, 0], "closeness": m[:, 1], "state": self.states[i]}
+        if self.topdown is not None:
+            out["topdown"] = self.topdown[i]
+        if self.masks is not None:
+            out["mask"] = self.masks[i]
+        return out
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> dict:
         """A uniform batch of stored transitions (maps as uint8; ``dqn.to_tensors`` scales them)."""
@@ -108,30 +140,46 @@ class ReplayBuffer:
             raise ValueError("no valid transitions in the replay buffer")
         return {"obs": self._obs(self.s_seq[idx]), "next_obs": self._obs(self.next_seq[idx]),
                 "action": self.actions[idx].astype(np.int64), "reward": self.rewards[idx].copy(),
-                "done": self.dones[idx].astype(np.float32), "index": idx}
+                "done": self.dones[idx].astype(np.float32), "nstep": self.nsteps[idx].astype(np.float32),
+                "index": idx}
 
     def bytes_per_transition(self) -> float:
         """Preallocated bytes per transition slot at full capacity (observation ring included)."""
         total = sum(a.nbytes for a in (self.maps, self.states, self.s_seq, self.next_seq, self.actions,
-                                       self.rewards, self.dones))
+                                       self.rewards, self.dones, self.nsteps, self.topdown, self.masks)
+                    if a is not None)
         return total / self.capacity
 
     # -- checkpoints: only the filled part travels
     def state_dict(self) -> dict:
         no, nt = min(self.obs_written, self.obs_capacity), min(self.written, self.capacity)
-        return {"capacity": self.capacity, "obs_capacity": self.obs_capacity, "map_shape": list(self.map_shape),
-                "state_dim": self.state_dim, "obs_written": self.obs_written, "written": self.written,
-                "last": dict(self.last), "maps": self.maps[:no].copy(), "states": self.states[:no].copy(),
-                "s_seq": self.s_seq[:nt].copy(), "next_seq": self.next_seq[:nt].copy(),
-                "actions": self.actions[:nt].copy(), "rewards": self.rewards[:nt].copy(),
-                "dones": self.dones[:nt].copy()}
+        sd = {"capacity": self.capacity, "obs_capacity": self.obs_capacity, "map_shape": list(self.map_shape),
+              "state_dim": self.state_dim, "obs_written": self.obs_written, "written": self.written,
+              "topdown_shape": list(self.topdown_shape) if self.topdown_shape else None, "mask_dim": self.mask_dim,
+              "last": dict(self.last), "maps": self.maps[:no].copy(), "states": self.states[:no].copy()}
+        if self.topdown is not None:
+            sd["topdown"] = self.topdown[:no].copy()
+        if self.masks is not None:
+            sd["masks"] = self.masks[:no].copy()
+        for name in _TRANSITION_FIELDS:
+            sd[name] = getattr(self, name)[:nt].copy()
+        return sd
 
     @classmethod
     def from_state_dict(cls, sd: dict) -> "ReplayBuffer":
-        buf = cls(sd["capacity"], tuple(sd["map_shape"]), sd["state_dim"], sd["obs_capacity"])
+        buf = cls(sd["capacity"], tuple(sd["map_shape"]), sd["state_dim"], sd["obs_capacity"],
+                  sd.get("topdown_shape"), sd.get("mask_dim", 0))
         no, nt = len(sd["maps"]), len(sd["s_seq"])
         buf.maps[:no], buf.states[:no] = sd["maps"], sd["states"]
-        for name in ("s_seq", "next_seq", "actions", "rewards", "dones"):
-            getattr(buf, name)[:nt] = sd[name]
+        if buf.topdown is not None:
+            buf.topdown[:no] = sd["topdown"]
+        if buf.masks is not None:
+            buf.masks[:no] = sd["masks"]
+        for name in _TRANSITION_FIELDS:
+            if name in sd:
+                getattr(buf, name)[:nt] = sd[name]
         buf.obs_written, buf.written, buf.last = int(sd["obs_written"]), int(sd["written"]), dict(sd["last"])
         return buf
+
+
+_TRANSITION_FIELDS = ("s_seq", "next_seq", "actions", "rewards", "dones", "nsteps")

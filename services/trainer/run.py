@@ -37,13 +37,15 @@ def _writer(folder: Path):
 
 
 class TrainingRun:
-    def __init__(self, cfg, map_shape: tuple[int, int], state_dim: int, n_actions: int, meta: dict):
+    def __init__(self, cfg, map_shape: tuple[int, int], state_dim: int, n_actions: int, meta: dict,
+                 topdown_shape: tuple | None = None, mask: bool = False):
         self.cfg, self.meta = cfg, dict(meta)
         self.out = Path(cfg.out)
         self.out.mkdir(parents=True, exist_ok=True)
         self.state_path = self.out / "state.pt"
         params = cfg.dqn_params()
-        self.learner: Learner = make_learner(map_shape, state_dim, n_actions, params, cfg.seed, cfg.device)
+        self.learner: Learner = make_learner(map_shape, state_dim, n_actions, params, cfg.seed, cfg.device,
+                                             topdown_shape, mask)
         log.info("trainer seed %d; replay %d transitions, %.0f bytes each when full", cfg.seed, params.buffer_size,
                  self.learner.buffer.bytes_per_transition())
         if cfg.resume and self.state_path.is_file():

@@ -24,7 +24,7 @@ def train_sb3(cfg, total_steps: int, out: str | Path, n_envs: int = 4) -> Path:
 
     torch.set_num_threads(1)
     seeds = parse_seed_range(cfg.city_seeds)
-    kw = dict(env_kwargs(cfg), flatten_maps=True)
+    kw = dict(env_kwargs(cfg), shield=True)  # the shield the DQN's mask gives, applied by the env
     import gymnasium as gym
 
     def one(i: int):  # the same reward scaling as ours (the Huber loss sees the same numbers)

@@ -13,6 +13,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from aerotwin.bus_schema import SchemaError, Step
+from aerotwin.core.coverage import CoverageMap, CoverageParams, state_tail
+from aerotwin.core.params import ExplorationParams
+from aerotwin.core.safety import ActionShield, SafetyParams
 from aerotwin.core.scenario import SCENARIO
 
 from .learner import StepInput
@@ -32,15 +35,67 @@ def bus_action(k: int, n_actions: int) -> int:
     return ALTITUDE_LOCK_ACTIONS[k] if n_actions == 5 else int(k)
 
 
-def step_to_obs(step: Step, bounds) -> dict:
-    """The env's observation from a Step: the two maps and the state (position scaled to [-1, 1] by
-    the area bounds, then the collision flag) — the same convention as ``aerotwin/DroneLidar-v0``."""
+def step_to_obs(step: Step, bounds, view: "ExplorerView | None" = None) -> dict:
+    """The env's observation from a Step, the same convention as ``aerotwin/DroneLidar-v0``: the two
+    maps as (n·m,) vectors, the state (position scaled to [-1, 1] by the area bounds, then the
+    collision flag), and with ``view`` (the explorer observation) the top-down coverage view, the
+    longer state and the shield's ``mask``."""
     b = np.asarray(bounds, dtype=np.float64).reshape(6)
     lo, hi = b[:3], b[3:]
-    pos = 2.0 * (np.asarray(step.position, dtype=np.float64) - lo) / np.maximum(hi - lo, 1e-9) - 1.0
-    state = np.concatenate([np.clip(pos, -1.0, 1.0), [1.0 if step.collision else 0.0]]).astype(np.float32)
-    return {"density": np.asarray(step.density, dtype=np.float32),
-            "closeness": np.asarray(step.closeness, dtype=np.float32), "state": state}
+    x = np.asarray(step.position, dtype=np.float64)
+    pos = 2.0 * (x - lo) / np.maximum(hi - lo, 1e-9) - 1.0
+    head = np.concatenate([np.clip(pos, -1.0, 1.0), [1.0 if step.collision else 0.0]]).astype(np.float32)
+    d, c = np.asarray(step.density, dtype=np.float32), np.asarray(step.closeness, dtype=np.float32)
+    obs = {"density": d.reshape(-1), "closeness": c.reshape(-1), "state": head}
+    if view is not None:
+        obs.update(view.observe(x, c, step.step, head))
+    return obs
+
+
+class ExplorerView:
+    """The explorer part of one stream's observation on the bus, built with the env's own core objects:
+    a :class:`~aerotwin.core.coverage.CoverageMap` fed with the processor's accepted points
+    (``map/points``), the last action sent, and the :class:`~aerotwin.core.safety.ActionShield`.
+    ``per_episode``: the coverage restarts with each episode of the stream (training, where the
+    processor's map does too); off, it keeps the fleet's map (a deployed fleet shares one map)."""
+
+    def __init__(self, bounds, n_actions: int, max_steps: int = SCENARIO.max_steps,
+                 params: ExplorationParams | None = None, safety: SafetyParams | None = None,
+                 per_episode: bool = True):
+        p = params if params is not None else ExplorationParams()
+        self.bounds = np.asarray(bounds, np.float64).reshape(6)
+        self.n_actions, self.max_steps, self.c_range = int(n_actions), int(max_steps), float(p.c_range)
+        self.actions = ALTITUDE_LOCK_ACTIONS if self.n_actions == 5 else tuple(range(7))
+        self.coverage = CoverageMap(self.bounds, CoverageParams())
+        self.shield = ActionShield(safety if safety is not None else SafetyParams(c_range=p.c_range), p.n, p.m)
+        self.per_episode = per_episode
+        self.last_action: int | None = None
+        self.episode: int | None = None
+
+    def new_episode(self, episode: int) -> None:
+        if self.per_episode:
+            self.coverage.reset()
+        self.last_action, self.episode = None, episode
+
+    def add_points(self, points: np.ndarray, episode: int | None = None) -> None:
+        """Accepted map points (``MapPoints.points``); a point batch of a newer episode opens it."""
+        if episode is not None and self.per_episode and self.episode is not None and episode > self.episode:
+            self.new_episode(episode)
+        self.coverage.add(points)
+
+    def sent(self, bus_id: int | None) -> None:
+        """The action sent (a bus id; None: a reset) — the next observation's heading."""
+        self.last_action = None if bus_id is None else self.actions.index(int(bus_id))
+
+    def observe(self, position: np.ndarray, closeness: np.ndarray, step: int, head: np.ndarray) -> dict:
+        c = np.asarray(closeness)
+        if c.shape != (self.shield.n, self.shield.m):  # the processor's n × m, whatever they are
+            self.shield = ActionShield(self.shield.params, *c.shape)
+        self.coverage.visit(position)
+        state = np.concatenate([head, state_tail(position, self.bounds, self.last_action, self.n_actions, step,
+                                                 self.max_steps, self.c_range)]).astype(np.float32)
+        return {"topdown": self.coverage.egocentric(position), "state": state,
+                "mask": self.shield.mask(closeness, position, self.bounds, self.actions)}
 
 
 @dataclass
@@ -50,16 +105,26 @@ class _Drone:
     last_seen: float = 0.0
     last_cmd: object = None  # the Cmd last sent, re-sent when the sim re-publishes
     stalled: bool = False
+    view: ExplorerView | None = None  # the explorer observation's state (None: the paper's state)
 
 
 @dataclass
 class StreamTracker:
-    """Bookkeeping per (fleet, drone). ``drones``: the accepted drone names (empty: any)."""
+    """Bookkeeping per (fleet, drone). ``drones``: the accepted drone names (empty: any).
+    ``observation``: "paper" (the Step alone) or "explorer" (plus each drone's :class:`ExplorerView`,
+    fed by :meth:`add_points`; then ``bounds`` and ``n_actions`` must be given). ``shared_map``: every
+    drone's view gets all its fleet's points and keeps them across episodes (a deployed fleet's one map);
+    off, a drone's view gets its own points and restarts with its episodes (training)."""
 
     fleets: tuple
     drones: tuple = ()
     stall_timeout_s: float = 10.0
     map_shape: tuple | None = None
+    observation: str = "paper"
+    bounds: tuple | None = None
+    n_actions: int = 7
+    max_steps: int = SCENARIO.max_steps
+    shared_map: bool = False
     state: dict = field(default_factory=dict)
     duplicates: int = 0
     stalls: int = 0
@@ -72,7 +137,8 @@ class StreamTracker:
             raise SchemaError(f"step of unknown drone {drone!r} in fleet {fleet!r} (serving {list(self.drones)})")
         if step.density.shape != step.closeness.shape:
             raise SchemaError(f"density {step.density.shape} and closeness {step.closeness.shape} maps differ")
-        if self.map_shape is not None and tuple(step.density.shape) != tuple(self.map_shape):
+        if self.map_shape is not None and (tuple(step.density.shape) != tuple(self.map_shape)
+                                           and (step.density.size,) != tuple(self.map_shape)):
             raise SchemaError(f"map shape {tuple(step.density.shape)} is not the network's {tuple(self.map_shape)}")
 
     def accept(self, fleet: str, drone: str, step: Step, now: float, bounds) -> StepInput | None:
@@ -89,13 +155,41 @@ class StreamTracker:
             return None
         first = step.episode != d.episode or step.step == 0
         d.episode, d.step = step.episode, step.step
-        return StepInput(stream=key, obs=step_to_obs(step, bounds), reward=float(step.reward),
+        view = self._view(key)
+        if view is not None and first and view.episode != step.episode:
+            view.new_episode(step.episode)
+        return StepInput(stream=key, obs=step_to_obs(step, bounds, view), reward=float(step.reward),
                          terminated=bool(step.done and not step.truncated), truncated=bool(step.truncated),
                          first=first, new_points=int(step.new_points))
+
+    def _view(self, key) -> ExplorerView | None:
+        if self.observation != "explorer":
+            return None
+        d = self.state.setdefault(key, _Drone())
+        if d.view is None:
+            if self.bounds is None:
+                raise ValueError("the explorer observation needs the area bounds")
+            d.view = ExplorerView(self.bounds, self.n_actions, self.max_steps, per_episode=not self.shared_map)
+        return d.view
+
+    def add_points(self, fleet: str, drone: str, points: np.ndarray, episode: int | None = None) -> None:
+        """A ``map/points`` batch into the views it belongs to (see the class docstring)."""
+        if self.observation != "explorer":
+            return
+        if self.shared_map:
+            for (f, _), d in list(self.state.items()):
+                if f == fleet and d.view is not None:
+                    d.view.add_points(points)
+            return
+        if self.drones and drone not in self.drones:
+            return
+        self._view((fleet, drone)).add_points(points, episode)
 
     def sent(self, key, cmd, now: float) -> None:
         d = self.state.setdefault(key, _Drone())
         d.last_cmd, d.last_seen = cmd, now
+        if d.view is not None and cmd is not None:
+            d.view.sent(None if getattr(cmd, "reset", False) else int(cmd.action))
 
     def last_cmd(self, key):
         d = self.state.get(key)

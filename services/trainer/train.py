@@ -9,7 +9,7 @@ import threading
 import numpy as np
 
 from .config import parse_seed_range
-from .envs import vector_env
+from .envs import obs_layout, vector_env
 from .learner import run_vector_env
 from .run import TrainingRun
 
@@ -41,10 +41,13 @@ def train_inprocess(cfg) -> int:
     seeds = parse_seed_range(cfg.city_seeds)
     envs = vector_env(cfg, seeds, cfg.envs, guide=cfg.guide)
     space = envs.single_observation_space
-    shape = tuple(space["density"].shape)
+    layout = obs_layout(space, envs.envs[0])
+    shape = layout["map_shape"]
     n_actions = int(envs.single_action_space.n)
     meta = {"map_shape": list(shape), "n_actions": n_actions, "env": cfg.env, "lidar": cfg.lidar,
-            "city_seeds": cfg.city_seeds, "max_steps": cfg.max_steps, "source": "in-process"}
+            "city_seeds": cfg.city_seeds, "max_steps": cfg.max_steps, "source": "in-process",
+            "observation": "explorer" if "topdown" in space.spaces else "paper",
+            "mask": bool(cfg.mask)}
     city = getattr(getattr(envs.envs[0].unwrapped, "sim", None), "city", None)
     bounds = getattr(city, "bounds", None)
     meta.update(altitude_lock=cfg.altitude_lock, guide=cfg.guide, guide_fraction=cfg.guide_fraction,
@@ -52,7 +55,7 @@ def train_inprocess(cfg) -> int:
                 params={k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(cfg.dqn_params()).items()})
     if bounds is not None:
         meta["area_bounds"] = [float(b) for b in np.asarray(bounds).ravel()]
-    run = TrainingRun(cfg, shape, int(space["state"].shape[0]), n_actions, meta)
+    run = TrainingRun(cfg, shape, layout["state_dim"], n_actions, meta, layout["topdown_shape"], cfg.mask)
     run.learner.guide_fraction = cfg.guide_fraction if cfg.guide else 0.0
     log.info("in-process training: %d × %s, city seeds %s, %d steps", cfg.envs, cfg.env, cfg.city_seeds,
              cfg.total_steps)

@@ -1,0 +1,120 @@
+"""An action mask (a shield) from the closeness map M_c and the area bounds: which of the discrete
+moves could not hit anything the map has seen within one C_step (beyond the paper, which learns
+clearance only from the collision penalty C_col).
+
+    mask = ActionShield(SafetyParams()).mask(closeness, position, bounds)   # (7,) bool, ACTIONS order
+
+Definition. A move along the unit direction d sweeps a sphere of radius ρ = radius + margin along
+the segment [x, x + C_step·d]: the capsule K_d. A cell (i, j) of M_c (Eqs. 2–7) holds only points
+whose direction from x lies in the cell's azimuth/elevation rectangle and whose distance is at least
+r_ij = M_c(i, j) · C_range (the cell's closest point; empty cells, M_c = 1, hold none within C_range).
+A ray from x at angle θ to d leaves the convex capsule K_d (which contains x) at the distance
+
+    s(θ) = ρ / sin θ               if θ < 90° and (ρ / sin θ) · cos θ ≤ C_step   (through the side)
+         = C_step·cos θ + √(ρ² − C_step²·sin²θ)   if θ < 90° otherwise         (through the end cap)
+         = ρ                        if θ ≥ 90°                                 (the start sphere)
+
+which decreases as θ grows. With θ_ij the smallest angle between d and the cell's rectangle, the
+cell can hold a point inside K_d only if r_ij < s(θ_ij); the move is masked if any cell can. So an
+allowed move provably keeps every map point farther than ρ from the swept segment. A move whose end
+point lies less than ρ inside the bounds along its own axis is masked too (the bounds count as walls, DESIGN.md §4.4).
+Hover never moves and is always allowed, so a mask always allows at least one action.
+
+What the map has not seen (a wall between two sparse beams, the ground right below the sensor's
+field of view) cannot be masked: ``margin`` buys room for those.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+# bus_schema.ACTIONS order: +x, -x, +y, -y, +z, -z, hover
+DIRECTIONS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1], [0, 0, 0]], float)
+
+
+@dataclass(frozen=True)
+class SafetyParams:
+    """The shield's constants, each with its reason."""
+
+    radius: float = 0.5
+    """the drone's collision radius, m (the scenario's)."""
+    margin: float = 0.75
+    """extra clearance, m: the paper LiDAR's beams are ~19° apart in azimuth, so a wall is sampled every
+    ~1.7 m at 5 m; most of a sampling gap is covered by this much room."""
+    c_step: float = 2.0
+    """C_step, m: the length of one move (the scenario's)."""
+    c_range: float = 10.0
+    """C_range, m: M_c's scale (the exploration core's)."""
+
+
+def _exit_distance(theta: np.ndarray, rho: float, length: float) -> np.ndarray:
+    """s(θ) of the module docstring, elementwise."""
+    theta = np.asarray(theta, np.float64)
+    sin, cos = np.sin(theta), np.cos(theta)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        side = np.where(sin > 1e-12, rho / sin, np.inf)
+        cap = length * cos + np.sqrt(np.maximum(0.0, rho * rho - (length * sin) ** 2))
+        ahead = np.where(side * cos <= length, side, cap)
+    return np.where(theta < math.pi / 2, ahead, rho)
+
+
+def min_angles(n: int, m: int) -> np.ndarray:
+    """(6, n, m): the smallest angle between each move direction (±x, ±y, ±z) and each cell's
+    azimuth/elevation rectangle (cell (i, j): u ∈ [−π + i·2π/n, −π + (i+1)·2π/n], v ∈ [−2 + j·4/m, …],
+    elevation φ = asin(v/2))."""
+    du, dv = 2 * math.pi / n, 4.0 / m
+    u0 = -math.pi + du * np.arange(n)
+    u1 = u0 + du
+    phi0 = np.arcsin(np.clip(-2.0 + dv * np.arange(m), -2, 2) / 2.0)
+    phi1 = np.arcsin(np.clip(-2.0 + dv * (np.arange(m) + 1), -2, 2) / 2.0)
+    out = np.empty((6, n, m))
+    # horizontal moves: azimuth a; cos θ = cos φ · cos(u − a); the closest direction in the rectangle
+    # takes the u nearest to a (wrapped) and the φ nearest to 0
+    cos_phi_max = np.where((phi0 <= 0) & (phi1 >= 0), 1.0, np.maximum(np.cos(phi0), np.cos(phi1)))
+    cos_phi_min = np.minimum(np.cos(phi0), np.cos(phi1))
+    for k, a in enumerate((0.0, math.pi, math.pi / 2, -math.pi / 2)):
+        # angular distance from a to the interval [u0, u1] on the circle
+        centre = (u0 + u1) / 2
+        gap = np.abs((centre - a + math.pi) % (2 * math.pi) - math.pi) - du / 2
+        gap = np.maximum(gap, 0.0)
+        cu = np.cos(gap)
+        best = np.where(cu[:, None] >= 0, cu[:, None] * cos_phi_max[None, :], cu[:, None] * cos_phi_min[None, :])
+        out[k] = np.arccos(np.clip(best, -1.0, 1.0))
+    out[4] = np.broadcast_to(math.pi / 2 - phi1, (n, m))  # +z: the highest elevation is the closest
+    out[5] = np.broadcast_to(math.pi / 2 + phi0, (n, m))  # −z: the lowest
+    return out
+
+
+class ActionShield:
+    """The mask of the module docstring for one map size (the per-cell angles are computed once)."""
+
+    def __init__(self, params: SafetyParams | None = None, n: int = 32, m: int = 16):
+        self.params = params if params is not None else SafetyParams()
+        p = self.params
+        self.n, self.m = int(n), int(m)
+        self.rho = p.radius + p.margin
+        self._reach = _exit_distance(min_angles(self.n, self.m), self.rho, p.c_step)  # (6, n, m) s(θ_ij), m
+
+    def collision_free(self, closeness: np.ndarray) -> np.ndarray:
+        """(6,) bool over ±x, ±y, ±z: no cell of M_c can hold a point inside the move's capsule."""
+        c = np.asarray(closeness, np.float64).reshape(self.n, self.m)
+        r = np.where(c < 1.0, c * self.params.c_range, np.inf)
+        return ~(r[None] < self._reach).any(axis=(1, 2))
+
+    def mask(self, closeness: np.ndarray, position: np.ndarray | None = None, bounds=None,
+             actions: tuple | None = None) -> np.ndarray:
+        """(7,) bool in ``bus_schema.ACTIONS`` order (or over ``actions``, ids into it): True = allowed."""
+        ok = np.ones(7, bool)
+        ok[:6] = self.collision_free(closeness)
+        if position is not None and bounds is not None:
+            b = np.asarray(bounds, np.float64).reshape(6)
+            x = np.asarray(position, np.float64).reshape(3)
+            for k in range(6):  # only the coordinate the move changes (the others stay as they are)
+                axis = k // 2
+                end = x[axis] + DIRECTIONS[k, axis] * self.params.c_step
+                ok[k] &= bool(b[axis] + self.rho <= end <= b[axis + 3] - self.rho)
+        ok[6] = True
+        return ok if actions is None else ok[list(actions)]
