@@ -284,7 +284,8 @@ def check_identity(certs_dir: str | os.PathLike, identity: str, now: dt.datetime
 
 # ---------------------------------------------------------------------------------------------- CLI
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="aerotwin certs", description=__doc__.split("\n\n")[0],
+    p = argparse.ArgumentParser(prog="aerotwin certs", description="A CA and one key + certificate per identity of "
+                                "the secure bus (README, \"Secure bus\").",
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
     p.add_argument("dir", help="folder for ca.pem, ca.key and {identity}.pem/.key")
     p.add_argument("--drones", default=",".join(DEFAULT_DRONES),
