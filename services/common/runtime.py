@@ -147,10 +147,10 @@ def _publisher(sample: zenoh.Sample) -> str:
 class Publisher:
     """A declared publisher that encodes messages and counts them."""
 
-    def __init__(self, node: "Node", key: str, block: bool):
+    def __init__(self, node: "Node", key: str, block: bool, express: bool = False):
         self.node, self.key = node, key
         cc = zenoh.CongestionControl.BLOCK if block else zenoh.CongestionControl.DROP
-        self._pub = node.session.declare_publisher(key, congestion_control=cc)
+        self._pub = node.session.declare_publisher(key, congestion_control=cc, express=express)
 
     def put(self, msg: Message | bytes) -> None:
         self._pub.put(msg if isinstance(msg, (bytes, bytearray)) else msg.encode())
@@ -203,9 +203,10 @@ class Node:
         ``msg_type=None`` delivers raw bytes. Say at the call site why the policy is right."""
         self._subs.append(_Subscription(self, key, msg_type, handler, policy, maxsize))
 
-    def publisher(self, key: str, block: bool = False) -> Publisher:
-        """``block=True`` for what must never be dropped (map points, RL transitions)."""
-        p = Publisher(self, key, block)
+    def publisher(self, key: str, block: bool = False, express: bool = False) -> Publisher:
+        """``block=True`` for what must never be dropped (map points, RL transitions); ``express=True`` sends each
+        message at once instead of batching it with others (a lock-step loop waits on every message)."""
+        p = Publisher(self, key, block, express)
         self._pubs.append(p)
         return p
 

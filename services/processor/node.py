@@ -82,7 +82,7 @@ def run(cfg: ProcessorConfig) -> int:
         def step_pub(fleet: str, drone: str):
             k = keys.step(fleet, drone)
             if k not in steps:
-                steps[k] = node.publisher(k, block=True)
+                steps[k] = node.publisher(k, block=True, express=True)  # the trainer waits on it: no batching
             return steps[k]
 
         for fleet in fleets:

@@ -45,8 +45,8 @@ class SimNode:
         self.pending: int | None = None  # free-running: the latest cmd's action
         self.last_reset_seed: int | None = None
         # Telemetry precedes the scan it places; both block rather than drop: the processor needs the pose at capture.
-        self.tel_pub = node.publisher(keys.telemetry(cfg.fleet, cfg.drone), block=True)
-        self.scan_pub = node.publisher(keys.scan(cfg.fleet, cfg.drone), block=True)
+        self.tel_pub = node.publisher(keys.telemetry(cfg.fleet, cfg.drone), block=True, express=True)
+        self.scan_pub = node.publisher(keys.scan(cfg.fleet, cfg.drone), block=True, express=True)
         self.mapping = MappingStream(node, sim, cfg) if cfg.map_lidar else None
         if self.mapping is not None:  # the same telemetry, byte for byte, places the mapping scans too
             self.tel_pub = Tee(self.tel_pub, self.mapping.tel_pub)
