@@ -268,7 +268,8 @@ def test_import_clf_align_writes_the_corrected_trajectory(tmp_path):
         for _, ch, msg in make_reader(f).iter_messages():
             obj = msgpack.unpackb(msg.data, raw=False)  # plain msgpack, per the contract
             if ch.topic.endswith("/telemetry"):
-                t, pos, att = arr(obj["t"]).reshape(-1), arr(obj["position"]).reshape(-1, 3), arr(obj["attitude"])
+                t = arr(obj["times"]) if "times" in obj else np.array([obj["t"]])  # a block (v2) or one sample (v1)
+                pos, att = arr(obj["position"]).reshape(-1, 3), arr(obj["attitude"])
                 for i, ti in enumerate(t):  # one sample or a block of them
                     tel[round(float(ti), 6)] = (pos[i], att.reshape(-1, 3)[i])
             elif ch.topic.endswith("/scan"):
@@ -286,3 +287,80 @@ def test_import_clf_align_writes_the_corrected_trajectory(tmp_path):
         pos, att = tel[round(ts, 6)]  # position and attitude at every scan time
         assert np.allclose(pos, T[:3, 3], atol=1e-6)
         assert np.allclose(rotation_zyx(att), T[:3, :3], atol=1e-6)
+
+
+def test_live_alignment_publishes_corrections_of_the_past_after_a_loop():
+    """The hook the field node and replay use: telemetry leaves corrected and in order, a sample at
+    every scan time carries the scan's SLAM pose, and after the loop closes the corrected trajectory
+    of the past comes out, nearer the truth than what was sent for those times before."""
+    from aerotwin.bus_schema import Scan, Telemetry, Trajectory
+    from aerotwin.field.live_align import LiveAlignment
+
+    path = _loop_path(1.25)
+    dark = range(110, 150)
+    odo = _drifting_odometry(path, dark, slip=1.10)
+    rng = np.random.default_rng(1)
+    tel, scans, trajs = [], [], []
+    live = LiveAlignment(_params(), tel.append, scans.append, trajs.append)
+    for k, ((x, y, yaw), (px, py, pyaw)) in enumerate(zip(path, odo)):
+        t = k * 0.1
+        # two telemetry samples per scan (the second at the scan's time), then the scan
+        for dt_ in (0.05, 0.0):
+            live.telemetry_port.put(Telemetry(t=t - dt_, seq=0, position=np.array([px, py, 0.0]),
+                                              attitude=np.array([0.0, 0.0, pyaw]), velocity=np.zeros(3), fix=0,
+                                              geo_zero=(35.0, -85.0, 200.0)).encode())
+        pts = np.empty((0, 3), np.float32) if k in dark else _scan(x, y, yaw, rng)
+        live.scan_port.put(Scan(t=t, seq=k, points=pts).encode())
+    live.close()
+    assert len(scans) == len(path)
+    times = np.concatenate([m.times for m in tel])
+    assert np.all(np.diff(times) > 0), "telemetry left out of order"
+    sent = {round(float(tt), 6): m.position[i] for m in tel for i, tt in enumerate(m.times)}
+    assert all(round(k * 0.1, 6) in sent for k in range(len(path)))
+    assert trajs and all(isinstance(m, Trajectory) for m in trajs)
+    last = trajs[-1]
+    truth_at = lambda tt: path[int(round(tt / 0.1)), :2]  # noqa: E731
+    # the keyframes of the first lap's last side, as sent live and as corrected after the loop
+    lap_end = [i for i, tt in enumerate(last.times) if 200 * 0.1 <= tt <= 340 * 0.1]
+    err_live = np.mean([np.linalg.norm(sent[round(float(last.times[i]), 6)][:2] - truth_at(last.times[i]))
+                        for i in lap_end])
+    err_fixed = np.mean([np.linalg.norm(last.position[i, :2] - truth_at(last.times[i])) for i in lap_end])
+    # the graph spreads the slip over the blind edges and the lap's, by their σ: most of it is taken out
+    assert err_live > 0.5 and err_fixed < err_live / 2, (err_live, err_fixed)
+
+
+def test_replay_align_streams_a_sharper_map_on_a_real_bus(zenoh_router, tmp_path):
+    """``aerotwin replay --align`` on the Intel log through a router: every scan arrives with a
+    telemetry sample at its time, in order, and the scans placed by what arrived make a sharper map
+    than the recorded odometry (the sharpness of aerotwin.field.align)."""
+    import time
+
+    from conftest import bus_argv, client_session, wait_for
+    from aerotwin.bus_schema import Scan, Telemetry, keys
+    from aerotwin.field.align import sharpness
+    from aerotwin.field.importers import read_clf, write_track
+    from aerotwin.field.mcap_io import replay_main
+    from aerotwin.field.slam import _transform
+
+    tr = read_clf(need_data("b_2d_laser_scans", "intel.clf.bz2"), count=400)
+    rec = tmp_path / "intel.mcap"
+    write_track(tr, rec, "ia", "d0")
+    tel, scans = [], []
+    with client_session(zenoh_router) as s:
+        subs = [s.declare_subscriber(keys.telemetry("ia", "d0"), lambda x: tel.append(Telemetry.decode(x.payload.to_bytes()))),
+                s.declare_subscriber(keys.scan("ia", "d0"), lambda x: scans.append(Scan.decode(x.payload.to_bytes())))]
+        time.sleep(0.5)
+        assert replay_main([str(rec), *bus_argv(zenoh_router), "--speed", "0", "--align"]) == 0
+        wait_for(lambda: len(scans) == len(tr.scans), timeout=30, what=f"{len(tr.scans)} aligned scans")
+        for sub in subs:
+            sub.undeclare()
+    times = np.concatenate([m.times for m in tel])
+    assert np.all(np.diff(times) > 0)
+    pose = {round(float(tt), 6): (m.position[i], m.attitude[i]) for m in tel for i, tt in enumerate(m.times)}
+    aligned = [_transform(sc.points, pose_matrix(*pose[round(sc.t, 6)])) for sc in scans]
+    raw = []
+    for ts, p in tr.scans:
+        k = int(np.searchsorted(tr.t, ts))
+        raw.append(_transform(p, pose_matrix(tr.position[k], tr.attitude[k])))
+    s_raw, s_al = sharpness(raw)["mean_m"], sharpness(aligned)["mean_m"]
+    assert s_al < 0.9 * s_raw, (s_raw, s_al)

@@ -38,6 +38,8 @@ class FieldConfig(ServiceConfig):
     mount_rpy: list[float] = option([1.5707963267948966, 0.0, 0.0],
                                     "LiDAR rotation in the body frame (rad): rolled 90° so the scan plane is vertical "
                                     "and sweeps the ground across the track (a push-broom, as on the paper's M100)")
+    align: bool = option(False, "correct the poses live by the field SLAM (LiDAR odometry, loop closure, GNSS prior) "
+                                "before they leave; needs the field extra (pip install 'aerotwin[field]')")
     emulate: bool = option(False, "run against emulated devices on pseudo-terminals (demo without hardware)")
     emulate_faults: bool = option(False, "with --emulate: inject bad input (bad LiDAR checksums, a foreign MAVLink "
                                          "system id, a GPS fix loss 2–3 s into the flight) to show it is survived")

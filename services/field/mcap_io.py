@@ -153,6 +153,9 @@ class ReplayConfig(ServiceConfig):
     drone: str = option("", "republish as this drone instead of the recorded one (a second session)")
     topics: list[str] = option([], "only these recorded keys (exact channel names); default all")
     info: bool = option(False, "print the recording's channels, span and message count, and exit")
+    align: bool = option(False, "correct each drone's poses by the field SLAM as they stream (aerotwin.field.live_align)")
+    align_positions: str = option("auto", "with --align: the recorded positions are 'gnss' fixes or 'odometry' (wheels, "
+                                  "VIO); auto: odometry when the recording's metadata says its poses are odometry")
 
 
 def record_main(argv: list[str] | None = None) -> int:
@@ -178,15 +181,25 @@ def replay(cfg: ReplayConfig, node) -> int:
     pubs: dict[str, object] = {}
     pacer = Pacer(cfg.speed, node.stopping)
     sent = 0
+    aligned = None
+    if getattr(cfg, "align", False):
+        from .live_align import ReplayAlignment
+
+        aligned = ReplayAlignment(node, positions=cfg.align_positions, recording=cfg.recording)
     for key, t_ns, payload in read_recording(cfg.recording, cfg.from_s, cfg.to_s, cfg.topics or None):
         if not pacer.wait(t_ns):
             break
         out_key = remap_key(key, cfg.fleet or None, cfg.drone or None)
+        if aligned is not None and aligned.put(out_key, payload):  # a drone's telemetry or scan: through the SLAM
+            sent += 1
+            continue
         pub = pubs.get(out_key)
         if pub is None:
             pub = pubs[out_key] = node.publisher(out_key, block=True)  # replay is lossless: wait for the bus
         pub.put(payload)
         sent += 1
+    if aligned is not None:
+        aligned.close()
     return sent
 
 

@@ -44,6 +44,13 @@ def run(cfg: FieldConfig, session=None, ready: threading.Event | None = None, st
         # telemetry and scans are the sensor stream: a late sample is better than none, so block
         tel_pub = node.publisher(keys.telemetry(cfg.fleet, cfg.drone), block=True)
         scan_pub = node.publisher(keys.scan(cfg.fleet, cfg.drone), block=True)
+        live = None
+        if cfg.align:  # scans enter the world frame here: the SLAM corrects telemetry before it leaves (live_align)
+            from .live_align import LiveAlignment
+
+            live = LiveAlignment(None, tel_pub.put, scan_pub.put,
+                                 node.publisher(keys.trajectory(cfg.fleet, cfg.drone), block=True).put)
+            tel_pub, scan_pub = live.telemetry_port, live.scan_port
         seq = {"tel": 0, "scan": 0}
         devices: dict[str, RPLidar] = {}
 
@@ -111,6 +118,8 @@ def run(cfg: FieldConfig, session=None, ready: threading.Event | None = None, st
             node.counters.rejected = st.foreign_sysid + st.bad_data + lidar_bad
 
         node.every(0.5, figures, name="figures")
+        if live is not None:
+            node.every(1.0, lambda: node.values.update(live.figures()), name="slam figures")
         if ready is not None:
             ready.set()
         if stop is not None:

@@ -145,6 +145,16 @@ def rotation_angle(R: np.ndarray) -> float:
     return float(np.arccos(np.clip((np.trace(R[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
 
 
+def interpolate_poses(t_key: np.ndarray, poses: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(positions (M, 3), roll-pitch-yaw (M, 3)) at times ``t`` on the straight line between the key
+    poses around each (position and the unwrapped angles linearly); clamped to the ends."""
+    pos = np.stack([np.interp(t, t_key, poses[:, :3, 3][:, k]) for k in range(3)], 1)
+    rpy = rpy_from_rotation(poses[:, :3, :3])
+    rpy = np.unwrap(rpy, axis=0)
+    att = np.stack([np.interp(t, t_key, rpy[:, k]) for k in range(3)], 1)
+    return pos, att
+
+
 def relative_pose_error(est: np.ndarray, truth: np.ndarray, pairs: np.ndarray) -> dict:
     """The metric of Kümmerle et al. 2009 ("On measuring the accuracy of SLAM algorithms"): for each
     relation (i, j), ε = δ_est ⊖ δ_true with δ = T_i⁻¹ T_j; the mean |translation of ε| (m) and the
@@ -650,8 +660,10 @@ class FieldSlam:
 def slam_track(track, params: SlamParams | None = None, prior_map: np.ndarray | None = None):
     """Run :class:`FieldSlam` over a recorded :class:`~aerotwin.field.importers.Track` (scan by scan,
     as live) and return (the track with corrected telemetry, report). Telemetry at a scan's time
-    becomes the scan's final corrected pose; every other sample gets the correction of the nearest
-    scan in time. The report holds the counters, the scans' world poses and the map."""
+    becomes the scan's final corrected pose; between the first and the last scan the other samples
+    lie on the line between the poses of the scans around them (GNSS positions between scans carry
+    metres of white noise); outside that span, and for the velocity, a sample gets the correction of
+    the nearest scan. The report holds the counters, the scans' world poses and the map."""
     from dataclasses import replace
 
     slam = FieldSlam(params, prior_map)
@@ -680,6 +692,9 @@ def slam_track(track, params: SlamParams | None = None, prior_map: np.ndarray | 
         T = C[j] @ pose_matrix(track.position[i], track.attitude[i])
         pos[i], att[i] = pose_parts(T)
         vel[i] = C[j][:3, :3] @ track.velocity[i]
+    inside = (tp >= st[0]) & (tp <= st[-1])
+    if inside.any():
+        pos[inside], att[inside] = interpolate_poses(st, poses, tp[inside])
     att[:, 2] = np.unwrap(att[:, 2])
     report = {"counters": dict(slam.counters), "poses": poses, "t": st, "map": slam.map_points(), "slam": slam}
     log.info("field SLAM: %d scans, %d keyframes, %d loops closed, %d refused, %d without returns, %d jumps",
