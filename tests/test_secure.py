@@ -322,6 +322,12 @@ def _includes(wide: str, narrow: str) -> bool:
     return zenoh.KeyExpr(wide).includes(zenoh.KeyExpr(narrow))
 
 
+def routed(put, arrived, what: str, timeout: float = 20.0) -> None:
+    """Put a probe again and again until it arrives: the subscriptions have reached the publisher's session (zenoh
+    routes a put only where a subscriber is declared; ~50 ms here, longer on a busy machine)."""
+    wait_for(lambda: (put(), arrived())[1], timeout=timeout, period=0.1, what=what)
+
+
 FIELD = {"put": "put", "sub": "sub", "serve": "serve", "query": "query", "token": "token", "watch": "watch"}
 
 
@@ -348,6 +354,21 @@ def test_acl_allows_exactly_what_each_program_declares(program):
                 f"{g.identity!r} may {f} {allowed}, which none of {runs_here} does: drop it from the table")
     for r in g.receive or ():
         assert any(_includes(s, r) for s in g.sub), f"{g.identity}: delivered {r} outside its subscriptions"
+
+
+def test_the_processor_is_delivered_what_it_does_not_skip():
+    """Its one subscription covers every drone topic; the router delivers all but those its code skips by key (the
+    ``topic in (...)`` test of its node), so a new drone topic reaches it without a rule change."""
+    import importlib.util
+
+    tree = ast.parse(Path(importlib.util.find_spec("aerotwin.processor.node").origin).read_text())
+    skipped = [tuple(e.value for e in n.comparators[0].elts) for n in ast.walk(tree)
+               if isinstance(n, ast.Compare) and isinstance(n.left, ast.Name) and n.left.id == "topic"
+               and isinstance(n.ops[0], ast.In) and isinstance(n.comparators[0], ast.Tuple)]
+    assert len(skipped) == 1, f"expected one `topic in (...)` skip in the processor's node, found {skipped}"
+    assert set(skipped[0]) == set(acl.PROCESSOR_SKIPS)
+    want = {getattr(keys, t)() for t in keys.DRONE_TOPICS if t not in skipped[0]}
+    assert set(acl.grant("processor").delivered) == want
 
 
 def test_a_new_topic_without_a_rule_fails(tmp_path, monkeypatch):
@@ -415,7 +436,13 @@ def test_router_enforces_the_table(secure_router):
     sessions = {g.identity: client(g.identity) for g in table}
     keys_ = sorted({_concrete(k) for g in table for k in g.put})
     expected, sent = set(), 0
-    time.sleep(0.5)  # declarations reach every client (routing), measured ~50 ms
+    for g in table:  # each session knows of the watcher's subscription before the matrix starts
+        if g.put:
+            k, probe = _concrete(g.put[0]), b"last|" + g.identity.encode()
+            routed(lambda: sessions[g.identity].put(k, probe), lambda: any(p == probe for _, p in got),
+                   f"{g.identity}'s first put at the observer")
+    with lock:
+        got.clear()
     for g in table:
         for k in keys_:
             allowed = any(_includes(a, k) for a in g.put)
@@ -449,15 +476,13 @@ def test_router_delivers_only_allowed_keys_and_answers_allowed_queries(secure_ro
     drone1.declare_subscriber(keys.cmd("city", "d1"), lambda s: cmds1.append(str(s.key_expr)))
     processor.declare_subscriber(keys.drone_all("city", "*"), lambda s: steps_at_processor.append(str(s.key_expr)))
     processor.declare_queryable(keys.map_cloud("city"), lambda q: q.reply(keys.map_cloud("city"), b"cloud"))
-    time.sleep(0.5)
-    for d in ("d0", "d1"):
-        trainer.put(keys.cmd("city", d), b"c")
     trainer.put(keys.step("city", "d0"), b"s")  # not the trainer's to put
-    wait_for(lambda: cmds0 and cmds1, timeout=10, what="each drone's own cmd")
+    routed(lambda: [trainer.put(keys.cmd("city", d), b"c") for d in ("d0", "d1")], lambda: cmds0 and cmds1,
+           "each drone's own cmd")
     assert keys.cmd("city", "d1") not in cmds0
     # drone-d0 asked for d1's cmd too but is delivered only its own; the processor none of the cmds or steps.
-    drone1.put(keys.scan("city", "d1"), b"x")
-    wait_for(lambda: keys.scan("city", "d1") in steps_at_processor, timeout=10, what="d1's scan at the processor")
+    routed(lambda: drone1.put(keys.scan("city", "d1"), b"x"), lambda: keys.scan("city", "d1") in steps_at_processor,
+           "d1's scan at the processor")
     assert set(cmds0) == {keys.cmd("city", "d0")}
     assert not [k for k in steps_at_processor if k.endswith(("/cmd", "/step"))]
 
@@ -496,10 +521,8 @@ def test_plain_and_foreign_clients_get_nothing(secure_router, certdir, tmp_path)
         s.put(keys.cmd("city", "d0"), b"forged")
     legit, seen = client("drone-d0"), []
     client("observer").declare_subscriber(acl.EVERYTHING, lambda smp: seen.append(smp.payload.to_bytes()))
-    time.sleep(0.5)
-    for i in range(20):
-        legit.put(keys.scan("city", "d0"), b"real")
-    wait_for(lambda: len(seen) >= 20, timeout=10, what="the real drone's scans at the observer")
+    routed(lambda: legit.put(keys.scan("city", "d0"), b"real"), lambda: len(seen) >= 20,
+           "20 of the real drone's scans at the observer")
     assert b"forged" not in seen
     assert all(v == [] for v in got.values()), got
 
@@ -564,7 +587,9 @@ def test_up_secure_end_to_end(tmp_path):
         second: list[bytes] = []
         session("observer").declare_subscriber(acl.EVERYTHING, lambda smp: second.append(smp.payload.to_bytes()))
         drone0 = session("drone-d0")
-        time.sleep(0.5)  # the subscriptions reach drone-d0's session (routing), measured ~50 ms
+        probe = b"probe-" + uuid.uuid4().hex.encode()  # on drone-d0's own heartbeat key: no counter of ours moves
+        routed(lambda: drone0.put(keys.health("sim", "d0"), probe), lambda: probe in second,
+               "drone-d0's probe at the second observer")
         with lock:
             before = {k: v["rejected"] for k, v in beats.items()}
         tag = uuid.uuid4().hex.encode()

@@ -11,7 +11,7 @@ wide):
 - ``put``: ``put`` ingress on these keys (nothing else the client publishes is routed anywhere).
 - ``sub``: ``declare_subscriber`` ingress on these keys; ``receive`` (default: the same keys): ``put`` egress,
   the samples the router delivers. The processor declares one subscription over every drone topic (it keeps the
-  order of a drone's telemetry and scans) but is delivered only telemetry and scans.
+  order of a drone's telemetry and scans) but is not delivered the topics it skips unread (:data:`PROCESSOR_SKIPS`).
 - ``query``: ``query`` ingress and ``reply`` egress; ``serve``: ``declare_queryable`` ingress, ``query`` egress
   and ``reply`` ingress.
 - ``token`` / ``watch``: liveliness tokens it may declare / liveliness it may query and subscribe to.
@@ -62,15 +62,20 @@ def drone_grant(drone: str) -> Grant:
     scans and its own heartbeats, and hears only its own commands."""
     return Grant(
         identity=drone_identity(drone), runs=("sim", "field"),
-        what="one drone: its own telemetry, scans and heartbeat; hears only its own cmd",
-        put=(keys.telemetry(ANY, drone), keys.scan(ANY, drone), keys.health("sim", drone), keys.health("field", drone)),
+        what="one drone: its own telemetry, scans, SLAM trajectory and heartbeat; hears only its own cmd",
+        put=(keys.telemetry(ANY, drone), keys.scan(ANY, drone), keys.trajectory(ANY, drone), keys.health("sim", drone),
+             keys.health("field", drone)),
         sub=(keys.cmd(ANY, drone),))
 
+
+PROCESSOR_SKIPS = ("step", "cmd")
+"""The drone topics the processor's one subscription skips unread (its node.py): the router does not deliver them."""
 
 SERVICE_GRANTS: tuple[Grant, ...] = (
     Grant("processor", "the point processor", runs=("processor",),
           put=(keys.step(), keys.map_points(), keys.health("processor")),
-          sub=(keys.drone_all(),), receive=(keys.ALL_TELEMETRY, keys.ALL_SCANS),
+          sub=(keys.drone_all(),),
+          receive=tuple(getattr(keys, t)() for t in keys.DRONE_TOPICS if t not in PROCESSOR_SKIPS),
           serve=(keys.map_cloud(),), token=(keys.processor_claim(),), watch=(keys.processor_claim(),)),
     Grant("trainer", "DQN training or a deployed policy", runs=("trainer",),
           put=(keys.cmd(), keys.trainer_metrics(), keys.health("trainer")),
@@ -84,7 +89,7 @@ SERVICE_GRANTS: tuple[Grant, ...] = (
           query=(keys.map_cloud(), keys.map_mesh())),
     Grant("field", "a ground gateway for several drones (and `aerotwin replay` of field recordings); a drone "
                    "flying by itself uses its own drone-{d}", runs=("field", "replay"),
-          put=(keys.ALL_TELEMETRY, keys.ALL_SCANS, keys.health("field"), keys.health("replay"))),
+          put=(keys.ALL_TELEMETRY, keys.ALL_SCANS, keys.trajectory(), keys.health("field"), keys.health("replay"))),
     Grant("router", "the router, and `aerotwin up` watching the heartbeats", runs=("router", "launcher"),
           put=(keys.health("launcher"),), sub=(keys.ALL_HEALTH,)),
     Grant("observer", "read-only outside tools (`aerotwin export`, `record`, your own subscribers); puts nothing",
