@@ -141,6 +141,11 @@ def test_bad_certificates_are_one_line_at_start_and_never_plain_tcp(certdir, tmp
 def test_a_tcp_endpoint_with_certificates_is_refused(certdir):
     with pytest.raises(CertError, match="is not tls/"):
         zenoh_config("client", [f"tcp/127.0.0.1:{free_port()}"], certs=str(certdir), identity="observer")
+    port = free_port()
+    r = subprocess.run([sys.executable, "-m", "aerotwin", "router", "--listen", f"tcp/127.0.0.1:{port}", "--certs",
+                        str(certdir), "--no-multicast-scouting"], capture_output=True, text=True, timeout=120)
+    lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+    assert r.returncode == 2 and len(lines) == 1 and "is not tls/; refusing a plain link" in lines[0], r.stderr
 
 
 # ---------------------------------------------------------------------------------------------- the table vs the code

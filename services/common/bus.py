@@ -49,14 +49,11 @@ def secure(conf: zenoh.Config, certs: str, identity: str, endpoints: list[str] |
     ``protocols: ["tls"]`` refuses every other link. The files are checked first
     (:func:`aerotwin.common.certs.check_identity`); any problem, or an endpoint that is not ``tls/``, raises
     :class:`~aerotwin.common.certs.CertError` (one line)."""
-    from .certs import CertError, check_identity
+    from .certs import CertError, check_endpoints, check_identity
 
     if not identity:
         raise CertError(f"--certs {certs} needs an --identity (the certificate to present)")
-    plain = [e for e in endpoints if not str(e).startswith("tls/")]
-    if plain:
-        raise CertError(f"secure bus (--certs {certs}): endpoint {plain[0]} is not tls/; refusing a plain link "
-                        f"(use {'tls/' + str(plain[0]).split('/', 1)[-1]})")
+    check_endpoints(certs, endpoints)
     p = check_identity(certs, identity)
     tls = {"root_ca_certificate": str(p.ca.resolve()), "listen_private_key": str(p.key.resolve()),
            "listen_certificate": str(p.cert.resolve()), "connect_private_key": str(p.key.resolve()),

@@ -282,6 +282,14 @@ def check_identity(certs_dir: str | os.PathLike, identity: str, now: dt.datetime
     return p
 
 
+def check_endpoints(certs_dir: str | os.PathLike, endpoints) -> None:
+    """A secure session's endpoints are all ``tls/``; any other is a :class:`CertError`, never a plain link."""
+    plain = [str(e) for e in endpoints if not str(e).startswith("tls/")]
+    if plain:
+        raise CertError(f"secure bus (--certs {certs_dir}): endpoint {plain[0]} is not tls/; refusing a plain link "
+                        f"(use tls/{plain[0].split('/', 1)[-1]})")
+
+
 # ---------------------------------------------------------------------------------------------- CLI
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="aerotwin certs", description="A CA and one key + certificate per identity of "

@@ -156,7 +156,7 @@ class ServiceConfig:
         at start (``aerotwin X: error: ...``, exit 2), never a plain-TCP session."""
         import sys
 
-        from .certs import CertError, check_identity
+        from .certs import CertError, check_endpoints, check_identity
 
         if not self.identity:
             self.identity = self.default_identity()
@@ -164,10 +164,7 @@ class ServiceConfig:
             self.instance = self.identity[len("drone-"):]  # a drone's row allows health/{service}/{drone} only
         try:
             check_identity(self.certs, self.identity)
-            plain = [e for e in [*self.connect, *self.listen] if not e.startswith("tls/")]
-            if plain:
-                raise CertError(f"secure bus (--certs {self.certs}): endpoint {plain[0]} is not tls/; refusing a "
-                                f"plain link")
+            check_endpoints(self.certs, [*self.connect, *self.listen])
         except CertError as e:
             print(f"aerotwin {self.SERVICE}: error: {e}", file=sys.stderr)
             raise SystemExit(2) from None
