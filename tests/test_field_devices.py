@@ -174,7 +174,7 @@ def test_field_node_publishes_like_the_sim(zenoh_router):
     assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # and none lost around it
     tel = got["tel"][-1]
     assert tel.geo_zero == GEO_ZERO and tel.fix == 1
-    assert abs(np.linalg.norm(tel.position[:2]) - 20.0) < 0.05  # on the emulated circle
+    assert abs(np.linalg.norm(tel.position[-1, :2]) - 20.0) < 0.05  # on the emulated circle
     sc = got["scan"][-1]
     assert sc.points.shape[1] == 3 and len(sc.points) > 300
     np.testing.assert_allclose(sc.mount_rpy, cfg.mount_rpy)

@@ -89,7 +89,7 @@ def test_mcap_roundtrip_and_remap(tmp_path):
     got = list(read_recording(path))
     assert [k for k, _, _ in got].count(keys.scan("f", "d")) == 4
     assert all(a[1] <= b[1] for a, b in zip(got, got[1:]))
-    assert Telemetry.decode(got[-1][2]).position[0] == 19
+    assert Telemetry.decode(got[-1][2]).position[-1, 0] == 19
     half = list(read_recording(path, from_s=0.5))
     assert min(Telemetry.decode(p).t for k, _, p in half if k.endswith("telemetry")) >= 100.5 - 1e-9
     # mcap's own reader sees our channels with message encoding msgpack

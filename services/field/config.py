@@ -32,6 +32,8 @@ class FieldConfig(ServiceConfig):
     lidar_max_range: float = option(16.0, "A2M8's rated range, m; farther returns are noise")
     lidar_min_range: float = option(0.15, "A2's blind zone, m")
     mavlink: str = option("", "MAVLink connection: serial device or e.g. udpin:0.0.0.0:14550; empty: no telemetry")
+    telemetry_block_s: float = option(0.05, "telemetry goes out in blocks of this many seconds of samples (~20 "
+                                            "messages/s at any sensor rate; each scan flushes the block before it)")
     mavlink_baud: int = option(57600, "telemetry radio baud rate (SiK radios default to 57600)")
     sysid: int = option(1, "flight controller's MAVLink system id; messages from other ids are ignored and counted")
     mount_offset: list[float] = option([0.0, 0.0, -0.1], "LiDAR position in the body frame (m): under the frame")

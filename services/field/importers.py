@@ -8,8 +8,10 @@
 Each writes Telemetry (position/attitude/velocity in local ENU around ``--geo-zero``) and, where
 the data has points, Scan (points in the sensor frame, the mount in the body frame), published on
 ``aerotwin/{fleet}/drone/{drone}/...`` with their capture times as MCAP log times, so
-``aerotwin replay`` plays them with the recorded timing. Telemetry always carries a sample at each
-scan's capture time, just before the scan, so the processor can place every scan.
+``aerotwin replay`` plays them with the recorded timing. Telemetry is written as blocks (schema
+version 2: arrays over the samples of ≤ 0.05 s, as the field adapter sends them) and always carries a
+sample at each scan's capture time, in the block just before the scan, so the processor can place
+every scan.
 """
 
 from __future__ import annotations
@@ -263,9 +265,12 @@ def read_av2(log_dir: str | Path, city: str = "PIT", geo_zero=None, max_range: f
 
 # ---------------------------------------------------------------- Track → messages → MCAP
 
-def track_messages(track: Track, fleet: str, drone: str) -> Iterator[tuple[str, int, bytes]]:
-    """(key, log_time_ns, payload) in time order: telemetry, with a sample interpolated at each scan's
-    time (unless one exists there) written just before the scan."""
+def track_messages(track: Track, fleet: str, drone: str, block_s: float = 0.05) -> Iterator[tuple[str, int, bytes]]:
+    """(key, log_time_ns, payload) in time order: telemetry blocks of up to ``block_s`` of samples (as the field
+    adapter sends them), with a sample interpolated at each scan's time (unless one exists there); the block
+    holding it is written just before the scan. A block's log time is its newest sample's."""
+    from .mavlink import TelemetryBlocker, TelemetrySample
+
     tel_key, scan_key = keys.telemetry(fleet, drone), keys.scan(fleet, drone)
     events: list[tuple[float, int, int]] = [(float(t), 0, i) for i, t in enumerate(track.t)]
     have = set(track.t.tolist())
@@ -281,25 +286,31 @@ def track_messages(track: Track, fleet: str, drone: str) -> Iterator[tuple[str, 
     ex_vel = np.stack([np.interp(extra, track.t, track.velocity[:, k]) for k in range(3)], 1) if len(extra) else None
     events += [(float(t), 1, i) for i, t in enumerate(extra)]
     events.sort()
-    seq_t = seq_s = 0
+    blocker = TelemetryBlocker(block_s)
+    seq = {"tel": 0, "scan": 0}
+
+    def blocks(bs):
+        for b in bs:
+            if b is not None:
+                msg = Telemetry(t=float(b.times[-1]), seq=seq["tel"], times=b.times, position=b.position,
+                                attitude=b.attitude, velocity=b.velocity, fix=b.fix, geo_zero=track.geo_zero)
+                seq["tel"] += 1
+                yield tel_key, int(round(float(b.times[-1]) * 1e9)), msg.encode()
+
     for t, kind, i in events:
-        ns = int(round(t * 1e9))
         if kind == 0:
-            msg = Telemetry(t=t, seq=seq_t, position=track.position[i], attitude=track.attitude[i],
-                            velocity=track.velocity[i], fix=int(track.fix[i]), geo_zero=track.geo_zero)
-            seq_t += 1
-            yield tel_key, ns, msg.encode()
+            yield from blocks(blocker.add(TelemetrySample(t, track.position[i], track.attitude[i], track.velocity[i],
+                                                          int(track.fix[i]))))
         elif kind == 1:
-            msg = Telemetry(t=t, seq=seq_t, position=ex_pos[i], attitude=ex_att[i], velocity=ex_vel[i], fix=1,
-                            geo_zero=track.geo_zero)
-            seq_t += 1
-            yield tel_key, ns, msg.encode()
+            yield from blocks(blocker.add(TelemetrySample(t, ex_pos[i], ex_att[i], ex_vel[i], 1)))
         else:
+            yield from blocks([blocker.flush()])  # the pose at its capture is on the bus before the scan
             ts, pts = track.scans[i]
-            msg = Scan(t=ts, seq=seq_s, points=pts, step=seq_s, mount_offset=track.mount_offset,
+            msg = Scan(t=ts, seq=seq["scan"], points=pts, step=seq["scan"], mount_offset=track.mount_offset,
                        mount_rpy=track.mount_rpy)
-            seq_s += 1
-            yield scan_key, ns + 1000, msg.encode()  # 1 µs after its pose
+            seq["scan"] += 1
+            yield scan_key, int(round(t * 1e9)) + 1000, msg.encode()  # 1 µs after its pose
+    yield from blocks([blocker.flush()])
 
 
 def write_track(track: Track, out: str | Path, fleet: str, drone: str, source: str = "") -> tuple[int, int]:

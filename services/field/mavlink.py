@@ -116,6 +116,45 @@ class TelemetryTracker:
         return TelemetrySample(t, pos, self.attitude.copy(), vel, FIX_TO_NMEA.get(self.fix_type, 1))
 
 
+@dataclass
+class TelemetryBlock:
+    """K consecutive accepted samples as arrays (a ``Telemetry`` block's fields)."""
+
+    times: np.ndarray  # (K,) strictly increasing
+    position: np.ndarray  # (K, 3)
+    attitude: np.ndarray  # (K, 3)
+    velocity: np.ndarray  # (K, 3)
+    fix: int
+
+
+class TelemetryBlocker:
+    """Samples in, blocks out (telemetry at sensor rate without a message per sample). A block closes when
+    its first sample is ``block_s`` old (sample time), when the fix quality changes (one ``fix`` per block),
+    before a sample that is not newer than the last (a block's times strictly increase), or on
+    :meth:`flush` — called before each scan, so the pose at its capture time is on the bus before it."""
+
+    def __init__(self, block_s: float = 0.05):
+        self.block_s = float(block_s)
+        self._rows: list[TelemetrySample] = []
+
+    def add(self, s: TelemetrySample) -> list[TelemetryBlock]:
+        out = []
+        if self._rows and (s.fix != self._rows[0].fix or not s.t > self._rows[-1].t):
+            out.append(self.flush())
+        self._rows.append(s)
+        if self._rows[-1].t - self._rows[0].t >= self.block_s:
+            out.append(self.flush())
+        return [b for b in out if b is not None]
+
+    def flush(self) -> TelemetryBlock | None:
+        rows, self._rows = self._rows, []
+        if not rows:
+            return None
+        return TelemetryBlock(np.array([r.t for r in rows], float), np.array([r.position for r in rows], float),
+                              np.array([r.attitude for r in rows], float), np.array([r.velocity for r in rows], float),
+                              rows[0].fix)
+
+
 def connect(device: str, baud: int = 57600):
     """A pymavlink connection (serial device path, or 'udpin:0.0.0.0:14550' etc.)."""
     from pymavlink import mavutil

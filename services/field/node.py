@@ -16,7 +16,7 @@ from aerotwin.common.runtime import Node
 
 from .config import FieldConfig
 from .geodesy import AltitudeZero
-from .mavlink import TelemetryTracker, connect, iter_telemetry
+from .mavlink import TelemetryBlocker, TelemetryTracker, connect, iter_telemetry
 from .rplidar import RPLidar, revolution_points
 
 log = logging.getLogger(__name__)
@@ -54,13 +54,21 @@ def run(cfg: FieldConfig, session=None, ready: threading.Event | None = None, st
         seq = {"tel": 0, "scan": 0}
         devices: dict[str, RPLidar] = {}
 
+        blocker, block_lock = TelemetryBlocker(cfg.telemetry_block_s), threading.Lock()
+
+        def put_blocks(blocks) -> None:  # caller holds block_lock: blocks leave in order
+            for b in blocks:
+                if b is not None:
+                    tel_pub.put(Telemetry(t=float(b.times[-1]), seq=seq["tel"], times=b.times, position=b.position,
+                                          attitude=b.attitude, velocity=b.velocity, fix=b.fix, geo_zero=geo_zero))
+                    seq["tel"] += 1
+
         def mavlink_loop() -> None:
             conn = connect(mav_device, cfg.mavlink_baud)
             try:
                 for s in iter_telemetry(conn, tracker, node.stopping):
-                    tel_pub.put(Telemetry(t=s.t, seq=seq["tel"], position=s.position, attitude=s.attitude,
-                                          velocity=s.velocity, fix=s.fix, geo_zero=geo_zero))
-                    seq["tel"] += 1
+                    with block_lock:
+                        put_blocks(blocker.add(s))
             finally:
                 conn.close()
 
@@ -75,6 +83,8 @@ def run(cfg: FieldConfig, session=None, ready: threading.Event | None = None, st
                         held["scans_held"] += 1  # no placeable pose: the processor could not use it
                         continue
                     pts = revolution_points(angles, dists, cfg.lidar_min_range, cfg.lidar_max_range)
+                    with block_lock:  # the telemetry up to the capture goes first: the processor places the scan with it
+                        put_blocks([blocker.flush()])
                     scan_pub.put(Scan(t=t, seq=seq["scan"], points=pts, step=seq["scan"],
                                       mount_offset=np.asarray(cfg.mount_offset, float),
                                       mount_rpy=np.asarray(cfg.mount_rpy, float)))
