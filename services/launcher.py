@@ -108,7 +108,11 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--lidar", default="paper", help="LiDAR preset of the sims (the policy was trained with 'paper')")
     p.add_argument("--altitude-lock", action=argparse.BooleanOptionalAction, default=True,
                    help="sims hold their altitude (five actions), as the committed policy was trained")
-    p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), help="DQN policy the drones fly")
+    p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), help="DQN policy the drones fly (after a --train "
+                   "run: STATE_DIR/train/policy.pt, the newest)")
+    p.add_argument("--train", action="store_true", help="train instead of deploying: --drones lock-step sims, each in "
+                   "a training fleet FLEET-train{i} of its own, one processor, the trainer learning from all of them "
+                   "(checkpoints and TensorBoard in STATE_DIR/train, its curve in the viewer's trainer panel)")
     p.add_argument("--state-dir", default="var", help="map store, logs (relative to the working directory)")
     p.add_argument("--fresh", action="store_true", help="start with an empty map (delete the fleet's store first)")
     p.add_argument("--secure", action="store_true", help="mutual TLS on every link (the router on tls/, the --router "
@@ -137,6 +141,8 @@ def plan(a: argparse.Namespace) -> list[tuple[str, list[str]]]:
     drones = [f"d{i}" for i in range(a.drones)]
     out = [("router", py + ["aerotwin.common.router", "--listen", a.router, "--no-multicast-scouting",
                             "--instance", "local"])]
+    if getattr(a, "train", False):
+        return out + train_plan(a, py, bus)
     for d in drones:
         out.append((f"sim-{d}", py + ["aerotwin.sim", *bus, "--instance", d, "--fleet", a.fleet, "--drone", d,
                                       "--city-seed", str(a.city_seed), "--lidar", a.lidar, "--run", "lockstep",
@@ -176,6 +182,30 @@ def ensure_certs(a: argparse.Namespace) -> None:
     except CertError as e:
         raise SystemExit(f"aerotwin up: {e}") from None
     log.info("secure bus: certificates in %s%s", a.certs, f" (issued {', '.join(issued)})" if issued else "")
+
+
+def train_plan(a: argparse.Namespace, py: list[str], bus: list[str]) -> list[tuple[str, list[str]]]:
+    """``--train``: N lock-step sims in training fleets {fleet}-train{i} (city seed + i each), one processor in
+    training mode serving them all (per-drone maps reset every episode, truncated at --episode-steps), the
+    trainer learning from every fleet into STATE_DIR/train (state.pt, policy.pt, tb/), recon idle on the mapping
+    fleet and the viewer on the training fleets (their drones, points and the trainer panel)."""
+    fleets = [f"{a.fleet}-train{i}" for i in range(a.drones)]
+    lock = ["--altitude-lock"] if a.altitude_lock else []
+    altitude = ["--start-altitude", a.altitude] if getattr(a, "altitude", None) else []
+    episode = str(getattr(a, "episode_steps", 150))  # the env's 150-step episodes (SCENARIO.max_steps)
+    out = []
+    for i, f in enumerate(fleets):
+        out.append((f"sim-d{i}", py + ["aerotwin.sim", *bus, "--instance", f"d{i}", "--fleet", f, "--drone", "d0",
+                                       "--city-seed", str(a.city_seed + i), "--lidar", a.lidar, "--run", "lockstep",
+                                       "--seed", str(i), *lock, *altitude]))
+    out.append(("processor", py + ["aerotwin.processor", *bus, "--instance", "local", "--fleet", ",".join(fleets),
+                                   "--training", "--store", "", "--episode-steps", episode]))
+    out.append(("trainer", py + ["aerotwin.trainer", *bus, "--instance", "local", "--fleets", ",".join(fleets), *lock,
+                                 "--max-steps", episode, "--out", str(Path(a.state_dir) / "train"), "--no-progress"]))
+    out.append(("recon", py + ["aerotwin.recon", *bus, "--instance", "local", "--fleet", a.fleet]))
+    out.append(("viewer", py + ["aerotwin.viewer", *bus, "--instance", "local", "--fleet", ",".join(fleets),
+                                "--port", str(a.port)]))
+    return out
 
 
 def _endpoint_addr(endpoint: str) -> tuple[str, int]:
