@@ -106,6 +106,18 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--fleet", default=keys.DEFAULT_FLEET, help="the mapping fleet the drones share")
     p.add_argument("--city-seed", type=int, default=7, help="procedural city seed")
     p.add_argument("--lidar", default="paper", help="LiDAR preset of the sims (the policy was trained with 'paper')")
+    # The demo's twin (issue 13): the policy keeps the paper LiDAR and the per-episode maps it was trained on, in a
+    # fleet of its own; each sim also casts a mapping LiDAR at the same poses into the twin's fleet (README, "The
+    # live twin"). 8 m: a horizontal VLP-16 (±15°) sees the ground from 30 m out and the facades around it.
+    p.add_argument("--map-lidar", default="vlp16", help="the twin's mapping LiDAR, cast at every step beside --lidar "
+                   "('' = the twin maps the policy's own scans)")
+    p.add_argument("--map-range", type=float, default=40.0, help="C_range of the twin's map, m: a third of a VLP-16's "
+                   "range, across a third of the 120 m city, while the ground far outside it stays out (the "
+                   "policy's maps keep the paper's 10 m)")
+    p.add_argument("--altitude", default="6,10", metavar="LO,HI",
+                   help="start altitudes of the drones, m (held with --altitude-lock); within the policy's 4-25 m")
+    p.add_argument("--episode-steps", type=int, default=150,
+                   help="steps per episode, as the policy was trained; each new episode starts somewhere else")
     p.add_argument("--altitude-lock", action=argparse.BooleanOptionalAction, default=True,
                    help="sims hold their altitude (five actions), as the committed policy was trained")
     p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), help="DQN policy the drones fly (after a --train "
@@ -143,17 +155,27 @@ def plan(a: argparse.Namespace) -> list[tuple[str, list[str]]]:
                             "--instance", "local"])]
     if getattr(a, "train", False):
         return out + train_plan(a, py, bus)
+    # With a mapping LiDAR the policy's loop (scans, steps, cmds) runs in fleet {fleet}-policy, with a processor
+    # of its own in training mode (one map per drone and episode: what the policy learned on); the twin is {fleet}.
+    policy = f"{a.fleet}-policy" if a.map_lidar else a.fleet
+    mapping = ["--map-lidar", a.map_lidar, "--map-fleet", a.fleet] if a.map_lidar else []
     for d in drones:
-        out.append((f"sim-{d}", py + ["aerotwin.sim", *bus, "--instance", d, "--fleet", a.fleet, "--drone", d,
+        out.append((f"sim-{d}", py + ["aerotwin.sim", *bus, "--instance", d, "--fleet", policy, "--drone", d,
                                       "--city-seed", str(a.city_seed), "--lidar", a.lidar, "--run", "lockstep",
-                                      *(["--altitude-lock"] if a.altitude_lock else [])]))
+                                      *(["--altitude-lock"] if a.altitude_lock else []), *mapping,
+                                      "--start-altitude", a.altitude, "--episode-steps", str(a.episode_steps)]))
     out.append(("processor", py + ["aerotwin.processor", *bus, "--instance", "local", "--fleet", a.fleet,
-                                   "--store", store]))
-    deploy = ["--deploy", a.checkpoint, "--fleet", a.fleet]
+                                   "--store", store, *(["--c-range", str(a.map_range)] if a.map_lidar else [])]))
+    if a.map_lidar:
+        out.append(("processor-policy", py + ["aerotwin.processor", *bus, "--instance", "policy", "--fleet", policy,
+                                              "--training", "--store", "", "--episode-steps", str(a.episode_steps)]))
+    deploy = ["--deploy", a.checkpoint, "--fleet", policy]
     for d in drones:
         deploy += ["--drone", d]
     out.append(("trainer", py + ["aerotwin.trainer", *bus, "--instance", "local", *deploy]))
-    out.append(("recon", py + ["aerotwin.recon", *bus, "--instance", "local", "--fleet", a.fleet]))
+    # one tile per rebuild round, every 2 s: the first mesh tile is out seconds after its points, not after four
+    out.append(("recon", py + ["aerotwin.recon", *bus, "--instance", "local", "--fleet", a.fleet,
+                               "--max-tiles-per-round", "1", "--rebuild-period-s", "2"]))
     out.append(("viewer", py + ["aerotwin.viewer", *bus, "--instance", "local", "--fleet", a.fleet,
                                 "--port", str(a.port)]))
     return [(name, argv_ + _identity_args(a, name)) for name, argv_ in out] if a.secure else out

@@ -24,6 +24,13 @@ class SimConfig(ServiceConfig):
     city_size: float = option(SCENARIO.city_size, "side of the procedural city (m): 3×3 blocks, crossed in ~60 steps of C_step")
     lidar: str = option(SCENARIO.lidar, "LiDAR preset (the paper's Table 3 by default: the DQN policy is trained with it)",
                         choices=("paper", "vlp16", "rplidar-a2", "os1-64"))
+    map_lidar: str = option("", "a second, mapping LiDAR preset (e.g. vlp16) cast at every step beside --lidar; its "
+                                "scans and the telemetry go to --map-fleet, so the twin maps with a real mapping "
+                                "sensor while the policy keeps the maps it was trained on; '' = none",
+                            choices=("", "paper", "vlp16", "rplidar-a2", "os1-64"))
+    map_fleet: str = option("", "fleet of the --map-lidar stream (the twin's fleet); needed with --map-lidar")
+    start_altitude: list[float] = option([4.0, 25.0], "range of start altitudes, m (a start is drawn in it; with "
+                                                      "--altitude-lock the drone keeps it): the policy's training range")
     noise: str = option(SCENARIO.noise, "error model profile (Section 5); 'ideal' so training sees the geometry only",
                         choices=("ideal", "rtk", "sbas", "consumer-gps"))
     run: str = option("lockstep", "lockstep: one step per cmd (training, deployed policies); free: a fixed rate",

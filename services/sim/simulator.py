@@ -51,6 +51,40 @@ class Frame:
     telemetry: Telemetry | None = None  # the samples that lead up to this scan (one at a reset)
 
 
+class LidarScanner:
+    """One LiDAR on the simulator's drone: its pattern cast from the drone's true pose, through the sim's error
+    model. The sim's own LiDAR is one; a second one (a mapping sensor beside the policy's) is another."""
+
+    def __init__(self, sim: "Simulator", lidar: LidarPattern):
+        self.sim, self.lidar = sim, lidar
+        self._az, self._el = lidar.angles()
+        self._dirs = unit_vectors(self._az, self._el)  # nominal beam directions, sensor frame
+        self._dirs32 = self._dirs.astype(np.float32)
+        self._rays, self._rays_key = self._dirs, b""
+        self._mount_offset = np.asarray(lidar.mount_offset, float)
+        self._r_mount = rotation_zyx(lidar.mount_rpy)
+
+    def scan(self, rng: np.random.Generator) -> np.ndarray:
+        """One rotation from the true pose: returns in the sensor frame, (N, 3) float32, misses dropped."""
+        lid, noise, drone = self.lidar, self.sim.noise, self.sim.drone
+        r_wb = rotation_zyx(drone.attitude)
+        r_ws = r_wb @ self._r_mount
+        origin = drone.position + r_wb @ self._mount_offset
+        if noise.sigma_theta > 0.0:  # each beam leaves at its own perturbed angle
+            rays = rotate(unit_vectors(*noise.beam_angles(rng, self._az, self._el)), r_ws * lid.range_m)
+        else:  # the rays in the world frame only change with the attitude: keep them between scans
+            key = r_ws.tobytes()
+            if self._rays_key != key:
+                self._rays, self._rays_key = rotate(self._dirs, r_ws * lid.range_m), key
+            rays = self._rays
+        frac = self.sim.caster.cast(origin, rays + origin)
+        hit = frac < 1.0
+        if lid.min_range_m > 0.0:
+            hit &= frac >= lid.min_range_m / lid.range_m
+        d_meas = noise.measure_range(rng, frac[hit] * lid.range_m).astype(np.float32)
+        return self._dirs32[hit] * d_meas[:, None]
+
+
 class Simulator:
     def __init__(self, city: CityMesh, lidar: LidarPattern, noise: NoiseProfile, drone: DroneParams = DroneParams(),
                  seed: int = 0, altitude_lock: bool = False, ray_threads: int = 1):
@@ -59,12 +93,8 @@ class Simulator:
         self.drone = Drone(self.scene, city.bounds, drone, altitude_lock)
         self.caster = RayCaster(self.scene.client, ray_threads)
         self.rng = np.random.default_rng(seed)
-        self._az, self._el = lidar.angles()
-        self._dirs = unit_vectors(self._az, self._el)  # nominal beam directions, sensor frame
-        self._dirs32 = self._dirs.astype(np.float32)
-        self._rays, self._rays_key = self._dirs, b""
+        self.scanner = LidarScanner(self, lidar)
         self._mount_offset = np.asarray(lidar.mount_offset, float)
-        self._r_mount = rotation_zyx(lidar.mount_rpy)
         self.episode = 0
         self.step_index = 0
         self.last_frame: Frame | None = None
@@ -101,23 +131,7 @@ class Simulator:
     # -- the LiDAR
     def scan_points(self) -> np.ndarray:
         """One rotation from the true pose: returns in the sensor frame, (N, 3) float32, misses dropped."""
-        lid, noise, rng = self.lidar, self.noise, self.rng
-        r_wb = rotation_zyx(self.drone.attitude)
-        r_ws = r_wb @ self._r_mount
-        origin = self.drone.position + r_wb @ self._mount_offset
-        if noise.sigma_theta > 0.0:  # each beam leaves at its own perturbed angle
-            rays = rotate(unit_vectors(*noise.beam_angles(rng, self._az, self._el)), r_ws * lid.range_m)
-        else:  # the rays in the world frame only change with the attitude: keep them between scans
-            key = r_ws.tobytes()
-            if self._rays_key != key:
-                self._rays, self._rays_key = rotate(self._dirs, r_ws * lid.range_m), key
-            rays = self._rays
-        frac = self.caster.cast(origin, rays + origin)
-        hit = frac < 1.0
-        if lid.min_range_m > 0.0:
-            hit &= frac >= lid.min_range_m / lid.range_m
-        d_meas = noise.measure_range(rng, frac[hit] * lid.range_m).astype(np.float32)
-        return self._dirs32[hit] * d_meas[:, None]
+        return self.scanner.scan(self.rng)
 
     def _capture(self, collision: bool, reset: bool, tel: Telemetry | None = None) -> Frame:
         pts = self.scan_points()
@@ -143,7 +157,8 @@ class Simulator:
 def make_simulator(city_seed: int = 7, city_file: str = "", city_size: float = 120.0, lidar: str = "paper",
                    noise: str = "ideal", c_step: float = 2.0, speed: float = 4.0, radius: float = 0.5,
                    telemetry_hz: float = 200.0, seed: int = 0, altitude_lock: bool = False,
-                   ray_threads: int = 1, geo_zero: tuple | None = None) -> Simulator:
+                   ray_threads: int = 1, geo_zero: tuple | None = None,
+                   start_altitude: tuple = DroneParams.start_altitude) -> Simulator:
     """The one factory from plain values (the node passes its config's fields, the env its kwargs).
     ``geo_zero`` places GeoJSON footprints (lon/lat) in the fleet's local frame."""
     from pathlib import Path
@@ -158,6 +173,7 @@ def make_simulator(city_seed: int = 7, city_file: str = "", city_size: float = 1
         city = load_city(city_file, **({"geo_zero": tuple(geo_zero)} if geo and geo_zero is not None else {}))
     else:
         city = generate_city(city_seed, size=city_size)
-    params = DroneParams(c_step=c_step, radius=radius, speed=speed, telemetry_hz=telemetry_hz)
+    params = DroneParams(c_step=c_step, radius=radius, speed=speed, telemetry_hz=telemetry_hz,
+                         start_altitude=tuple(start_altitude))
     return Simulator(city, preset(lidar), profile(noise), params, seed=seed, altitude_lock=altitude_lock,
                      ray_threads=ray_threads)
