@@ -6,6 +6,7 @@ from dataclasses import dataclass
 
 from aerotwin.bus_schema.keys import ANY_FLEET, DEFAULT_FLEET
 from aerotwin.common.config import ServiceConfig, option
+from aerotwin.core.scenario import SCENARIO
 
 
 @dataclass
@@ -37,4 +38,10 @@ class ViewerConfig(ServiceConfig):
                                      "newest mesh tiles (recon's map/mesh/*), so a viewer started late shows what "
                                      "was mapped before it")
     seed: int = option(0, "seed of the decimation ranks (the only randomness): one seed, one reproducible view")
+    footprint: list[float] = option([SCENARIO.bounds[0], SCENARIO.bounds[1], SCENARIO.bounds[3], SCENARIO.bounds[4]],
+                                    "the city's ground footprint xmin,ymin,xmax,ymax (m, the fleet's display frame): "
+                                    "the camera frames it on load and the panel's coverage is of it; the default "
+                                    "procedural city's")
+    coverage_cell: float = option(2.0, "side of the footprint's coverage columns, m: a street is five of them, so "
+                                       "the figure says which streets and blocks were seen, not which points")
     render_hz: float = option(10.0, "how often drones, trajectories and the panel are refreshed in the page")

@@ -25,8 +25,10 @@ def run(cfg: ViewerConfig) -> int:
     log.info("decimation seed %d", cfg.seed)
     twin = Twin(tile_size=cfg.tile_size, point_budget=cfg.point_budget, chunks_per_tile=cfg.chunks_per_tile,
                 height_range=tuple(cfg.height_range), color_by=cfg.color_by, trajectory_step=cfg.trajectory_step,
-                trajectory_len=cfg.trajectory_len, rng=np.random.default_rng(cfg.seed))
-    page = Page(cfg.host, cfg.port, cfg.point_size)
+                trajectory_len=cfg.trajectory_len, rng=np.random.default_rng(cfg.seed),
+                footprint=tuple(cfg.footprint), coverage_cell=cfg.coverage_cell)
+    page = Page(cfg.host, cfg.port, cfg.point_size, footprint=tuple(cfg.footprint),
+                height_range=tuple(cfg.height_range))
     page.color_dd.value = cfg.color_by
     log.info("viewer page on http://%s:%d", "localhost" if cfg.host in ("0.0.0.0", "::") else cfg.host, page.port)
     lock = threading.Lock()
@@ -141,7 +143,7 @@ def wire(node: Node, cfg: ViewerConfig, twin: Twin, page: Page, lock: threading.
                 page.select_fleet(asked["fleet"])
             page.apply(ops)
             ok, why = twin.bus_status(now, link_up(), cfg.stale_s, me)
-            page.render(twin, ok, why, now, cfg.stale_s)
+            page.render(twin, ok, why, now, cfg.stale_s, fit=asked.get("fit"))
             node.values.update(twin.stats(), bus_ok=int(ok), clients=page.clients(), points_waiting=batcher.waiting)
 
     node.every(1.0 / cfg.render_hz, render, name="render")

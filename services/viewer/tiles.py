@@ -40,6 +40,7 @@ class PutChunk:
     points: np.ndarray
     colors: np.ndarray
     precision: str = "float16"  # tile chunks span one tile: float16 is enough; inbox chunks span a scan
+    level: int = 0  # the tile's decimation level: it shows about one point in 2^level (drawn 2^(level/2) larger)
 
 
 INBOX = "inbox"
@@ -116,6 +117,8 @@ class TileCloud:
         self.inbox: list[tuple[str, int]] = []  # fresh nodes not yet filed into tiles: (name, points shown)
         self._pending: dict[str, int] = {}  # tile -> its first segment that is still in the inbox
         self._next_inbox = 0
+        self._lo = np.full(3, np.inf)  # bounding box of every point received
+        self._hi = np.full(3, -np.inf)
 
     # ---------------------------------------------------------------- ingest
     def add(self, points: np.ndarray, drones: np.ndarray, *, fresh: bool = False,
@@ -135,6 +138,8 @@ class TileCloud:
         starts = np.flatnonzero(np.r_[True, np.any(idx[1:] != idx[:-1], axis=1)])
         ends = np.r_[starts[1:], len(points)]
         self.received += len(points)
+        self._lo = np.minimum(self._lo, points.min(axis=0))
+        self._hi = np.maximum(self._hi, points.max(axis=0))
         if fresh:
             keep = np.zeros(len(points), dtype=bool)
             for s, e in zip(starts, ends):
@@ -217,7 +222,7 @@ class TileCloud:
         tile.chunks.append(_Chunk(name, seg, len(pts)))
         self.shown += len(pts)
         local = (pts - tile.origin.astype(np.float32)).astype(np.float32)
-        return PutChunk(tile.key, name, tile.origin.copy(), local, self.colorize(pts, drn))
+        return PutChunk(tile.key, name, tile.origin.copy(), local, self.colorize(pts, drn), level=tile.level)
 
     def _drop(self, tile: _Tile, chunks: list[_Chunk]) -> list[DropChunk]:
         for c in chunks:
@@ -275,6 +280,10 @@ class TileCloud:
 
     def chunk_names(self, key: str) -> list[str]:
         return [c.name for c in self.tiles[key].chunks if c.shown > 0]
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(lo, hi) corners of every point received, or None before the first."""
+        return (self._lo.copy(), self._hi.copy()) if self.received else None
 
     def stats(self) -> dict[str, int]:
         return {"points_received": self.received, "points_shown": self.shown, "tiles": len(self.tiles),

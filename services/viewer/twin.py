@@ -76,6 +76,58 @@ class Track:
         return seg[joined[1:]]
 
 
+class Footprint:
+    """Coverage of a city's ground footprint: the share of its ``cell`` × ``cell`` columns (x, y) holding at
+    least one map point, at any height. Exactly: with the footprint [x0, x1) × [y0, y1) cut into
+    nx = ⌈(x1 − x0)/cell⌉ × ny columns, column (i, j) is covered once a point p has
+    ⌊(p.x − x0)/cell⌋ = i and ⌊(p.y − y0)/cell⌋ = j; points outside the footprint count for nothing."""
+
+    def __init__(self, bounds: tuple, cell: float = 2.0):
+        self.x0, self.y0, x1, y1 = (float(b) for b in bounds)
+        if not (x1 > self.x0 and y1 > self.y0 and cell > 0):
+            raise ValueError(f"footprint {bounds} must be xmin,ymin,xmax,ymax with max > min, cell > 0")
+        self.cell = float(cell)
+        self.x1, self.y1 = x1, y1
+        self.covered = np.zeros((int(np.ceil((x1 - self.x0) / cell)), int(np.ceil((y1 - self.y0) / cell))), bool)
+
+    def add(self, points: np.ndarray) -> None:
+        p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        inside = (p[:, 0] >= self.x0) & (p[:, 0] < self.x1) & (p[:, 1] >= self.y0) & (p[:, 1] < self.y1)
+        i = np.floor((p[inside, 0] - self.x0) / self.cell).astype(np.intp)
+        j = np.floor((p[inside, 1] - self.y0) / self.cell).astype(np.intp)
+        nx, ny = self.covered.shape
+        ok = (i < nx) & (j < ny)  # a point on the far edge's float round-off stays out
+        self.covered[i[ok], j[ok]] = True
+
+    def fraction(self) -> float:
+        return float(self.covered.mean())
+
+
+class Rate:
+    """Events and points per second over the last ``window_s`` seconds (a drone's map-point rate)."""
+
+    def __init__(self, window_s: float = 10.0):
+        self.window_s = float(window_s)
+        self.marks: list[tuple[float, int]] = []  # (time, points) of each update
+
+    def add(self, now: float, points: int) -> None:
+        self.marks.append((now, int(points)))
+        self.trim(now)
+
+    def trim(self, now: float) -> None:
+        cut = now - self.window_s
+        while self.marks and self.marks[0][0] < cut:
+            self.marks.pop(0)
+
+    def per_s(self, now: float) -> tuple[float, float]:
+        """(updates/s, points/s) over the window (or since the first update, when that is more recent)."""
+        self.trim(now)
+        if not self.marks:
+            return 0.0, 0.0
+        span = max(1.0, min(self.window_s, now - self.marks[0][0]))
+        return len(self.marks) / span, sum(n for _, n in self.marks) / span
+
+
 @dataclass
 class Fleet:
     name: str
@@ -88,6 +140,8 @@ class Fleet:
     metrics: TrainerMetrics | None = None
     metrics_seen: float = 0.0
     inbox_since: float = 0.0  # when the oldest inbox node went out
+    footprint: Footprint | None = None
+    rates: dict[int, Rate] = field(default_factory=dict)  # fleet drone index -> its map points per second
 
     def drone(self, name: str) -> int:
         return self.drone_index.setdefault(name, len(self.drone_index))
@@ -100,7 +154,8 @@ class Twin:
     """All fleets' state. Not thread-safe: the node calls it under one lock."""
 
     def __init__(self, *, tile_size: float, point_budget: int, chunks_per_tile: int, height_range: tuple,
-                 color_by: str, trajectory_step: float, trajectory_len: int, rng: np.random.Generator):
+                 color_by: str, trajectory_step: float, trajectory_len: int, rng: np.random.Generator,
+                 footprint: tuple | None = None, coverage_cell: float = 2.0):
         self.tile_size, self.point_budget, self.chunks_per_tile = tile_size, point_budget, chunks_per_tile
         self.height_range = (float(height_range[0]), float(height_range[1]))
         self.color_by = color_by
@@ -109,6 +164,7 @@ class Twin:
         self.fleets: dict[str, Fleet] = {}
         self.health: dict[tuple[str, str], tuple[Health, float]] = {}
         self.meshes_replace_points = True
+        self.footprint, self.coverage_cell = footprint, coverage_cell
 
     # ---------------------------------------------------------------- fleets
     def fleet(self, name: str) -> Fleet:
@@ -117,6 +173,8 @@ class Twin:
             # Each fleet gets its own budget: the page shows one fleet at a time (or all of a few small ones).
             cloud = TileCloud(self.tile_size, self.point_budget, self.chunks_per_tile, self.rng, self._colorize)
             f = self.fleets[name] = Fleet(name, cloud)
+            if self.footprint is not None:
+                f.footprint = Footprint(self.footprint, self.coverage_cell)
         return f
 
     def _colorize(self, points: np.ndarray, drones: np.ndarray) -> np.ndarray:
@@ -133,6 +191,7 @@ class Twin:
     def add_points(self, fleet: str, msg: MapPoints) -> list:
         """New map points (or a map/cloud chunk), filed straight into their tiles: the scene operations."""
         pts, drones = self.prepare_points(fleet, msg)
+        self._count(self.fleet(fleet), pts, drones, None)
         ops = self.fleet(fleet).cloud.add(pts, drones)
         covered = self.fleet(fleet).covered() if self.meshes_replace_points else set()
         return ops + [TileVisibility(op.tile, False) for op in ops
@@ -168,6 +227,8 @@ class Twin:
             return []
         pts = np.concatenate([p for p, _ in batch]) if len(batch) > 1 else batch[0][0]
         drones = np.concatenate([d for _, d in batch]) if len(batch) > 1 else batch[0][1]
+        for p, d in batch:
+            self._count(f, p, d, now)
         covered = f.covered() if self.meshes_replace_points else set()
         if len(pts) > INBOX_MAX_POINTS or f.cloud.shown + len(pts) > f.cloud.budget:
             # a bulk load (a map/cloud reply, a backlog) or a full budget: straight into the tiles, budget kept
@@ -177,6 +238,43 @@ class Twin:
         if not f.cloud.inbox:
             f.inbox_since = now
         return f.cloud.add(pts, drones, fresh=True, hidden=covered)
+
+    def _count(self, f: Fleet, pts: np.ndarray, drones: np.ndarray, now: float | None) -> None:
+        """Coverage from every point; the per-drone rate from live updates (``now``), not bulk loads."""
+        if f.footprint is not None:
+            f.footprint.add(pts)
+        if now is None or len(drones) == 0:
+            return
+        for index, n in zip(*np.unique(drones, return_counts=True)):
+            f.rates.setdefault(int(index), Rate()).add(now, int(n))
+
+    def drone_rates(self, fleet: str, now: float) -> dict[str, tuple[float, float]]:
+        """Each drone of a fleet: (map-point updates/s, new points/s) over the last 10 s."""
+        f = self.fleet(fleet)
+        names = {i: n for n, i in f.drone_index.items()}
+        return {names.get(i, str(i)): r.per_s(now) for i, r in sorted(f.rates.items())}
+
+    def coverage(self) -> float | None:
+        """Covered share of the ground footprint, all fleets' maps together (None without a footprint)."""
+        fps = [f.footprint for f in self.fleets.values() if f.footprint is not None and f.cloud.received]
+        if not fps:
+            return None
+        return float(np.logical_or.reduce([fp.covered for fp in fps]).mean())
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(lo, hi) corners of everything in the display frame: points received and drone positions."""
+        los, his = [], []
+        for f in self.fleets.values():
+            b = f.cloud.bounds()
+            if b is not None:
+                los.append(b[0])
+                his.append(b[1])
+            for tr in f.tracks.values():
+                los.append(tr.position)
+                his.append(tr.position)
+        if not los:
+            return None
+        return np.min(los, axis=0), np.max(his, axis=0)
 
     def commit(self, fleet: str) -> list:
         """File a fleet's inbox into its tiles (tiles seen for the first time under a mesh start hidden)."""
@@ -231,11 +329,12 @@ class Twin:
     def add_telemetry(self, fleet: str, drone: str, msg: Telemetry, now: float) -> None:
         f = self.fleet(fleet)
         f.drone(drone)
-        pos = self._to_display(f, np.asarray(msg.position, dtype=np.float64)[None, :], msg.geo_zero)[0]
+        # a block of K samples (schema v2): the newest is the drone's pose now
+        pos = self._to_display(f, np.asarray(msg.position, dtype=np.float64).reshape(-1, 3)[-1:], msg.geo_zero)[0]
         track = f.tracks.get(drone)
         if track is None:
             track = f.tracks[drone] = Track(self.trajectory_step, self.trajectory_len)
-        track.update(pos, msg.attitude, now)
+        track.update(pos, np.asarray(msg.attitude, dtype=np.float64).reshape(-1, 3)[-1], now)
 
     def add_metrics(self, fleet: str, msg: TrainerMetrics, now: float) -> None:
         f = self.fleet(fleet)
@@ -277,13 +376,19 @@ class Twin:
         return True, f"{len(fresh)} services heard"
 
     def stats(self) -> dict[str, int]:
-        out = {"points_received": 0, "points_shown": 0, "tiles": 0, "chunks": 0, "mesh_tiles": 0, "drones": 0}
+        out = {"points_received": 0, "points_shown": 0, "tiles": 0, "chunks": 0, "mesh_tiles": 0, "drones": 0,
+               "max_level": 0}
         for f in self.fleets.values():
             for k, v in f.cloud.stats().items():
-                if k in out:
+                if k == "max_level":
+                    out[k] = max(out[k], v)
+                elif k in out:
                     out[k] += v
             out["mesh_tiles"] += len(f.meshes)
             out["drones"] += len(f.tracks)
+        cov = self.coverage()
+        if cov is not None:
+            out["coverage_permille"] = int(round(1000 * cov))
         return out
 
 
