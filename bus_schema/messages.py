@@ -286,9 +286,10 @@ class Telemetry(Message):
             raise SchemaError("telemetry.times: an empty block")
         if len(ts) > 1 and not bool(np.all(ts[1:] > ts[:-1])):
             k = int(np.argmin(ts[1:] > ts[:-1])) + 1
-            raise SchemaError(f"telemetry.times: not strictly increasing (sample {k}: {ts[k]!r} after {ts[k - 1]!r})")
+            raise SchemaError(f"telemetry.times: not strictly increasing (sample {k}: {float(ts[k])!r} after "
+                              f"{float(ts[k - 1])!r})")
         if msg.t != ts[-1]:
-            raise SchemaError(f"telemetry.t: {msg.t!r} is not the newest sample time {ts[-1]!r}")
+            raise SchemaError(f"telemetry.t: {msg.t!r} is not the newest sample time {float(ts[-1])!r}")
         return msg
 
 
