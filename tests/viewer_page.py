@@ -87,6 +87,26 @@ def changed_pixels(png_a: bytes, png_b: bytes, viewport: dict = VIEWPORT) -> int
     return int((abs(a - b).sum(axis=2) > 60).sum())
 
 
+def stable_screenshot(page, path: str | None = None, settle_s: float = 2.0, timeout: float = 30.0) -> bytes:
+    """A screenshot once the scene has stopped changing: two shots ``settle_s`` apart that differ in fewer than
+    0.2 % of the scene's pixels (software WebGL on a busy machine may take many seconds for a fade-in or a big
+    upload; a fixed sleep would race it). After ``timeout`` the last shot is returned."""
+    time.sleep(settle_s)
+    last = page.screenshot()
+    end = time.monotonic() + timeout
+    area = int(0.7 * VIEWPORT["height"]) * int(0.64 * VIEWPORT["width"])
+    while time.monotonic() < end:
+        time.sleep(settle_s)
+        png = page.screenshot()
+        if changed_pixels(last, png) < 0.002 * area:
+            last = png
+            break
+        last = png
+    if path:
+        Path(path).write_bytes(last)
+    return last
+
+
 def check_page(url: str, screenshot: Path, *, min_points: int = 1, min_meshes: int = 0, timeout: float = 60.0,
                settle_s: float = 2.0, expect_unreachable: bool = False) -> PageReport:
     """Load ``url``, wait until the panel reports at least ``min_points`` shown points and ``min_meshes`` mesh
@@ -114,14 +134,13 @@ def check_page(url: str, screenshot: Path, *, min_points: int = 1, min_meshes: i
                         and report.mesh_tiles >= min_meshes):
                     break
                 time.sleep(0.5)
-            time.sleep(settle_s)  # software WebGL needs a moment for the first frames
-            png = page.screenshot(path=str(report.screenshot))
+            png = stable_screenshot(page, str(report.screenshot), settle_s)  # software WebGL takes its time
             read_panel(page.inner_text("body"), report)
             report.point_pixels = point_pixels(png)
             if report.mesh_tiles:
                 page.get_by_label("Show mesh tiles").click()
-                time.sleep(settle_s)
-                without = page.screenshot(path=str(report.screenshot.with_name(report.screenshot.stem + "_nomesh.png")))
+                without = stable_screenshot(page, str(report.screenshot.with_name(report.screenshot.stem + "_nomesh.png")),
+                                            settle_s)
                 report.mesh_pixels = changed_pixels(png, without)
                 page.get_by_label("Show mesh tiles").click()  # leave the page as it was
         finally:
