@@ -1,11 +1,17 @@
-"""Trainer benchmark: environment steps/s of the same learner over the bus (lock-step peers that
-publish real Step messages through a zenoh router, trainer in its own process) against in-process
-vectorised envs; learner updates/s against Stable-Baselines3's DQN gradient steps on the same batch
-size; replay bytes per transition.
+"""Trainer benchmark: the trainer's own bus protocol against in-process vectorised envs; learner
+updates/s against Stable-Baselines3's DQN gradient steps on the same batch size; replay bytes per
+transition.
+
+The protocol figure is NOT the bus loop: its peer is ``tests/support/doubles.py``'s ``LockstepPeer``,
+a test double (the gym env run inside this benchmark, answering the trainer's cmds with Step messages
+through a zenoh router), so no sim or processor service is on the path. It measures what the trainer's
+side of the protocol costs (``trainer_protocol_vs_inprocess_ratio``). The real loop — router, N
+``aerotwin sim`` processes, the processor and the trainer — is ``bench/loop.py``
+(``real_bus_vs_inprocess_2``).
 
     .venv/bin/python bench/train.py [--env aerotwin-test/Toy-v0|aerotwin/DroneLidar-v0] [--steps K]
 
-Last line: one JSON object with bus_vs_inprocess_steps_ratio and learner_updates_per_s (and more).
+Last line: one JSON object with trainer_protocol_vs_inprocess_ratio and learner_updates_per_s (and more).
 """
 
 from __future__ import annotations
@@ -71,7 +77,8 @@ def inprocess(env_id: str, steps: int) -> float:
     return rate, L
 
 
-def over_bus(env_id: str, steps: int) -> float:
+def over_test_double(env_id: str, steps: int) -> float:
+    """The trainer process against LockstepPeer test doubles (not the sim/processor services)."""
     import zenoh
 
     from aerotwin.bus_schema import TrainerMetrics, keys
@@ -171,7 +178,7 @@ def main() -> int:
 
     logging.basicConfig(level=logging.WARNING)
     ip, L = inprocess(env_id, a.steps)
-    bus = over_bus(env_id, a.steps)
+    proto = over_test_double(env_id, a.steps)
     ups = updates(L)
     sb3 = sb3_updates(env_id)
     shape = L.buffer.map_shape
@@ -181,11 +188,13 @@ def main() -> int:
     naive = 2 * (2 * shape[0] * shape[1] * 4 + 4 * 4) + 8 + 4 + 1  # SB3-style: float32 s and s' stored apiece
     print(f"env {env_id}, {N_ENVS} envs, {a.steps} timed steps each way, CPU threads 1, cores {os.cpu_count()}")
     print(f"  in-process vectorised envs : {ip:8.1f} env steps/s")
-    print(f"  over the bus (lock-step)   : {bus:8.1f} env steps/s   ratio bus/in-process {bus / ip:.3f}")
+    print(f"  trainer protocol, test double peers (LockstepPeer, no sim/processor services; the real loop is "
+          f"bench/loop.py): {proto:8.1f} env steps/s   ratio {proto / ip:.3f}")
     print(f"  learner updates (batch 64) : {ups:8.1f} /s" + (f"   SB3 DQN train(): {sb3:.1f} /s" if sb3 else ""))
     print(f"  replay bytes/transition    : {bpt:8.1f}   (float32 s and s' stored apiece: {naive})")
-    out = {"env": env_id, "n_envs": N_ENVS, "inprocess_steps_per_s": round(ip, 2), "bus_steps_per_s": round(bus, 2),
-           "bus_vs_inprocess_steps_ratio": round(bus / ip, 4), "learner_updates_per_s": round(ups, 2),
+    out = {"env": env_id, "n_envs": N_ENVS, "inprocess_steps_per_s": round(ip, 2),
+           "trainer_protocol_steps_per_s": round(proto, 2), "trainer_protocol_peer": "LockstepPeer (test double)",
+           "trainer_protocol_vs_inprocess_ratio": round(proto / ip, 4), "learner_updates_per_s": round(ups, 2),
            "sb3_updates_per_s": None if sb3 is None else round(sb3, 2),
            "updates_vs_sb3_ratio": None if not sb3 else round(ups / sb3, 3),
            "replay_bytes_per_transition": round(bpt, 1), "replay_bytes_naive_float32": naive}
