@@ -7,6 +7,7 @@ wrong while decoding raises :class:`SchemaError`, and nothing else.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import msgpack
@@ -53,7 +54,7 @@ def decode_array(obj: Any, name: str = "array") -> np.ndarray:
     if not isinstance(data, (bytes, bytearray, memoryview)):
         raise SchemaError(f"{name}: data is {type(data).__name__}, not bytes")
     dt = np.dtype(dtype)
-    count = int(np.prod(shape, dtype=np.int64)) if shape else 1
+    count = math.prod(shape)
     if count * dt.itemsize != len(data):
         raise SchemaError(f"{name}: {len(data)} data bytes, but shape {list(shape)} of {dtype} needs {count * dt.itemsize}")
     return np.frombuffer(data, dtype=dt, count=count).reshape(shape)

@@ -153,7 +153,7 @@ class Message:
             raise SchemaError(f"{kind}.kind: got {obj.get('kind')!r}, expected {kind!r}")
         values: dict[str, Any] = {}
         dims: dict[str, int] = {}
-        for f in dataclasses.fields(cls):
+        for f in _fields(cls):
             spec: Spec = f.metadata["spec"]
             name = f"{kind}.{f.name}"
             if f.name not in obj or obj[f.name] is None:
@@ -179,6 +179,17 @@ class Message:
         return True
 
     __hash__ = None  # type: ignore[assignment]
+
+
+_FIELDS: dict[type, tuple] = {}
+
+
+def _fields(cls: type) -> tuple:
+    """``dataclasses.fields(cls)``, computed once per class (decode runs per message)."""
+    f = _FIELDS.get(cls)
+    if f is None:
+        f = _FIELDS[cls] = dataclasses.fields(cls)
+    return f
 
 
 def _check(spec: Spec, val: Any, name: str, dims: dict[str, int]) -> Any:
@@ -226,7 +237,8 @@ def _check(spec: Spec, val: Any, name: str, dims: dict[str, int]) -> Any:
             if isinstance(want, str):  # a dimension shared between fields, e.g. N points
                 if dims.setdefault(want, got) != got:
                     raise SchemaError(f"{name}: dimension {want}={got} disagrees with {dims[want]} in an earlier field")
-        if spec.finite and a.dtype.kind == "f" and not np.isfinite(a).all():
+        # finite iff its min and max are: NaN propagates through both, ±inf shows in one (no bool copy of the array)
+        if spec.finite and a.dtype.kind == "f" and a.size and not (math.isfinite(a.min()) and math.isfinite(a.max())):
             raise SchemaError(f"{name}: contains NaN or infinite values")
         return a
     raise AssertionError(w)
