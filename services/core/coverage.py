@@ -14,7 +14,10 @@ are clamped to the border cells):
 - ``counts[i, j]``: the number of accepted points in column (i, j), all heights;
 - ``voxels[i, j, k]``: the number of accepted points in voxel (i, j, k);
 - ``top[i, j]``: the highest accepted z in column (i, j) (−inf where none);
-- ``visited[i, j]``: the drone's position has been in column (i, j).
+- ``visited[i, j]``: the drone's position has been in column (i, j);
+- ``free[i, j, k]``: known free space — a beam from a sensor origin to an accepted point crossed voxel
+  (i, j, k) at least ``cell/2`` short of its return (sampled every ``cell/4`` along the beam), or the
+  drone has been in it; a voxel holding a point is never free (:meth:`known_free`).
 
 The egocentric view is world-aligned (the drone flies world-axis moves and never yaws) and centred
 on the drone's own cell: pixel (a, b) of the view shows column (i₀ + a − size//2, j₀ + b − size//2),
@@ -71,6 +74,7 @@ class CoverageMap:
         self.voxels = np.zeros((nx, ny, nz), np.int32)
         self.top = np.full((nx, ny), -np.inf)
         self.visited = np.zeros((nx, ny), bool)
+        self.free = np.zeros((nx, ny, nz), bool)
         p = self.pad
         self._outside = np.full((nx + 2 * p, ny + 2 * p), 255, np.uint8)
         self._outside[p:p + nx, p:p + ny] = 0
@@ -80,11 +84,14 @@ class CoverageMap:
         q = np.floor((np.asarray(xyz, np.float64) - self.lo) / self.params.cell).astype(np.int64)
         return np.clip(q, 0, np.asarray(self.shape) - 1)
 
-    def add(self, points: np.ndarray) -> None:
-        """Count accepted points (N, 3) into the grid (exactly: every point once)."""
+    def add(self, points: np.ndarray, origins: np.ndarray | None = None) -> None:
+        """Count accepted points (N, 3) into the grid (exactly: every point once); with their sensor
+        ``origins`` ((N, 3) or (3,)) also carve the free space their beams crossed."""
         pts = np.asarray(points, np.float64).reshape(-1, 3)
         if len(pts) == 0:
             return
+        if origins is not None:
+            self._carve(np.broadcast_to(np.asarray(origins, np.float64), pts.shape), pts)
         ijk = self.cell_of(pts)
         nx, ny, nz = self.shape
         flat = (ijk[:, 0] * ny + ijk[:, 1]) * nz + ijk[:, 2]
@@ -93,9 +100,37 @@ class CoverageMap:
         self.counts.reshape(-1)[:] += np.bincount(col, minlength=nx * ny)
         np.maximum.at(self.top.reshape(-1), col, pts[:, 2])
 
+    def _carve(self, origins: np.ndarray, pts: np.ndarray) -> None:
+        c = self.params.cell
+        d = pts - origins
+        length = np.linalg.norm(d, axis=1)
+        reach = length - c / 2  # stop half a cell short of the return
+        step = c / 4
+        k = int(np.ceil(max(float(reach.max()), 0.0) / step))
+        if k <= 0:
+            return
+        t = np.arange(k) * step  # distances along each beam
+        u = d / np.maximum(length, 1e-9)[:, None]
+        ok = t[None, :] < reach[:, None]
+        samples = origins[:, None, :] + u[:, None, :] * t[None, :, None]
+        inside = ((samples >= self.lo) & (samples < self.hi)).all(axis=2) & ok
+        ijk = self.cell_of(samples[inside])
+        self.free[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
+
     def visit(self, position: np.ndarray) -> None:
-        i, j, _ = self.cell_of(position)
+        i, j, k = self.cell_of(position)
         self.visited[i, j] = True
+        self.free[i, j, k] = True
+
+    def known_free(self, lo: np.ndarray, hi: np.ndarray) -> bool:
+        """Every voxel meeting the box [lo, hi] is known free space and holds no point (a box
+        reaching outside the bounds is not)."""
+        lo, hi = np.asarray(lo, np.float64), np.asarray(hi, np.float64)
+        if (lo < self.lo).any() or (hi > self.hi).any():
+            return False
+        a, b = self.cell_of(lo), self.cell_of(hi)
+        sl = tuple(slice(a[d], b[d] + 1) for d in range(3))
+        return bool(self.free[sl].all() and not self.voxels[sl].any())
 
     def _padded(self, a: np.ndarray, fill) -> np.ndarray:
         p = self.pad

@@ -20,8 +20,11 @@ allowed move provably keeps every map point farther than ρ from the swept segme
 point lies less than ρ inside the bounds along its own axis is masked too (the bounds count as walls, DESIGN.md §4.4).
 Hover never moves and is always allowed, so a mask always allows at least one action.
 
-What the map has not seen (a wall between two sparse beams, the ground right below the sensor's
-field of view) cannot be masked: ``margin`` buys room for those.
+What the map has not seen (a wall between two sparse beams, a roof right below the sensor's ±15°
+field of view) cannot be masked by M_c: ``margin`` buys room for the first. For the second, with
+``descend_known_free`` and a :class:`~aerotwin.core.coverage.CoverageMap`, a descent (−z) is also
+masked unless the box it sweeps below the drone, [x ± ρ, y ± ρ, z − C_step − ρ, z − ρ], is known free
+space (``CoverageMap.known_free``: beams crossed it, or the drone was there, and it holds no point).
 """
 
 from __future__ import annotations
@@ -48,6 +51,8 @@ class SafetyParams:
     """C_step, m: the length of one move (the scenario's)."""
     c_range: float = 10.0
     """C_range, m: M_c's scale (the exploration core's)."""
+    descend_known_free: bool = False
+    """descend only into known free space (needs the coverage map): the sensor never sees straight down."""
 
 
 def _exit_distance(theta: np.ndarray, rho: float, length: float) -> np.ndarray:
@@ -105,10 +110,15 @@ class ActionShield:
         return ~(r[None] < self._reach).any(axis=(1, 2))
 
     def mask(self, closeness: np.ndarray, position: np.ndarray | None = None, bounds=None,
-             actions: tuple | None = None) -> np.ndarray:
+             actions: tuple | None = None, coverage=None) -> np.ndarray:
         """(7,) bool in ``bus_schema.ACTIONS`` order (or over ``actions``, ids into it): True = allowed."""
         ok = np.ones(7, bool)
         ok[:6] = self.collision_free(closeness)
+        p = self.params
+        if p.descend_known_free and coverage is not None and position is not None and ok[5]:
+            x = np.asarray(position, np.float64).reshape(3)
+            r = self.rho
+            ok[5] = coverage.known_free(x + [-r, -r, -p.c_step - r], x + [r, r, -r])
         if position is not None and bounds is not None:
             b = np.asarray(bounds, np.float64).reshape(6)
             x = np.asarray(position, np.float64).reshape(3)

@@ -57,7 +57,9 @@ class DroneLidarEnv(gym.Env):
                  altitude_lock: bool = False, max_steps: int = SCENARIO.max_steps, city_file: str = "",
                  city_size: float = SCENARIO.city_size, c_step: float = SCENARIO.c_step, radius: float = SCENARIO.radius, end_on_collision: bool = True, reward_scale: float = 1.0,
                  flatten_maps: bool = True, observation: str = "explorer", shield: bool = False,
-                 safety_margin: float = SafetyParams.margin, render_mode: str | None = None, **params):
+                 safety_margin: float = SafetyParams.margin,
+                 descend_known_free: bool = SafetyParams.descend_known_free, render_mode: str | None = None,
+                 **params):
         unknown = set(params) - _PARAM_NAMES
         if unknown:
             raise TypeError(f"unknown DroneLidarEnv arguments {sorted(unknown)}; ExplorationParams has {sorted(_PARAM_NAMES)}")
@@ -80,7 +82,8 @@ class DroneLidarEnv(gym.Env):
         spaces_ = {"density": spaces.Box(0.0, 1.0, self._map_shape, np.float32),
                    "closeness": spaces.Box(0.0, 1.0, self._map_shape, np.float32)}
         self._shield = ActionShield(SafetyParams(radius=radius, margin=safety_margin, c_step=c_step,
-                                                 c_range=self.params.c_range), n, m)
+                                                 c_range=self.params.c_range, descend_known_free=descend_known_free),
+                                    n, m)
         self.coverage = None
         if observation == "explorer":
             self.coverage = CoverageMap(b, CoverageParams())
@@ -146,15 +149,17 @@ class DroneLidarEnv(gym.Env):
         pts, origin = self.sim.world_points(frame)
         res = self.core.step(pts, frame.measured_position, frame.collision, sensor_origin=origin)
         x = frame.measured_position
-        self._mask = self._shield.mask(res.closeness, x, self.sim.city.bounds, self.actions)
+        if self.coverage is not None:
+            # float32, as the map stores them and map/points carries them: the bus view is the same
+            self.coverage.add(np.asarray(pts, np.float32)[res.accepted], np.asarray(origin, np.float32))
+            self.coverage.visit(x)
+        self._mask = self._shield.mask(res.closeness, x, self.sim.city.bounds, self.actions, self.coverage)
         state = np.empty(self.observation_space["state"].shape, np.float32)
         state[:3] = np.clip((x - self._center) / self._half, -1.0, 1.0)
         state[3] = float(frame.collision)
         obs = {"density": res.density.astype(np.float32, copy=False).reshape(self._map_shape),
                "closeness": res.closeness.astype(np.float32, copy=False).reshape(self._map_shape)}
         if self.coverage is not None:
-            self.coverage.add(pts[res.accepted])
-            self.coverage.visit(x)
             obs["topdown"] = self.coverage.egocentric(x)
             state[4:] = state_tail(x, self.sim.city.bounds, self._last_action, self.n_actions,
                                             self._steps, self.max_steps, self.params.c_range)

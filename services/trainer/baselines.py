@@ -186,6 +186,8 @@ class DQNEvalPolicy:
         # the env this checkpoint was trained on: its observation and action set
         self.env_kwargs = {"observation": meta.get("observation", "paper"),
                            "altitude_lock": bool(meta.get("altitude_lock", self.n_actions == 5))}
+        if meta.get("descend_known_free"):
+            self.env_kwargs["descend_known_free"] = True
 
     def reset(self, env) -> None:
         pass

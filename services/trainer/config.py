@@ -55,6 +55,8 @@ class TrainerConfig(ServiceConfig):
                                           "the paper's state only (the ablation)", choices=("explorer", "paper"))
     mask: bool = option(True, "act and bootstrap only over the actions the closeness-map shield allows "
                               "(aerotwin.core.safety); off = the paper's unmasked DQN")
+    descend_known_free: bool = option(False, "the shield also masks descents into space no beam has shown free (the "
+                                             "LiDAR never sees straight down: blind descents onto roofs)")
     max_steps: int = option(SCENARIO.max_steps, "episode length of in-process envs (the sim's default range is 100-200 steps)")
     area_bounds: list[float] = option([], "bus mode: xmin,ymin,zmin,xmax,ymax,zmax to scale Step.position to the "
                                           "env's [-1,1] state; empty: the sim's default city bounds")

@@ -82,7 +82,8 @@ def env_kwargs(cfg) -> dict:
     if cfg.env != ENV_ID:
         return {}
     return {"lidar": cfg.lidar, "noise": cfg.noise, "altitude_lock": cfg.altitude_lock, "max_steps": cfg.max_steps,
-            "observation": getattr(cfg, "observation", "explorer")}
+            "observation": getattr(cfg, "observation", "explorer"),
+            "descend_known_free": bool(getattr(cfg, "descend_known_free", False))}
 
 
 def obs_layout(space, env=None) -> dict:

@@ -69,6 +69,10 @@ def make_policy(spec: str, n_actions: int, seed: int):
     rng = np.random.default_rng(seed)
     if spec == "random":
         return baselines.RandomWalk(n_actions, rng)
+    if spec == "random-shield":  # the random walk behind the shield: what the mask alone is worth
+        walk = baselines.RandomWalk(n_actions, rng)
+        walk.env_kwargs = {"shield": True}
+        return walk
     if spec == "frontier":
         return baselines.FrontierExplorer(rng)
     if spec == "sb3":
@@ -142,7 +146,8 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="aerotwin eval", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", action="append", default=[],
-                   help="CKPT path | dqn (the committed checkpoint) | random | frontier | sb3 | sb3:PATH; repeatable; "
+                   help="CKPT path | dqn (the committed checkpoint) | random | random-shield (behind the shield) | "
+                        "frontier | sb3 | sb3:PATH; repeatable; "
                         "CKPT@EPS or dqn@EPS sets the DQN's ε (default: the checkpoint's deploy ε)")
     p.add_argument("--city-seeds", default="1000-1019", help="city seeds A-B (training used 0-199)")
     p.add_argument("--episodes", type=int, default=20, help="episodes per policy (spread over the city seeds)")
@@ -151,6 +156,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--noise", default="ideal")
     p.add_argument("--max-steps", type=int, default=150, help="episode length (the training episodes' length)")
     p.add_argument("--altitude-lock", action="store_true")
+    p.add_argument("--descend-known-free", action="store_true",
+                   help="the shield also masks descents into space no beam has shown free (aerotwin.core.safety)")
     p.add_argument("--seed", type=int, default=0, help="seeds the episodes' starts and the random policies")
     p.add_argument("--radius", type=float, default=0.5, help="coverage radius, m")
     p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
@@ -165,6 +172,8 @@ def main(argv: list[str] | None = None) -> int:
     specs = a.policy or ["dqn", "random"]
     env_kw = {} if a.env != ENV_ID else {"lidar": a.lidar, "noise": a.noise, "max_steps": a.max_steps,
                                         "altitude_lock": a.altitude_lock}
+    if a.descend_known_free and a.env == ENV_ID:
+        env_kw["descend_known_free"] = True
     res = evaluate(specs, parse_seed_range(a.city_seeds), a.episodes, a.env, env_kw, a.seed, a.radius, a.progress)
     width = max(len(s) for s in res)
     print(f"{'policy':<{width}}  {'mean reward':>12}  {'95% CI':>20}  {'new points':>10}  {'coverage':>8}  "

@@ -13,6 +13,7 @@ import numpy as np
 from aerotwin.bus_schema import ACTION_RESET, Cmd, MapPoints, Step, TrainerMetrics, keys
 from aerotwin.common.runtime import FIFO, Node
 
+from aerotwin.core.safety import SafetyParams
 from aerotwin.core.scenario import SCENARIO
 
 from .streams import SIM_DEFAULT_BOUNDS, StreamTracker, bus_action
@@ -66,7 +67,8 @@ def run_deploy(cfg) -> int:
     tracker = StreamTracker((cfg.fleet,), tuple(cfg.drone), cfg.stall_timeout_s, tuple(shape) if shape else None,
                             observation=observation, bounds=tuple(bounds), n_actions=policy.n_actions,
                             max_steps=int(policy.meta.get("max_steps", SCENARIO.max_steps)),
-                            shared_map=cfg.shared_map)
+                            shared_map=cfg.shared_map,
+                            safety=SafetyParams(descend_known_free=bool(policy.meta.get("descend_known_free"))))
     lock = threading.Lock()  # the points worker and the step worker share the views
     with Node("trainer", cfg) as node:
         cmds = _Cmds(node, cfg.seed, policy.n_actions)
@@ -85,7 +87,7 @@ def run_deploy(cfg) -> int:
 
         def on_points(msg: MapPoints, key: str) -> None:
             with lock:
-                tracker.add_points(cfg.fleet, msg.drone, msg.points, msg.episode)
+                tracker.add_points(cfg.fleet, msg.drone, msg.points, msg.episode, msg.sensor_origins)
 
         if observation == "explorer":  # FIFO: the coverage view must see every accepted point
             node.subscribe(keys.map_points(cfg.fleet), MapPoints, on_points, policy=FIFO)
@@ -102,7 +104,8 @@ def run_bus_training(cfg) -> int:
     n_actions = 5 if cfg.altitude_lock else 7
     bounds = cfg.area_bounds or SIM_DEFAULT_BOUNDS
     tracker = StreamTracker(tuple(cfg.fleets), tuple(cfg.drone), cfg.stall_timeout_s, observation=cfg.observation,
-                            bounds=tuple(bounds), n_actions=n_actions, max_steps=cfg.max_steps)
+                            bounds=tuple(bounds), n_actions=n_actions, max_steps=cfg.max_steps,
+                            safety=SafetyParams(descend_known_free=cfg.descend_known_free))
     transitions: queue.Queue = queue.Queue(maxsize=cfg.queue_size)
     holder: dict = {}
     with Node("trainer", cfg) as node:
@@ -148,7 +151,7 @@ def run_bus_training(cfg) -> int:
             inputs, last_step, batch_shape = [], {}, {}
             for fleet, drone, msg in batch:
                 if isinstance(msg, MapPoints):
-                    tracker.add_points(fleet, drone, msg.points, msg.episode)
+                    tracker.add_points(fleet, drone, msg.points, msg.episode, msg.sensor_origins)
                     continue
                 inp = tracker.accept(fleet, drone, msg, now, bounds)
                 if inp is None:
@@ -167,6 +170,7 @@ def run_bus_training(cfg) -> int:
                                              "n_actions": n_actions, "source": "bus", "fleets": list(cfg.fleets),
                                              "observation": cfg.observation, "mask": bool(cfg.mask),
                                              "max_steps": cfg.max_steps, "altitude_lock": cfg.altitude_lock,
+                                             "descend_known_free": bool(cfg.descend_known_free),
                                              "deploy_epsilon": cfg.deploy_epsilon}, td, cfg.mask)
             run_ = holder.get("run")
             if run_ is not None and inputs:

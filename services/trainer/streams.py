@@ -77,11 +77,12 @@ class ExplorerView:
             self.coverage.reset()
         self.last_action, self.episode = None, episode
 
-    def add_points(self, points: np.ndarray, episode: int | None = None) -> None:
-        """Accepted map points (``MapPoints.points``); a point batch of a newer episode opens it."""
+    def add_points(self, points: np.ndarray, episode: int | None = None, origins: np.ndarray | None = None) -> None:
+        """Accepted map points (``MapPoints.points``, with ``sensor_origins``); a point batch of a newer
+        episode opens it."""
         if episode is not None and self.per_episode and self.episode is not None and episode > self.episode:
             self.new_episode(episode)
-        self.coverage.add(points)
+        self.coverage.add(points, origins)
 
     def sent(self, bus_id: int | None) -> None:
         """The action sent (a bus id; None: a reset) — the next observation's heading."""
@@ -95,7 +96,7 @@ class ExplorerView:
         state = np.concatenate([head, state_tail(position, self.bounds, self.last_action, self.n_actions, step,
                                                  self.max_steps, self.c_range)]).astype(np.float32)
         return {"topdown": self.coverage.egocentric(position), "state": state,
-                "mask": self.shield.mask(closeness, position, self.bounds, self.actions)}
+                "mask": self.shield.mask(closeness, position, self.bounds, self.actions, self.coverage)}
 
 
 @dataclass
@@ -125,6 +126,7 @@ class StreamTracker:
     n_actions: int = 7
     max_steps: int = SCENARIO.max_steps
     shared_map: bool = False
+    safety: SafetyParams | None = None
     state: dict = field(default_factory=dict)
     duplicates: int = 0
     stalls: int = 0
@@ -169,21 +171,23 @@ class StreamTracker:
         if d.view is None:
             if self.bounds is None:
                 raise ValueError("the explorer observation needs the area bounds")
-            d.view = ExplorerView(self.bounds, self.n_actions, self.max_steps, per_episode=not self.shared_map)
+            d.view = ExplorerView(self.bounds, self.n_actions, self.max_steps, safety=self.safety,
+                                  per_episode=not self.shared_map)
         return d.view
 
-    def add_points(self, fleet: str, drone: str, points: np.ndarray, episode: int | None = None) -> None:
+    def add_points(self, fleet: str, drone: str, points: np.ndarray, episode: int | None = None,
+                   origins: np.ndarray | None = None) -> None:
         """A ``map/points`` batch into the views it belongs to (see the class docstring)."""
         if self.observation != "explorer":
             return
         if self.shared_map:
             for (f, _), d in list(self.state.items()):
                 if f == fleet and d.view is not None:
-                    d.view.add_points(points)
+                    d.view.add_points(points, None, origins)
             return
         if self.drones and drone not in self.drones:
             return
-        self._view((fleet, drone)).add_points(points, episode)
+        self._view((fleet, drone)).add_points(points, episode, origins)
 
     def sent(self, key, cmd, now: float) -> None:
         d = self.state.setdefault(key, _Drone())

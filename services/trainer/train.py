@@ -47,7 +47,7 @@ def train_inprocess(cfg) -> int:
     meta = {"map_shape": list(shape), "n_actions": n_actions, "env": cfg.env, "lidar": cfg.lidar,
             "city_seeds": cfg.city_seeds, "max_steps": cfg.max_steps, "source": "in-process",
             "observation": "explorer" if "topdown" in space.spaces else "paper",
-            "mask": bool(cfg.mask)}
+            "mask": bool(cfg.mask), "descend_known_free": bool(cfg.descend_known_free)}
     city = getattr(getattr(envs.envs[0].unwrapped, "sim", None), "city", None)
     bounds = getattr(city, "bounds", None)
     meta.update(altitude_lock=cfg.altitude_lock, guide=cfg.guide, guide_fraction=cfg.guide_fraction,
