@@ -34,9 +34,9 @@ COMMANDS: dict[str, tuple[str, str]] = {
 # base install (a drone: contract, runtime, router, field adapters, recording) says in one line what to add.
 # Commands not listed run on the base install.
 EXTRAS: dict[str, tuple[str, tuple[str, ...]]] = {
-    "up": ("all", ("pybullet", "torch", "viser", "open3d", "filterpy", "numba")),
+    "up": ("all", ("pybullet", "torch", "viser", "open3d", "numba")),
     "sim": ("sim", ("pybullet", "gymnasium", "numba")),
-    "processor": ("processor", ("numba", "filterpy", "laspy")),
+    "processor": ("processor", ("numba", "laspy")),
     "trainer": ("trainer", ("torch", "gymnasium", "pybullet")),
     "recon": ("recon", ("open3d", "CGAL", "pygltflib", "numba")),
     "viewer": ("viewer", ("viser",)),
