@@ -53,7 +53,9 @@ def _params(total: int):
 def _env(env_id: str, city: int):
     from aerotwin.trainer.envs import make_env
 
-    return make_env(env_id, city) if env_id == TOY else make_env(env_id, city, lidar="paper", max_steps=150)
+    # the paper's state with the contract's (n, m) maps (the env's default is the explorer observation)
+    return make_env(env_id, city) if env_id == TOY else make_env(env_id, city, lidar="paper", max_steps=150,
+                                                                  observation="paper", flatten_maps=False)
 
 
 def inprocess(env_id: str, steps: int) -> float:
@@ -150,7 +152,7 @@ def sb3_updates(env_id: str, n: int = 200) -> float | None:
     else:
         from aerotwin.trainer.envs import make_env
 
-        env, policy = make_env(env_id, 0, lidar="paper", max_steps=150, flatten_maps=True), "MultiInputPolicy"
+        env, policy = make_env(env_id, 0, lidar="paper", max_steps=150, observation="paper"), "MultiInputPolicy"
     model = DQN(policy, env, learning_starts=300, batch_size=64, buffer_size=5000, train_freq=10_000, seed=0,
                 device="cpu", verbose=0)
     model.learn(total_timesteps=400)
