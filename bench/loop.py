@@ -16,7 +16,11 @@ seeds 0..N-1, the paper LiDAR, altitude lock, 150-step episodes as the processor
 Both arms warm up until ``--warm`` steps (past ``--learning-starts``, so gradient steps are in the
 window), then count steps for ``--window`` seconds. Run it under ``nice`` on a shared machine:
 
-    nice -n 19 .venv/bin/python bench/loop.py [--sims 1,2,4] [--max-sims 8] [--window 40] [--processors 1]
+    nice -n 19 .venv/bin/python bench/loop.py [--sims 1,2,4] [--max-sims 8] [--window 40] [--repeats 2] [--processors 1]
+
+Each N runs both arms ``--repeats`` times in ABBA order and reports each arm's median run; the CPU time
+every process spent per environment step (from /proc) is printed too: unlike steps/s it hardly depends
+on what else the machine runs.
 
 Last line: one JSON object with real_bus_vs_inprocess_2, bus_steps_per_s_2, inprocess_steps_per_s_2,
 processor_queue_depth_max and the per-N figures (bus_steps_per_s_N, inprocess_steps_per_s_N,
@@ -267,6 +271,16 @@ def child_inprocess(n: int, a) -> None:
     raise SystemExit("the in-process run ended before its window")
 
 
+def _median_run(runs: list[dict]) -> dict:
+    """The run with the median steps/s (the lower middle one of an even count), its queue maximum over all runs."""
+    ranked = sorted(runs, key=lambda r: r["steps_per_s"])
+    out = dict(ranked[(len(ranked) - 1) // 2])
+    depths = [r.get("queue_depth_max") for r in runs if r.get("queue_depth_max") is not None]
+    if depths:
+        out["queue_depth_max"] = max(depths)
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--sims", default="1,2,4", help="the N to measure")
@@ -276,6 +290,7 @@ def main() -> int:
     ap.add_argument("--warm", type=int, default=400, help="steps before the window (past --learning-starts)")
     ap.add_argument("--learning-starts", type=int, default=200, help="random steps before learning (both arms)")
     ap.add_argument("--warm-timeout", type=float, default=300.0, help="give up on an arm after this warm-up time")
+    ap.add_argument("--repeats", type=int, default=2, help="runs of each arm per N, in ABBA order (median)")
     ap.add_argument("--logs", default="", help="keep the child logs here (default: a temporary folder)")
     ap.add_argument("--child-inprocess", type=int, default=0, help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -289,9 +304,22 @@ def main() -> int:
     logroot.mkdir(parents=True, exist_ok=True)
     rows, fig = [], {}
     for n in ns:
-        ip = inprocess_arm(n, a, logroot)
-        bus = bus_arm(n, a, logroot)
+        # ABBA order over --repeats rounds (in-process, bus, bus, in-process, ...): a load that drifts during the
+        # run weighs on both arms alike; each arm's figure is the median of its runs
+        ips, buses = [], []
+        for r in range(a.repeats):
+            for arm in (("ip", "bus") if r % 2 == 0 else ("bus", "ip")):
+                if arm == "ip":
+                    ips.append(inprocess_arm(n, a, logroot))
+                else:
+                    buses.append(bus_arm(n, a, logroot))
+        ip, bus = _median_run(ips), _median_run(buses)
         ratio = bus["steps_per_s"] / ip["steps_per_s"]
+        bus_cpu = sum(bus["cpu_ms_per_step"].values())
+        fig[f"cpu_ms_per_step_bus_total_{n}"] = round(bus_cpu, 2)
+        fig[f"inprocess_vs_bus_cpu_per_step_{n}"] = round(ip["cpu_ms_per_step"]["inprocess"] / bus_cpu, 3)
+        fig[f"bus_steps_per_s_runs_{n}"] = [round(b["steps_per_s"], 1) for b in buses]
+        fig[f"inprocess_steps_per_s_runs_{n}"] = [round(i["steps_per_s"], 1) for i in ips]
         rows.append((n, bus, ip, ratio))
         fig.update({f"bus_steps_per_s_{n}": round(bus["steps_per_s"], 2),
                     f"inprocess_steps_per_s_{n}": round(ip["steps_per_s"], 2),

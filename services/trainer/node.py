@@ -146,7 +146,9 @@ def run_bus_training(cfg) -> int:
         log.info("training over the bus on fleets %s for %d steps", ",".join(cfg.fleets), cfg.total_steps)
         bar = Progress(cfg.total_steps, cfg.progress)
         while not node.stopping.is_set():
-            batch = _drain(transitions, 0.2)
+            # gather the steps of every live sim (they were sent their cmds together): one forward pass for all,
+            # their next cmds out together, so the sims step in parallel as a vector env's envs do
+            batch = _drain(transitions, 0.2, want=max(1, tracker.live()), gather_s=GATHER_S)
             now = time.monotonic()
             inputs, last_step, batch_shape = [], {}, {}
             for fleet, drone, msg in batch:
@@ -192,14 +194,30 @@ def run_bus_training(cfg) -> int:
     return 0
 
 
-def _drain(q: queue.Queue, timeout: float, most: int = 256) -> list:
+GATHER_S = 0.02
+"""How long a batch waits for the other sims' steps: 20 ms, a few times a lock-step round trip on a loaded 2-core
+machine (cmd → sim → processor → step is ~3 ms at p50, ~15 ms at p90 at load 13), far below a step's cost."""
+
+
+def _drain(q: queue.Queue, timeout: float, most: int = 256, want: int = 1, gather_s: float = 0.0) -> list:
+    """What is queued (waiting up to ``timeout`` for the first item); then, until ``want`` steps are in hand, up
+    to ``gather_s`` longer for the rest."""
     try:
         out = [q.get(timeout=timeout)]
     except queue.Empty:
         return []
+    end = time.monotonic() + gather_s
     while len(out) < most:
         try:
             out.append(q.get_nowait())
+            continue
+        except queue.Empty:
+            pass
+        left = end - time.monotonic()
+        if left <= 0 or sum(isinstance(m, Step) for _, _, m in out) >= want:
+            break
+        try:
+            out.append(q.get(timeout=left))
         except queue.Empty:
             break
     return out
