@@ -8,6 +8,14 @@ name: aerotwin
 x-service: &service
   restart: unless-stopped
   depends_on: [router]
+  # healthy while this container's service heartbeats through the router (`aerotwin healthcheck`: one heartbeat
+  # of an instance named after this container's hostname within 5 s); the router image has no Python to check it
+  healthcheck:
+    test: ["CMD", "aerotwin", "healthcheck", "--max-age-s", "5"]
+    interval: 15s
+    timeout: 10s
+    retries: 3
+    start_period: 60s
 
 x-secure: &secure
   profiles: [secure]

@@ -13,6 +13,7 @@ import sys
 COMMANDS: dict[str, tuple[str, str]] = {
     "up": ("aerotwin.launcher:main", "run the whole stack locally (router + every service) and open the live twin"),
     "router": ("aerotwin.common.router:main", "run a zenoh router (a Python session in router mode)"),
+    "healthcheck": ("aerotwin.common.healthcheck:main", "exit 0 if this host's instance of a service heartbeats"),
     "certs": ("aerotwin.common.certs:main", "make a CA and a key + certificate per identity for the secure bus"),
     "sim": ("aerotwin.sim.__main__:main", "simulated drone: pybullet city, LiDAR, telemetry (lock-step or free)"),
     "processor": ("aerotwin.processor.__main__:main", "Kalman smoothing, novelty filter, reward and maps, the map store"),

@@ -322,3 +322,40 @@ def test_the_stack_heals_after_kill_9_of_its_router_and_of_its_processor(tmp_pat
                 up.kill()
     assert up.returncode == 0, out()
     assert "processor restarted (restart 1" in "".join(lines) and "router restarted (restart 1" in "".join(lines)
+
+
+def test_healthcheck_passes_on_this_hosts_heartbeat_only(zenoh_router):
+    """compose's health check: `aerotwin healthcheck` exits 0 on a heartbeat of an instance named after this host,
+    1 (one line) when only other hosts heartbeat."""
+    import socket
+
+    import yaml
+
+    compose = yaml.safe_load((REPO / "compose.yaml").read_text())
+    test = compose["services"]["processor"]["healthcheck"]["test"]
+    assert test[:3] == ["CMD", "aerotwin", "healthcheck"]
+    s = client_session(zenoh_router)
+    pub = s.declare_publisher(keys.health("processor", f"{socket.gethostname()}-4242"))
+    stop = threading.Event()
+
+    def beat():
+        k = 0
+        while not stop.is_set():
+            pub.put(Health(t=time.time(), seq=k, service="processor", instance=f"{socket.gethostname()}-4242",
+                           received=0, published=0, rejected=0, queue_depth=0, uptime_s=float(k)).encode())
+            k += 1
+            stop.wait(1.0)
+
+    th = threading.Thread(target=beat, daemon=True)
+    th.start()
+    try:
+        argv = [sys.executable, "-m", "aerotwin", *test[2:], *bus_argv(zenoh_router)]
+        ok = subprocess.run(argv, capture_output=True, text=True, timeout=60, cwd=REPO)
+        assert ok.returncode == 0, ok.stdout + ok.stderr[-2000:]
+        other = subprocess.run([*argv, "--instance-prefix", "another-host", "--max-age-s", "2"], capture_output=True,
+                               text=True, timeout=60, cwd=REPO)
+        assert other.returncode == 1 and "unhealthy: no heartbeat of */another-host*" in other.stdout, other.stdout
+    finally:
+        stop.set()
+        th.join(2)
+        s.close()
