@@ -51,7 +51,8 @@ def stack(tmp_path, request):
     router = f"tcp/127.0.0.1:{port}"
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     # --no-restart: these tests want today's fail-fast launcher (tests/test_healing.py covers supervision)
-    proc = subprocess.Popen([sys.executable, "-m", "aerotwin", "up", "--duration", "150", "--no-browser",
+    # --duration: a bound for a test that hangs; the live-twin test watches it for 120 s and a few screenshots
+    proc = subprocess.Popen([sys.executable, "-m", "aerotwin", "up", "--duration", "240", "--no-browser",
                              "--no-restart", "--drones", str(drones), "--port", str(http), "--router", router,
                              "--state-dir", str(tmp_path)],
                             cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
@@ -66,57 +67,132 @@ def stack(tmp_path, request):
             proc.kill()
 
 
-def test_up_heartbeats_and_survives_malformed_input(stack):
-    router, _http, proc, lines = stack
-    beats: dict[str, list[dict]] = {}
+POINTS_BY_S, POINTS_MIN = 60.0, 100_000  # issue 13: "Points shown" >= 100,000 within 60 s of `aerotwin up`
+MESH_BY_S = 45.0  # ... and a first mesh tile within 45 s
+SHOTS_S = (30.0, 120.0)  # screenshots kept as artifacts (the README shows the 120 s one)
+
+
+@pytest.mark.parametrize("stack", [2], indirect=True)
+def test_up_serves_a_live_twin_and_survives_malformed_input(stack, artifacts_dir):
+    """One `aerotwin up` with its demo defaults (2 drones), watched from outside with plain zenoh + msgpack and in
+    Debian's chromium: every service heartbeats; the page's own panel shows >= 100,000 points within 60 s and a mesh
+    tile within 45 s, and its pixels show points and meshes; malformed payloads on every drone topic and every topic
+    the viewer reads are rejected and counted by each subscriber, and the page keeps drawing after them."""
+    from viewer_page import PageReport, changed_pixels, open_page, point_pixels, read_panel, stable_screenshot
+
+    router, http, proc, lines = stack
+    t0 = time.monotonic()  # `aerotwin up` was started just before
+    beats: dict[str, dict] = {}  # "service/instance" -> its last heartbeat
     scans: list[bytes] = []
     lock = threading.Lock()
 
     def on_health(sample):
-        h = msgpack.unpackb(sample.payload.to_bytes())
+        try:
+            h = msgpack.unpackb(sample.payload.to_bytes())
+            name = f"{h['service']}/{h['instance']}"
+        except Exception:  # our own malformed payloads on health/sim/bogus
+            return
         with lock:
-            beats.setdefault(h["service"], []).append({**h, "_at": time.monotonic()})
+            beats[name] = {**h, "_at": time.monotonic()}
 
     s = plain_session(router)
     s.declare_subscriber("aerotwin/health/**", on_health)
-    s.declare_subscriber("aerotwin/city/drone/*/scan", lambda smp: scans.append(smp.payload.to_bytes()))
+    s.declare_subscriber("aerotwin/*/drone/*/scan", lambda smp: scans.append(smp.payload.to_bytes()))
+
+    def seen() -> set[str]:
+        with lock:
+            return {k.split("/")[0] for k in beats}
+
+    def died() -> str:
+        return "aerotwin up exited:\n" + "".join(lines[-40:]) if proc.poll() is not None else ""
+
     # The issue's bound: every service heartbeats within 30 s of `aerotwin up`.
-    wait_for(lambda: SERVICES <= set(beats) or proc.poll() is not None, timeout=30, what="every service heartbeat")
-    assert proc.poll() is None, "aerotwin up exited:\n" + "".join(lines[-40:])
-    assert SERVICES <= set(beats), f"no heartbeat from {SERVICES - set(beats)}"
-    for h in (beats[name][-1] for name in SERVICES):
-        assert {"received", "published", "rejected", "queue_depth", "uptime_s"} <= set(h)
+    wait_for(lambda: SERVICES <= seen() or died(), timeout=30, what="every service heartbeat")
+    assert not died(), died()
+    with lock:
+        for name, h in beats.items():
+            assert {"received", "published", "rejected", "queue_depth", "uptime_s"} <= set(h), name
 
-    wait_for(lambda: scans, timeout=30, what="a scan from the sim")
-    before = {name: beats[name][-1]["rejected"] for name in SERVICES}
-    bad = malformed(scans[-1])
-    for topic in ("telemetry", "scan", "cmd", "step"):
-        for payload in bad:
-            s.put(f"aerotwin/city/drone/d0/{topic}", payload)
-    for topic in ("map/points",):
-        for payload in bad:
-            s.put(f"aerotwin/city/{topic}", payload)
+    report = PageReport(f"http://127.0.0.1:{http}/", artifacts_dir / "up_live_twin_120s.png")
+    when: dict[str, float] = {}  # condition -> seconds after `aerotwin up` it was first seen in the panel
+    history: list[str] = []
 
-    # Every subscriber of those topics counts them; every service keeps heartbeating afterwards.
-    sent_at = time.monotonic()
-    time.sleep(3.0)
+    def look(page) -> None:
+        try:
+            read_panel(page.inner_text("body", timeout=15_000), report)
+        except Exception as e:  # the page is still building its DOM (or busy drawing)
+            history.append(f"{time.monotonic() - t0:.0f}s: panel not readable ({type(e).__name__})")
+            return
+        now = time.monotonic() - t0
+        history.append(f"{now:.0f}s: {report.points_shown:,} points, {report.mesh_tiles} mesh tiles")
+        if report.points_shown >= POINTS_MIN:
+            when.setdefault("points", now)
+        if report.mesh_tiles >= 1:
+            when.setdefault("mesh", now)
 
-    def all_alive_and_counted():
+    def until(page, t_s: float) -> None:
+        while time.monotonic() - t0 < t_s and not died():
+            look(page)
+            time.sleep(0.5)
+
+    with open_page(report.url) as page:
+        until(page, SHOTS_S[0])
+        png30 = page.screenshot(path=str(artifacts_dir / "up_live_twin_30s.png"))
+        until(page, max(POINTS_BY_S, MESH_BY_S))
+        assert not died(), died()
+        trace = "; ".join(history[-8:])
+        assert when.get("mesh", 1e9) <= MESH_BY_S, f"no mesh tile in the panel within {MESH_BY_S:.0f} s: {trace}"
+        assert when.get("points", 1e9) <= POINTS_BY_S, \
+            f"'Points shown' below {POINTS_MIN:,} {POINTS_BY_S:.0f} s after aerotwin up: {trace}"
+        assert point_pixels(png30) > 500, "the 30 s screenshot shows no points"
+
+        # Malformed payloads on every drone topic of both fleets (the twin's and the policy's) and on every topic
+        # the viewer reads; each subscriber counts them, and the page keeps drawing.
+        wait_for(lambda: scans, timeout=30, what="a scan from a sim")
         with lock:
-            fresh = all(beats[n][-1]["_at"] > sent_at + 1.0 for n in SERVICES)
-            counted = {n: beats[n][-1]["rejected"] - before[n] for n in SERVICES}
-        return fresh and all(v > 0 for v in counted.values()) and counted
+            before = {name: h["rejected"] for name, h in beats.items()}
+        shown_before = report.points_shown
+        bad = malformed(scans[-1])
+        topics = [f"aerotwin/{f}/drone/d0/{t}" for f in ("city", "city-policy")
+                  for t in ("telemetry", "scan", "cmd", "step")]
+        topics += ["aerotwin/city/map/points", "aerotwin/city/map/mesh/0_0", "aerotwin/city/trainer/metrics",
+                   "aerotwin/health/sim/bogus"]
+        for topic in topics:
+            for payload in bad:
+                s.put(topic, payload)
+        sent_at = time.monotonic()
+        n = len(bad)
+        # each subscriber's topics among those (FIFO topics count every payload; the viewer's LATEST topics at least
+        # the last payload per key: trainer/metrics and health/sim/bogus, which nothing else publishes on)
+        expected = {"sim/d0": n, "processor/local": 2 * n, "processor/policy": 2 * n, "trainer/local": n,
+                    "recon/local": n, "viewer/local": n + 2}
 
-    try:
-        counted = wait_for(all_alive_and_counted, timeout=20, what="fresh heartbeats with rejected counters up")
-    except BaseException:
-        with lock:
-            state = {n: (beats[n][-1]["rejected"] - before[n], round(time.monotonic() - beats[n][-1]["_at"], 1))
-                     for n in SERVICES}
-        raise AssertionError(f"(rejected since, seconds since last heartbeat) per service: {state}")
-    assert proc.poll() is None, "a service died:\n" + "".join(lines[-40:])
-    for n, v in counted.items():
-        assert v >= len(bad), f"{n} counted only {v} of the {len(bad)} malformed payloads on its topics"
+        def counted():
+            with lock:
+                fresh = all(n in beats and beats[n]["_at"] > sent_at + 1.0 for n in expected)
+                got = {n: beats[n]["rejected"] - before.get(n, 0) for n in expected if n in beats}
+            return fresh and all(got.get(name, 0) >= k for name, k in expected.items()) and got
+
+        try:
+            wait_for(counted, timeout=30, what="fresh heartbeats with every subscriber's rejected counter up")
+        except BaseException:
+            with lock:
+                state = {n: (beats[n]["rejected"] - before.get(n, 0), round(time.monotonic() - beats[n]["_at"], 1))
+                         for n in expected if n in beats}
+            raise AssertionError(f"(rejected since, seconds since last heartbeat) per subscriber: {state}; "
+                                 f"expected at least: {expected}")
+        until(page, SHOTS_S[1])
+        assert not died(), died()
+        assert report.points_shown > shown_before, f"the page stopped drawing after the malformed payloads: " \
+                                                   f"{shown_before:,} then {report.points_shown:,} points"
+        png = stable_screenshot(page, str(report.screenshot), settle_s=1.0, timeout=10.0)
+        # force: a page drawing ~0.5 M points in software WebGL is seldom "stable" for Playwright's actionability wait
+        page.get_by_label("Show mesh tiles").click(force=True, timeout=60_000)
+        without = stable_screenshot(page, str(artifacts_dir / "up_live_twin_120s_nomesh.png"), settle_s=1.0,
+                                    timeout=10.0)
+        page.get_by_label("Show mesh tiles").click(force=True, timeout=60_000)
+        assert point_pixels(png) > 500 and changed_pixels(png, without) > 500, \
+            f"points {point_pixels(png)} px, meshes {changed_pixels(png, without)} px in {report.screenshot}"
     s.close()
 
 
@@ -139,20 +215,3 @@ def test_up_exits_nonzero_naming_a_dead_service(stack):
     left = [c for c in children if c.is_running() and c.status() != psutil.STATUS_ZOMBIE]
     assert not left, f"the launcher left services running: {[c.cmdline() for c in left]}"
     s.close()
-
-
-@pytest.mark.parametrize("stack", [2], indirect=True)
-def test_up_serves_a_live_twin_with_points_and_a_mesh_tile(stack, artifacts_dir):
-    """The page `aerotwin up` serves, in Debian's chromium: points and a mesh tile appear, seen in the page's own
-    panel and in its rendered pixels; the screenshot is kept as an artifact."""
-    from viewer_page import check_page
-
-    router, http, proc, lines = stack
-    plain_session(router).close()  # the router is up
-    report = check_page(f"http://127.0.0.1:{http}/", artifacts_dir / "up_live_twin.png", min_points=500,
-                        min_meshes=1, timeout=150)
-    assert proc.poll() is None, "aerotwin up exited:\n" + "".join(lines[-40:])
-    assert not report.bus_unreachable, report.summary()
-    assert report.points_shown >= 500 and report.mesh_tiles >= 1, report.summary()
-    assert report.point_pixels > 500 and report.mesh_pixels > 500, report.summary()
-    assert report.screenshot.exists()
