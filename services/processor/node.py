@@ -29,7 +29,7 @@ def run(cfg: ProcessorConfig) -> int:
         steps: dict[str, object] = {}
         points: dict[str, object] = {}
         served: set[str] = set()
-        claims = FleetClaims(node.session)
+        claims = FleetClaims(node.session, node.instance)
         node.on_close(claims.close)
 
         def owned(fleet: str) -> bool:

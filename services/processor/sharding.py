@@ -8,12 +8,13 @@ Two mechanisms, used together:
   without talking to each other.
 * **Claims** (what makes a mistake harmless): before serving a fleet a processor declares a
   liveliness token ``aerotwin/{fleet}/processor/claim/{rank}`` (rank = claim time in ns, then its
-  session id) and looks at the fleet's tokens. The lowest rank alive serves the fleet; a processor
+  session id and instance name) and looks at the fleet's tokens. The lowest rank alive serves the fleet; a processor
   that finds a lower rank than its own undeclares its token and leaves the fleet alone (one log
   line, counted in the heartbeat's ``fleets_refused``). Two processors started with overlapping
   fleets therefore never both answer one fleet: not its steps, not its map points, not its
   ``map/cloud`` queryable. When the serving processor dies its token vanishes and the next message
-  of that fleet lets a refused processor claim it again (fail-over).
+  of that fleet lets a refused processor claim it again (fail-over). A processor restarted under its
+  own ``--instance`` name (the launcher's supervision) ignores the token its dead predecessor left.
 
 Choosing M: one processor handles the steps of the sims whose CPU time it can match. On the 2-core
 development machine a training step costs the processor ~2–3 ms (decode, Kalman over the block,
@@ -26,6 +27,7 @@ stays short) and never more processors than cores left after the sims and the tr
 from __future__ import annotations
 
 import logging
+import re
 import threading
 import time
 import zlib
@@ -59,21 +61,33 @@ def in_shard(fleet: str, shard: tuple[int, int]) -> bool:
 class FleetClaims:
     """This processor's claims, one liveliness token per fleet it serves."""
 
-    def __init__(self, session: zenoh.Session, settle_s: float = 0.5):
+    def __init__(self, session: zenoh.Session, instance: str = "", settle_s: float = 0.5):
         self.session, self.settle_s = session, settle_s
         self.zid = str(session.zid())
+        self.instance = re.sub(r"[^A-Za-z0-9_.]", "_", instance)  # one key chunk; '-' separates the rank's parts
         self.tokens: dict[str, tuple[str, object]] = {}  # fleet -> (rank, token)
         self.refused: dict[str, float] = {}  # fleet -> when it was last found served by another processor
         self.lock = threading.Lock()
 
+    def _rank(self) -> str:
+        """Claim time in ns, session id, instance name: '{t:020d}-{zid}-{instance}' (one key chunk)."""
+        return f"{time.time_ns():020d}-{self.zid}-{self.instance}"
+
     def _ranks(self, fleet: str) -> list[str]:
+        """The fleet's live claims, lowest first, except a dead predecessor's: a claim of our own instance name
+        from another session (this processor restarted after kill -9; its old token lives until the router's
+        lease on the dead session runs out, ~10 s)."""
         out = []
         for reply in self.session.liveliness().get(keys.processor_claim(fleet, "*"), timeout=2.0):
             if reply.ok is not None:
                 try:
-                    out.append(keys.parse_claim_key(str(reply.ok.key_expr))[1])
+                    rank = keys.parse_claim_key(str(reply.ok.key_expr))[1]
                 except ValueError:
-                    pass
+                    continue
+                _, zid, inst = (rank.split("-", 2) + ["", ""])[:3]
+                if self.instance and inst == self.instance and zid != self.zid:
+                    continue
+                out.append(rank)
         return sorted(out)
 
     def claim(self, fleet: str) -> bool:
@@ -87,7 +101,7 @@ class FleetClaims:
             others = self._ranks(fleet)
             if others:
                 return self._refuse(fleet, others[0])
-            rank = f"{time.time_ns():020d}-{self.zid}"
+            rank = self._rank()
             token = self.session.liveliness().declare_token(keys.processor_claim(fleet, rank))
             time.sleep(self.settle_s)  # a processor claiming at the same moment is heard by now
             ranks = self._ranks(fleet)
