@@ -282,6 +282,90 @@ def test_trajectory_samples_by_distance():
     assert len(seg) == 3 + 2 and np.linalg.norm(seg[:, 1] - seg[:, 0], axis=1).max() < 0.6
 
 
+def test_coverage_of_the_footprint_equals_brute_force_over_its_columns():
+    """Coverage = share of the footprint's 2 m columns holding a point (any height); outside points count nothing.
+    Oracle: a Python set of (floor(x/2), floor(y/2)) over the points inside, against the column count."""
+    tw = _twin(footprint=(-60.0, -60.0, 60.0, 60.0), coverage_cell=2.0)
+    rng = np.random.default_rng(3)
+    seen: set[tuple[int, int]] = set()
+    for k in range(4):
+        p = np.c_[rng.uniform(-80, 80, (3000, 2)), rng.uniform(0, 40, 3000)].astype(np.float32)
+        msg = MapPoints(t=float(k), seq=k, drone="d0", points=p, sensor_origins=p, geo_zero=GEO)
+        if k % 2:
+            tw.add_points("city", msg)  # a bulk load
+        else:
+            tw.add_prepared("city", [tw.prepare_points("city", msg)], now=float(k))  # a live update
+        for x, y, _ in p.astype(np.float64):
+            if -60 <= x < 60 and -60 <= y < 60:
+                seen.add((int(np.floor((x + 60) / 2)), int(np.floor((y + 60) / 2))))
+        assert tw.coverage() == pytest.approx(len(seen) / (60 * 60), abs=1e-12)
+    assert tw.stats()["coverage_permille"] == round(1000 * len(seen) / 3600)
+    assert _twin().coverage() is None  # no footprint, no figure
+
+
+def test_each_drones_rate_counts_its_own_live_points_over_the_window():
+    tw = _twin()
+    for k in range(20):  # d0: 300 points/s in 2 updates/s, d1: 50 points in one update per second, for 10 s
+        t = k * 0.5
+        p = np.full((150, 3), k, np.float32)
+        tw.add_prepared("city", [tw.prepare_points("city", MapPoints(t=t, seq=k, drone="d0", points=p,
+                                                                     sensor_origins=p, geo_zero=GEO))], now=t)
+        if k % 2 == 0:
+            q = np.full((50, 3), k, np.float32)
+            tw.add_prepared("city", [tw.prepare_points("city", MapPoints(t=t, seq=k, drone="d1", points=q,
+                                                                         sensor_origins=q, geo_zero=GEO))], now=t)
+    rates = tw.drone_rates("city", now=10.0)  # the window is the last 10 s: updates at 0.0 ... 9.5
+    assert rates["d0"] == pytest.approx((2.0, 300.0))
+    assert rates["d1"] == pytest.approx((1.0, 50.0))
+    assert tw.drone_rates("city", now=30.0)["d0"] == (0.0, 0.0)  # silent for longer than the window
+
+
+def test_framing_puts_every_corner_of_the_box_inside_the_view():
+    """Oracle: a pinhole camera at eye looking at look_at (z up) with a 75° vertical field of view and a 16:10
+    image; every corner of the box must project inside the image."""
+    from aerotwin.viewer.scene import framing
+
+    for lo, hi in [((-60, -60, 0), (60, 60, 40)), ((0, 0, 0), (5, 3, 1)), ((-200, 10, -5), (-20, 300, 80))]:
+        eye, look = (np.array(v) for v in framing(np.array(lo, float), np.array(hi, float)))
+        fwd = (look - eye) / np.linalg.norm(look - eye)
+        right = np.cross(fwd, [0, 0, 1.0])
+        right /= np.linalg.norm(right)
+        up = np.cross(right, fwd)
+        tan_v = np.tan(np.deg2rad(75) / 2)
+        for c in np.array(np.meshgrid(*zip(lo, hi))).T.reshape(-1, 3):
+            d = c - eye
+            z = d @ fwd
+            assert z > 0, "a corner behind the camera"
+            assert abs(d @ up / z) <= tan_v and abs(d @ right / z) <= 1.6 * tan_v, (lo, hi, c)
+
+
+def test_trajectory_goes_in_pieces_and_only_the_newest_is_resent():
+    from aerotwin.viewer import scene as sc
+
+    page = sc.Page("127.0.0.1", free_port(), 0.25)
+    try:
+        tw = _twin(trajectory_len=10_000)
+        sent: list[str] = []
+        orig = page.server.scene.add_line_segments
+        page.server.scene.add_line_segments = lambda name, *a, **k: (sent.append(name), orig(name, *a, **k))[1]
+        for k in range(3 * sc.TRAJECTORY_PIECE):  # a drone flying 0.5 m per telemetry message
+            tw.add_telemetry("city", "d0", Telemetry(t=float(k), seq=k, position=np.array([0.5 * k, 0.0, 8.0]),
+                                                     attitude=np.zeros(3), velocity=np.zeros(3), geo_zero=GEO), 0.0)
+            page.render(tw, True, "", 0.0, 3.0)
+        track = tw.fleets["city"].tracks["d0"]
+        seg = track.segments()
+        pieces = -(-len(seg) // sc.TRAJECTORY_PIECE)
+        names = [f"/f_city/tr_d0/p{i}" for i in range(pieces)]
+        assert set(n for n in page._nodes if "/tr_" in n) == set(names)
+        for i, name in enumerate(names):  # together the pieces are the whole trajectory
+            np.testing.assert_allclose(page._nodes[name].points,
+                                       seg[i * sc.TRAJECTORY_PIECE:(i + 1) * sc.TRAJECTORY_PIECE], atol=1e-4)
+        # each update re-sent one piece (two where one piece filled up), never the whole history
+        assert len(sent) <= 3 * sc.TRAJECTORY_PIECE + pieces
+    finally:
+        page.close()
+
+
 def test_page_selects_fleets_and_toggles_meshes_on_a_real_viser_server():
     from aerotwin.viewer.scene import ALL_FLEETS, Page
 
