@@ -65,6 +65,8 @@ def fly(lidar: str, noise: str, laps: int, seed: int):
     for f in frames:
         truth = pose_matrix(f.truth_pose[:3], f.truth_pose[3:])
         pos, att = f.measured_position.copy(), f.measured_attitude.copy()
+        if f.telemetry is not None:  # roll and pitch: the AHRS samples since the last scan, averaged (as live_align)
+            att[:2] = f.telemetry.attitude[:, :2].mean(axis=0)
         if drift is not None:
             pos, att[2] = drift.measure(f.truth_pose[:3], f.truth_pose[5])
         out["t"].append(f.t)
@@ -172,6 +174,32 @@ def intel(n_scans: int) -> dict:
             "realtime_factor": (len(tr.scans) / t_ours) / (len(tr.scans) / float(tr.t[-1] - tr.t[0]))}
 
 
+def sessions(n_scans: int, with_today: bool) -> dict:
+    """The Fig. 14 merge on the Intel log: its first ``n_scans`` as two sessions (halves); how well
+    B's map agrees with A's where they overlap (mean distance of B's points to A's local surface)."""
+    from aerotwin.field.align import align_sessions, overlap_agreement
+    from aerotwin.field.importers import read_clf, split_track
+    from aerotwin.field.slam import slam_sessions
+
+    tr = read_clf(DATA, count=n_scans)
+    halves = split_track(tr, tr.t[0] + (tr.t[-1] - tr.t[0]) / 2)
+
+    def world(track):
+        out = []
+        for ts, p in track.scans:
+            k = int(np.clip(np.searchsorted(track.t, ts), 0, len(track.t) - 1))
+            out.append(_transform(p, pose_matrix(track.position[k], track.attitude[k])))
+        return np.concatenate(out)
+
+    res = {"raw": overlap_agreement(world(halves[0]), world(halves[1]))["mean_m"]}
+    ours, _ = slam_sessions(halves, SlamParams(positions_are_gnss=False), carry_correction=True)
+    res["ours"] = overlap_agreement(world(ours[0]), world(ours[1]))["mean_m"]
+    if with_today:
+        today, _ = align_sessions(halves, carry_correction=True)
+        res["today_aligner"] = overlap_agreement(world(today[0]), world(today[1]))["mean_m"]
+    return res
+
+
 def main() -> int:
     ap = argparse.ArgumentParser()
     ap.add_argument("--laps", type=int, default=2)
@@ -179,6 +207,7 @@ def main() -> int:
     ap.add_argument("--intel-scans", type=int, default=13631, help="0: skip the Intel log")
     ap.add_argument("--skip-peer-aligner", action="store_true", help="leave out today's Open3D aligner (slow)")
     ap.add_argument("--presets", default="rplidar-a2,vlp16")
+    ap.add_argument("--session-scans", type=int, default=3000, help="Intel scans split into two sessions; 0: skip")
     args = ap.parse_args()
     logging.basicConfig(level=logging.ERROR)
     rng = np.random.default_rng(args.seed)
@@ -196,7 +225,7 @@ def main() -> int:
                    "raw": score(np.stack(run["prior"]), truth, rel), "ours": score(ours, truth, rel),
                    "kiss_icp": score(kiss, truth, rel), "counters": counters,
                    "scans_per_s": len(truth) / t_ours, "kiss_icp_scans_per_s": len(truth) / t_kiss}
-            if not args.skip_peer_aligner:
+            if not args.skip_peer_aligner and lidar == "rplidar-a2":  # Open3D ICP on 3D sweeps: minutes per run
                 today, t_today = run_today(run, mount)
                 res["today_aligner"] = score(today, truth, rel)
                 res["today_aligner_scans_per_s"] = len(truth) / t_today
@@ -212,6 +241,10 @@ def main() -> int:
         print(f"Intel log, {out['intel']['scans']} scans: sharpness raw {s['raw'] * 100:.2f} cm, ours "
               f"{s['ours'] * 100:.2f} cm, KISS-ICP {s['kiss_icp'] * 100:.2f} cm; ours "
               f"{out['intel']['scans_per_s']:.0f} scans/s", flush=True)
+    if args.session_scans:
+        out["sessions"] = sessions(args.session_scans, not args.skip_peer_aligner)
+        print("Intel log as two sessions, B onto A, overlap disagreement: " +
+              ", ".join(f"{k} {v * 100:.2f} cm" for k, v in out["sessions"].items()), flush=True)
     two_d = [r for k, r in runs.items() if k.startswith("rplidar")]
     sps = min(r["scans_per_s"] for r in two_d) if two_d else float("nan")
     summary = {
@@ -219,8 +252,8 @@ def main() -> int:
         "rel_rot_err_deg": max(r["ours"]["all"]["rot_deg"] for r in runs.values()),
         "raw_rel_trans_err_m": max(r["raw"]["all"]["trans_m"] for r in runs.values()),
         "kiss_icp_rel_trans_err_m": max(r["kiss_icp"]["all"]["trans_m"] for r in runs.values()),
-        "today_aligner_rel_trans_err_m": (max(r["today_aligner"]["all"]["trans_m"] for r in runs.values())
-                                          if not args.skip_peer_aligner else None),
+        "today_aligner_rel_trans_err_m": max((r["today_aligner"]["all"]["trans_m"] for r in runs.values()
+                                              if "today_aligner" in r), default=None),
         "scans_per_s": sps, "realtime_factor": sps / LIDAR_HZ,
         "per_run": {k: {"ours_m": r["ours"]["all"]["trans_m"], "ours_deg": r["ours"]["all"]["rot_deg"],
                         "raw_m": r["raw"]["all"]["trans_m"], "kiss_icp_m": r["kiss_icp"]["all"]["trans_m"],
@@ -230,6 +263,8 @@ def main() -> int:
                         "scans_per_s": r["scans_per_s"], "loops": r["counters"]["loops_closed"]}
                     for k, r in runs.items()},
     }
+    if "sessions" in out:
+        summary["sessions_overlap_m"] = out["sessions"]
     if "intel" in out:
         summary["intel_sharpness_m"] = out["intel"]["sharpness_m"]
         summary["intel_scans_per_s"] = out["intel"]["scans_per_s"]

@@ -93,6 +93,11 @@ class LiveAlignment:
                 return
             T_prior, fix = prior
             vel = np.mean(self._since_scan, axis=0) if self._since_scan else None
+            tilts = [s[2][:2] for s in self._raw if self._scan_t is None or s[0] > self._scan_t]
+            if len(tilts) > 1:  # roll and pitch: the AHRS samples since the last scan, averaged (white noise)
+                pos_, att_ = pose_parts(T_prior)
+                att_[:2] = np.mean(tilts, axis=0)
+                T_prior = pose_matrix(pos_, att_)
             mount = pose_matrix(msg.mount_offset, msg.mount_rpy)
             res = self.slam.add_scan(msg.t, msg.points, T_prior, vel, fix, mount)
             self._since_scan = []

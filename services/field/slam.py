@@ -82,6 +82,8 @@ class SlamParams:
     the u-blox figures of aerotwin.core.noise); no factor for 0 (no fix) or an unknown code."""
     gnss_vertical_factor: float = 1.0
     """vertical σ = factor × horizontal σ (a barometer is at least as good as the fix)."""
+    planar_height_sigma: float = 0.5
+    """σ of a planar (2D) scan's height, taken from the telemetry (the barometer class, m)."""
     ahrs_sigma_deg: float = 2.0
     """σ of the first node's attitude when the positions are GNSS (the AHRS heading class)."""
     loop_radius: float = 5.0
@@ -97,8 +99,9 @@ class SlamParams:
     loop_min_inlier_fraction: float = 0.6
     loop_sigma_t: float = 0.05
     loop_sigma_r_deg: float = 1.0
-    loop_every_kf: int = 2
-    """check for a loop at every n-th keyframe (each check registers two submaps)."""
+    loop_every_kf: int = 4
+    """check for a loop at every n-th keyframe (each check registers two submaps: the costliest step;
+    every 2nd gave the same error in bench/field_slam.py at half the speed)."""
     prior_map_every_kf: int = 2
     prior_map_sigma_t: float = 0.05
     min_points: int = 20
@@ -176,8 +179,9 @@ def _voxel(points: np.ndarray, size: float) -> np.ndarray:
     """One point per cubic cell of side ``size`` (the first in order)."""
     if len(points) == 0:
         return points
-    keys = np.floor(points / size).astype(np.int64)
-    _, idx = np.unique(keys, axis=0, return_index=True)
+    k = np.floor(points / size).astype(np.int64) + (1 << 20)  # cells within ±10^6 · size of the origin
+    key = (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]  # one int64 per cell: a 1-D unique is far cheaper
+    _, idx = np.unique(key, return_index=True)
     return points[np.sort(idx)]
 
 
@@ -235,9 +239,11 @@ class FieldSlam:
         isam_params = gtsam.ISAM2Params()
         isam_params.setRelinearizeThreshold(0.01)
         isam_params.relinearizeSkip = 1
+        self._isam_params = isam_params
         self.isam = gtsam.ISAM2(isam_params)
+        self._factors = gtsam.NonlinearFactorGraph()  # every factor so far: a failed iSAM2 step is redone in batch
         self.counters = dict(scans=0, keyframes=0, no_returns=0, odometry_jumps=0, icp_refused=0, fix_lost=0,
-                             gnss_factors=0, odometry_restarts=0, loops_closed=0, loops_rejected=0, prior_map_matches=0)
+                             gnss_factors=0, odometry_restarts=0, graph_rebuilds=0, loops_closed=0, loops_rejected=0, prior_map_matches=0)
         self._prior_map_points = None if prior_map is None or len(prior_map) == 0 else np.asarray(prior_map, float)
         self._prior_map = None
         self._prior_tree = None
@@ -255,6 +261,7 @@ class FieldSlam:
         # per keyframe
         self.kf_odom: list[np.ndarray] = []  # O_kf
         self.kf_points: list[np.ndarray] = []  # voxelised points of its scans, keyframe frame
+        self._kf_pending: dict[int, list[np.ndarray]] = {}  # scans not yet voxelised into kf_points
         self.kf_travel: list[float] = []
         self.kf_est: list[np.ndarray] = []  # X_kf, refreshed after each update
         self._last_odom: np.ndarray | None = None
@@ -285,6 +292,8 @@ class FieldSlam:
         self._kiss_cfg = cfg
         self._map = VoxelHashMap(self._voxel, self.p.max_range, self.p.max_points_per_voxel)
         self._reg = Registration(max_num_iterations=500, convergence_criterion=1e-4, max_num_threads=1)
+        # submap-to-submap (loops, the prior map): coarse levels only need to get near; cap their work
+        self._reg_loop = Registration(max_num_iterations=30, convergence_criterion=1e-3, max_num_threads=1)
         self._threshold = AdaptiveThreshold(cfg)
         if self._prior_map_points is not None:
             from scipy.spatial import cKDTree
@@ -348,6 +357,8 @@ class FieldSlam:
             pts = pts[(r >= p.min_range) & (r <= p.max_range)]
         if self._map is None:
             self._setup(pts)
+        if len(pts) > 2000:  # KISS-ICP's first step (its frame_downsample), once, before anything keeps the points
+            pts = self._downsample(pts, 0.5)
         prior_full = np.asarray(prior, float)
         # a planar (2D) scan sees x, y and yaw only: it is levelled by the telemetry's roll and pitch
         # (the AHRS, gravity-referenced) and registered as a level pose whose height is the telemetry's
@@ -404,7 +415,7 @@ class FieldSlam:
             self._last_delta = inv(self._last_odom) @ odom
         odom = _ortho(odom)
         if len(pts) >= p.min_points and status in ("icp", "first"):
-            self._map.update(self._downsample(pts, 0.5), _ortho(odom))
+            self._map.update(pts if len(pts) > 2000 else self._downsample(pts, 0.5), _ortho(odom))
         self._travel += step
         self._last_odom, self._last_prior, self._last_t = odom, prior, t
         self._last_fix = int(fix)
@@ -426,7 +437,7 @@ class FieldSlam:
         self.prior.append(prior_full)
         self.tilt.append(tilt)
         if len(pts) and status in ("icp", "first"):
-            self.kf_points[kf] = _voxel(np.concatenate([self.kf_points[kf], _transform(pts, rel)]), self.voxel)
+            self._kf_pending.setdefault(kf, []).append(_transform(pts, rel))
         self._last_world = self.kf_est[kf] @ rel
         return ScanResult(self._last_world @ tilt, status, is_kf, loop)
 
@@ -445,9 +456,13 @@ class FieldSlam:
                                              max_correspondance_distance=3.0 * sigma, kernel=sigma)
 
     # ------------------------------------------------------------ the graph
-    def _noise(self, sigma_t: float, sigma_r_deg: float, robust: bool = False):
+    def _noise(self, sigma_t: float, sigma_r_deg: float, robust: bool = False, scan_plane_only: bool = False):
+        """Diagonal σ in Pose3's tangent order (roll, pitch, yaw, x, y, z in the body frame).
+        ``scan_plane_only``: a planar scan's registration says nothing of height, roll or pitch."""
         g = self._gtsam
         s = np.array([np.radians(sigma_r_deg)] * 3 + [sigma_t] * 3)
+        if scan_plane_only and self._planar:
+            s[[0, 1, 5]] = 1e3
         n = g.noiseModel.Diagonal.Sigmas(s)
         if robust:
             # Cauchy, scaled so a verified match within loop_max_move keeps at least half its weight
@@ -484,6 +499,9 @@ class FieldSlam:
             guess = self.kf_est[-1] @ d
         self._edge_sigma_extra = 0.0
         self._motion, self._motion_ok, self._motion_dist = np.eye(4), True, 0.0
+        if self._planar and k > 0:  # a planar scan's poses stay level at the telemetry's height (nothing else sees it)
+            sig = np.array([np.radians(0.1), np.radians(0.1), 1e3, 1e4, 1e4, p.planar_height_sigma])
+            graph.add(g.PriorFactorPose3(X, g.Pose3(prior), g.noiseModel.Diagonal.Sigmas(sig)))
         if self._use_attitude and k > 0:
             sig = np.array([np.radians(p.ahrs_sigma_deg)] * 3 + [1e4] * 3)
             graph.add(g.PriorFactorPose3(X, g.Pose3(prior), g.noiseModel.Diagonal.Sigmas(sig)))
@@ -502,7 +520,7 @@ class FieldSlam:
         self.kf_est.append(guess.copy())
         self._kf_first_scan = len(self.scan_kf)
         self.counters["keyframes"] += 1
-        self.isam.update(graph, values)
+        self._update(graph, values)
         self.kf_est[-1] = self.isam.calculateEstimatePose3(X).matrix()
         loop = False
         # loops and the prior map use the previous keyframe: its scans are all in
@@ -514,19 +532,56 @@ class FieldSlam:
             self._refresh()
         return loop
 
+    def _update(self, graph, values) -> None:
+        """iSAM2's incremental step; should it throw (a nearly indeterminate system after a bad
+        relinearisation), the whole graph is solved in batch and iSAM2 restarts from that solution."""
+        self._factors.push_back(graph)
+        try:
+            self.isam.update(graph, values)
+        except RuntimeError as e:
+            self._rebuild(e, values)
+
+    def _rebuild(self, err: Exception, new_values=None) -> None:
+        g = self._gtsam
+        self.counters["graph_rebuilds"] += 1
+        log.warning("iSAM2 step failed (%s): solving the graph in batch", str(err).strip().splitlines()[0])
+        init = g.Values()
+        for i, X in enumerate(self.kf_est):
+            init.insert(g.symbol("x", i), g.Pose3(_ortho(X)))
+        if new_values is not None:
+            for key in new_values.keys():
+                if not init.exists(key):
+                    init.insert(key, new_values.atPose3(key))
+        try:
+            result = g.LevenbergMarquardtOptimizer(self._factors, init).optimize()
+        except RuntimeError as e2:  # keep the initial estimate: the graph is still consistent with it
+            log.error("batch solve failed too (%s): keeping the current estimate", str(e2).strip().splitlines()[0])
+            result = init
+        self.isam = g.ISAM2(self._isam_params)
+        self.isam.update(self._factors, result)
+
     def _gnss_sigma(self, fix: int) -> float | None:
         return self.p.gnss_sigma.get(int(fix))
 
     def _refresh(self) -> None:
-        for _ in range(3):
-            self.isam.update()
+        try:
+            for _ in range(3):
+                self.isam.update()
+        except RuntimeError as e:
+            self._rebuild(e)
         est = self.isam.calculateEstimate()
         g = self._gtsam
         for i in range(len(self.kf_est)):
             self.kf_est[i] = est.atPose3(g.symbol("x", i)).matrix()
 
+    def _flush_points(self) -> None:
+        for kf, parts in self._kf_pending.items():
+            self.kf_points[kf] = _voxel(np.concatenate([self.kf_points[kf], *parts]), self.voxel)
+        self._kf_pending = {}
+
     def _submap(self, k: int, half: int, up_to: int | None = None) -> np.ndarray:
         """Points of the keyframes around ``k`` (±``half``, not past ``up_to``) in k's frame, by odometry."""
+        self._flush_points()
         hi = min(len(self.kf_odom) - 1 if up_to is None else up_to, k + half)
         lo = max(0, k - half)
         Oi = inv(self.kf_odom[k])
@@ -541,8 +596,9 @@ class FieldSlam:
 
         out = []
         for size in self._pyramid_sizes():
-            m = VoxelHashMap(size, 1e9, self.p.max_points_per_voxel)
-            m.add_points(points)
+            # a voxel keeps its first points only: spread them by sampling at a third of the level first
+            m = VoxelHashMap(size, 1e9, 27 if size > self.voxel else self.p.max_points_per_voxel)
+            m.add_points(_voxel(points, size / 3.0) if size > self.voxel else points)
             out.append((size, m))
         return out
 
@@ -557,7 +613,8 @@ class FieldSlam:
         """Coarse-to-fine KISS-ICP registration over a map pyramid; (pose, inlier fraction)."""
         T = guess
         for size, target_map in pyramid:
-            T = self._reg.align_points_to_map(points=source, voxel_map=target_map, initial_guess=_ortho(T),
+            src = _voxel(source, size / 3.0) if size > self.voxel else source
+            T = self._reg_loop.align_points_to_map(points=src, voxel_map=target_map, initial_guess=_ortho(T),
                                               max_correspondance_distance=size, kernel=size / 3.0)
         d, _ = target_tree.query(_transform(source, T), distance_upper_bound=self.p.loop_inlier_m)
         return T, float(np.isfinite(d).mean()) if len(d) else 0.0
@@ -591,13 +648,18 @@ class FieldSlam:
         moved = float(np.linalg.norm((inv(guess) @ T)[:3, 3]))
         if frac < p.loop_min_inlier_fraction or moved > p.loop_max_move:
             self.counters["loops_rejected"] += 1
-            log.debug("loop %d → %d rejected: %.0f%% inliers, moved %.2f m", k, i, 100 * frac, moved)
+            if log.isEnabledFor(logging.DEBUG):
+                d0, _ = cKDTree(target).query(_transform(source, guess), distance_upper_bound=p.loop_inlier_m)
+                log.debug("loop %d → %d rejected: %.0f%% inliers (%.0f%% at the guess, %d/%d points, %.1f m apart), "
+                          "moved %.2f m", k, i, 100 * frac, 100 * np.isfinite(d0).mean(), len(source), len(target),
+                          float(np.linalg.norm(guess[:3, 3])), moved)
             return False
         g = self._gtsam
         graph = g.NonlinearFactorGraph()
         graph.add(g.BetweenFactorPose3(g.symbol("x", i), g.symbol("x", k), g.Pose3(T),
-                                       self._noise(p.loop_sigma_t, p.loop_sigma_r_deg, robust=True)))
-        self.isam.update(graph, g.Values())
+                                       self._noise(p.loop_sigma_t, p.loop_sigma_r_deg, robust=True,
+                                                                   scan_plane_only=True)))
+        self._update(graph, g.Values())
         self.counters["loops_closed"] += 1
         log.info("loop closed: keyframe %d onto %d (%.0f%% inliers, moved %.2f m)", k, i, 100 * frac, moved)
         return True
@@ -618,8 +680,9 @@ class FieldSlam:
         g = self._gtsam
         graph = g.NonlinearFactorGraph()
         graph.add(g.PriorFactorPose3(g.symbol("x", k), g.Pose3(T),
-                                     self._noise(p.prior_map_sigma_t, p.loop_sigma_r_deg, robust=True)))
-        self.isam.update(graph, g.Values())
+                                     self._noise(p.prior_map_sigma_t, p.loop_sigma_r_deg, robust=True,
+                                                 scan_plane_only=True)))
+        self._update(graph, g.Values())
         self.counters["prior_map_matches"] += 1
         return True
 
@@ -651,6 +714,7 @@ class FieldSlam:
 
     def map_points(self) -> np.ndarray:
         """The map: every keyframe's points at its current pose, world frame."""
+        self._flush_points()
         parts = [_transform(pts, X) for pts, X in zip(self.kf_points, self.kf_est) if len(pts)]
         return np.concatenate(parts) if parts else np.empty((0, 3))
 
@@ -701,3 +765,28 @@ def slam_track(track, params: SlamParams | None = None, prior_map: np.ndarray | 
              slam.counters["scans"], slam.counters["keyframes"], slam.counters["loops_closed"],
              slam.counters["icp_refused"], slam.counters["no_returns"], slam.counters["odometry_jumps"])
     return replace(track, position=pos, attitude=att, velocity=vel), report
+
+
+def slam_sessions(tracks, params: SlamParams | None = None, carry_correction: bool = False):
+    """Separate sessions over one site, in flight order (the paper's Fig. 14 merge): each runs the
+    SLAM with the map of those before it as its prior map, so it lands on them. ``carry_correction``:
+    a session's telemetry is first moved by the previous session's final correction — right for
+    parts of one recording, whose poses share one drifting odometry frame; independent GNSS flights
+    leave it off. Returns (corrected tracks, reports)."""
+    from dataclasses import replace
+
+    out, reports, prior, C = [], [], None, np.eye(4)
+    for tr in tracks:
+        if carry_correction and not np.allclose(C, np.eye(4)):
+            moved = [C @ pose_matrix(p, a) for p, a in zip(tr.position, tr.attitude)]
+            pos = np.stack([T[:3, 3] for T in moved])
+            att = rpy_from_rotation(np.stack([T[:3, :3] for T in moved]))
+            att[:, 2] = np.unwrap(att[:, 2])
+            tr = replace(tr, position=pos, attitude=att, velocity=tr.velocity @ C[:3, :3].T)
+        a, rep = slam_track(tr, params, prior_map=prior)
+        out.append(a)
+        reports.append(rep)
+        if len(rep["t"]):
+            C = rep["slam"].correction() @ C
+        prior = rep["map"] if prior is None else np.concatenate([prior, rep["map"]])
+    return out, reports
