@@ -1,19 +1,20 @@
 """Viewer benchmark: how fast new points reach a browser, and what the viewer holds with 5 M points.
 
-1. Latency at the vlp16 rate (10 scans/s, 16 channels × 1800 azimuths = 28,800 returns): the bench publishes
-   telemetry (200 Hz) and scans on a real zenoh router; a real processor turns them into map points; the
-   viewer (a subprocess, as in `aerotwin up`) sends them to Debian's chromium (Playwright). A WebSocket hook
-   in the page stamps every batch of decoded messages as it reaches the page's main thread (viser decodes in a
-   Web Worker) and counts its points; scan k's latency is the time from its publication until 90 % of the
-   points the processor accepted from it have arrived (merged re-sends of older points are not counted twice:
-   a publication's batch ends where the next publication starts). If the processor
-   cannot run, the same is measured from map-points publication (and said so in `latency_path`).
-   Peer, same browser, same rate: a bare viser server in this process adding each scan's points itself
-   (no bus, no tiling) — viser's own floor.
-2. Memory: 5 M points published as map points; the viewer's RSS (psutil) once it holds them all, against a
+1. scan → browser, the path users run: a real `aerotwin sim` (free-running at the VLP-16's 10 Hz, vlp16 preset,
+   8 m altitude, 0.5 m per step = 5 m/s, flying a square the bench commands over the default city), the real
+   `aerotwin processor` (C_range 40 m and a map store, as `aerotwin up` maps the twin), the viewer (a subprocess)
+   and Debian's chromium (Playwright). A hook in the page stamps every batch of decoded messages as it reaches the
+   page's main thread (viser decodes in a Web Worker) and counts the points of the viewer's fresh nodes (re-sends
+   into tiles are not counted). A scan's latency is from its arrival at the bench (a subscriber beside the
+   processor's, ≈ its publication) until 90 % of the points the processor accepted from it are in the page.
+2. map points → browser: the map-points messages of run 1, re-published at their recorded times to a fresh
+   viewer; the latency from each publication.
+   Peer, same browser, same messages at the same times: a bare viser server in this process adding each
+   message's points as one node (no bus, no tiles) — viser's own floor.
+3. Memory: 5 M points published as map points; the viewer's RSS (psutil) once it holds them all, against a
    peer that keeps them in one viser point cloud (what a naive viewer does).
 
-    .venv/bin/python bench/viewer.py [--scans 100] [--points 5000000]
+    .venv/bin/python bench/viewer.py [--seconds 20] [--points 5000000]
 
 Last line of stdout: one JSON object of figures.
 """
@@ -34,15 +35,15 @@ REPO = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "tests"))
 
-from aerotwin.bus_schema import Health, MapPoints, Scan, Telemetry, keys  # noqa: E402
+from aerotwin.bus_schema import Health, MapPoints, Scan, keys  # noqa: E402
 from aerotwin.common.bus import zenoh_config  # noqa: E402
 
 GEO = (35.0456, -85.3097, 210.0)
 VLP16_HZ = 10.0
-VLP16_POINTS = 16 * 1800
 
 PAGE_HOOK = """
 window.__frames = [];
+window.__count = null;  // a RegExp on node names: only those nodes' points are counted (null: every node)
 (() => {
   // viser's client runs its WebSocket in a Web Worker that posts each decoded batch of messages to the page;
   // stamp every batch as it reaches the page and count the points in its point-cloud messages.
@@ -55,6 +56,7 @@ window.__frames = [];
       let n = 0;
       for (const m of d.messages) {
         const p = m && m.props && m.props.points;
+        if (window.__count && !(m.name && window.__count.test(m.name))) continue;
         if (p && p.length !== undefined) n += p.length / 3;
       }
       if (n > 0) window.__frames.push([performance.timeOrigin + performance.now(), n]);
@@ -73,14 +75,6 @@ def free_port() -> int:
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
-
-
-def vlp16_scan(rng: np.random.Generator) -> np.ndarray:
-    """28,800 returns of a 16-channel, ±15°, 0.2° LiDAR in a random 5–80 m scene (sensor frame)."""
-    el = np.deg2rad(np.repeat(np.linspace(-15, 15, 16), 1800))
-    az = np.deg2rad(np.tile(np.arange(1800) * 0.2, 16))
-    r = rng.uniform(5.0, 80.0, el.size)
-    return np.c_[r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az), r * np.sin(el)].astype(np.float32)
 
 
 def latencies(sent: list[tuple[float, int]], frames: list[tuple[float, int]]) -> list[float]:
@@ -111,12 +105,14 @@ class Browser:
         self.pw = sync_playwright().start()
         self.browser = self.pw.chromium.launch(executable_path=CHROMIUM, args=CHROMIUM_ARGS)
 
-    def open(self, url: str):
+    def open(self, url: str, count: str | None = None):
         page = self.browser.new_page(viewport={"width": 1000, "height": 700})
         page.add_init_script(PAGE_HOOK)
         page.goto(url)
         page.wait_for_selector("canvas", timeout=60000)
         time.sleep(2.0)
+        if count:
+            page.evaluate(f"window.__count = new RegExp({json.dumps(count)})")
         page.evaluate("window.__frames.splice(0)")
         return page
 
@@ -161,102 +157,125 @@ def drain(page, quiet_s: float = 3.0, max_s: float = 40.0) -> list:
     return frames
 
 
-def bench_latency(session, endpoint: str, browser: Browser, n_scans: int, with_processor: bool) -> dict:
+FRESH_NODES = "/t_inbox/"  # the viewer's nodes of new points (tiles get the same points again later)
+
+
+def run(argv: list[str]) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-m", *argv], cwd=REPO, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.DEVNULL)
+
+
+def bench_scan_path(session, endpoint: str, browser: Browser, seconds: float, store: str) -> dict:
+    """Run 1: the real sim → the real processor → the viewer → the page. Returns the latencies and the
+    map-points messages (with their arrival times) for run 2."""
     import zenoh
 
+    from aerotwin.bus_schema import Cmd
+
     fleet = "benchlat"
+    bus = ["--mode", "client", "--connect", endpoint, "--no-multicast-scouting", "--log-level", "WARNING"]
     port = free_port()
     viewer = start_viewer(endpoint, fleet, port, 5_000_000)
-    proc = None
-    if with_processor:
-        proc = subprocess.Popen([sys.executable, "-m", "aerotwin.processor", "--mode", "client", "--connect",
-                                 endpoint, "--no-multicast-scouting", "--fleet", fleet, "--store", "",
-                                 "--c-range", "100", "--instance", "bench", "--log-level", "WARNING"],
-                                cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = run(["aerotwin.processor", *bus, "--fleet", fleet, "--store", store, "--c-range", "40",
+                "--instance", "bench"])
+    sim = None
     try:
         assert wait_heartbeat(session, "viewer", "bench", lambda h: "bus_ok" in h.values, 60), "viewer did not start"
-        time.sleep(0.5)  # subscriptions declared: let them reach the router
-        if proc is not None and wait_heartbeat(session, "processor", "bench", lambda h: True, 60) is None:
-            print("processor did not start: measuring from map-points publication instead")
-            proc.terminate()
-            proc = None
-        page = browser.open(f"http://127.0.0.1:{port}/")
-        rng = np.random.default_rng(0)
-        accepted: dict[float, int] = {}
-        sub = session.declare_subscriber(keys.map_points(fleet),
-                                         lambda s: accepted.__setitem__(*(lambda m: (m.t, len(m.points)))(
-                                             MapPoints.decode(s.payload.to_bytes()))))
-        stop = threading.Event()
-        pos = np.array([0.0, 0.0, 40.0])
+        assert wait_heartbeat(session, "processor", "bench", lambda h: True, 60), "processor did not start"
+        page = browser.open(f"http://127.0.0.1:{port}/", count=FRESH_NODES)
+        scans: dict[float, float] = {}  # scan t -> wall time it arrived here
+        points: list[tuple[float, float, int, bytes]] = []  # (arrival, scan t, accepted points, payload)
 
-        def telemetry():
-            pub = session.declare_publisher(keys.telemetry(fleet, "d0"))
-            k = 0
-            while not stop.is_set():
-                pub.put(Telemetry(t=time.time(), seq=k, position=pos.copy(), attitude=np.zeros(3),
-                                  velocity=np.array([2.0, 0, 0]), geo_zero=GEO).encode())
-                k += 1
-                stop.wait(0.005)
+        def on_scan(smp):
+            scans.setdefault(Scan.decode(smp.payload.to_bytes()).t, time.time())
 
-        sent: list[tuple[float, int]] = []
-        if proc is not None:
-            threading.Thread(target=telemetry, daemon=True).start()
-            time.sleep(1.0)
-            scan_pub = session.declare_publisher(keys.scan(fleet, "d0"),
-                                                 congestion_control=zenoh.CongestionControl.BLOCK)
-        pts_pub = session.declare_publisher(keys.map_points(fleet), congestion_control=zenoh.CongestionControl.BLOCK)
-        t_scans = []
-        next_t = time.monotonic()
-        for k in range(n_scans):
-            pos[0] += 2.0 / VLP16_HZ
-            pts = vlp16_scan(rng)
-            t = time.time()
-            if proc is not None:
-                scan_pub.put(Scan(t=t, seq=k, points=pts, step=k).encode())
-            else:
-                world = pts + pos.astype(np.float32)
-                pts_pub.put(MapPoints(t=t, seq=k, drone="d0", points=world, sensor_origins=world * 0 + pos.astype(
-                    np.float32), geo_zero=GEO).encode())
-                sent.append((t, len(world)))
-            t_scans.append(t)
-            next_t += 1.0 / VLP16_HZ
-            time.sleep(max(0.0, next_t - time.monotonic()))
+        def on_points(smp):
+            b = smp.payload.to_bytes()
+            m = MapPoints.decode(b)
+            points.append((time.time(), m.t, len(m.points), b))
+
+        subs = [session.declare_subscriber(keys.scan(fleet, "d0"), on_scan),
+                session.declare_subscriber(keys.map_points(fleet), on_points)]
+        time.sleep(0.5)
+        sim = run(["aerotwin.sim", *bus, "--fleet", fleet, "--drone", "d0", "--instance", "bench", "--run", "free",
+                   "--rate", str(VLP16_HZ), "--lidar", "vlp16", "--c-step", "0.5", "--altitude-lock",
+                   "--start-altitude", "8,8", "--seed", "3"])
+        cmd = session.declare_publisher(keys.cmd(fleet, "d0"))
+        t_end, k = time.monotonic() + 60.0, 0  # the sim's start (pybullet, the city) within 60 s, then the flight
+        while time.monotonic() < t_end:
+            if scans and t_end - time.monotonic() > seconds + 1.0:
+                t_end = time.monotonic() + seconds
+            leg = int(time.monotonic() / 4.0) % 4  # a square: 4 s (20 m) east, north, west, south
+            cmd.put(Cmd(t=time.time(), seq=k, action=(0, 2, 1, 3)[leg]).encode())
+            k += 1
+            time.sleep(0.05)
+        sim.terminate()
+        sim.wait(15)
         frames = drain(page)
-        stop.set()
         page.close()
-        sub.undeclare()
-        if proc is not None:
-            sent = [(t, accepted.get(t, 0)) for t in t_scans]
-            if sum(n for _, n in sent) == 0:
-                print("the processor published no map points for the scans (timestamps did not match?)")
-        lat = latencies(sent, frames)
-        return {"latency_ms": lat, "path": "scan→processor→viewer→browser" if proc is not None
-                else "map points→viewer→browser", "points_per_message": float(np.mean([n for _, n in sent]))}
+        for sub in subs:
+            sub.undeclare()
+        accepted: dict[float, int] = {}
+        for _, t, n, _ in points:
+            accepted[t] = accepted.get(t, 0) + n
+        sent = [(t_arr, accepted.get(t, 0)) for t, t_arr in sorted(scans.items(), key=lambda kv: kv[1])]
+        return {"latency_ms": latencies(sent, frames), "scans": len(scans), "points": points,
+                "accepted_points": sum(accepted.values())}
     finally:
-        for p in (proc, viewer):
-            if p is not None:
+        for p in (sim, proc, viewer):
+            if p is not None and p.poll() is None:
                 p.terminate()
                 p.wait(15)
 
 
-def bench_peer_latency(browser: Browser, n_scans: int) -> list[float]:
-    """A bare viser server: each scan's points added as one node, straight from this process."""
+def replay(points: list, put) -> list[tuple[float, int]]:
+    """Publish the recorded map-points messages at their recorded relative times; (publication, points)."""
+    sent = []
+    t0, w0 = points[0][0], time.monotonic()
+    for t_arr, _, n, payload in points:
+        time.sleep(max(0.0, w0 + (t_arr - t0) - time.monotonic()))
+        sent.append((time.time(), n))
+        put(payload)
+    return sent
+
+
+def bench_points_path(session, endpoint: str, browser: Browser, points: list) -> list[float]:
+    """Run 2: run 1's map points straight to a fresh viewer."""
+    import zenoh
+
+    fleet = "benchpts"
+    port = free_port()
+    viewer = start_viewer(endpoint, fleet, port, 5_000_000)
+    try:
+        assert wait_heartbeat(session, "viewer", "bench", lambda h: "bus_ok" in h.values, 60), "viewer did not start"
+        time.sleep(0.5)
+        page = browser.open(f"http://127.0.0.1:{port}/", count=FRESH_NODES)
+        pub = session.declare_publisher(keys.map_points(fleet), congestion_control=zenoh.CongestionControl.BLOCK)
+        sent = replay(points, pub.put)
+        frames = drain(page)
+        page.close()
+        return latencies(sent, frames)
+    finally:
+        viewer.terminate()
+        viewer.wait(15)
+
+
+def bench_peer_latency(browser: Browser, points: list) -> list[float]:
+    """The peer: a bare viser server adding each recorded message's points as one node, from this process."""
     import viser
 
     port = free_port()
     server = viser.ViserServer(host="127.0.0.1", port=port, verbose=False)
     page = browser.open(f"http://127.0.0.1:{port}/")
-    rng = np.random.default_rng(0)
-    sent = []
-    next_t = time.monotonic()
-    for k in range(n_scans):
-        pts = vlp16_scan(rng) + np.float32([k * 0.2, 0, 40])
-        t = time.time()
-        server.scene.add_point_cloud(f"/scan{k}", pts, np.full((len(pts), 3), 128, np.uint8), point_size=0.25,
-                                     precision="float16")
-        sent.append((t, len(pts)))
-        next_t += 1.0 / VLP16_HZ
-        time.sleep(max(0.0, next_t - time.monotonic()))
+    k = [0]
+
+    def put(payload: bytes) -> None:
+        pts = MapPoints.decode(payload).points
+        server.scene.add_point_cloud(f"/m{k[0]}", pts, np.full((len(pts), 3), 128, np.uint8), point_size=0.25,
+                                     precision="float32", point_shape="square", point_shading="flat")
+        k[0] += 1
+
+    sent = replay(points, put)
     frames = drain(page)
     page.close()
     server.stop()
@@ -318,10 +337,11 @@ def bench_peer_memory(n_points: int) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import tempfile
+
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--scans", type=int, default=100, help="scans in the latency run (10 s at 10 Hz)")
+    ap.add_argument("--seconds", type=float, default=20.0, help="seconds of flight in the latency runs (10 Hz scans)")
     ap.add_argument("--points", type=int, default=5_000_000, help="points for the memory figure")
-    ap.add_argument("--no-processor", action="store_true", help="measure from map-points publication only")
     a = ap.parse_args(argv)
 
     import zenoh
@@ -331,9 +351,11 @@ def main(argv: list[str] | None = None) -> int:
     session = zenoh.open(zenoh_config("client", connect=[endpoint], no_multicast_scouting=True))
     browser = Browser()
     try:
-        lat = bench_latency(session, endpoint, browser, a.scans, not a.no_processor)
-        direct = bench_latency(session, endpoint, browser, a.scans, False) if not a.no_processor else lat
-        peer = bench_peer_latency(browser, a.scans)
+        with tempfile.TemporaryDirectory() as store:
+            scan = bench_scan_path(session, endpoint, browser, a.seconds, store)
+        assert scan["points"], "the processor published no map points"
+        direct = bench_points_path(session, endpoint, browser, scan["points"])
+        peer = bench_peer_latency(browser, scan["points"])
     finally:
         browser.close()
     try:
@@ -347,24 +369,24 @@ def main(argv: list[str] | None = None) -> int:
         return round(float(np.percentile(v, q)), 1) if len(v) else None
 
     figures = {
-        "latency_p50_ms": pct(lat["latency_ms"], 50), "latency_p95_ms": pct(lat["latency_ms"], 95),
-        "latency_path": lat["path"], "latency_samples": len(lat["latency_ms"]),
-        "points_per_message": round(lat["points_per_message"], 1),
-        "viewer_only_latency_p50_ms": pct(direct["latency_ms"], 50),
-        "viewer_only_latency_p95_ms": pct(direct["latency_ms"], 95),
-        "peer_viser_direct_latency_p50_ms": pct(peer, 50), "peer_viser_direct_latency_p95_ms": pct(peer, 95),
+        "scan_to_browser_p50_ms": pct(scan["latency_ms"], 50), "scan_to_browser_p95_ms": pct(scan["latency_ms"], 95),
+        "scan_samples": len(scan["latency_ms"]), "scans": scan["scans"],
+        "map_points_messages": len(scan["points"]), "accepted_points": scan["accepted_points"],
+        "points_to_browser_p50_ms": pct(direct, 50), "points_to_browser_p95_ms": pct(direct, 95),
+        "points_samples": len(direct),
+        "bare_viser_p50_ms": pct(peer, 50), "bare_viser_p95_ms": pct(peer, 95), "bare_viser_samples": len(peer),
         "viewer_rss_mb_5m": round(mem["viewer_rss_mb"], 1), "viewer_rss_idle_mb": round(mem["viewer_rss_idle_mb"], 1),
         "peer_naive_viser_rss_mb_5m": round(peer_mem, 1),
         "rss_ratio_vs_naive_viser": round(mem["viewer_rss_mb"] / peer_mem, 3),
         "points_received_5m": mem["points_received"], "points_shown_5m": mem["points_shown"],
         "tiles_5m": mem["tiles"], "ingest_5m_s": round(mem["ingest_s"], 2), "vlp16_hz": VLP16_HZ,
     }
-    print(f"latency ({figures['latency_path']}, {figures['latency_samples']} scans at {VLP16_HZ:.0f} Hz, "
-          f"{figures['points_per_message']:.0f} points each): p50 {figures['latency_p50_ms']} ms, "
-          f"p95 {figures['latency_p95_ms']} ms")
-    print(f"viewer only (map points → browser): p50 {figures['viewer_only_latency_p50_ms']} ms, "
-          f"p95 {figures['viewer_only_latency_p95_ms']} ms; peer bare viser: p50 "
-          f"{figures['peer_viser_direct_latency_p50_ms']} ms, p95 {figures['peer_viser_direct_latency_p95_ms']} ms")
+    print(f"scan → sim/processor/viewer → browser ({figures['scan_samples']} of {figures['scans']} vlp16 scans at "
+          f"{VLP16_HZ:.0f} Hz, {figures['accepted_points']:,} points accepted): p50 "
+          f"{figures['scan_to_browser_p50_ms']} ms, p95 {figures['scan_to_browser_p95_ms']} ms")
+    print(f"map points → viewer → browser: p50 {figures['points_to_browser_p50_ms']} ms, p95 "
+          f"{figures['points_to_browser_p95_ms']} ms; peer bare viser, same messages: p50 "
+          f"{figures['bare_viser_p50_ms']} ms, p95 {figures['bare_viser_p95_ms']} ms")
     print(f"memory with {a.points:,} points: viewer {figures['viewer_rss_mb_5m']} MB "
           f"({figures['points_shown_5m']:,} shown in {figures['tiles_5m']} tiles, ingested in "
           f"{figures['ingest_5m_s']} s) vs naive viser {figures['peer_naive_viser_rss_mb_5m']} MB")
