@@ -145,6 +145,7 @@ def test_up_serves_a_live_twin_and_survives_malformed_input(stack, artifacts_dir
         assert when.get("points", 1e9) <= POINTS_BY_S, \
             f"'Points shown' below {POINTS_MIN:,} {POINTS_BY_S:.0f} s after aerotwin up: {trace}"
         assert point_pixels(png30) > 500, "the 30 s screenshot shows no points"
+        print(f"first mesh tile at {when['mesh']:.0f} s, {POINTS_MIN:,} points at {when['points']:.0f} s; {trace}")
 
         # Malformed payloads on every drone topic of both fleets (the twin's and the policy's) and on every topic
         # the viewer reads; each subscriber counts them, and the page keeps drawing.
@@ -206,7 +207,7 @@ def test_up_exits_nonzero_naming_a_dead_service(stack):
     s.declare_subscriber("aerotwin/health/**", lambda smp: seen.add(msgpack.unpackb(smp.payload.to_bytes())["service"]))
     wait_for(lambda: "processor" in seen or proc.poll() is not None, timeout=30, what="the processor's heartbeat")
     children = psutil.Process(proc.pid).children()
-    victims = [c for c in children if "aerotwin.processor" in " ".join(c.cmdline())]
+    victims = [c for c in children if "aerotwin.processor" in c.cmdline() and "local" in c.cmdline()]  # not policy
     assert len(victims) == 1
     victims[0].kill()
     assert proc.wait(30) != 0
