@@ -364,3 +364,40 @@ def test_replay_align_streams_a_sharper_map_on_a_real_bus(zenoh_router, tmp_path
         raw.append(_transform(p, pose_matrix(tr.position[k], tr.attitude[k])))
     s_raw, s_al = sharpness(raw)["mean_m"], sharpness(aligned)["mean_m"]
     assert s_al < 0.9 * s_raw, (s_raw, s_al)
+
+
+def test_field_node_align_live_on_a_real_bus(zenoh_router):
+    """``aerotwin field --emulate --emulate-faults --align``: the node's scans go through the SLAM as
+    they are read; telemetry still arrives in order and decodable, and the heartbeat counts the
+    scans the SLAM placed."""
+    import threading
+
+    from conftest import bus_argv, client_session, wait_for
+    from aerotwin.bus_schema import Health, Scan, Telemetry, keys
+    from aerotwin.field.config import FieldConfig
+    from aerotwin.field.node import run
+
+    cfg = FieldConfig.from_args(bus_argv(zenoh_router) + ["--emulate", "--emulate-faults", "--align", "--fleet", "fa",
+                                                          "--drone", "d2"])
+    got = {"tel": [], "scan": [], "health": []}
+    with client_session(zenoh_router) as s:
+        subs = [s.declare_subscriber(keys.telemetry("fa", "d2"), lambda x: got["tel"].append(Telemetry.decode(x.payload.to_bytes()))),
+                s.declare_subscriber(keys.scan("fa", "d2"), lambda x: got["scan"].append(Scan.decode(x.payload.to_bytes()))),
+                s.declare_subscriber(keys.health("field", "*"), lambda x: got["health"].append(Health.decode(x.payload.to_bytes())))]
+        stop = threading.Event()
+        th = threading.Thread(target=run, args=(cfg,), kwargs={"stop": stop}, daemon=True)
+        th.start()
+        try:
+            wait_for(lambda: len(got["scan"]) >= 15 and got["health"]
+                     and got["health"][-1].values.get("slam/scans", 0) >= 10, timeout=40,
+                     what="15 aligned scans and a heartbeat counting them")
+        finally:
+            stop.set()
+            th.join(timeout=10)
+        for sub in subs:
+            sub.undeclare()
+    times = np.concatenate([m.times for m in got["tel"]])
+    assert len(times) > 20 and np.all(np.diff(times) > 0)
+    scan_t = {round(sc.t, 6) for sc in got["scan"]}
+    assert len(scan_t & {round(float(t), 6) for t in times}) >= 10, "no telemetry sample at the scans' times"
+    assert np.isfinite(np.concatenate([m.position for m in got["tel"]])).all()
