@@ -103,7 +103,7 @@ services:
   sim-d0-secure: &sim-secure
     <<: *secure
     image: aerotwin-sim:0.1.0
-    command: ["sim", "--run", "lockstep", "--altitude-lock"]
+    command: ["sim", "--run", "lockstep"]
     environment: {AEROTWIN_CONNECT: "tls/router-secure:7447", AEROTWIN_CERTS: /certs, AEROTWIN_IDENTITY: drone-d0,
                   AEROTWIN_DRONE: d0, AEROTWIN_INSTANCE: d0, AEROTWIN_FLEET: city, AEROTWIN_CITY_SEED: "7"}
     secrets: [{source: ca, target: /certs/ca.pem}, {source: drone-d0-cert, target: /certs/drone-d0.pem},

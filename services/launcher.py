@@ -118,8 +118,9 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    help="start altitudes of the drones, m (held with --altitude-lock); within the policy's 4-25 m")
     p.add_argument("--episode-steps", type=int, default=150,
                    help="steps per episode, as the policy was trained; each new episode starts somewhere else")
-    p.add_argument("--altitude-lock", action=argparse.BooleanOptionalAction, default=True,
-                   help="sims hold their altitude (five actions), as the committed policy was trained")
+    p.add_argument("--altitude-lock", action=argparse.BooleanOptionalAction, default=False,
+                   help="sims hold their altitude (five actions; for checkpoints/dqn_lock.pt); the committed "
+                        "policy flies the paper's seven actions")
     p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), help="DQN policy the drones fly (after a --train "
                    "run: STATE_DIR/train/policy.pt, the newest)")
     p.add_argument("--train", action="store_true", help="train instead of deploying: --drones lock-step sims, each in "

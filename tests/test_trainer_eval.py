@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 
-from aerotwin.bus_schema import Step
+from aerotwin.bus_schema import Cmd, Step
 from support import register_toy_env
 from aerotwin.trainer.baselines import FREE, OCCUPIED, UNKNOWN, OccupancyGrid
 from aerotwin.trainer.evaluate import ci95, coverage, main as eval_main, mesh_samples
@@ -71,20 +71,39 @@ def test_altitude_lock_actions_map_to_bus_ids():
 
 
 def test_bus_observation_equals_the_envs_own():
+    """A Step built from the env's own outputs, plus the accepted points as map/points carries them,
+    gives the trainer the env's observation exactly: maps, explorer state, top-down view and mask."""
     gym = pytest.importorskip("gymnasium")
     pytest.importorskip("pybullet")
     import aerotwin.sim  # noqa: F401
+    from aerotwin.trainer.streams import StreamTracker
 
     env = gym.make("aerotwin/DroneLidar-v0", city_seed=3)
+    u = env.unwrapped
+    n, m = u.params.n, u.params.m
+    bounds = tuple(u.sim.city.bounds)
+    tracker = StreamTracker(("f",), observation="explorer", bounds=bounds, n_actions=7)
     obs, info = env.reset(seed=4)
-    for a in (0, 2, 4, 6):
+    seen = 0
+
+    def bus_step(k, obs, info, r=0.0, done=False):
+        nonlocal seen
+        pts, origins = u.map_points(), u.core.map.origins
+        tracker.add_points("f", "d0", pts[seen:], 1, origins[seen:])  # what map/points publishes for this scan
+        seen = len(pts)
+        step = Step(t=0.0, seq=k, episode=1, step=k, density=obs["density"].reshape(n, m),
+                    closeness=obs["closeness"].reshape(n, m), position=u.sim.last_frame.measured_position,
+                    collision=info["collision"], reward=r, new_points=info["new_points"], done=done)
+        return tracker.accept("f", "d0", step, 0.0, bounds).obs
+
+    got = bus_step(0, obs, info)
+    for k, a in enumerate((0, 2, 4, 6, 3), start=1):
+        for key in ("density", "closeness", "state", "topdown"):
+            np.testing.assert_array_equal(got[key], obs[key], err_msg=key)
+        np.testing.assert_array_equal(got["mask"], info["action_mask"])
+        tracker.sent(("f", "d0"), Cmd(t=0.0, seq=k, action=a, step=k), 0.0)
         obs, r, term, trunc, info = env.step(a)
-        step = Step(t=0.0, seq=0, episode=1, step=1, density=obs["density"], closeness=obs["closeness"],
-                    position=info["position"], collision=info["collision"], reward=r, new_points=info["new_points"],
-                    done=term or trunc)
-        got = step_to_obs(step, env.unwrapped.sim.city.bounds)  # noise 'ideal': measured = true position
-        np.testing.assert_allclose(got["state"], obs["state"], atol=1e-6)
-        assert np.array_equal(got["density"], obs["density"])
+        got = bus_step(k, obs, info, r, term or trunc)
     env.close()
 
 
@@ -107,7 +126,9 @@ def test_eval_cli_prints_json_last(tmp_path, capsys):
         assert r["ci95"][0] <= r["mean_reward"] <= r["ci95"][1] and r["episodes"] == 6
 
 
-def test_committed_checkpoint_loads_small_and_acts():
+@pytest.mark.parametrize("name", ["dqn.pt", "dqn_lock.pt"])
+def test_committed_checkpoints_load_small_and_act(name):
+    """The default checkpoint (seven actions, the explorer observation) and the named 5-action one."""
     from pathlib import Path
 
     import torch
@@ -115,16 +136,23 @@ def test_committed_checkpoint_loads_small_and_acts():
     from conftest import REPO
     from aerotwin.trainer.policy import DQNPolicy
 
-    path = Path(REPO) / "services/trainer/checkpoints/dqn.pt"
+    path = Path(REPO) / "services/trainer/checkpoints" / name
     assert path.stat().st_size <= 5e6
     obj = torch.load(path, weights_only=True)  # plain tensors and numbers: no code runs on load
-    meta = obj["meta"]
-    assert len(meta["area_bounds"]) == 6 and meta["n_actions"] in (5, 7) and meta["global_step"] > 0
+    meta, spec = obj["meta"], obj["net_spec"]
+    assert len(meta["area_bounds"]) == 6 and meta["global_step"] > 0
+    assert meta["n_actions"] == (7 if name == "dqn.pt" else 5)
     pol = DQNPolicy.load(path, epsilon=0.0)
     n, m = meta["map_shape"]
-    obs = {"density": np.zeros((n, m), np.float32), "closeness": np.ones((n, m), np.float32),
-           "state": np.zeros(4, np.float32)}
+    obs = {"density": np.zeros(n * m, np.float32), "closeness": np.ones(n * m, np.float32),
+           "state": np.zeros(spec["state_dim"], np.float32)}
+    if spec.get("topdown_shape"):
+        obs["topdown"] = np.zeros(spec["topdown_shape"], np.uint8)
     assert 0 <= pol.act(obs) < meta["n_actions"]
+    if pol.masked:  # a mask that allows only hover gets hover
+        only_hover = np.zeros(meta["n_actions"], bool)
+        only_hover[-1] = True
+        assert pol.act(dict(obs, mask=only_hover)) == meta["n_actions"] - 1
 
 
 def test_help_is_fast_to_import():
