@@ -37,7 +37,6 @@ sys.path.insert(0, str(REPO))
 
 import numpy as np  # noqa: E402
 
-from aerotwin.core.frames import rotation_zyx  # noqa: E402
 from aerotwin.core.noise import OdometryDrift, profile  # noqa: E402
 from aerotwin.field.slam import (FieldSlam, SlamParams, _transform, pose_matrix,  # noqa: E402
                                  relative_pose_error)

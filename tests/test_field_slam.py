@@ -13,7 +13,6 @@ corridor with known walls, driven along a known path.
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from conftest import need_data
 from aerotwin.core.params import ExplorationParams
