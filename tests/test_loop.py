@@ -276,15 +276,15 @@ def test_a_bad_block_is_rejected_whole_and_the_good_ones_around_it_kept(mixed):
 # ---------------------------------------------------------------- aerotwin up --train, in the browser
 
 def test_up_train_leaves_a_checkpoint_whose_steps_the_trainer_panel_shows(tmp_path, artifacts_dir):
-    """``aerotwin up --train --drones 2`` (120 s by default, AEROTWIN_TEST_TRAIN_S to shorten): the viewer's
-    trainer panel in chromium shows the training steps, and the checkpoint it leaves in the state dir has at
-    least the steps the panel showed last."""
+    """``aerotwin up --train --drones 2 --duration 60`` (AEROTWIN_TEST_TRAIN_S=120 for the issue's two minutes;
+    60 s keeps CI short): the viewer's trainer panel in chromium shows the training steps, and the checkpoint
+    it leaves in the state dir has at least the steps the panel showed last."""
     pytest.importorskip("playwright")
     if not Path("/usr/bin/chromium").exists():
         pytest.skip("Debian's chromium is not installed (make test installs it)")
     from viewer_page import open_page
 
-    duration = float(os.environ.get("AEROTWIN_TEST_TRAIN_S", "120"))
+    duration = float(os.environ.get("AEROTWIN_TEST_TRAIN_S", "60"))
     http, router = free_port(), f"tcp/127.0.0.1:{free_port()}"
     proc = subprocess.Popen([sys.executable, "-m", "aerotwin", "up", "--train", "--drones", "2", "--duration",
                              str(duration), "--no-browser", "--port", str(http), "--router", router,

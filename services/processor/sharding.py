@@ -17,9 +17,9 @@ Two mechanisms, used together:
   own ``--instance`` name (the launcher's supervision) ignores the token its dead predecessor left.
 
 Choosing M: one processor handles the steps of the sims whose CPU time it can match. On the 2-core
-development machine a training step costs the processor ~2–3 ms (decode, Kalman over the block,
-novelty filter, maps; ``bench/loop.py`` prints ``processor_ms_per_step``) against ~8 ms for a sim to
-fly and cast it, so one processor keeps up with ~3 sims per core it is given; use
+development machine a training step (paper LiDAR) costs the processor ~1.2–1.5 ms (decode, Kalman over
+the block, novelty filter, maps; ``bench/loop.py`` prints ``cpu_ms_per_step_processor_N``), a sim
+~0.6 ms and the trainer ~8–9 ms, so one processor keeps up with every sim one trainer can drive; use
 M = ceil(N_sims × sim steps/s × processor ms per step / 1000 / 0.7) (70 % busy at most, so its queue
 stays short) and never more processors than cores left after the sims and the trainer.
 """
