@@ -59,7 +59,7 @@ window.__count = null;  // a RegExp on node names: only those nodes' points are 
         if (window.__count && !(m.name && window.__count.test(m.name))) continue;
         if (p && p.length !== undefined) n += p.length / 3;
       }
-      if (n > 0) window.__frames.push([performance.timeOrigin + performance.now(), n]);
+      if (n > 0) window.__frames.push([Date.now(), n]);  // the wall clock Python's time.time() reads
     });
     return w;
   }
@@ -78,21 +78,23 @@ def free_port() -> int:
 
 
 def latencies(sent: list[tuple[float, int]], frames: list[tuple[float, int]]) -> list[float]:
-    """ms from each publication until (90 % of) its points reached the page; frames = (time ms, points)."""
-    out, j = [], 0
+    """ms from each publication until the page holds every point published up to and including it: with the
+    publications' cumulative point counts C_k (in publication order) and the page's cumulative count F(t) (fresh
+    points only, each counted once), publication k's latency is min{t : F(t) ≥ C_k} − its publication time.
+    Publications with no points are left out. Order-preserving, so a late batch is never credited to an earlier
+    publication (matching batch by batch did that, and one missed batch then made every later one look late)."""
     frames = sorted(frames)
-    for k, (t_pub, n) in enumerate(sent):
-        t_next = sent[k + 1][0] if k + 1 < len(sent) else float("inf")
-        need, got = 0.9 * n, 0
-        while j < len(frames) and frames[j][0] < t_pub * 1000:
-            j += 1
-        while j < len(frames) and got < need:
-            got += frames[j][1]
-            j += 1
-        if got >= need and n > 0:
-            out.append(frames[j - 1][0] - t_pub * 1000)
-        while j < len(frames) and frames[j][0] < t_next * 1000 and got >= need:
-            j += 1  # the rest of this publication's batch (merges) is not the next one's
+    times = np.array([f[0] for f in frames], float)
+    have = np.cumsum([f[1] for f in frames]) if frames else np.zeros(0)
+    out, total = [], 0
+    for t_pub, n in sent:
+        total += n
+        if n <= 0:
+            continue
+        k = int(np.searchsorted(have, total - 0.5))
+        if k >= len(have):
+            break  # never all arrived (the drain timed out): this one and the later ones are not counted
+        out.append(max(0.0, times[k] - t_pub * 1000))
     return out
 
 
@@ -186,8 +188,13 @@ def bench_scan_path(session, endpoint: str, browser: Browser, seconds: float, st
         scans: dict[float, float] = {}  # scan t -> wall time it arrived here
         points: list[tuple[float, float, int, bytes]] = []  # (arrival, scan t, accepted points, payload)
 
+        turn = [0]  # the leg of the square; a collision turns to the next one (the drone flies on, as a pilot would)
+
         def on_scan(smp):
-            scans.setdefault(Scan.decode(smp.payload.to_bytes()).t, time.time())
+            m = Scan.decode(smp.payload.to_bytes())
+            scans.setdefault(m.t, time.time())
+            if m.collision:
+                turn[0] += 1
 
         def on_points(smp):
             b = smp.payload.to_bytes()
@@ -196,7 +203,9 @@ def bench_scan_path(session, endpoint: str, browser: Browser, seconds: float, st
 
         subs = [session.declare_subscriber(keys.scan(fleet, "d0"), on_scan),
                 session.declare_subscriber(keys.map_points(fleet), on_points)]
-        time.sleep(0.5)
+        probe = session.declare_publisher(keys.map_points(fleet))
+        wait_matched(probe)  # the viewer's (and our) subscription to map points is routed
+        probe.undeclare()
         sim = run(["aerotwin.sim", *bus, "--fleet", fleet, "--drone", "d0", "--instance", "bench", "--run", "free",
                    "--rate", str(VLP16_HZ), "--lidar", "vlp16", "--c-step", "0.5", "--altitude-lock",
                    "--start-altitude", "8,8", "--seed", "3"])
@@ -205,7 +214,7 @@ def bench_scan_path(session, endpoint: str, browser: Browser, seconds: float, st
         while time.monotonic() < t_end:
             if scans and t_end - time.monotonic() > seconds + 1.0:
                 t_end = time.monotonic() + seconds
-            leg = int(time.monotonic() / 4.0) % 4  # a square: 4 s (20 m) east, north, west, south
+            leg = (int(time.monotonic() / 4.0) + turn[0]) % 4  # a square: 4 s (20 m) east, north, west, south
             cmd.put(Cmd(t=time.time(), seq=k, action=(0, 2, 1, 3)[leg]).encode())
             k += 1
             time.sleep(0.05)
@@ -226,6 +235,14 @@ def bench_scan_path(session, endpoint: str, browser: Browser, seconds: float, st
             if p is not None and p.poll() is None:
                 p.terminate()
                 p.wait(15)
+
+
+def wait_matched(pub, timeout: float = 10.0) -> None:
+    """Until the router routes ``pub`` to a subscriber (a viewer's heartbeat can come before its subscription
+    reached the router; a first message lost there would shift every later one in the cumulative match)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end and not pub.matching_status.matching:
+        time.sleep(0.05)
 
 
 def replay(points: list, put) -> list[tuple[float, int]]:
@@ -251,9 +268,12 @@ def bench_points_path(session, endpoint: str, browser: Browser, points: list) ->
         time.sleep(0.5)
         page = browser.open(f"http://127.0.0.1:{port}/", count=FRESH_NODES)
         pub = session.declare_publisher(keys.map_points(fleet), congestion_control=zenoh.CongestionControl.BLOCK)
+        wait_matched(pub)
         sent = replay(points, pub.put)
         frames = drain(page)
         page.close()
+        print(f"viewer: {sum(n for _, n in sent):,} points published, {sum(n for _, n in frames):,} counted in the page "
+              f"({len(sent)} messages, {len(frames)} page batches)")
         return latencies(sent, frames)
     finally:
         viewer.terminate()
