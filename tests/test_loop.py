@@ -212,12 +212,16 @@ def test_a_mixed_fleet_places_every_scan_with_the_pose_at_its_capture_time(mixed
     oracle = np.column_stack([np.interp([st.t for st in placed], times, pos[:, k]) for k in range(3)])
     err = np.linalg.norm(np.array([st.position for st in placed])[:, :2] - oracle[:, :2], axis=1)
     assert err.max() < 0.5 and np.median(err) < 0.1, err
-    # every scan of both drones got its step: none was left without a pose (a field scan whose revolution began
-    # before the first telemetry sample has no pose at capture: rightly rejected, and not counted here)
+    # every placeable scan of both drones got its step. Placeable: some telemetry sample at most
+    # max_extrapolation_s before its capture (the adapter sends the samples up to a capture before the scan).
+    # On a loaded machine the MAVLink reader thread can stall for most of a second while revolutions go on:
+    # those scans have no pose at capture and are rightly rejected, so they are not counted here.
+    reach = KalmanParams().max_extrapolation_s
     for d in ("s0", "f0"):
         answered = {st.t for st in steps[d]}
-        first = tel[d][0].times[0]
-        late = [t for t in scans[d] if t not in answered and first <= t < max(answered)]
+        ts = np.concatenate([m.times for m in tel[d]])
+        before = {t: ts[np.searchsorted(ts, t, side="right") - 1] if t >= ts[0] else -np.inf for t in scans[d]}
+        late = [t for t in scans[d] if t not in answered and t - before[t] <= reach and t < max(answered)]
         assert not late, f"{d}: scans without a step: {late[:5]}"
 
 
