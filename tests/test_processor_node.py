@@ -125,6 +125,8 @@ def test_steps_map_points_and_cloud_for_two_drones_of_a_mapping_fleet(zenoh_rout
         a.send_scan(k)
         b.send_scan(k)  # the same ground as d0's: a shared map, so nothing new
     wait_for(lambda: len(lis.steps) == 6, 20, what="six steps")
+    # map/points and step are separate publications: the points of d0's three scans may land after the steps
+    wait_for(lambda: sum(len(m.points) for m in lis.points) >= 300, 20, what="d0's 300 new map points")
     with lis.lock:
         by = {(st.seq, st.new_points) for st in lis.steps}
         got = np.concatenate([m.points for m in lis.points])
@@ -165,7 +167,7 @@ def test_kill_9_then_restart_recovers_every_published_point(zenoh_router, tmp_pa
 
     th = threading.Thread(target=fly)
     th.start()
-    wait_for(lambda: len(lis.points) >= 15, 30, what="map points before the kill")
+    wait_for(lambda: len(lis.points) >= 15, 60, what="map points before the kill")  # ~10/s on a quiet machine
     os.kill(p.pid, signal.SIGKILL)  # mid-run: scans still streaming
     p.wait(10)
     time.sleep(0.3)

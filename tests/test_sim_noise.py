@@ -36,7 +36,7 @@ def test_telemetry_errors_have_the_profiles_sigmas(name):
     assert len(pos_err) >= 4000
     np.testing.assert_allclose(pos_err.std(0), prof.position_sigma, rtol=0.1)
     np.testing.assert_allclose(att_err.std(0), prof.attitude_sigma, rtol=0.1)
-    assert np.all(np.abs(pos_err.mean(0)) < 4 * prof.position_sigma / np.sqrt(len(pos_err)))
+    assert np.all(np.abs(pos_err.mean(0)) <= 4 * prof.position_sigma / np.sqrt(len(pos_err)))  # 0 for a σ of 0
     vel_err = np.vstack([v[2:-2] for v in vel_err])  # the gradient's one-sided ends are not the truth
     np.testing.assert_allclose(vel_err.std(0), prof.sigma_v, rtol=0.1)
     sim.close()
