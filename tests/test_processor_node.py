@@ -167,7 +167,7 @@ def test_kill_9_then_restart_recovers_every_published_point(zenoh_router, tmp_pa
 
     th = threading.Thread(target=fly)
     th.start()
-    wait_for(lambda: len(lis.points) >= 15, 60, what="map points before the kill")  # ~10/s on a quiet machine
+    wait_for(lambda: len(lis.points) >= 15, 60, what="map points before the kill")  # 2-core machine under load
     os.kill(p.pid, signal.SIGKILL)  # mid-run: scans still streaming
     p.wait(10)
     time.sleep(0.3)
