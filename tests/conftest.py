@@ -84,3 +84,16 @@ def wait_for(pred, timeout: float = 10.0, period: float = 0.05, what: str = "con
 def artifacts_dir() -> Path:
     ARTIFACTS.mkdir(parents=True, exist_ok=True)
     return ARTIFACTS
+
+
+def interrupt(proc, grace: float = 30.0) -> None:
+    """Stop ``aerotwin up`` (or any child) as Ctrl-C would: SIGINT, then SIGKILL after ``grace`` seconds."""
+    import signal
+    import subprocess
+
+    if proc.poll() is None:
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(grace)
+        except subprocess.TimeoutExpired:
+            proc.kill()

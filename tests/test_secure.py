@@ -24,7 +24,7 @@ import msgpack
 import pytest
 import zenoh
 
-from conftest import REPO, free_port, wait_for
+from conftest import REPO, free_port, interrupt, wait_for
 from aerotwin.bus_schema import keys
 from aerotwin.common import acl, certs
 from aerotwin.common.bus import zenoh_config
@@ -626,12 +626,7 @@ def test_up_secure_end_to_end(tmp_path):
     finally:
         for s in sessions:
             s.close()
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
+        interrupt(proc)
 
 
 def test_compose_secure_profile():

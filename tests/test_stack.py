@@ -16,7 +16,7 @@ import msgpack
 import pytest
 import zenoh
 
-from conftest import REPO, free_port, wait_for
+from conftest import REPO, free_port, interrupt, wait_for
 
 SERVICES = {"sim", "processor", "trainer", "recon", "viewer"}
 
@@ -59,12 +59,7 @@ def stack(tmp_path, request):
     lines: list[str] = []
     threading.Thread(target=lambda: lines.extend(iter(proc.stdout.readline, "")), daemon=True).start()
     yield router, http, proc, lines
-    if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
-        try:
-            proc.wait(30)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+    interrupt(proc)
 
 
 POINTS_BY_S, POINTS_MIN = 60.0, 100_000  # issue 13: "Points shown" >= 100,000 within 60 s of `aerotwin up`
