@@ -60,12 +60,18 @@ class LiveAlignment:
         self.scan_port = _Port(self.on_scan)
 
     # ------------------------------------------------------------ inputs
-    def on_telemetry(self, msg) -> None:
+    def _decoded(self, cls, msg, what: str):
+        """``msg`` as a ``cls`` message (decoded from bytes if need be), or None: counted and logged in one line."""
         try:
-            msg = msg if isinstance(msg, Telemetry) else Telemetry.decode(msg)
+            return msg if isinstance(msg, cls) else cls.decode(msg)
         except SchemaError as e:
             self.counters["bad_messages"] += 1
-            log.error("telemetry not aligned: %s", e)
+            log.error("%s not aligned: %s", what, e)
+            return None
+
+    def on_telemetry(self, msg) -> None:
+        msg = self._decoded(Telemetry, msg, "telemetry")
+        if msg is None:
             return
         with self._lock:
             self._geo_zero = msg.geo_zero
@@ -79,11 +85,8 @@ class LiveAlignment:
                 self._release(self._raw[-1][0])  # no scan for a while (LiDAR down): do not hold telemetry back
 
     def on_scan(self, msg) -> None:
-        try:
-            msg = msg if isinstance(msg, Scan) else Scan.decode(msg)
-        except SchemaError as e:
-            self.counters["bad_messages"] += 1
-            log.error("scan not aligned: %s", e)
+        msg = self._decoded(Scan, msg, "scan")
+        if msg is None:
             return
         with self._lock:
             prior = self._prior_at(msg.t)
