@@ -203,6 +203,27 @@ def test_checkpoint_resume_is_exact(tmp_path):
     assert a.epsilon == b.epsilon and [e.reward for e in a.episodes] == [e.reward for e in b.episodes]
 
 
+def test_checkpoint_buffer_travels_as_tensors_and_old_numpy_checkpoints_still_load(tmp_path):
+    env = ToyExploreEnv(city_seed=4, max_steps=30)
+    a = make_learner((16, 8), 4, 7, _params(), seed=6)
+    _drive(a, env, None, 120, [])
+    save_state(a, tmp_path / "state.pt")
+    raw = torch.load(tmp_path / "state.pt", weights_only=False)["buffer"]
+    no = min(a.buffer.obs_written, a.buffer.obs_capacity)
+    assert isinstance(raw["maps"], torch.Tensor) and np.array_equal(raw["maps"].numpy(), a.buffer.maps[:no])
+    # the form written before tensors: numpy copies of the same arrays, pickled
+    old = a.state_dict()
+    old["buffer"] = {k: v.copy() if isinstance(v, np.ndarray) else v for k, v in old["buffer"].items()}
+    old["extra"] = {}
+    torch.save(old, tmp_path / "old.pt")
+    for name in ("state.pt", "old.pt"):
+        b = make_learner((16, 8), 4, 7, _params(), seed=99)
+        load_state(b, tmp_path / name)
+        for field in ("maps", "states", "s_seq", "next_seq", "actions", "rewards", "dones", "nsteps"):
+            assert np.array_equal(getattr(a.buffer, field), getattr(b.buffer, field)), (name, field)
+        assert b.buffer.last == a.buffer.last and b.buffer.written == a.buffer.written
+
+
 def _drive_cont(learner, env, obs, steps, log):
     """Go on from a (resumed) learner's pending actions, or from a new episode if it has none."""
     pending = dict(learner.pending) if learner.pending else None

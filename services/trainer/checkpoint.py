@@ -14,6 +14,7 @@ import os
 import tempfile
 from pathlib import Path
 
+import numpy as np
 import torch
 
 
@@ -46,7 +47,11 @@ def atomic_torch_save(obj, path: str | os.PathLike) -> Path:
 
 
 def save_state(learner, path: str | os.PathLike, extra: dict | None = None) -> Path:
+    """The replay buffer's arrays go in as tensors over the buffer's own memory (``torch.from_numpy``: no copy),
+    which ``torch.save`` writes as raw storages; numpy arrays would be pickled, a bytes copy of each. Call it
+    from the thread that writes the buffer (the training loop does), so the arrays do not change under it."""
     sd = learner.state_dict()
+    sd["buffer"] = {k: torch.from_numpy(v) if isinstance(v, np.ndarray) else v for k, v in sd["buffer"].items()}
     sd["extra"] = dict(extra or {})
     return atomic_torch_save(sd, path)
 
@@ -54,7 +59,9 @@ def save_state(learner, path: str | os.PathLike, extra: dict | None = None) -> P
 def load_state(learner, path: str | os.PathLike) -> dict:
     """Restore ``learner`` exactly; returns the ``extra`` dict saved with it. Our own file, so a
     full unpickle (numpy arrays, RNG states) is fine."""
-    sd = torch.load(path, map_location=learner.dqn.device, weights_only=False)
+    # on the CPU: the buffer's tensors stay host memory; the networks' and optimiser's states are copied onto
+    # their parameters' device by load_state_dict
+    sd = torch.load(path, map_location="cpu", weights_only=False)
     learner.load_state_dict(sd)
     return sd.get("extra", {})
 

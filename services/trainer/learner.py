@@ -19,6 +19,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from array import array
 from dataclasses import dataclass
 from typing import Callable, Hashable
 
@@ -60,7 +61,8 @@ class Learner:
         self.dqn, self.buffer, self.params, self.rng = dqn, buffer, params, rng
         self.global_step = 0
         self.episodes: list[Episode] = []
-        self.step_rewards: list[float] = []  # every step's reward in order (Figure 10)
+        # every step's reward in order (Figure 10): 8 bytes a step (a list of floats took 32)
+        self.step_rewards = array("d")
         self.pending: dict[Hashable, int] = {}  # stream → the action it is executing
         self.running: dict[Hashable, list] = {}  # stream → [reward, length, new_points] of its episode
         self.last_loss: float | None = None
@@ -220,7 +222,7 @@ class Learner:
     def load_state_dict(self, sd: dict) -> None:
         self.global_step = int(sd["global_step"])
         self.episodes = [Episode(**e) for e in sd["episodes"]]
-        self.step_rewards = [float(x) for x in sd["step_rewards"]]
+        self.step_rewards = array("d", np.asarray(sd["step_rewards"], dtype=np.float64).tobytes())
         self.pending, self.running = dict(sd["pending"]), {k: list(v) for k, v in sd["running"].items()}
         self.last_loss = sd["last_loss"]
         self.windows = {k: [list(w) for w in v] for k, v in sd.get("windows", {}).items()}

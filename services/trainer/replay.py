@@ -191,34 +191,43 @@ class ReplayBuffer:
 
     # -- checkpoints: only the filled part travels
     def state_dict(self) -> dict:
+        """The filled part as *views* of the buffer, not copies (valid until the buffer is next written):
+        ``checkpoint.save_state`` writes them straight from this memory. A copy here made a 2.4 GiB buffer's
+        checkpoint peak at 15 GiB of RSS (the copies, then pickle's bytes of each)."""
         no, nt = min(self.obs_written, self.obs_capacity), min(self.written, self.capacity)
         sd = {"capacity": self.capacity, "obs_capacity": self.obs_capacity, "map_shape": list(self.map_shape),
               "state_dim": self.state_dim, "obs_written": self.obs_written, "written": self.written,
               "topdown_shape": list(self.topdown_shape) if self.topdown_shape else None, "mask_dim": self.mask_dim,
-              "last": dict(self.last), "maps": self.maps[:no].copy(), "states": self.states[:no].copy()}
+              "last": dict(self.last), "maps": self.maps[:no], "states": self.states[:no]}
         if self.topdown is not None:
-            sd["topdown"] = self.topdown[:no].copy()
+            sd["topdown"] = self.topdown[:no]
         if self.masks is not None:
-            sd["masks"] = self.masks[:no].copy()
+            sd["masks"] = self.masks[:no]
         for name in _TRANSITION_FIELDS:
-            sd[name] = getattr(self, name)[:nt].copy()
+            sd[name] = getattr(self, name)[:nt]
         return sd
 
     @classmethod
     def from_state_dict(cls, sd: dict) -> "ReplayBuffer":
+        """From :meth:`state_dict`'s arrays, as numpy arrays or as the CPU tensors a checkpoint stores."""
         buf = cls(sd["capacity"], tuple(sd["map_shape"]), sd["state_dim"], sd["obs_capacity"],
                   sd.get("topdown_shape"), sd.get("mask_dim", 0))
         no, nt = len(sd["maps"]), len(sd["s_seq"])
-        buf.maps[:no], buf.states[:no] = sd["maps"], sd["states"]
+        buf.maps[:no], buf.states[:no] = _array(sd["maps"]), _array(sd["states"])
         if buf.topdown is not None:
-            buf.topdown[:no] = sd["topdown"]
+            buf.topdown[:no] = _array(sd["topdown"])
         if buf.masks is not None:
-            buf.masks[:no] = sd["masks"]
+            buf.masks[:no] = _array(sd["masks"])
         for name in _TRANSITION_FIELDS:
             if name in sd:
-                getattr(buf, name)[:nt] = sd[name]
+                getattr(buf, name)[:nt] = _array(sd[name])
         buf.obs_written, buf.written, buf.last = int(sd["obs_written"]), int(sd["written"]), dict(sd["last"])
         return buf
+
+
+def _array(x) -> np.ndarray:
+    """A numpy array (older checkpoints) or a CPU tensor (``save_state`` writes tensors), as numpy, no copy."""
+    return x.numpy() if hasattr(x, "numpy") else np.asarray(x)
 
 
 _TRANSITION_FIELDS = ("s_seq", "next_seq", "actions", "rewards", "dones", "nsteps")
