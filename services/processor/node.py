@@ -119,6 +119,7 @@ def run(cfg: ProcessorConfig) -> int:
         declared: dict[str, float] = {}  # step key -> when its publisher was declared
         points: dict[str, object] = {}
         served: set[str] = set()
+        serving = threading.Lock()  # serve() declares a fleet's outputs once
         claims = FleetClaims(node.session, node.instance)
         node.on_close(claims.close)
         outbox = Outbox(pipe, threading.Event()) if group and cfg.fsync_window_s <= 0 else None
@@ -140,15 +141,16 @@ def run(cfg: ProcessorConfig) -> int:
 
         def serve(fleet: str) -> None:
             """Declare a fleet's outputs once: map points never dropped (recon and the viewer build on them),
-            and the map/cloud queryable."""
-            if fleet in served:
-                return
-            served.add(fleet)
-            node.values["fleets_served"] = ",".join(sorted(served))
-            points[fleet] = node.publisher(keys.map_points(fleet), block=True)
-            node.queryable(keys.map_cloud(fleet), lambda key, params, fleet=fleet: cloud(fleet))
-            with lock:
-                pipe.fleet(fleet)  # a mapping fleet's map is recovered from its store now
+            and the map/cloud queryable. The start-up loop and the subscription threads may both get here."""
+            with serving:
+                if fleet in served:
+                    return
+                points[fleet] = node.publisher(keys.map_points(fleet), block=True)
+                node.queryable(keys.map_cloud(fleet), lambda key, params, fleet=fleet: cloud(fleet))
+                with lock:
+                    pipe.fleet(fleet)  # a mapping fleet's map is recovered from its store now
+                served.add(fleet)  # last: on_message reads points[fleet] once the fleet is in here
+                node.values["fleets_served"] = ",".join(sorted(served))
 
         def cloud(fleet: str):
             with lock:
@@ -195,13 +197,16 @@ def run(cfg: ProcessorConfig) -> int:
             return time.monotonic() - declared[pub.key] < MATCHING_SETTLE_S or pub.matching
 
         for fleet in fleets:
-            if fleet != "*":
-                owned(fleet)  # claim it now: a mapping fleet's map/cloud answers before its first scan
             # One FIFO subscription per fleet over all drone topics, so that a drone's telemetry and scans
             # are handled in the order they were sent (the Kalman pose of a scan needs the telemetry before
             # it); never drop: every scan must give a step. Step and cmd topics, and fleets another
-            # processor serves, are skipped unread (by key, before any decoding).
+            # processor serves, are skipped unread (by key, before any decoding). Every subscription first,
+            # then the claims (settle_s each): a fleet's first messages wait in its queue during the claims
+            # before it, instead of reaching no subscriber.
             node.subscribe(keys.drone_all(fleet, "*"), None, on_message, policy=FIFO, maxsize=4096)
+        for fleet in fleets:
+            if fleet != "*":
+                owned(fleet)  # claim it now: a mapping fleet's map/cloud answers before its first scan
         node.on_close(pipe.close)
         if outbox is not None:
             node.on_close(outbox.close)  # closers run last-registered first: the outbox drains before the stores close
