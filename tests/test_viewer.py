@@ -267,6 +267,44 @@ def test_per_episode_a_drones_new_episode_removes_exactly_its_earlier_points():
     assert _same(bg.points(), np.concatenate(every))
 
 
+def test_node_names_are_reused_so_a_long_live_run_sends_a_bounded_set_of_names():
+    """viser keeps every node name it was ever sent (a removal stays in its replay buffer), so the names must
+    come from a bounded set: over 300 live updates with merges, budget thinning and per-episode drops, the
+    names ever sent to each tile are no more than the most nodes it held at once — and the page still shows, brute force,
+    each drone's current episode."""
+    rng = np.random.default_rng(12)
+    tw = _twin(per_episode=True, point_budget=40_000, chunks_per_tile=6)
+    b = Browser()
+    current: dict[str, list] = {"d0": [], "d1": []}
+    episode = {"d0": 0, "d1": 0}
+    ever: dict[str, set] = {}
+    live_max: dict[str, int] = {}
+    for k in range(300):
+        drone = ("d0", "d1")[k % 2]
+        if k % 80 in (40, 41):
+            episode[drone] += 1
+            current[drone] = []
+        p = np.c_[rng.uniform(-40, 60, (300, 2)), rng.uniform(0, 20, 300)].astype(np.float32)
+        current[drone].append(p)
+        msg = MapPoints(t=float(k), seq=k, drone=drone, points=p, sensor_origins=p, geo_zero=GEO,
+                        episode=episode[drone])
+        ops = list(tw.episode_change("f", msg))
+        ops += tw.add_prepared("f", [tw.prepare_points("f", msg)], now=float(k))
+        if k % 3 == 2:
+            ops += tw.commit("f")
+        ops = [op for op in ops if not isinstance(op, TileVisibility)]
+        for op in ops:  # one at a time: a merge's new chunk may be shown a moment beside the ones it replaces
+            b.apply([op])
+            if isinstance(op, PutChunk):
+                ever.setdefault(op.tile, set()).add(op.chunk)
+                live = sum(1 for t, _ in b.nodes if t == op.tile)
+                live_max[op.tile] = max(live_max.get(op.tile, 0), live)
+    assert all(len(ever[t]) <= live_max[t] for t in ever), {t: (len(ever[t]), live_max[t]) for t in ever}
+    b.apply([op for op in tw.commit("f") if not isinstance(op, TileVisibility)])
+    assert _subset(b.points(), np.concatenate(current["d0"] + current["d1"]))  # thinned by the budget
+    assert len(b.points()) == tw.fleets["f"].cloud.shown
+
+
 def test_drone_colours_and_cloud_chunks_with_drone_ids():
     tw = _twin(color_by="drone")
     p = np.zeros((4, 3), np.float32)

@@ -5,6 +5,7 @@ Scene tree (every parent exists before its children, as viser's client requires)
     /f_{fleet}                       one frame per fleet; hidden when another fleet is selected
     /f_{fleet}/t_{tile}              one frame per point tile, at the tile's corner; hidden under a mesh
     /f_{fleet}/t_inbox/i{k}          the newest points, one node per update (filed into tiles a few updates later)
+                                     (k, and the chunks' k, are the lowest free: a name is reused once dropped)
     /f_{fleet}/t_{tile}/c{k}         one point-cloud node per chunk, points relative to the corner (float16 is
                                      then precise to 1.6 cm or better over a 20 m tile, half the bytes of float32)
     /f_{fleet}/m_{tile}              one mesh per mesh tile, replaced by each new version

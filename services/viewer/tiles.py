@@ -75,7 +75,6 @@ class _Tile:
     segments: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=list)  # points, drones, ranks
     chunks: list[_Chunk] = field(default_factory=list)  # in segment order; together they cover every segment
     level: int = 0
-    next_chunk: int = 0
     count: int = 0
 
     @property
@@ -91,6 +90,17 @@ class _Tile:
             tail = self.segments[seg:]
             self.segments[seg:] = [tuple(np.concatenate([s[i] for s in tail]) for i in range(3))]  # type: ignore
         return self.segments[seg]
+
+
+def _free_name(prefix: str, used) -> str:
+    """The lowest ``prefix{k}`` not in ``used``. Names are reused once their node is dropped: viser keeps the
+    removal of every node name it was ever sent in its replay buffer, so a fresh name per chunk grew the viewer
+    by ~0.5 kB a chunk for good (13.7 % in the 30-minute soak); a bounded set of names keeps it flat."""
+    taken = set(used)
+    k = 0
+    while f"{prefix}{k}" in taken:
+        k += 1
+    return f"{prefix}{k}"
 
 
 def tile_index(points: np.ndarray, tile_size: float) -> np.ndarray:
@@ -116,7 +126,6 @@ class TileCloud:
         self.shown = 0
         self.inbox: list[tuple[str, int]] = []  # fresh nodes not yet filed into tiles: (name, points shown)
         self._pending: dict[str, int] = {}  # tile -> its first segment that is still in the inbox
-        self._next_inbox = 0
         self._lo = np.full(3, np.inf)  # bounding box of every point received
         self._hi = np.full(3, -np.inf)
 
@@ -183,8 +192,7 @@ class TileCloud:
         return keep
 
     def _put_inbox(self, pts: np.ndarray, drn: np.ndarray) -> list[PutChunk]:
-        name = f"i{self._next_inbox}"
-        self._next_inbox += 1
+        name = _free_name("i", (n for n, _ in self.inbox))
         self.inbox.append((name, len(pts)))
         if len(pts) == 0:
             return []
@@ -244,8 +252,7 @@ class TileCloud:
                 return ops
 
     def _put(self, tile: _Tile, seg: int, pts: np.ndarray, drn: np.ndarray) -> PutChunk:
-        name = f"c{tile.next_chunk}"
-        tile.next_chunk += 1
+        name = _free_name("c", (c.name for c in tile.chunks))
         tile.chunks.append(_Chunk(name, seg, len(pts)))
         self.shown += len(pts)
         local = (pts - tile.origin.astype(np.float32)).astype(np.float32)
