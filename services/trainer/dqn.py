@@ -124,11 +124,13 @@ def to_tensors(obs: dict, device: str | torch.device = "cpu", map_shape: tuple |
         d, c = d.reshape(len(d), *map_shape), c.reshape(len(c), *map_shape)
     maps = np.stack([d, c], axis=1)
     t = torch.as_tensor(maps, device=device)
-    t = t.float() / 255.0 if t.dtype == torch.uint8 else t.float()
+    t = t.float().div_(255.0) if t.dtype == torch.uint8 else t.float()
     state = torch.as_tensor(np.asarray(obs["state"]), dtype=torch.float32, device=device)
     if "topdown" not in obs:
         return t, state
-    td = torch.as_tensor(np.asarray(obs["topdown"]), device=device).float() / 255.0
+    td = torch.as_tensor(np.asarray(obs["topdown"]), device=device)
+    # in place only on the new float copy of a uint8 view (a float input shares the caller's memory)
+    td = td.float().div_(255.0) if td.dtype == torch.uint8 else td.float() / 255.0
     return t, state, td
 
 
@@ -194,8 +196,9 @@ class DQN:
                               torch.as_tensor(batch["nstep"], dtype=torch.float32, device=self.device))
         nxt = batch["next_obs"]
         with torch.no_grad():
-            next_q_target = self._q(self.q_target, nxt)
-            next_q_online = self._q(self.q, nxt) if p.double_dqn else None
+            tn = to_tensors(nxt, self.device, self.map_shape)  # once for both networks
+            next_q_target = self.q_target(*tn)
+            next_q_online = self.q(*tn) if p.double_dqn else None
             next_mask = mask_tensor(nxt, self.n_actions, len(actions), self.device)
             target = td_target(rewards, dones, gamma, next_q_target, next_q_online, next_mask)
         q_all = self._q(self.q, batch["obs"])
