@@ -270,8 +270,8 @@ def test_per_episode_a_drones_new_episode_removes_exactly_its_earlier_points():
 def test_node_names_are_reused_so_a_long_live_run_sends_a_bounded_set_of_names():
     """viser keeps every node name it was ever sent (a removal stays in its replay buffer), so the names must
     come from a bounded set: over 300 live updates with merges, budget thinning and per-episode drops, the
-    names ever sent to each tile are no more than the most nodes it held at once — and the page still shows, brute force,
-    each drone's current episode."""
+    names ever sent to each tile are no more than the most nodes it held at once — and the page still shows,
+    brute force, each drone's current episode."""
     rng = np.random.default_rng(12)
     tw = _twin(per_episode=True, point_budget=40_000, chunks_per_tile=6)
     b = Browser()
