@@ -91,8 +91,8 @@ def test_intel_log_through_the_processor_two_sessions_one_map(zenoh_router, proc
         subs = [s.declare_subscriber(keys.step("intel", "a"), count("a")),
                 s.declare_subscriber(keys.step("intel", "b"), count("b")),
                 s.declare_subscriber(keys.step("intelb", "b"), count("b2"))]
-        # the processor is up when it answers map/cloud for both its fleets (it claims them one after the other and
-        # subscribes to each after its claim: a replay into a fleet not yet subscribed to reaches nobody)
+        # the processor is up when it answers map/cloud for both its fleets (it subscribes to both, then claims
+        # them one after the other; a fleet answers once it is claimed)
         wait_for(lambda: _try_cloud(s, "intel") and _try_cloud(s, "intelb"), timeout=90,
                  what="the processor's map/cloud queryables of intel and intelb")
         n_a = _replay(zenoh_router, rec, to_s=mid, drone="a")

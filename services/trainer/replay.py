@@ -192,8 +192,8 @@ class ReplayBuffer:
     # -- checkpoints: only the filled part travels
     def state_dict(self) -> dict:
         """The filled part as *views* of the buffer, not copies (valid until the buffer is next written):
-        ``checkpoint.save_state`` writes them straight from this memory. A copy here made a 2.4 GiB buffer's
-        checkpoint peak at 15 GiB of RSS (the copies, then pickle's bytes of each)."""
+        ``checkpoint.save_state`` writes them straight from this memory. Copies here, pickled, took a full 2.5 GB
+        buffer's checkpoint to 7.6x the resident RSS and 60 s a save (``bench/checkpoint.py``)."""
         no, nt = min(self.obs_written, self.obs_capacity), min(self.written, self.capacity)
         sd = {"capacity": self.capacity, "obs_capacity": self.obs_capacity, "map_shape": list(self.map_shape),
               "state_dim": self.state_dim, "obs_written": self.obs_written, "written": self.written,
