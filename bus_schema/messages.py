@@ -381,6 +381,9 @@ class MapPoints(Message):
     drone_names: dict | None = _f(Spec("map", "index → drone name for drone_ids, as {\"0\": name}", optional=True))
     chunk: int = I("chunk index (map/cloud replies)", default=0)
     chunks: int = I("number of chunks in the reply", default=1)
+    replace: bool | None = B("true: a trajectory correction re-placed `drone`'s points; this message and the "
+                             "other chunks of its `chunks` are all of them now: drop the drone's earlier points "
+                             "first (map/points)", optional=True)
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)

@@ -723,3 +723,28 @@ def test_a_cloud_refetch_overlapping_live_points_counts_every_map_point_once():
     assert cloud.received == len(held) == len(oracle), (cloud.received, len(held), len(oracle))
     assert {tuple(r) for r in held.tolist()} == oracle
     assert tw.stats()["points_shown"] == len(oracle)
+
+
+def test_a_trajectory_correction_replaces_one_drones_points_on_the_page():
+    """``MapPoints.replace`` (the processor re-placed a drone's points after a loop closed): the drone's earlier
+    points leave every tile, its re-placed ones take their place, another drone's stay as they were."""
+    twin = _twin()
+    rng = np.random.default_rng(3)
+    geo = (35.0, -85.0, 200.0)
+    a, b = rng.uniform(0, 60, (500, 3)).astype(np.float32), rng.uniform(0, 60, (400, 3)).astype(np.float32)
+
+    def mp(drone: str, pts: np.ndarray, **kw) -> MapPoints:
+        return MapPoints(t=1.0, seq=0, drone=drone, points=pts, sensor_origins=np.zeros_like(pts), geo_zero=geo, **kw)
+
+    twin.add_points("f", mp("d0", a))
+    twin.add_points("f", mp("d1", b))
+    moved = a + np.float32([3.0, -2.0, 0.5])
+    twin.replace_points("f", mp("d0", moved[:300], replace=True, chunk=0, chunks=2))
+    twin.replace_points("f", mp("d0", moved[300:], replace=True, chunk=1, chunks=2))
+    cloud = twin.fleet("f").cloud
+    cloud.commit()
+    shown = np.concatenate([cloud.points_of(k) for k in cloud.tiles])
+    rows = lambda x: sorted(map(tuple, np.round(x, 4).tolist()))  # noqa: E731
+    assert rows(shown) == rows(np.vstack([moved, b]))
+    with pytest.raises(SchemaError, match="names its drone"):
+        twin.replace_points("f", mp("", moved, replace=True))

@@ -59,3 +59,32 @@ def scan_to_world(points, position, attitude, mount_offset=(0.0, 0.0, 0.0),
     rb = rotation_zyx(attitude)
     t = sensor_origin(position, attitude, mount_offset)
     return (rotate(s, rb @ rotation_zyx(mount_rpy)) + t).astype(np.float32)
+
+
+def interpolate_pose(t_key, position, attitude, t) -> tuple[np.ndarray, np.ndarray]:
+    """(positions (M, 3), roll-pitch-yaw (M, 3)) at times ``t`` on the straight line between the key poses
+    around each (positions and the unwrapped angles linearly), clamped to the ends. ``t_key`` increasing."""
+    tk = np.asarray(t_key, np.float64).reshape(-1)
+    t = np.asarray(t, np.float64).reshape(-1)
+    p = np.asarray(position, np.float64).reshape(-1, 3)
+    a = np.unwrap(np.asarray(attitude, np.float64).reshape(-1, 3), axis=0)
+    pos = np.stack([np.interp(t, tk, p[:, k]) for k in range(3)], 1)
+    att = np.stack([np.interp(t, tk, a[:, k]) for k in range(3)], 1)
+    return pos, att
+
+
+def pose_corrections(t, old_position, old_attitude, t_key, new_position, new_attitude
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """The rigid motions x ↦ R·x + d (R (M, 3, 3), d (M, 3)) that move what was placed with the body pose
+    (``old_position``, ``old_attitude``) at each time ``t`` (increasing) to where a corrected trajectory puts
+    it. Within the trajectory's keyframes (``t_key`` increasing) the new pose is interpolated between them;
+    before the first and after the last, the correction at that end is held (the scans after the last
+    keyframe move with it rather than onto it)."""
+    t = np.asarray(t, np.float64).reshape(-1)
+    tk = np.asarray(t_key, np.float64).reshape(-1)
+    tc = np.clip(t, tk[0], tk[-1])
+    new_p, new_a = interpolate_pose(tk, new_position, new_attitude, tc)
+    old_p, old_a = interpolate_pose(t, old_position, old_attitude, tc)  # exact where tc == t (a knot)
+    R = rotation_zyx(new_a) @ np.swapaxes(rotation_zyx(old_a), -1, -2)
+    d = new_p - np.einsum("mij,mj->mi", R, old_p)
+    return R, d

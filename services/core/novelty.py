@@ -212,6 +212,23 @@ def _insert(pts, org, org_per_point, pos, c_range, check, delta, inv, start, acc
 
 
 @nb.njit(cache=True)
+def _relink(P, nxt, heads, inv, mask, n, cell_limit):
+    """Link points 0..n-1 into an empty slot table, as ``_insert`` links them (the newest point heads its
+    cell's chain). Returns (points linked, cells): fewer than n when the table needs to grow first."""
+    ncells = 0
+    for j in range(n):
+        if ncells >= cell_limit:
+            return j, ncells
+        slot, head, fp = _find(heads, P, _cell(np.float64(P[j, 0]), inv), _cell(np.float64(P[j, 1]), inv),
+                               _cell(np.float64(P[j, 2]), inv), inv, mask)
+        nxt[j] = head
+        if head < 0:
+            ncells += 1
+        heads[slot] = np.int32((fp << np.int64(26)) | j)
+    return n, ncells
+
+
+@nb.njit(cache=True)
 def _gather(heads, P, nxt, inv, mask, pos, radius, out):
     """Indices of the points within ``radius`` of ``pos`` (cells of the bounding box, chains walked)."""
     k = 0
@@ -343,6 +360,31 @@ class NoveltyMap:
                 self._P, self._O, self._S, self._next, self._heads, np.int64(self._heads.shape[0] - 1),
                 self._n, self._ncells, limit, self._P.shape[0], np.uint32(scan_id))
         return accepted
+
+    def move(self, index: np.ndarray, points: np.ndarray, origins: np.ndarray) -> None:
+        """Give stored points new positions and sensor origins (a trajectory correction re-places a drone's
+        points), then rebuild the index over every point: later scans are tested against where the points are
+        now. Drone, capture time and insertion order stay; two points may now lie closer than δ (both stay)."""
+        index = np.asarray(index, np.int64)
+        pts = np.asarray(points, np.float32).reshape(-1, 3)
+        org = np.asarray(origins, np.float32).reshape(-1, 3)
+        if not (len(index) == len(pts) == len(org)):
+            raise ValueError(f"move: {len(index)} indices, {len(pts)} points, {len(org)} origins")
+        if len(index) and (index.min() < 0 or index.max() >= self._n):
+            raise ValueError(f"move: indices must lie in [0, {self._n})")
+        if not np.isfinite(pts).all():
+            raise ValueError("move: non-finite point positions")
+        self._P[index] = pts
+        self._O[index] = org
+        while True:
+            self._heads.fill(_EMPTY)
+            limit = int(_MAX_LOAD * self._heads.shape[0])
+            done, cells = _relink(self._P, self._next, self._heads, self._inv, np.int64(self._heads.shape[0] - 1),
+                                  self._n, limit)
+            if done == self._n:
+                self._ncells = cells
+                return
+            self._heads = np.full(self._heads.shape[0] * 2, _EMPTY, np.int32)
 
     def within(self, position: np.ndarray, radius: float) -> np.ndarray:
         """Indices of the stored points within ``radius`` of ``position`` (the points E_t of the maps):

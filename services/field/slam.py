@@ -41,7 +41,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from aerotwin.core.frames import rotation_zyx, rpy_from_rotation
+from aerotwin.core.frames import interpolate_pose, rotation_zyx, rpy_from_rotation
 
 log = logging.getLogger(__name__)
 
@@ -161,11 +161,7 @@ def rotation_angle(R: np.ndarray) -> float:
 def interpolate_poses(t_key: np.ndarray, poses: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(positions (M, 3), roll-pitch-yaw (M, 3)) at times ``t`` on the straight line between the key
     poses around each (position and the unwrapped angles linearly); clamped to the ends."""
-    pos = np.stack([np.interp(t, t_key, poses[:, :3, 3][:, k]) for k in range(3)], 1)
-    rpy = rpy_from_rotation(poses[:, :3, :3])
-    rpy = np.unwrap(rpy, axis=0)
-    att = np.stack([np.interp(t, t_key, rpy[:, k]) for k in range(3)], 1)
-    return pos, att
+    return interpolate_pose(t_key, poses[:, :3, 3], rpy_from_rotation(poses[:, :3, :3]), t)
 
 
 def relative_pose_error(est: np.ndarray, truth: np.ndarray, pairs: np.ndarray) -> dict:

@@ -27,7 +27,7 @@ import queue
 import threading
 import time
 
-from aerotwin.bus_schema import Scan, Telemetry, keys
+from aerotwin.bus_schema import Scan, Telemetry, Trajectory, keys
 from aerotwin.common.runtime import FIFO, Node
 
 from .config import ProcessorConfig
@@ -183,6 +183,17 @@ def run(cfg: ProcessorConfig) -> int:
                     points[fleet].put(res.map_points)
                 if res.step is not None:
                     sp.put(res.step)
+            elif topic == "trajectory":  # the field SLAM corrected the past: re-place the drone's points
+                msg = Trajectory.decode(payload)
+                with lock:
+                    chunks = pipe.on_trajectory(fleet, drone, msg, cfg.cloud_chunk)
+                    node.values.update(map_points=pipe.map_size(), trajectories=pipe.seq["trajectories"])
+                    stored = outbox is not None and pipe.stored(fleet)
+                for mp in chunks:
+                    if stored:
+                        outbox.put((fleet, points[fleet], mp, None, None))  # after the correction's fsync
+                    else:
+                        points[fleet].put(mp)
 
         def step_pub(fleet: str, drone: str):
             k = keys.step(fleet, drone)

@@ -26,10 +26,10 @@ from typing import Iterator
 
 import numpy as np
 
-from aerotwin.bus_schema import MapPoints, Scan, SchemaError, Step, Telemetry
+from aerotwin.bus_schema import MapPoints, Scan, SchemaError, Step, Telemetry, Trajectory
 
 from aerotwin.core.exploration import ExplorationCore, ExplorationParams
-from aerotwin.core.frames import scan_to_world, sensor_origin
+from aerotwin.core.frames import pose_corrections, rotation_zyx, rpy_from_rotation, scan_to_world, sensor_origin
 from .kalman import KalmanParams, PoseTracker
 from .store import MapStore, store_path
 
@@ -55,6 +55,11 @@ class _Drone:
     last_step: Step | None = None
     last_parts: dict | None = None  # the last scan's step without its maps (made on demand: see on_scan)
     last_telemetry: tuple | None = None  # (seq, t) of the last telemetry block
+    # mapping fleets: the body pose each scan with accepted points was placed with (a trajectory correction
+    # re-places those points): capture times, positions, roll-pitch-yaw
+    pose_t: list = field(default_factory=list)
+    pose_p: list = field(default_factory=list)
+    pose_a: list = field(default_factory=list)
 
 
 @dataclass
@@ -115,7 +120,12 @@ class Pipeline:
         f.store = MapStore(store_path(self.store_dir, f.name), fsync=self.fsync)
         n = 0
         for rec in f.store:
+            if rec.correction is not None:  # re-place what came before it, as when it came
+                self._correct(f, self.drone(f.name, rec.drone), *rec.correction)
+                continue
             f.core.map.add(rec.points, rec.origins, drone=self._index(f, rec.drone), t=rec.t)
+            if rec.pose is not None:
+                self._log_pose(self.drone(f.name, rec.drone), rec.t, *rec.pose)
             f.geo_zero = f.geo_zero or rec.geo_zero
             n += len(rec.points)
         f.store.recovered = []
@@ -226,8 +236,11 @@ class Pipeline:
         if res.new_points:
             new = world[res.accepted]
             origins = np.broadcast_to(origin.astype(np.float32), new.shape)
+            if not self.training:
+                self._log_pose(d, msg.t, position, attitude)
             if f.store is not None:  # written before anyone hears of it (fsynced here, or by the caller's sync())
-                f.store.append(drone, msg.t, msg.episode, f.geo_zero, new, origins, sync=not self.group_commit)
+                f.store.append(drone, msg.t, msg.episode, f.geo_zero, new, origins, sync=not self.group_commit,
+                               pose=(position, attitude))
             mp = MapPoints(t=msg.t, seq=self._next_seq(f"{fleet}/points"), drone=drone, points=new,
                            sensor_origins=np.ascontiguousarray(origins), geo_zero=f.geo_zero, episode=msg.episode)
         truncated = self.episode_steps > 0 and msg.step >= self.episode_steps
@@ -238,6 +251,73 @@ class Pipeline:
         step = Step(density=res.density, closeness=res.closeness, **parts) if observe else None
         d.last_scan, d.last_step, d.last_parts = ident, step, parts
         return ScanResult(step, mp)
+
+    def on_trajectory(self, fleet: str, drone: str, msg: Trajectory, chunk_points: int = 200_000) -> list[MapPoints]:
+        """A corrected trajectory of a mapping fleet's drone (the field SLAM's, after a loop closes): every point
+        the drone's scans placed so far moves with its scan's pose correction (:func:`pose_corrections`), the
+        map's index is rebuilt, a mapping fleet's store records the correction, and the drone's points go out
+        again whole (``MapPoints.replace``), for the viewer and the reconstructor to redraw. Nothing to move
+        (no scan of the drone yet): no output."""
+        f = self.fleet(fleet)
+        if self.training:
+            raise self._bad("trajectory_training", f"{fleet}/{drone} trajectory: a training fleet's map is the "
+                                                   f"episode's own; ignored")
+        d = self.drone(fleet, drone)
+        if len(d.pose_t) == 0:
+            self.bad["trajectory_early"] += 1
+            log.info("%s/%s: trajectory revision %d before any placed scan; nothing to re-place", fleet, drone,
+                     msg.revision)
+            return []
+        moved = self._correct(f, d, msg.times, msg.position, msg.attitude)
+        if f.store is not None:
+            f.store.append_correction(drone, msg.t, msg.times, msg.position, msg.attitude,
+                                      sync=not self.group_commit)
+        self.seq["trajectories"] += 1
+        log.info("%s/%s: trajectory revision %d (%d keyframes, %d loops) re-placed %d points of %d scans", fleet,
+                 drone, msg.revision, len(msg.times), msg.loops, moved, len(d.pose_t))
+        m = f.core.map
+        mine = np.flatnonzero(m.drones == d.index)
+        pts, org = m.points[mine], m.origins[mine]
+        chunks = max(1, -(-len(mine) // chunk_points))
+        out = []
+        for c in range(chunks):
+            s = slice(c * chunk_points, (c + 1) * chunk_points)
+            out.append(MapPoints(t=msg.t, seq=self._next_seq(f"{fleet}/points"), drone=drone, points=pts[s].copy(),
+                                 sensor_origins=org[s].copy(), geo_zero=f.geo_zero or (0.0, 0.0, 0.0),
+                                 episode=d.episode or 0, chunk=c, chunks=chunks, replace=True))
+        return out
+
+    @staticmethod
+    def _log_pose(d: _Drone, t: float, position, attitude) -> None:
+        d.pose_t.append(float(t))
+        d.pose_p.append(np.asarray(position, np.float64).reshape(3))
+        d.pose_a.append(np.asarray(attitude, np.float64).reshape(3))
+
+    def _correct(self, f: _Fleet, d: _Drone, times, position, attitude) -> int:
+        """Move the drone's points by the correction from the poses they were placed with to the trajectory
+        (``times``, ``position``, ``attitude``); the pose log becomes the corrected poses. Returns points moved."""
+        if not d.pose_t:
+            return 0
+        t, P, A = np.asarray(d.pose_t), np.stack(d.pose_p), np.stack(d.pose_a)
+        order = np.argsort(t, kind="stable")  # increasing capture times (a drone's scans come in order)
+        t, P, A = t[order], P[order], A[order]
+        R, dv = pose_corrections(t, P, A, times, position, attitude)
+        m = f.core.map
+        mine = np.flatnonzero(m.drones == d.index)
+        pt = m.times[mine]
+        k = np.clip(np.searchsorted(t, pt), 0, len(t) - 1)
+        known = t[k] == pt  # points recovered from a log without poses stay where they are
+        if not known.all():
+            self.bad["trajectory_unplaced_points"] += int((~known).sum())
+        idx, k = mine[known], k[known]
+        Rk = R[k]
+        pts = np.einsum("mij,mj->mi", Rk, m.points[idx].astype(np.float64)) + dv[k]
+        org = np.einsum("mij,mj->mi", Rk, m.origins[idx].astype(np.float64)) + dv[k]
+        m.move(idx, pts, org)
+        d.pose_t = list(t)
+        d.pose_p = list(np.einsum("mij,mj->mi", R, P) + dv)
+        d.pose_a = list(rpy_from_rotation(R @ rotation_zyx(A)))
+        return len(idx)
 
     def sync(self, fleet: str) -> bool:
         """Group commit: every store record of ``fleet`` written so far onto the disk (one fsync); True when none

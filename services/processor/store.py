@@ -4,8 +4,11 @@ File ``{dir}/{fleet}/points.log``: an 8-byte magic, then records
 
     <u32 payload length> <u32 CRC-32 of the payload> <payload: one msgpack map>
 
-with the payload ``{"drone", "t", "episode", "geo_zero", "points" (N×3 <f4), "origins" (N×3 <f4)}``
-(arrays as bus_schema array maps). A record is written with one ``write`` before its points are
+with the payload ``{"drone", "t", "episode", "geo_zero", "points" (N×3 <f4), "origins" (N×3 <f4), "pose"}``
+(arrays as bus_schema array maps; ``pose``: the body position and roll-pitch-yaw the scan was placed with, six
+floats, absent in logs written before trajectory corrections), or a trajectory correction
+``{"drone", "t", "correction": {"times", "position", "attitude"}}`` (a ``Trajectory``'s keyframes: on reading,
+the drone's points recorded before it are re-placed by it, as they were when it came). A record is written with one ``write`` before its points are
 published, so everything published survives ``kill -9``. With fsync, a record is also on the disk before
 its points are published (it survives a power loss): either each append fsyncs (``append(sync=True)``),
 or appends only write and one :meth:`MapStore.sync` makes every record written so far durable at once
@@ -52,6 +55,8 @@ class Record:
     geo_zero: tuple
     points: np.ndarray
     origins: np.ndarray
+    pose: tuple | None = None  # (position, attitude) the scan was placed with (None: an older log)
+    correction: tuple | None = None  # (times, position, attitude) of a trajectory correction record
 
 
 def store_path(root: str | os.PathLike, fleet: str) -> Path:
@@ -88,12 +93,25 @@ def read_records(path: str | os.PathLike) -> tuple[list[Record], int, int]:
 
 def _decode(payload: bytes) -> Record:
     obj = unpack(payload)
+    if "correction" in obj:
+        c = obj["correction"]
+        times = np.array(decode_array(c["times"], "times"), dtype=np.float64).reshape(-1)
+        pos = np.array(decode_array(c["position"], "position"), dtype=np.float64).reshape(-1, 3)
+        att = np.array(decode_array(c["attitude"], "attitude"), dtype=np.float64).reshape(-1, 3)
+        if not (len(times) == len(pos) == len(att)) or len(times) == 0:
+            raise ValueError("a correction's times, positions and attitudes differ in length")
+        empty = np.zeros((0, 3), np.float32)
+        return Record(drone=str(obj["drone"]), t=float(obj["t"]), episode=0, geo_zero=(0.0, 0.0, 0.0),
+                      points=empty, origins=empty, correction=(times, pos, att))
     pts = np.array(decode_array(obj["points"], "points"), dtype=np.float32).reshape(-1, 3)
     org = np.array(decode_array(obj["origins"], "origins"), dtype=np.float32).reshape(-1, 3)
     if pts.shape != org.shape:
         raise ValueError("points and origins differ in shape")
+    pose = obj.get("pose")
+    if pose is not None:
+        pose = (np.asarray(pose[:3], np.float64), np.asarray(pose[3:6], np.float64))
     return Record(drone=str(obj["drone"]), t=float(obj["t"]), episode=int(obj["episode"]),
-                  geo_zero=tuple(float(x) for x in obj["geo_zero"]), points=pts, origins=org)
+                  geo_zero=tuple(float(x) for x in obj["geo_zero"]), points=pts, origins=org, pose=pose)
 
 
 class MapStore:
@@ -136,14 +154,25 @@ class MapStore:
         return len(self._pending)
 
     def append(self, drone: str, t: float, episode: int, geo_zero: tuple, points: np.ndarray,
-               origins: np.ndarray, sync: bool = True) -> bool:
+               origins: np.ndarray, sync: bool = True, pose: tuple | None = None) -> bool:
         """Write one scan's accepted points after any backlog; True once the OS has them all (and the disk,
         with fsync and ``sync``; without ``sync`` a later :meth:`sync` puts them there), False when they wait
-        in memory because the disk refused them (see the module docstring)."""
-        payload = pack({"drone": drone, "t": float(t), "episode": int(episode),
-                        "geo_zero": [float(x) for x in geo_zero],
-                        "points": np.ascontiguousarray(points, np.float32),
-                        "origins": np.ascontiguousarray(origins, np.float32)})
+        in memory because the disk refused them (see the module docstring). ``pose``: (position, attitude)
+        the scan was placed with, so that a later trajectory correction can re-place it after a restart."""
+        rec = {"drone": drone, "t": float(t), "episode": int(episode), "geo_zero": [float(x) for x in geo_zero],
+               "points": np.ascontiguousarray(points, np.float32), "origins": np.ascontiguousarray(origins, np.float32)}
+        if pose is not None:
+            rec["pose"] = [float(x) for x in np.r_[np.ravel(pose[0]), np.ravel(pose[1])]]
+        return self._append(pack(rec), sync)
+
+    def append_correction(self, drone: str, t: float, times: np.ndarray, position: np.ndarray,
+                          attitude: np.ndarray, sync: bool = True) -> bool:
+        """Write a trajectory correction of ``drone`` (its keyframes), as :meth:`append` writes points."""
+        return self._append(pack({"drone": drone, "t": float(t), "correction": {
+            "times": np.ascontiguousarray(times, np.float64), "position": np.ascontiguousarray(position, np.float64),
+            "attitude": np.ascontiguousarray(attitude, np.float64)}}), sync)
+
+    def _append(self, payload: bytes, sync: bool) -> bool:
         with self._lock:
             self._pending.append(_HEAD.pack(len(payload), zlib.crc32(payload)) + payload)
             self.pending_bytes += len(self._pending[-1])

@@ -43,7 +43,14 @@ def run(cfg: ReconConfig, session=None, install_signals: bool = True) -> int:
     recon = build(cfg)
     with Node(ReconConfig.SERVICE, cfg, session=session, install_signals=install_signals) as node:
 
+        filled = [False]  # the processor's whole map (map/cloud) is filed
+
         def on_points(msg: MapPoints, key: str) -> None:
+            if msg.replace:  # a trajectory correction moved a drone's points: file the corrected map again, whole
+                if msg.chunk == 0:
+                    recon.clear()
+                    filled[0] = False  # the next round fills from map/cloud (the processor's map is corrected)
+                return
             try:
                 recon.add(msg.points, msg.sensor_origins, msg.geo_zero)
             except BadPoints as e:
@@ -59,7 +66,7 @@ def run(cfg: ReconConfig, session=None, install_signals: bool = True) -> int:
         # Start-up fill from the processor's whole map (after subscribing, so nothing falls in
         # between; a point in both is removed as a duplicate at rebuild). A processor that is not up
         # yet answers nothing: ask again each rebuild round until one does.
-        filled = [fill(node, recon, cfg.fleet, cfg.fill_timeout_s)]
+        filled[0] = fill(node, recon, cfg.fleet, cfg.fill_timeout_s)
         # A lost router (or link) that comes back: points published meanwhile never arrive, so the next round
         # fills again from map/cloud (a point filed twice is removed as a duplicate at rebuild).
         node.on_reconnect(lambda: filled.__setitem__(0, False))

@@ -63,6 +63,11 @@ class Reconstructor:
             self.store.add(points, origins)
         return len(points)
 
+    def clear(self) -> None:
+        """Forget every point filed (a trajectory correction moved them; see ``node.py``)."""
+        with self._lock:
+            self.store.clear()
+
     def rebuild_round(self) -> list[BuiltTile]:
         """Rebuild at most ``max_tiles`` due tiles. Degenerate tiles are skipped with one log line each
         and counted; they wait for ``min_new`` more points before the next try."""

@@ -77,6 +77,12 @@ class TileStore:
             touched.append(tile_id(*k))
         return touched
 
+    def clear(self) -> None:
+        """Forget every point (the map was re-placed: it is filed again from the processor's); tiles keep their
+        build counts, so each next mesh of a tile replaces the one published before."""
+        for t in self._tiles.values():
+            t.chunks, t.count, t.new = [], 0, 0
+
     def due(self, min_new: int) -> list[str]:
         """Tiles with at least ``min_new`` points since their last build, most new first."""
         ready = [(t.new, k) for k, t in self._tiles.items() if t.new >= max(1, int(min_new))]

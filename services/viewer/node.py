@@ -80,6 +80,15 @@ def wire(node: Node, cfg: ViewerConfig, twin: Twin, page: Page, lock: threading.
         with lock:
             prepared = []
             for key, msg in items:
+                if msg.replace:  # a trajectory correction moved the drone's points: what came before it first
+                    if prepared:
+                        page.apply([(fleet, op) for op in twin.add_prepared(fleet, prepared, time.monotonic())])
+                        prepared = []
+                    try:
+                        page.apply([(fleet, op) for op in twin.replace_points(fleet, msg)])
+                    except SchemaError as e:
+                        node.reject(key, "map points", str(e))
+                    continue
                 reset = twin.episode_change(fleet, msg)
                 if reset:  # the drone's earlier episode leaves the page before the new one's points arrive
                     if prepared:

@@ -200,6 +200,16 @@ class Twin:
         return ops + [TileVisibility(op.tile, False) for op in ops
                       if isinstance(op, PutChunk) and op.tile in covered]
 
+    def replace_points(self, fleet: str, msg: MapPoints) -> list:
+        """A drone's points re-placed by a trajectory correction (``msg.replace``): its first chunk drops every
+        point the page holds of that drone, then each chunk is filed as a bulk load (not counted as new points
+        in the drone's rate). The scene operations."""
+        if not msg.drone:
+            raise SchemaError("map_points.replace: a replacement names its drone")
+        f = self.fleet(fleet)
+        ops = f.cloud.drop_drone(f.drone(msg.drone)) if msg.chunk == 0 else []
+        return ops + self.add_points(fleet, msg)
+
     def episode_change(self, fleet: str, msg: MapPoints) -> list:
         """With ``per_episode``: when ``msg`` is the first map update of a new episode of its drone, the scene
         operations that remove the drone's points of the earlier one (its processor reset that map); [] otherwise.
