@@ -57,7 +57,7 @@ def dqn_flags(a) -> list[str]:
     """The trainer flags both arms share."""
     return ["--altitude-lock", "--learning-starts", str(a.learning_starts), "--total-steps", "100000000",
             "--buffer-size", "50000", "--checkpoint-every", "100000000", "--no-progress", "--seed", "0",
-            "--no-resume", "--log-level", "WARNING"]
+            "--no-resume", "--log-level", "WARNING"] + (["--learner-thread"] if a.learner_thread else [])
 
 
 def free_endpoint() -> str:
@@ -258,6 +258,8 @@ def inprocess_arm(n: int, a, logroot: Path) -> dict:
     logdir.mkdir(parents=True, exist_ok=True)
     argv = [PY, str(Path(__file__).resolve()), "--child-inprocess", str(n), "--warm", str(a.warm), "--window",
             str(a.window), "--learning-starts", str(a.learning_starts), "--warm-timeout", str(a.warm_timeout)]
+    if a.learner_thread:
+        argv.append("--learner-thread")
     with open(logdir / "trainer.log", "wb") as log:
         p = subprocess.run(argv, cwd=REPO, stdout=subprocess.PIPE, stderr=log, timeout=a.warm_timeout + a.window + 120)
     lines = p.stdout.decode().strip().splitlines()
@@ -323,6 +325,8 @@ def main() -> int:
     ap.add_argument("--warm-timeout", type=float, default=300.0, help="give up on an arm after this warm-up time")
     ap.add_argument("--repeats", type=int, default=2, help="runs of each arm per N, in ABBA order (median)")
     ap.add_argument("--bucket-s", type=float, default=10.0, help="interval of the printed queue-depth series")
+    ap.add_argument("--learner-thread", action="store_true",
+                    help="both arms with the trainer's --learner-thread (gradient steps on a second thread)")
     ap.add_argument("--logs", default="", help="keep the child logs here (default: a temporary folder)")
     ap.add_argument("--child-inprocess", type=int, default=0, help=argparse.SUPPRESS)
     a = ap.parse_args()

@@ -233,7 +233,9 @@ def train_plan(a: argparse.Namespace, py: list[str], bus: list[str]) -> list[tup
     steps = ["--total-steps", str(a.train_steps)] if getattr(a, "train_steps", None) else []
     out.append(("trainer", py + ["aerotwin.trainer", *bus, "--instance", "local", "--fleets", ",".join(fleets), *lock,
                                  "--max-steps", episode, "--out", str(Path(a.state_dir) / "train"), "--no-progress",
-                                 "--buffer-size", str(a.buffer_size), *steps]))
+                                 "--buffer-size", str(a.buffer_size), "--learner-thread", *steps]))
+    # --learner-thread: ~1.3x the env steps/s on 2 cores (bench/loop.py); bus training is not bit-reproducible anyway
+    # (which sims' steps share a batch depends on timing), so nothing is given up by acting one update behind
     out.append(("recon", py + ["aerotwin.recon", *bus, "--instance", "local", "--fleet", a.fleet]))
     out.append(("viewer", py + ["aerotwin.viewer", *bus, "--instance", "local", "--fleet", ",".join(fleets),
                                 "--port", str(a.port), "--per-episode"]))

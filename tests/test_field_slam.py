@@ -328,6 +328,76 @@ def test_live_alignment_publishes_corrections_of_the_past_after_a_loop():
     assert err_live > 0.5 and err_fixed < err_live / 2, (err_live, err_fixed)
 
 
+def _wall_distance(points: np.ndarray) -> np.ndarray:
+    """Distance (m, in the plane) of each point to the nearest wall of SEGMENTS: brute force over all walls."""
+    p = np.asarray(points, float)[:, None, :2]
+    a, b = SEGMENTS[None, :, :2], SEGMENTS[None, :, 2:]
+    ab = b - a
+    u = np.clip(((p - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
+    return np.linalg.norm(p - (a + u[..., None] * ab), axis=-1).min(axis=1)
+
+
+def test_corrections_of_the_past_re_place_the_processors_map_onto_the_walls():
+    """Issue 17 item 2 end to end (no bus): the live alignment's telemetry, scans and trajectories, in the order
+    they leave it, through the processor's pipeline. The scans of the first lap were placed, as they came, with
+    the slipping odometry's drift; the trajectories after the loop closes move them. Oracles: each scan placed with
+    the last trajectory's pose (what the map must hold after the corrections), and the corridor's walls (nearer
+    than the map placed as the scans came)."""
+    from aerotwin.bus_schema import Scan, Telemetry, Trajectory
+    from aerotwin.core.frames import interpolate_pose, scan_to_world
+    from aerotwin.field.live_align import LiveAlignment
+    from aerotwin.processor.config import ProcessorConfig
+    from aerotwin.processor.pipeline import Pipeline
+
+    path = _loop_path(1.25)
+    dark = range(110, 150)
+    odo = _drifting_odometry(path, dark, slip=1.10)
+    rng = np.random.default_rng(1)
+    out: list = []
+    live = LiveAlignment(_params(), out.append, out.append, out.append)
+    for k, ((x, y, yaw), (px, py, pyaw)) in enumerate(zip(path, odo)):
+        t = k * 0.1
+        for dt_ in (0.05, 0.0):
+            live.telemetry_port.put(Telemetry(t=t - dt_, seq=0, position=np.array([px, py, 0.0]),
+                                              attitude=np.array([0.0, 0.0, pyaw]), velocity=np.zeros(3), fix=0,
+                                              geo_zero=(35.0, -85.0, 200.0)).encode())
+        pts = np.empty((0, 3), np.float32) if k in dark else _scan(x, y, yaw, rng)
+        live.scan_port.put(Scan(t=t, seq=k, points=pts).encode())
+    live.close()
+    assert any(isinstance(m, Trajectory) for m in out)
+    cfg = ProcessorConfig.from_args(["--store", "", "--sigma-xy", "0.005", "--sigma-z", "0.005", "--sigma-v", "5",
+                                     "--accel-q", "100"], env={})
+    runs = {}
+    for correct in (False, True):
+        pipe = Pipeline(cfg.exploration(), cfg.kalman(), training=False)
+        resent = None
+        for m in out:
+            if isinstance(m, Telemetry):
+                pipe.on_telemetry("f", "d0", m)
+            elif isinstance(m, Scan):
+                pipe.on_scan("f", "d0", m)
+            elif correct:
+                resent = pipe.on_trajectory("f", "d0", m)
+        runs[correct] = (pipe.fleets["f"].core.map.points.copy(), resent, pipe.fleets["f"].core.map)
+    # (the two maps differ a little in size: scans after a correction are tested against the moved points)
+    before, after = _wall_distance(runs[False][0]), _wall_distance(runs[True][0])
+    resent = np.concatenate([c.points for c in runs[True][1]])
+    np.testing.assert_array_equal(np.sort(resent, axis=0), np.sort(runs[True][0], axis=0))
+    # the oracle of the re-placement: each point is its scan's point placed with the last trajectory's pose
+    last = [m for m in out if isinstance(m, Trajectory)][-1]
+    scans = {round(m.t, 6): m for m in out if isinstance(m, Scan)}
+    m = runs[True][2]
+    for t in np.unique(m.times):
+        p, a = interpolate_pose(last.times, last.position, last.attitude, [t])
+        want = scan_to_world(scans[round(float(t), 6)].points, p[0], a[0]).astype(np.float64)
+        got = m.points[m.times == t].astype(np.float64)
+        gap = np.linalg.norm(got[:, None] - want[None], axis=-1).min(axis=1)
+        assert gap.max() < 1e-3, (t, gap.max())
+    # and the corrected trajectory is nearer the truth than what was sent live: so is the map to the walls
+    assert np.mean(after) < 0.75 * np.mean(before) and np.percentile(after, 90) < 0.75 * np.percentile(before, 90), (
+        np.mean(before), np.mean(after), np.percentile(before, 90), np.percentile(after, 90))
+
+
 def test_replay_align_streams_a_sharper_map_on_a_real_bus(zenoh_router, tmp_path):
     """``aerotwin replay --align`` on the Intel log through a router: every scan arrives with a
     telemetry sample at its time, in order, and the scans placed by what arrived make a sharper map

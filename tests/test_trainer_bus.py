@@ -232,6 +232,54 @@ def test_deferred_learning_leaves_the_learner_as_inline_learning_does():
     assert not b.due  # nothing left owed
 
 
+def test_a_learner_thread_makes_inline_learnings_gradient_steps():
+    """``--learner-thread``: the due batches are drawn at once, in order, and the gradient steps run on a second
+    thread while the next steps are collected. With ε = 1 the actions never read the network, so both runs store
+    the same transitions: the networks and the optimiser end bit-identical to inline learning, with one gradient
+    step per train_freq env steps past learning_starts, each made on the learner thread."""
+    import threading
+
+    from aerotwin.trainer.learner import make_learner
+    from aerotwin.trainer.params import DQNParams
+
+    p = DQNParams(buffer_size=2000, learning_starts=30, batch_size=8, train_freq=3, target_update_interval=25,
+                  total_steps=400, learning_rate=1e-3, n_step=2, eps_start=1.0, eps_end=1.0)
+    runs = []
+    for pipelined in (False, True):
+        L = make_learner((16, 8), 4, 7, p, seed=3)
+        L.pipelined = pipelined
+        threads: set = set()
+        update = L.dqn.update
+
+        def traced(batch, update=update, threads=threads):
+            threads.add(threading.current_thread().name)
+            return update(batch)
+
+        L.dqn.update = traced
+        gen, actions = _two_stream_steps(70, seed=7), []
+        batch = next(gen)
+        try:
+            while True:
+                acts = L.observe(batch)
+                actions.append(dict(acts))
+                batch = gen.send(acts)
+        except StopIteration:
+            pass
+        L.wait()
+        runs.append((L, actions, threads))
+    (a, acts_a, th_a), (b, acts_b, th_b) = runs
+    assert acts_a == acts_b
+    due = sum(1 for g in range(1, a.global_step + 1) if g > p.learning_starts and g % p.train_freq == 0)
+    assert a.dqn.updates == b.dqn.updates == due * p.gradient_steps > 0
+    assert th_a == {threading.current_thread().name} and len(th_b) == 1 and th_b.pop().startswith("learner")
+    for x, y in zip(a.dqn.q.state_dict().values(), b.dqn.q.state_dict().values()):
+        assert torch.equal(x, y)
+    for x, y in zip(a.dqn.q_target.state_dict().values(), b.dqn.q_target.state_dict().values()):
+        assert torch.equal(x, y)
+    sa, sb = a.dqn.optimizer.state_dict()["state"], b.dqn.optimizer.state_dict()["state"]
+    assert all(torch.equal(sa[k]["exp_avg"], sb[k]["exp_avg"]) for k in sa)
+
+
 def test_a_step_waits_for_its_own_map_points_batch():
     """The processor publishes a step's map/points batch just before the step, on another key (another
     worker thread here): the explorer view must not observe a step before its batch. The oracle: the

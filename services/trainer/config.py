@@ -93,6 +93,9 @@ class TrainerConfig(ServiceConfig):
     channels: list[int] = option(list(DQNParams.channels), "CNN channels (3×3, stride 2 each) over the two maps: ~52k parameters, 11 ms per batch-64 update on one CPU core")
     hidden: int = option(DQNParams.hidden, "width of the MLP head")
     device: str = option("cpu", "torch device")
+    learner_thread: bool = option(False, "gradient steps on a second thread while the next steps are collected (envs "
+                                         "stepped, bus steps observed): an action may miss the last round's update; "
+                                         "off, every action sees every update due before it (bit-reproducible)")
     # -- bus
     queue_size: int = option(1024, "bounded transition queue between the bus and the learner; full = back-pressure, "
                                    "never a drop")

@@ -11,6 +11,7 @@ Observations are dicts of arrays: ``density`` and ``closeness`` (B, n, m) or (B,
 
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import numpy as np
@@ -164,13 +165,17 @@ class DQN:
         self.q_target.requires_grad_(False)
         self.optimizer = torch.optim.Adam(self.q.parameters(), lr=params.learning_rate)
         self.updates = 0
+        # held while the weights change in place (optimiser step, target copy) and while acting reads them: a
+        # learner thread (Learner.pipelined) never lets an action see half an update
+        self.lock = threading.Lock()
 
     def _q(self, net: QNetwork, obs: dict) -> torch.Tensor:
         return net(*to_tensors(obs, self.device, self.map_shape))
 
     @torch.no_grad()
     def greedy(self, obs: dict) -> np.ndarray:
-        q = self._q(self.q, obs)
+        with self.lock:
+            q = self._q(self.q, obs)
         m = mask_tensor(obs, self.n_actions, q.shape[0], self.device)
         if m is not None:
             q = q.masked_fill(~m, _NEG)
@@ -207,14 +212,15 @@ class DQN:
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
         nn.utils.clip_grad_norm_(self.q.parameters(), p.max_grad_norm)
-        self.optimizer.step()
+        with self.lock:
+            self.optimizer.step()
         self.updates += 1
         return UpdateStats(float(loss.item()), float(q.detach().mean().item()))
 
     def sync_target(self) -> None:
         """Polyak update with τ (τ = 1, Table 2: a hard copy)."""
         tau = self.params.tau
-        with torch.no_grad():
+        with torch.no_grad(), self.lock:
             if tau >= 1.0:
                 self.q_target.load_state_dict(self.q.state_dict())
             else:

@@ -12,6 +12,13 @@ the due gradient steps and copies in the order they fell due (:meth:`Learner.lea
 can use the time passes ``defer=True`` and calls :meth:`Learner.learn` itself once the actions are
 out: the bus trainer sends its cmds first, so the sims step while it learns; the learner's state
 after the call is the same either way.
+
+``Learner.pipelined`` (``--learner-thread``): :meth:`Learner.learn` draws the due batches at once (the same
+draws, in the same order, from the buffer as it is then) and leaves the gradient steps to a second thread,
+so the next steps are collected — in-process envs stepped, bus messages decoded and observed — while the
+network learns; one round of gradient steps is in flight at most (the next ``learn`` and every checkpoint wait
+for it). The one difference: an action may be chosen before the last round's gradient steps are in the
+network. With the same transitions the network ends bit-identical (a test holds it to inline learning).
 """
 
 from __future__ import annotations
@@ -20,6 +27,7 @@ import logging
 import math
 import time
 from array import array
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Callable, Hashable
 
@@ -71,6 +79,9 @@ class Learner:
         self.guide_fraction = 0.0  # share of exploratory actions taken from a guide policy (0: plain ε-greedy)
         self.windows: dict[Hashable, list] = {}  # stream → its last < n steps [s_seq, action, reward] (n-step returns)
         self.due: list[str] = []  # "update" / "sync" that fell due in observe(), run by learn() in this order
+        self.pipelined = False  # gradient steps on a learner thread (module docstring)
+        self._pool: ThreadPoolExecutor | None = None
+        self._inflight: Future | None = None
 
     @property
     def epsilon(self) -> float:
@@ -91,18 +102,40 @@ class Learner:
         return out
 
     def learn(self) -> int:
-        """Run the gradient steps and target copies that fell due, in order; returns the gradient steps made."""
-        p, made = self.params, 0
+        """Run the gradient steps and target copies that fell due, in order; returns the gradient steps made
+        (``pipelined``: handed to the learner thread, their batches drawn now)."""
+        p = self.params
         due, self.due = self.due, []
+        jobs = []
         for what in due:
             if what == "update":
-                for _ in range(p.gradient_steps):
-                    stats = self.dqn.update(self.buffer.sample(p.batch_size, self.rng))
-                    self.last_loss, self.last_q = stats.loss, stats.q_mean
-                    made += 1
+                jobs += [self.buffer.sample(p.batch_size, self.rng) for _ in range(p.gradient_steps)]
             else:
+                jobs.append(None)  # a target copy, in its place
+        if not jobs:
+            return 0
+        if not self.pipelined:
+            self._run(jobs)
+        else:
+            self.wait()  # one round in flight at most
+            if self._pool is None:
+                self._pool = ThreadPoolExecutor(1, thread_name_prefix="learner")
+            self._inflight = self._pool.submit(self._run, jobs)
+        return sum(j is not None for j in jobs)
+
+    def _run(self, jobs: list) -> None:
+        for batch in jobs:
+            if batch is None:
                 self.dqn.sync_target()
-        return made
+            else:
+                stats = self.dqn.update(batch)
+                self.last_loss, self.last_q = stats.loss, stats.q_mean
+
+    def wait(self) -> None:
+        """The learner thread's gradient steps in flight, done (a no-op unless ``pipelined``); re-raises its error."""
+        f, self._inflight = self._inflight, None
+        if f is not None:
+            f.result()
 
     def _observe(self, steps: list[StepInput]) -> dict[Hashable, int | None]:
         need_action: list[StepInput] = []
@@ -209,6 +242,7 @@ class Learner:
 
     # -- exact resume
     def state_dict(self) -> dict:
+        self.wait()
         return {"global_step": self.global_step, "episodes": [vars(e) for e in self.episodes],
                 "step_rewards": np.asarray(self.step_rewards, dtype=np.float64), "pending": dict(self.pending),
                 "running": {k: list(v) for k, v in self.running.items()}, "last_loss": self.last_loss,
@@ -220,6 +254,7 @@ class Learner:
                 "buffer": self.buffer.state_dict()}
 
     def load_state_dict(self, sd: dict) -> None:
+        self.wait()
         self.global_step = int(sd["global_step"])
         self.episodes = [Episode(**e) for e in sd["episodes"]]
         self.step_rewards = array("d", np.asarray(sd["step_rewards"], dtype=np.float64).tobytes())

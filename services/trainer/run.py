@@ -87,6 +87,7 @@ class TrainingRun:
         params = cfg.dqn_params()
         self.learner: Learner = make_learner(map_shape, state_dim, n_actions, params, cfg.seed, cfg.device,
                                              topdown_shape, mask)
+        self.learner.pipelined = bool(cfg.learner_thread)
         log.info("trainer seed %d; replay %d transitions, %.0f bytes each when full", cfg.seed, params.buffer_size,
                  self.learner.buffer.bytes_per_transition())
         if cfg.resume and self.state_path.is_file():
