@@ -18,6 +18,9 @@ window), then count steps for ``--window`` seconds. Run it under ``nice`` on a s
 
     nice -n 19 .venv/bin/python bench/loop.py [--sims 1,2,4] [--max-sims 8] [--window 40] [--repeats 2] [--processors 1]
 
+``--learner-thread`` runs both arms with the trainer's ``--learner-thread`` (gradient steps on a second thread
+while the next steps are collected; ``aerotwin up --train`` runs it so); without it both learn inline.
+
 Each N runs both arms ``--repeats`` times in ABBA order and reports each arm's median run; the CPU time
 every process spent per environment step (from /proc) is printed too: unlike steps/s it hardly depends
 on what else the machine runs. The processors' queue depth over the window (their 1 Hz heartbeats) is

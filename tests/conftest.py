@@ -118,3 +118,20 @@ def stop_output(proc, grace: float = 15.0) -> str:
     except subprocess.TimeoutExpired:
         proc.kill()
         return proc.communicate()[0]
+
+
+@pytest.fixture
+def proc_guard():
+    """Service processes a test started (append them): SIGTERM at the end, SIGKILL after 10 s."""
+    import signal
+    import subprocess
+
+    procs: list[subprocess.Popen] = []
+    yield procs
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+            try:
+                p.wait(10)
+            except subprocess.TimeoutExpired:
+                p.kill()

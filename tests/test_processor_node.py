@@ -100,19 +100,6 @@ def _rows(a: np.ndarray) -> set:
     return {tuple(r) for r in np.asarray(a, np.float32).tolist()}
 
 
-@pytest.fixture
-def proc_guard():
-    procs: list[subprocess.Popen] = []
-    yield procs
-    for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
-
-
 @pytest.mark.parametrize("window", ["0.2", "0"])  # group commit after publishing within 0.2 s / before publishing
 def test_steps_map_points_and_cloud_for_two_drones_of_a_mapping_fleet(zenoh_router, tmp_path, proc_guard, window):
     s = client_session(zenoh_router)

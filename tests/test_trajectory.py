@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import zenoh
 from conftest import client_session, wait_for
-from test_processor_node import Listener, cloud, proc_guard, start  # noqa: F401 (proc_guard: a fixture)
+from test_processor_node import Listener, cloud, start
 
 from aerotwin.bus_schema import MapPoints, Scan, Telemetry, Trajectory, keys
 from aerotwin.core.exploration import ExplorationParams

@@ -8,12 +8,12 @@ with the payload ``{"drone", "t", "episode", "geo_zero", "points" (N×3 <f4), "o
 (arrays as bus_schema array maps; ``pose``: the body position and roll-pitch-yaw the scan was placed with, six
 floats, absent in logs written before trajectory corrections), or a trajectory correction
 ``{"drone", "t", "correction": {"times", "position", "attitude"}}`` (a ``Trajectory``'s keyframes: on reading,
-the drone's points recorded before it are re-placed by it, as they were when it came). A record is written with one ``write`` before its points are
-published, so everything published survives ``kill -9``. With fsync, a record is also on the disk before
-its points are published (it survives a power loss): either each append fsyncs (``append(sync=True)``),
-or appends only write and one :meth:`MapStore.sync` makes every record written so far durable at once
-(group commit: the processor's publishing thread syncs before it publishes what those records hold, so a
-10 Hz scan stream pays one fsync per group, not per scan, and waits for none on its own thread).
+the drone's points recorded before it are re-placed by it, as they were when it came). A record is written
+with one ``write`` before its points are published, so everything published survives ``kill -9``. With fsync, a
+record is also on the disk before its points are published (it survives a power loss): either each append
+fsyncs (``append(sync=True)``), or appends only write and one :meth:`MapStore.sync` makes every record written
+so far durable at once (group commit: the processor's publishing thread syncs before it publishes what those
+records hold, so a 10 Hz scan stream pays one fsync per group, not per scan, and waits for none on its own thread).
 On opening, the records are read back in order; the first record that is short (a torn write) or
 fails its checksum ends the log: it is logged, the file is truncated there, and writing goes on.
 
