@@ -296,13 +296,16 @@ class Telemetry(Message):
         ts = msg.times
         if len(ts) == 0:
             raise SchemaError("telemetry.times: an empty block")
-        if len(ts) > 1 and not bool(np.all(ts[1:] > ts[:-1])):
-            k = int(np.argmin(ts[1:] > ts[:-1])) + 1
-            raise SchemaError(f"telemetry.times: not strictly increasing (sample {k}: {float(ts[k])!r} after "
-                              f"{float(ts[k - 1])!r})")
+        _strictly_increasing(ts, "telemetry.times", "sample")
         if msg.t != ts[-1]:
             raise SchemaError(f"telemetry.t: {msg.t!r} is not the newest sample time {float(ts[-1])!r}")
         return msg
+
+
+def _strictly_increasing(ts: np.ndarray, what: str, item: str) -> None:
+    if len(ts) > 1 and not bool(np.all(ts[1:] > ts[:-1])):
+        k = int(np.argmin(ts[1:] > ts[:-1])) + 1
+        raise SchemaError(f"{what}: not strictly increasing ({item} {k}: {float(ts[k])!r} after {float(ts[k - 1])!r})")
 
 
 def _telemetry_v1_as_block(obj: dict[str, Any]) -> dict[str, Any]:
@@ -431,6 +434,15 @@ class Trajectory(Message):
     revision: int = I("corrections sent by this session so far, from 1")
     loops: int = I("loop closures (and matches to earlier sessions' map) so far", default=0)
     geo_zero: tuple = GEO()
+
+    @classmethod
+    def from_wire(cls, obj: dict[str, Any]) -> "Trajectory":
+        msg = super().from_wire(obj)
+        ts = msg.times
+        if len(ts) == 0:
+            raise SchemaError("trajectory.times: no keyframes")
+        _strictly_increasing(ts, "trajectory.times", "keyframe")
+        return msg
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)

@@ -95,13 +95,13 @@ def artifacts_dir() -> Path:
     return ARTIFACTS
 
 
-def interrupt(proc, grace: float = 30.0) -> None:
-    """Stop ``aerotwin up`` (or any child) as Ctrl-C would: SIGINT, then SIGKILL after ``grace`` seconds."""
+def interrupt(proc, grace: float = 30.0, sig=None) -> None:
+    """Stop ``aerotwin up`` (or any child) as Ctrl-C would: SIGINT (or ``sig``), then SIGKILL after ``grace`` s."""
     import signal
     import subprocess
 
     if proc.poll() is None:
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(signal.SIGINT if sig is None else sig)
         try:
             proc.wait(grace)
         except subprocess.TimeoutExpired:
@@ -124,14 +124,8 @@ def stop_output(proc, grace: float = 15.0) -> str:
 def proc_guard():
     """Service processes a test started (append them): SIGTERM at the end, SIGKILL after 10 s."""
     import signal
-    import subprocess
 
-    procs: list[subprocess.Popen] = []
+    procs: list = []
     yield procs
     for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-            try:
-                p.wait(10)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        interrupt(p, 10.0, signal.SIGTERM)

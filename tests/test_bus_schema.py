@@ -12,8 +12,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from aerotwin.bus_schema import (MESSAGE_TYPES, SCHEMA_VERSION, Health, Message, SchemaError, Scan, Telemetry, decode_any,
-                                 keys)
+from aerotwin.bus_schema import (MESSAGE_TYPES, SCHEMA_VERSION, Health, Message, SchemaError, Scan, Telemetry,
+                                 Trajectory, decode_any, keys)
 from aerotwin.bus_schema.doc import tables
 from aerotwin.bus_schema.messages import Spec
 
@@ -56,7 +56,13 @@ def messages(draw, cls: type[Message]):
         return draw(telemetry_blocks())
     dims = {"N": draw(st.integers(0, 6)), "V": draw(st.integers(0, 5)), "_free": draw(st.integers(0, 4))}
     kwargs = {}
+    if cls is Trajectory:  # keyframes: N ≥ 1, times strictly increasing (any start, any positive steps)
+        dims["N"] = max(1, dims["N"])
+        steps = draw(st.lists(st.floats(1e-3, 10.0), min_size=dims["N"] - 1, max_size=dims["N"] - 1))
+        kwargs["times"] = draw(st.floats(-1e6, 2e9)) + np.concatenate([[0.0], np.cumsum(steps)])
     for f in dataclasses.fields(cls):
+        if f.name in kwargs:
+            continue
         spec: Spec = f.metadata["spec"]
         has_default = spec.optional or f.default is not dataclasses.MISSING or f.default_factory is not dataclasses.MISSING
         if has_default and draw(st.booleans()):

@@ -288,22 +288,21 @@ def test_import_clf_align_writes_the_corrected_trajectory(tmp_path):
         assert np.allclose(rotation_zyx(att), T[:3, :3], atol=1e-6)
 
 
-def test_live_alignment_publishes_corrections_of_the_past_after_a_loop():
-    """The hook the field node and replay use: telemetry leaves corrected and in order, a sample at
-    every scan time carries the scan's SLAM pose, and after the loop closes the corrected trajectory
-    of the past comes out, nearer the truth than what was sent for those times before."""
-    from aerotwin.bus_schema import Scan, Telemetry, Trajectory
+def _live_corridor() -> tuple[np.ndarray, list]:
+    """The live alignment (the hook of the field node and replay) on the corridor loop, with wheel slip while the
+    LiDAR is blind: two telemetry samples per scan (the second at the scan's time), then the scan. Returns the path
+    and every message it sent — telemetry, scans and trajectories — in the order it sent them."""
+    from aerotwin.bus_schema import Scan, Telemetry
     from aerotwin.field.live_align import LiveAlignment
 
     path = _loop_path(1.25)
     dark = range(110, 150)
     odo = _drifting_odometry(path, dark, slip=1.10)
     rng = np.random.default_rng(1)
-    tel, scans, trajs = [], [], []
-    live = LiveAlignment(_params(), tel.append, scans.append, trajs.append)
+    out: list = []
+    live = LiveAlignment(_params(), out.append, out.append, out.append)
     for k, ((x, y, yaw), (px, py, pyaw)) in enumerate(zip(path, odo)):
         t = k * 0.1
-        # two telemetry samples per scan (the second at the scan's time), then the scan
         for dt_ in (0.05, 0.0):
             live.telemetry_port.put(Telemetry(t=t - dt_, seq=0, position=np.array([px, py, 0.0]),
                                               attitude=np.array([0.0, 0.0, pyaw]), velocity=np.zeros(3), fix=0,
@@ -311,6 +310,19 @@ def test_live_alignment_publishes_corrections_of_the_past_after_a_loop():
         pts = np.empty((0, 3), np.float32) if k in dark else _scan(x, y, yaw, rng)
         live.scan_port.put(Scan(t=t, seq=k, points=pts).encode())
     live.close()
+    return path, out
+
+
+def test_live_alignment_publishes_corrections_of_the_past_after_a_loop():
+    """The hook the field node and replay use: telemetry leaves corrected and in order, a sample at
+    every scan time carries the scan's SLAM pose, and after the loop closes the corrected trajectory
+    of the past comes out, nearer the truth than what was sent for those times before."""
+    from aerotwin.bus_schema import Scan, Telemetry, Trajectory
+
+    path, out = _live_corridor()
+    tel = [m for m in out if isinstance(m, Telemetry)]
+    scans = [m for m in out if isinstance(m, Scan)]
+    trajs = [m for m in out if isinstance(m, Trajectory)]
     assert len(scans) == len(path)
     times = np.concatenate([m.times for m in tel])
     assert np.all(np.diff(times) > 0), "telemetry left out of order"
@@ -345,25 +357,10 @@ def test_corrections_of_the_past_re_place_the_processors_map_onto_the_walls():
     than the map placed as the scans came)."""
     from aerotwin.bus_schema import Scan, Telemetry, Trajectory
     from aerotwin.core.frames import interpolate_pose, scan_to_world
-    from aerotwin.field.live_align import LiveAlignment
     from aerotwin.processor.config import ProcessorConfig
     from aerotwin.processor.pipeline import Pipeline
 
-    path = _loop_path(1.25)
-    dark = range(110, 150)
-    odo = _drifting_odometry(path, dark, slip=1.10)
-    rng = np.random.default_rng(1)
-    out: list = []
-    live = LiveAlignment(_params(), out.append, out.append, out.append)
-    for k, ((x, y, yaw), (px, py, pyaw)) in enumerate(zip(path, odo)):
-        t = k * 0.1
-        for dt_ in (0.05, 0.0):
-            live.telemetry_port.put(Telemetry(t=t - dt_, seq=0, position=np.array([px, py, 0.0]),
-                                              attitude=np.array([0.0, 0.0, pyaw]), velocity=np.zeros(3), fix=0,
-                                              geo_zero=(35.0, -85.0, 200.0)).encode())
-        pts = np.empty((0, 3), np.float32) if k in dark else _scan(x, y, yaw, rng)
-        live.scan_port.put(Scan(t=t, seq=k, points=pts).encode())
-    live.close()
+    _, out = _live_corridor()
     assert any(isinstance(m, Trajectory) for m in out)
     cfg = ProcessorConfig.from_args(["--store", "", "--sigma-xy", "0.005", "--sigma-z", "0.005", "--sigma-v", "5",
                                      "--accel-q", "100"], env={})

@@ -227,3 +227,26 @@ def test_the_processor_re_places_and_resends_a_drones_points_over_the_bus(zenoh_
     np.testing.assert_allclose(np.sort(m.astype(np.float64), axis=0), np.sort(sent, axis=0), atol=1e-5)
     s.close()
 
+
+
+def test_a_bad_trajectory_is_rejected_whole_and_moves_nothing():
+    """Keyframe times out of order or none at all: refused when decoded (one SchemaError, the runtime counts it); a
+    trajectory in another geographic frame than the fleet's: refused by the pipeline, counted, the map untouched."""
+    import dataclasses
+
+    from aerotwin.bus_schema import SchemaError
+
+    good = trajectory()
+    for keep, reason in ((slice(None, None, -1), "not strictly increasing"), (slice(0, 0), "no keyframes")):
+        bad = dataclasses.replace(good, times=good.times[keep], position=good.position[keep],
+                                  attitude=good.attitude[keep])
+        with pytest.raises(SchemaError, match=reason):
+            Trajectory.decode(bad.encode())
+    pipe = pipeline()
+    feed(pipe)
+    before = pipe.fleets["f"].core.map.points.copy()
+    with pytest.raises(BadInput, match="geographic zero"):
+        pipe.on_trajectory("f", "d0", dataclasses.replace(good, geo_zero=(36.0, -85.0, 0.0)))
+    assert pipe.bad["trajectory_geo_zero"] == 1
+    np.testing.assert_array_equal(pipe.fleets["f"].core.map.points, before)
+    assert pipe.on_trajectory("f", "d0", good)  # the good one after it still applies

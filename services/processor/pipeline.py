@@ -262,6 +262,10 @@ class Pipeline:
         if self.training:
             raise self._bad("trajectory_training", f"{fleet}/{drone} trajectory: a training fleet's map is the "
                                                    f"episode's own; ignored")
+        if f.geo_zero is not None and not np.allclose(msg.geo_zero, f.geo_zero, rtol=0, atol=1e-9):
+            raise self._bad("trajectory_geo_zero", f"{fleet}/{drone} trajectory revision {msg.revision}: geographic "
+                                                   f"zero {tuple(msg.geo_zero)} is not the fleet's {f.geo_zero}; "
+                                                   f"ignored")
         d = self.drone(fleet, drone)
         if len(d.pose_t) == 0:
             self.bad["trajectory_early"] += 1
