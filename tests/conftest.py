@@ -129,3 +129,14 @@ def proc_guard():
     yield procs
     for p in procs:
         interrupt(p, 10.0, signal.SIGTERM)
+
+
+def assert_same_weights(a, b) -> None:
+    """Two DQNs bit-identical: online and target weights, and the optimiser's first moments."""
+    import torch
+
+    for net in ("q", "q_target"):
+        for x, y in zip(getattr(a, net).state_dict().values(), getattr(b, net).state_dict().values()):
+            assert torch.equal(x, y), net
+    sa, sb = a.optimizer.state_dict()["state"], b.optimizer.state_dict()["state"]
+    assert sa.keys() == sb.keys() and all(torch.equal(sa[k]["exp_avg"], sb[k]["exp_avg"]) for k in sa)

@@ -13,7 +13,7 @@ import pytest
 import torch
 
 from aerotwin.bus_schema import Health, Step, TrainerMetrics, keys, pack
-from conftest import REPO, bus_argv, client_session, wait_for
+from conftest import REPO, assert_same_weights, bus_argv, client_session, wait_for
 from support.doubles import ToyExploreEnv, ToyLockstepPeer
 
 PY = sys.executable
@@ -196,6 +196,23 @@ def _two_stream_steps(n_steps: int, seed: int):
             batch.append(StepInput((f"f{i}", "d0"), obs, r, term, trunc, new_points=info["new_points"]))
 
 
+def _learn_two_streams(L, defer: bool = False) -> tuple[list, int]:
+    """``_two_stream_steps`` through a learner (``defer``: learn() after each observe, as the bus trainer does);
+    the actions it chose and the gradient steps learn() reported."""
+    gen, actions, made = _two_stream_steps(70, seed=7), [], 0
+    batch = next(gen)
+    try:
+        while True:
+            acts = L.observe(batch, defer=defer)
+            actions.append(dict(acts))
+            if defer:
+                made += L.learn()
+            batch = gen.send(acts)
+    except StopIteration:
+        pass
+    return actions, made
+
+
 def test_deferred_learning_leaves_the_learner_as_inline_learning_does():
     """The bus trainer sends its cmds before the gradient steps that fell due (observe(defer=True), then
     learn()); the in-process path lets observe() run them. Fed the same steps, both end bit-identical:
@@ -209,26 +226,14 @@ def test_deferred_learning_leaves_the_learner_as_inline_learning_does():
     runs, made = [], 0
     for defer in (False, True):
         L = make_learner((16, 8), 4, 7, p, seed=3)
-        gen, actions = _two_stream_steps(70, seed=7), []
-        batch = next(gen)
-        try:
-            while True:
-                acts = L.observe(batch, defer=defer)
-                actions.append(dict(acts))
-                if defer:
-                    made += L.learn()
-                batch = gen.send(acts)
-        except StopIteration:
-            pass
+        actions, m = _learn_two_streams(L, defer)
+        made += m
         runs.append((L, actions))
     (a, acts_a), (b, acts_b) = runs
     assert acts_a == acts_b and a.global_step == b.global_step
     due = sum(1 for g in range(1, a.global_step + 1) if g > p.learning_starts and g % p.train_freq == 0)
     assert a.dqn.updates == b.dqn.updates == made == due * p.gradient_steps
-    for x, y in zip(a.dqn.q.state_dict().values(), b.dqn.q.state_dict().values()):
-        assert torch.equal(x, y)
-    for x, y in zip(a.dqn.q_target.state_dict().values(), b.dqn.q_target.state_dict().values()):
-        assert torch.equal(x, y)
+    assert_same_weights(a.dqn, b.dqn)
     assert not b.due  # nothing left owed
 
 
@@ -256,15 +261,7 @@ def test_a_learner_thread_makes_inline_learnings_gradient_steps():
             return update(batch)
 
         L.dqn.update = traced
-        gen, actions = _two_stream_steps(70, seed=7), []
-        batch = next(gen)
-        try:
-            while True:
-                acts = L.observe(batch)
-                actions.append(dict(acts))
-                batch = gen.send(acts)
-        except StopIteration:
-            pass
+        actions, _ = _learn_two_streams(L)
         L.wait()
         runs.append((L, actions, threads))
     (a, acts_a, th_a), (b, acts_b, th_b) = runs
@@ -272,12 +269,7 @@ def test_a_learner_thread_makes_inline_learnings_gradient_steps():
     due = sum(1 for g in range(1, a.global_step + 1) if g > p.learning_starts and g % p.train_freq == 0)
     assert a.dqn.updates == b.dqn.updates == due * p.gradient_steps > 0
     assert th_a == {threading.current_thread().name} and len(th_b) == 1 and th_b.pop().startswith("learner")
-    for x, y in zip(a.dqn.q.state_dict().values(), b.dqn.q.state_dict().values()):
-        assert torch.equal(x, y)
-    for x, y in zip(a.dqn.q_target.state_dict().values(), b.dqn.q_target.state_dict().values()):
-        assert torch.equal(x, y)
-    sa, sb = a.dqn.optimizer.state_dict()["state"], b.dqn.optimizer.state_dict()["state"]
-    assert all(torch.equal(sa[k]["exp_avg"], sb[k]["exp_avg"]) for k in sa)
+    assert_same_weights(a.dqn, b.dqn)
 
 
 def test_a_step_waits_for_its_own_map_points_batch():

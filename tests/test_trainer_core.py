@@ -9,6 +9,8 @@ import numpy as np
 import pytest
 import torch
 
+from conftest import assert_same_weights
+
 from aerotwin.trainer.checkpoint import atomic_torch_save, load_policy, load_state, save_policy, save_state
 from aerotwin.trainer.dqn import DQN, td_target
 from aerotwin.trainer.learner import StepInput, make_learner
@@ -192,12 +194,7 @@ def test_checkpoint_resume_is_exact(tmp_path):
     _drive_cont(b, env_b, obs_a, 150, log_b)
     assert log_a == log_b
     assert a.global_step == b.global_step and a.dqn.updates == b.dqn.updates
-    for pa, pb in zip(a.dqn.q.state_dict().values(), b.dqn.q.state_dict().values()):
-        assert torch.equal(pa, pb)
-    for pa, pb in zip(a.dqn.q_target.state_dict().values(), b.dqn.q_target.state_dict().values()):
-        assert torch.equal(pa, pb)
-    sa, sb = a.dqn.optimizer.state_dict()["state"], b.dqn.optimizer.state_dict()["state"]
-    assert all(torch.equal(sa[k]["exp_avg"], sb[k]["exp_avg"]) for k in sa)
+    assert_same_weights(a.dqn, b.dqn)
     assert a.rng.bit_generator.state == b.rng.bit_generator.state
     assert np.array_equal(a.buffer.maps, b.buffer.maps) and np.array_equal(a.buffer.rewards, b.buffer.rewards)
     assert a.epsilon == b.epsilon and [e.reward for e in a.episodes] == [e.reward for e in b.episodes]

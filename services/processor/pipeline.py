@@ -272,24 +272,18 @@ class Pipeline:
             log.info("%s/%s: trajectory revision %d before any placed scan; nothing to re-place", fleet, drone,
                      msg.revision)
             return []
-        moved = self._correct(f, d, msg.times, msg.position, msg.attitude)
+        mine, moved = self._correct(f, d, msg.times, msg.position, msg.attitude)
         if f.store is not None:
             f.store.append_correction(drone, msg.t, msg.times, msg.position, msg.attitude,
                                       sync=not self.group_commit)
         self.seq["trajectories"] += 1
         log.info("%s/%s: trajectory revision %d (%d keyframes, %d loops) re-placed %d points of %d scans", fleet,
                  drone, msg.revision, len(msg.times), msg.loops, moved, len(d.pose_t))
-        m = f.core.map
-        mine = np.flatnonzero(m.drones == d.index)
-        pts, org = m.points[mine], m.origins[mine]
-        chunks = max(1, -(-len(mine) // chunk_points))
-        out = []
-        for c in range(chunks):
-            s = slice(c * chunk_points, (c + 1) * chunk_points)
-            out.append(MapPoints(t=msg.t, seq=self._next_seq(f"{fleet}/points"), drone=drone, points=pts[s].copy(),
-                                 sensor_origins=org[s].copy(), geo_zero=f.geo_zero or (0.0, 0.0, 0.0),
-                                 episode=d.episode or 0, chunk=c, chunks=chunks, replace=True))
-        return out
+        pts, org = f.core.map.points[mine], f.core.map.origins[mine]  # fancy indexing: copies, safe to send later
+        return [MapPoints(t=msg.t, seq=self._next_seq(f"{fleet}/points"), drone=drone, points=pts[s],
+                          sensor_origins=org[s], geo_zero=f.geo_zero or (0.0, 0.0, 0.0), episode=d.episode or 0,
+                          chunk=c, chunks=chunks, replace=True)
+                for c, chunks, s in _chunks(len(mine), chunk_points)]
 
     @staticmethod
     def _log_pose(d: _Drone, t: float, position, attitude) -> None:
@@ -297,11 +291,12 @@ class Pipeline:
         d.pose_p.append(np.asarray(position, np.float64).reshape(3))
         d.pose_a.append(np.asarray(attitude, np.float64).reshape(3))
 
-    def _correct(self, f: _Fleet, d: _Drone, times, position, attitude) -> int:
+    def _correct(self, f: _Fleet, d: _Drone, times, position, attitude) -> tuple[np.ndarray, int]:
         """Move the drone's points by the correction from the poses they were placed with to the trajectory
-        (``times``, ``position``, ``attitude``); the pose log becomes the corrected poses. Returns points moved."""
+        (``times``, ``position``, ``attitude``); the pose log becomes the corrected poses. Returns the map indices
+        of all the drone's points and how many of them moved."""
         if not d.pose_t:
-            return 0
+            return np.flatnonzero(f.core.map.drones == d.index), 0
         t, P, A = np.asarray(d.pose_t), np.stack(d.pose_p), np.stack(d.pose_a)
         order = np.argsort(t, kind="stable")  # increasing capture times (a drone's scans come in order)
         t, P, A = t[order], P[order], A[order]
@@ -321,7 +316,7 @@ class Pipeline:
         d.pose_t = list(t)
         d.pose_p = list(np.einsum("mij,mj->mi", R, P) + dv)
         d.pose_a = list(rpy_from_rotation(R @ rotation_zyx(A)))
-        return len(idx)
+        return mine, len(idx)
 
     def sync(self, fleet: str) -> bool:
         """Group commit: every store record of ``fleet`` written so far onto the disk (one fsync); True when none
@@ -352,9 +347,7 @@ class Pipeline:
         ids = np.concatenate([m.drones for m in maps] or [np.zeros(0, np.int32)]).astype(np.uint16)
         names = {str(i): n for i, n in enumerate(f.names)}
         geo = f.geo_zero or (0.0, 0.0, 0.0)
-        chunks = max(1, -(-len(pts) // chunk_points))
-        for c in range(chunks):
-            s = slice(c * chunk_points, (c + 1) * chunk_points)
+        for c, chunks, s in _chunks(len(pts), chunk_points):
             yield MapPoints(t=0.0, seq=c, drone="", points=pts[s], sensor_origins=org[s], geo_zero=geo,
                             drone_ids=ids[s], drone_names=names, chunk=c, chunks=chunks)
 
@@ -362,3 +355,10 @@ class Pipeline:
         for f in self.fleets.values():
             if f.store is not None:
                 f.store.close()
+
+
+def _chunks(n: int, size: int) -> Iterator[tuple[int, int, slice]]:
+    """(chunk index, chunk count, slice) over n items in chunks of ``size``: one chunk, empty, when n is 0."""
+    count = max(1, -(-n // size))
+    for c in range(count):
+        yield c, count, slice(c * size, (c + 1) * size)

@@ -77,31 +77,36 @@ def wire(node: Node, cfg: ViewerConfig, twin: Twin, page: Page, lock: threading.
         batcher.put(keys.parse_fleet_key(key)[0], key, msg)
 
     def update(fleet: str, items: list) -> int:
+        """File one fleet's queued map updates as few scene updates as their order allows; returns the points."""
         with lock:
-            prepared = []
+            prepared, done = [], [0]
+
+            def file_prepared() -> None:  # what came before a drop goes out before it
+                if prepared:
+                    page.apply([(fleet, op) for op in twin.add_prepared(fleet, prepared, time.monotonic())])
+                    done[0] += sum(len(p) for p, _ in prepared)
+                    prepared.clear()
+
             for key, msg in items:
-                if msg.replace:  # a trajectory correction moved the drone's points: what came before it first
-                    if prepared:
-                        page.apply([(fleet, op) for op in twin.add_prepared(fleet, prepared, time.monotonic())])
-                        prepared = []
+                if msg.replace:  # a trajectory correction moved the drone's points
+                    file_prepared()
                     try:
                         page.apply([(fleet, op) for op in twin.replace_points(fleet, msg)])
+                        done[0] += len(msg.points)
                     except SchemaError as e:
                         node.reject(key, "map points", str(e))
                     continue
                 reset = twin.episode_change(fleet, msg)
                 if reset:  # the drone's earlier episode leaves the page before the new one's points arrive
-                    if prepared:
-                        page.apply([(fleet, op) for op in twin.add_prepared(fleet, prepared, time.monotonic())])
-                        prepared = []
+                    file_prepared()
                     page.apply([(fleet, op) for op in reset])
                 try:
                     prepared.append(twin.prepare_points(fleet, msg))
                 except SchemaError as e:
                     node.reject(key, "map points", str(e))
-            page.apply([(fleet, op) for op in twin.add_prepared(fleet, prepared, time.monotonic())])
+            file_prepared()
             marks[0] = page.mark()
-        return sum(len(p) for p, _ in prepared)
+        return done[0]
 
     def flush() -> None:
         """Everything that queued up while the last update was being built goes out as one update: one message
