@@ -48,6 +48,7 @@ class Spec:
     dtype: str = ""  # arrays: wire dtype, e.g. '<f4'
     shape: tuple = ()  # arrays: None for a free dimension, ints fixed; names a shared free dim with a str
     finite: bool = True  # arrays and floats: reject NaN/inf
+    posinf: bool = False  # arrays: a distance, +inf for "none": NaN, −inf and negative values rejected
     optional: bool = False
 
 
@@ -238,7 +239,11 @@ def _check(spec: Spec, val: Any, name: str, dims: dict[str, int]) -> Any:
                 if dims.setdefault(want, got) != got:
                     raise SchemaError(f"{name}: dimension {want}={got} disagrees with {dims[want]} in an earlier field")
         # finite iff its min and max are: NaN propagates through both, ±inf shows in one (no bool copy of the array)
-        if spec.finite and a.dtype.kind == "f" and a.size and not (math.isfinite(a.min()) and math.isfinite(a.max())):
+        if spec.posinf and a.dtype.kind == "f" and a.size:
+            lo = float(a.min())
+            if not lo >= 0.0:  # NaN (min propagates it) or a negative distance; +inf is "no return"
+                raise SchemaError(f"{name}: contains NaN or negative values")
+        elif spec.finite and a.dtype.kind == "f" and a.size and not (math.isfinite(a.min()) and math.isfinite(a.max())):
             raise SchemaError(f"{name}: contains NaN or infinite values")
         return a
     raise AssertionError(w)
@@ -338,6 +343,9 @@ class Scan(Message):
     collision: bool = B("the drone collided during the step that produced this scan (sim)", default=False)
     eval_truth_pose: np.ndarray | None = A("EVALUATION ONLY (sim): ground-truth x, y, z, roll, pitch, yaw at capture",
                                            "<f8", (6,), "m, rad", "world ENU", optional=True)
+    ranges: np.ndarray | None = A("obstacle rangers at capture: distance from the drone's centre along each zone of "
+                                  "aerotwin.core.rangers (6 sensors on ±x ±y ±z × Z zones); +inf: no return in range",
+                                  "<f4", (6, None), "m", "body", optional=True, posinf=True)
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)
@@ -367,6 +375,8 @@ class Step(Message):
     new_points: int = I("number of valid new points |V_t|")
     done: bool = B("the episode ended (terminated or truncated)")
     truncated: bool = B("the episode hit its length limit", default=False)
+    ranges: np.ndarray | None = A("the scan's obstacle-ranger reading (Scan.ranges), passed on for the trainer's shield",
+                                  "<f4", (6, None), "m", "body", optional=True, posinf=True)
 
 
 @dataclass(frozen=True, eq=False, kw_only=True)

@@ -39,7 +39,9 @@ def value_for(spec: Spec, dims: dict[str, int]) -> st.SearchStrategy:
     if spec.wire == "array":
         shape = tuple(s if isinstance(s, int) else dims[s] if isinstance(s, str) else dims["_free"] for s in spec.shape)
         dt = np.dtype(spec.dtype)
-        if dt.kind == "f":
+        if dt.kind == "f" and spec.posinf:  # a distance: +inf means none
+            elems = st.floats(min_value=0.0, allow_nan=False, allow_infinity=True, width=32)
+        elif dt.kind == "f":
             elems = finite
         elif dt.kind == "u":
             elems = st.integers(0, min(np.iinfo(dt).max, 2**31))
@@ -176,6 +178,12 @@ def scan_wire(**over):
     (scan_wire(points={"dtype": "<f4", "shape": [1, 3], "data": np.array([[0, np.nan, 0]], "<f4").tobytes()}),
      "scan.points: contains NaN"),
     (scan_wire(t="yesterday"), "scan.t: expected a number"),
+    (scan_wire(ranges={"dtype": "<f4", "shape": [6, 2], "data": np.array([[1, np.nan]] * 6, "<f4").tobytes()}),
+     "scan.ranges: contains NaN or negative"),
+    (scan_wire(ranges={"dtype": "<f4", "shape": [6, 1], "data": np.full((6, 1), -1.0, "<f4").tobytes()}),
+     "scan.ranges: contains NaN or negative"),
+    (scan_wire(ranges={"dtype": "<f4", "shape": [5, 64], "data": np.ones((5, 64), "<f4").tobytes()}),
+     "scan.ranges: shape"),
     (scan_wire(intensity={"dtype": "<f4", "shape": [5], "data": b"\0" * 20}), "scan.intensity: dimension N=5"),
 ])
 def test_each_bad_input_names_field_and_reason(payload, words):

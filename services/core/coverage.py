@@ -15,6 +15,9 @@ are clamped to the border cells):
 - ``voxels[i, j, k]``: the number of accepted points in voxel (i, j, k);
 - ``top[i, j]``: the highest accepted z in column (i, j) (−inf where none);
 - ``visited[i, j]``: the drone's position has been in column (i, j);
+- ``column_top[u, v]``: the highest accepted z in the fine column (u, v) of side ``column_cell`` (−inf
+  where none; points outside the bounds' x–y rectangle are left out): the shield's obstacle memory
+  (:meth:`aerotwin.core.safety.ActionShield.remembered_clear`);
 - ``free[i, j, k]``: known free space — a beam from a sensor origin to an accepted point crossed voxel
   (i, j, k) at least ``cell/2`` short of its return (sampled every ``cell/4`` along the beam), or the
   drone has been in it; a voxel holding a point is never free (:meth:`known_free`).
@@ -52,6 +55,10 @@ class CoverageParams:
     Stable-Baselines3's CNN policy (and its env checker) accepts."""
     saturate: int = 32
     """points per column at which ``seen`` saturates: about one scan's returns on a nearby wall."""
+    column_cell: float = 0.25
+    """side of the fine columns of ``column_top``, m: the shield's obstacle memory treats a whole column as
+    solid up to its highest point, so this is how far it may overstate an obstacle sideways; 0.25 m is close to
+    the 0.2 m street poles it has to keep, and 480 × 480 columns (0.9 MB) for the default city."""
 
 
 class CoverageMap:
@@ -65,6 +72,8 @@ class CoverageMap:
         c = self.params.cell
         self.shape = tuple(int(v) for v in np.maximum(1, np.ceil((self.hi - self.lo) / c - 1e-9)))  # (nx, ny, nz)
         self.pad = self.params.size // 2 + 1
+        fc = self.params.column_cell
+        self.column_shape = tuple(int(v) for v in np.maximum(1, np.ceil((self.hi[:2] - self.lo[:2]) / fc - 1e-9)))
         self._span = max(float(self.hi[2] - self.lo[2]), 1e-9)
         self.reset()
 
@@ -75,6 +84,7 @@ class CoverageMap:
         self.top = np.full((nx, ny), -np.inf)
         self.visited = np.zeros((nx, ny), bool)
         self.free = np.zeros((nx, ny, nz), bool)
+        self.column_top = np.full(self.column_shape, -np.inf, np.float32)
         p = self.pad
         self._outside = np.full((nx + 2 * p, ny + 2 * p), 255, np.uint8)
         self._outside[p:p + nx, p:p + ny] = 0
@@ -99,6 +109,11 @@ class CoverageMap:
         col = ijk[:, 0] * ny + ijk[:, 1]
         self.counts.reshape(-1)[:] += np.bincount(col, minlength=nx * ny)
         np.maximum.at(self.top.reshape(-1), col, pts[:, 2])
+        inside = ((pts[:, :2] >= self.lo[:2]) & (pts[:, :2] < self.hi[:2])).all(axis=1)
+        uv = np.floor((pts[inside, :2] - self.lo[:2]) / self.params.column_cell).astype(np.int64)
+        uv = np.minimum(uv, np.asarray(self.column_shape) - 1)  # float rounding at the upper edge
+        np.maximum.at(self.column_top.reshape(-1), uv[:, 0] * self.column_shape[1] + uv[:, 1],
+                      pts[inside, 2].astype(np.float32))
 
     def _carve(self, origins: np.ndarray, pts: np.ndarray) -> None:
         c = self.params.cell

@@ -13,7 +13,11 @@ Presets:
   AirSim's 16-channel default models (the Velodyne VLP-16), so that with a 10 m range the drone sees
   the walls beside it rather than only the ground below. Table 3's mount "(0, 0, −1)" is in AirSim's
   NED body frame (1 m *above* the vehicle); in our x-forward, y-left, z-up body frame that is
-  (0, 0, +1).
+  (0, 0, +1). 3000 points/s over 16 channels is 187.5 columns/s, 18.75 per rotation at 10 rotations/s:
+  the columns do not land on the same azimuths every rotation. The model keeps 19 evenly spaced columns
+  and turns them by the firing phase at capture time, ``column_hz`` · t (in columns): with a 0.5 s step
+  successive scans start 0.75 columns (14.2°) apart, four phases in turn. A fixed pattern would leave a
+  pole straight ahead between two beams all the way in.
 * ``vlp16``: Velodyne VLP-16 datasheet: 16 channels, ±15°, 0.2° azimuth at 10 Hz, 100 m.
 * ``rplidar-a2``: Slamtec RPLIDAR A2 (the paper's field sensor): 2D, 360°, 0.45°, 12 m, 10 Hz.
 * ``os1-64``: Ouster OS1-64 datasheet: 64 channels, 45° vertical (±22.5°), 1024 × 10 Hz, 120 m.
@@ -44,6 +48,17 @@ class LidarPattern:
     mount_rpy: tuple = (0.0, 0.0, 0.0)
     min_range_m: float = 0.05
     name: str = "custom"
+    column_hz: float = 0.0
+    """columns fired per second (points/s ÷ channels), when the sensor's firing is not locked to its rotation:
+    a scan captured at time t has its columns turned by frac(column_hz · t) of a column spacing
+    (:meth:`azimuth_phase`); 0 = every rotation at the same azimuths."""
+
+    def azimuth_phase(self, t: float) -> float:
+        """rad: how far a rotation captured at sim time ``t`` is turned from :meth:`azimuths`."""
+        if self.column_hz <= 0.0:
+            return 0.0
+        span = np.deg2rad(self.hfov_end_deg - self.hfov_start_deg)
+        return float(span / self.n_azimuth * ((self.column_hz * t) % 1.0))
 
     @property
     def points_per_scan(self) -> int:
@@ -82,7 +97,8 @@ def unit_vectors(az: np.ndarray, el: np.ndarray) -> np.ndarray:
 def _paper() -> LidarPattern:
     points_per_s, rotations_per_s, channels = 3000, 10.0, 16
     n_az = max(1, round(points_per_s / rotations_per_s / channels))  # 300 points per rotation → 19 steps
-    return LidarPattern(channels, -15.0, 15.0, n_az, 10.0, rotations_per_s, mount_offset=(0.0, 0.0, 1.0), name="paper")
+    return LidarPattern(channels, -15.0, 15.0, n_az, 10.0, rotations_per_s, mount_offset=(0.0, 0.0, 1.0), name="paper",
+                        column_hz=points_per_s / channels)
 
 
 PRESETS: dict[str, LidarPattern] = {

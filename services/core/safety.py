@@ -26,6 +26,25 @@ field of view) cannot be masked by M_c: ``margin`` buys room for the first. For 
 masked unless the box it sweeps below the drone, [x ± ρ, y ± ρ, z − C_step − ρ, z − ρ], is known free
 space (``CoverageMap.known_free``: beams crossed it, or the drone was there, and it holds no point).
 
+Obstacle memory. M_c holds one scan, and the paper LiDAR's ~19° azimuth steps often miss a 0.2 m pole
+that an earlier scan hit. With ``memory`` and a coverage map, every accepted point p of the map stands for
+a column: the city stands on the ground, so the space straight below a return is taken as solid
+(``CoverageMap.column_top``: the highest point per fine column, the column's whole square counted). The
+drone's sphere at centre x clears the column over the square Q with top t by
+D(x) = √(h² + g²), h the horizontal distance from x to Q and g = max(0, z − t); along a move's
+axis-aligned segment S its smallest value D(S) takes h between S and Q (a gap between two boxes) and
+z the segment's lowest. A move is masked if D(S) < min(ρ, D(x)) for any column: it may not bring the drone
+within ρ of a remembered column, nor nearer one it is already within ρ of (so it can always back away,
+and a canopy or eave overhead, which this reading takes for a solid, never freezes it). A column the
+drone's own position lies in never masks (D(x) = 0).
+
+Rangers. With a reading of the drone's obstacle rangers (:mod:`aerotwin.core.rangers`: a ToF ranger along
+each move axis, 8 × 8 zones over 45°, 4 m), a move is also masked if a return lies within
+ρ_r = radius + ``ranger_margin`` of the segment it sweeps: they see what the LiDAR cannot, the space
+right below the drone and a thin pole between two LiDAR columns. With a reading the roof rule below is not
+applied (it guesses at what the downward ranger measures); without one (a field drone with no rangers)
+it is.
+
 The blind band. The paper LiDAR (1 m above the drone, lowest beam −15°, 10 m range) sees at most
 10·sin 15° − 1 = 1.59 m below the drone's centre, anywhere; a descent sweeps C_step + ρ = 3.25 m below
 it. So a descent to an altitude the drone has not been below cannot be shown free by anything it has
@@ -77,6 +96,12 @@ class SafetyParams:
     """with the roof rule: allow a descent where no column within ``roof_radius`` holds any point."""
     blind_above: float = 0.0
     """m; with the roof rule, a descent into space not known free is allowed only from this altitude up."""
+    ranger_margin: float = 0.25
+    """m added to the radius for a ranger return (ρ_r): the zones are ~5.6° apart, so a 0.2 m pole fills a
+    zone from 2 m in; a return is where the surface is, so no sampling gap needs covering as with M_c."""
+    memory: bool = True
+    """obstacle memory (needs the coverage map): no move may come within ρ of the column below an accepted
+    point of any earlier scan (module docstring)."""
 
 
 def _exit_distance(theta: np.ndarray, rho: float, length: float) -> np.ndarray:
@@ -134,16 +159,20 @@ class ActionShield:
         return ~(r[None] < self._reach).any(axis=(1, 2))
 
     def mask(self, closeness: np.ndarray, position: np.ndarray | None = None, bounds=None,
-             actions: tuple | None = None, coverage=None) -> np.ndarray:
-        """(7,) bool in ``bus_schema.ACTIONS`` order (or over ``actions``, ids into it): True = allowed."""
+             actions: tuple | None = None, coverage=None, ranges: np.ndarray | None = None) -> np.ndarray:
+        """(7,) bool in ``bus_schema.ACTIONS`` order (or over ``actions``, ids into it): True = allowed.
+        ``ranges``: the rangers' (6, Z) reading (:mod:`aerotwin.core.rangers`), or None where there is none."""
         ok = np.ones(7, bool)
         ok[:6] = self.collision_free(closeness)
         p = self.params
-        if (p.descend_known_free or p.roof_radius > 0) and coverage is not None and position is not None and ok[5]:
+        if ranges is not None:
+            ok[:6] &= self.ranger_clear(ranges)
+        roof = p.roof_radius > 0 and ranges is None
+        if (p.descend_known_free or roof) and coverage is not None and position is not None and ok[5]:
             x = np.asarray(position, np.float64).reshape(3)
             r = self.rho
             free = coverage.known_free(x + [-r, -r, -p.c_step - r], x + [r, r, -r])
-            ok[5] = free or (p.roof_radius > 0 and self.roof_clear(coverage, x))
+            ok[5] = free or (roof and self.roof_clear(coverage, x))
         if position is not None and bounds is not None:
             b = np.asarray(bounds, np.float64).reshape(6)
             x = np.asarray(position, np.float64).reshape(3)
@@ -151,8 +180,57 @@ class ActionShield:
                 axis = k // 2
                 end = x[axis] + DIRECTIONS[k, axis] * self.params.c_step
                 ok[k] &= bool(b[axis] + self.rho <= end <= b[axis + 3] - self.rho)
+        if p.memory and coverage is not None and position is not None and ok[:6].any():
+            ok[:6] &= self.remembered_clear(coverage, position)
         ok[6] = True
         return ok if actions is None else ok[list(actions)]
+
+    def ranger_clear(self, ranges: np.ndarray) -> np.ndarray:
+        """(6,) bool over ±x, ±y, ±z: no ranger return lies within ρ_r of the move's segment."""
+        from .rangers import RANGERS
+
+        q = RANGERS.offsets(ranges)  # relative to the drone: the segment runs from 0 to C_step·d
+        ok = np.ones(6, bool)
+        if len(q) == 0:
+            return ok
+        rr = self.params.radius + self.params.ranger_margin
+        for k in range(6):
+            d = DIRECTIONS[k]
+            t = np.clip(q @ d, 0.0, self.params.c_step)
+            ok[k] = not (np.linalg.norm(q - t[:, None] * d, axis=1) < rr).any()
+        return ok
+
+    def remembered_clear(self, coverage, position) -> np.ndarray:
+        """(6,) bool over ±x, ±y, ±z: obstacle memory (module docstring) allows the move."""
+        p, cov = self.params, coverage
+        x = np.asarray(position, np.float64).reshape(3)
+        c, rho = cov.params.column_cell, self.rho
+        reach = p.c_step + rho
+        shape = np.asarray(cov.column_shape)
+        a = np.clip(np.floor((x[:2] - reach - cov.lo[:2]) / c).astype(np.int64), 0, shape - 1)
+        b = np.clip(np.floor((x[:2] + reach - cov.lo[:2]) / c).astype(np.int64), 0, shape - 1)
+        top = cov.column_top[a[0]:b[0] + 1, a[1]:b[1] + 1].astype(np.float64)
+        near = top > x[2] - reach  # a column lower than every point of every move cannot come within ρ
+        ok = np.ones(6, bool)
+        if not near.any():
+            return ok
+        iu, iv = np.nonzero(near)
+        t = top[iu, iv]
+        q0 = cov.lo[:2] + np.stack([a[0] + iu, a[1] + iv], axis=1) * c  # the squares' lower corners
+        q1 = q0 + c
+
+        def dist(s0, s1, zlow):  # D between the segment box [s0, s1] (x–y) at lowest height zlow and each column
+            gap = np.maximum(0.0, np.maximum(q0 - s1, s0 - q1))
+            g = np.maximum(0.0, zlow - t)
+            return np.sqrt((gap ** 2).sum(axis=1) + g * g)
+
+        here = dist(x[:2], x[:2], x[2])
+        bound = np.minimum(rho, here)
+        for k in range(6):
+            e = x + DIRECTIONS[k] * p.c_step
+            d = dist(np.minimum(x[:2], e[:2]), np.maximum(x[:2], e[:2]), min(x[2], e[2]))
+            ok[k] = not (d < bound - 1e-9).any()
+        return ok
 
 
     def roof_clear(self, coverage, position) -> bool:

@@ -247,7 +247,7 @@ class Pipeline:
         done = truncated or (self.done_on_collision and bool(msg.collision))
         parts = dict(t=msg.t, seq=self._next_seq(f"{fleet}/{drone}/step"), episode=msg.episode, step=msg.step,
                      position=position, collision=bool(msg.collision), reward=res.reward, new_points=res.new_points,
-                     done=done, truncated=truncated)
+                     done=done, truncated=truncated, ranges=msg.ranges)
         step = Step(density=res.density, closeness=res.closeness, **parts) if observe else None
         d.last_scan, d.last_step, d.last_parts = ident, step, parts
         return ScanResult(step, mp)

@@ -22,8 +22,10 @@ on a 2-D Box, and on a 3-D one smaller than 36 × 36); ``flatten_maps=False`` gi
 contract's (n, m).
 
 Safety (beyond the paper): ``info["action_mask"]`` is :class:`aerotwin.core.safety.ActionShield`'s
-mask over this env's actions from the closeness map and the bounds, and (explorer observation) the roof
-rule on the coverage map (``roof_radius``, ``blind_descent``, ``blind_above``; True = allowed), also
+mask over this env's actions from the closeness map, the bounds, the drone's obstacle rangers
+(:mod:`aerotwin.core.rangers`) and (explorer observation) the obstacle memory of the coverage map (True =
+allowed); the roof rule (``roof_radius``, ``blind_descent``, ``blind_above``) stands in for the downward
+ranger only on a sim built without rangers. Also
 ``action_masks()``; with ``shield=True`` a masked action is replaced by hover (``info["shielded"]``).
 
 A collision ends the episode by default (DESIGN.md §4.4); ``max_steps`` truncates it.
@@ -159,7 +161,8 @@ class DroneLidarEnv(gym.Env):
             # float32, as the map stores them and map/points carries them: the bus view is the same
             self.coverage.add(np.asarray(pts, np.float32)[res.accepted], np.asarray(origin, np.float32))
             self.coverage.visit(x)
-        self._mask = self._shield.mask(res.closeness, x, self.sim.city.bounds, self.actions, self.coverage)
+        self._mask = self._shield.mask(res.closeness, x, self.sim.city.bounds, self.actions, self.coverage,
+                                       frame.ranges)
         state = np.empty(self.observation_space["state"].shape, np.float32)
         state[:3] = np.clip((x - self._center) / self._half, -1.0, 1.0)
         state[3] = float(frame.collision)

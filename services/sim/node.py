@@ -72,7 +72,8 @@ class SimNode:
         self.tel_seq += 1
         scan = Scan(t=frame.t, seq=self.scan_seq, points=frame.points, episode=frame.episode, step=frame.step,
                     mount_offset=self.mount[0], mount_rpy=self.mount[1], reset=frame.reset,
-                    collision=frame.collision, eval_truth_pose=frame.truth_pose if eval_ else None)
+                    collision=frame.collision, eval_truth_pose=frame.truth_pose if eval_ else None,
+                    ranges=frame.ranges)
         self.scan_seq += 1
         self.last_scan = scan.encode()
         self.scan_pub.put(self.last_scan)

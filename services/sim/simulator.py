@@ -17,6 +17,7 @@ import numpy as np
 from aerotwin.core.frames import rotate, rotation_zyx, scan_to_world, sensor_origin
 from aerotwin.core.lidar import LidarPattern, unit_vectors
 from aerotwin.core.noise import NoiseProfile
+from aerotwin.core.rangers import RANGERS, RangerParams
 
 from .city import BulletScene, CityMesh
 from .drone import Drone, DroneParams
@@ -49,6 +50,7 @@ class Frame:
     collision: bool
     reset: bool
     telemetry: Telemetry | None = None  # the samples that lead up to this scan (one at a reset)
+    ranges: np.ndarray | None = None  # (6, Z) float32: the obstacle rangers' reading at capture (+inf: no return)
 
 
 class LidarScanner:
@@ -57,16 +59,27 @@ class LidarScanner:
 
     def __init__(self, sim: "Simulator", lidar: LidarPattern):
         self.sim, self.lidar = sim, lidar
-        self._az, self._el = lidar.angles()
-        self._dirs = unit_vectors(self._az, self._el)  # nominal beam directions, sensor frame
-        self._dirs32 = self._dirs.astype(np.float32)
+        self._az0, self._el = lidar.angles()
+        self._phase = None
+        self._turn(0.0)
         self._rays, self._rays_key = self._dirs, b""
         self._mount_offset = np.asarray(lidar.mount_offset, float)
         self._r_mount = rotation_zyx(lidar.mount_rpy)
 
+    def _turn(self, phase: float) -> None:
+        """The nominal beam directions (sensor frame) of a rotation turned by ``phase`` rad."""
+        if phase != self._phase:
+            self._phase, self._az = phase, self._az0 + phase
+            self._dirs = unit_vectors(self._az, self._el)
+            self._dirs32 = self._dirs.astype(np.float32)
+            self._rays_key = b""
+
     def scan(self, rng: np.random.Generator) -> np.ndarray:
-        """One rotation from the true pose: returns in the sensor frame, (N, 3) float32, misses dropped."""
+        """One rotation from the true pose: returns in the sensor frame, (N, 3) float32, misses dropped (the
+        columns turned by the firing phase since the episode's start, :meth:`LidarPattern.azimuth_phase`: a seed
+        gives the same episode whenever it starts)."""
         lid, noise, drone = self.lidar, self.sim.noise, self.sim.drone
+        self._turn(lid.azimuth_phase(drone.t - self.sim.episode_t0))
         r_wb = rotation_zyx(drone.attitude)
         r_ws = r_wb @ self._r_mount
         origin = drone.position + r_wb @ self._mount_offset
@@ -87,8 +100,11 @@ class LidarScanner:
 
 class Simulator:
     def __init__(self, city: CityMesh, lidar: LidarPattern, noise: NoiseProfile, drone: DroneParams = DroneParams(),
-                 seed: int = 0, altitude_lock: bool = False, ray_threads: int = 1):
+                 seed: int = 0, altitude_lock: bool = False, ray_threads: int = 1,
+                 rangers: RangerParams | None = RANGERS):
         self.city, self.lidar, self.noise = city, lidar, noise
+        self.rangers = rangers
+        self._ranger_rays = None if rangers is None else rangers.directions().reshape(-1, 3)
         self.scene = BulletScene(city)
         self.drone = Drone(self.scene, city.bounds, drone, altitude_lock)
         self.caster = RayCaster(self.scene.client, ray_threads)
@@ -97,6 +113,7 @@ class Simulator:
         self._mount_offset = np.asarray(lidar.mount_offset, float)
         self.episode = 0
         self.step_index = 0
+        self.episode_t0 = 0.0  # sim time of the episode's start: the LiDAR's firing phase counts from it
         self.last_frame: Frame | None = None
 
     # -- episodes
@@ -107,6 +124,7 @@ class Simulator:
         self.drone.reset(self.rng, start)
         self.episode += 1
         self.step_index = 0
+        self.episode_t0 = self.drone.t
         return self._capture(collision=False, reset=True)
 
     def step(self, action: int) -> tuple[Telemetry, Frame]:
@@ -133,13 +151,24 @@ class Simulator:
         """One rotation from the true pose: returns in the sensor frame, (N, 3) float32, misses dropped."""
         return self.scanner.scan(self.rng)
 
+    def range_obstacles(self) -> np.ndarray | None:
+        """The obstacle rangers' reading from the true pose (:mod:`aerotwin.core.rangers`): (6, Z) float32 distances
+        from the drone's centre, +inf where nothing lies within range; None without rangers."""
+        if self.rangers is None:
+            return None
+        rays = self._ranger_rays @ rotation_zyx(self.drone.attitude).T * self.rangers.range_m
+        x = self.drone.position
+        frac = self.caster.cast(x, x + rays)
+        out = np.where(frac < 1.0, frac * self.rangers.range_m, np.inf).astype(np.float32)
+        return out.reshape(6, -1)
+
     def _capture(self, collision: bool, reset: bool, tel: Telemetry | None = None) -> Frame:
         pts = self.scan_points()
         if tel is None:
             tel = self.telemetry_now()
         frame = Frame(self.drone.t, pts, np.concatenate([self.drone.position, self.drone.attitude]),
                       tel.position[-1].copy(), tel.attitude[-1].copy(), self.episode, self.step_index, collision,
-                      reset, tel)
+                      reset, tel, self.range_obstacles())
         self.last_frame = frame
         return frame
 

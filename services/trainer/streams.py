@@ -48,7 +48,7 @@ def step_to_obs(step: Step, bounds, view: "ExplorerView | None" = None) -> dict:
     d, c = np.asarray(step.density, dtype=np.float32), np.asarray(step.closeness, dtype=np.float32)
     obs = {"density": d.reshape(-1), "closeness": c.reshape(-1), "state": head}
     if view is not None:
-        obs.update(view.observe(x, c, step.step, head))
+        obs.update(view.observe(x, c, step.step, head, step.ranges))
     return obs
 
 
@@ -88,7 +88,8 @@ class ExplorerView:
         """The action sent (a bus id; None: a reset) — the next observation's heading."""
         self.last_action = None if bus_id is None else self.actions.index(int(bus_id))
 
-    def observe(self, position: np.ndarray, closeness: np.ndarray, step: int, head: np.ndarray) -> dict:
+    def observe(self, position: np.ndarray, closeness: np.ndarray, step: int, head: np.ndarray,
+                ranges: np.ndarray | None = None) -> dict:
         c = np.asarray(closeness)
         if c.shape != (self.shield.n, self.shield.m):  # the processor's n × m, whatever they are
             self.shield = ActionShield(self.shield.params, *c.shape)
@@ -96,7 +97,7 @@ class ExplorerView:
         state = np.concatenate([head, state_tail(position, self.bounds, self.last_action, self.n_actions, step,
                                                  self.max_steps, self.c_range)]).astype(np.float32)
         return {"topdown": self.coverage.egocentric(position), "state": state,
-                "mask": self.shield.mask(closeness, position, self.bounds, self.actions, self.coverage)}
+                "mask": self.shield.mask(closeness, position, self.bounds, self.actions, self.coverage, ranges)}
 
 
 @dataclass
