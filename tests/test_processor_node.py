@@ -108,11 +108,13 @@ def test_steps_map_points_and_cloud_for_two_drones_of_a_mapping_fleet(zenoh_rout
                             "--fsync-window-s", window))
     wait_for(lis.ready, 30, what="processor heartbeat")
     a, b = Drone(s, "fm", "d0"), Drone(s, "fm", "d1", position=(0.0, 0.0, 20.0))
+    rng = np.random.default_rng(0)
+    ranges = np.where(rng.random((3, 6, 64)) < 0.5, np.inf, rng.uniform(0.1, 4.0, (3, 6, 64))).astype(np.float32)
     for k in range(3):
         a.telemetry()
         b.telemetry()
-        a.send_scan(k)
-        b.send_scan(k)  # the same ground as d0's: a shared map, so nothing new
+        a.send_scan(k, ranges=ranges[k])  # d0 has obstacle rangers: each step carries its scan's reading
+        b.send_scan(k)  # the same ground as d0's: a shared map, so nothing new; no rangers
     wait_for(lambda: len(lis.steps) == 6, 20, what="six steps")
     # map/points and step are separate publications: the points of d0's three scans may land after the steps
     wait_for(lambda: sum(len(m.points) for m in lis.points) >= 300, 20, what="d0's 300 new map points")
@@ -121,6 +123,12 @@ def test_steps_map_points_and_cloud_for_two_drones_of_a_mapping_fleet(zenoh_rout
         got = np.concatenate([m.points for m in lis.points])
     news = sorted(st.new_points for st in lis.steps)
     assert news == [0, 0, 0, 100, 100, 100], by
+    with lis.lock:
+        for st in lis.steps:
+            if st.new_points:  # d0's
+                np.testing.assert_array_equal(st.ranges, ranges[st.step])
+            else:
+                assert st.ranges is None
     assert all(m.drone == "d0" for m in lis.points) and len(got) == 300
     m = cloud(s, "fm")
     assert _rows(m) == _rows(got)
@@ -292,5 +300,10 @@ def test_with_the_real_lock_step_sim_across_an_episode_reset(zenoh_router, tmp_p
     assert [e for e, _, _ in seen] == [1] * 5 + [2] * 3, seen
     assert [st for _, st, _ in seen] == [0, 1, 2, 3, 4, 0, 1, 2]
     assert seen[0][2] > 0 and seen[5][2] > 0  # a new episode's map starts empty: its first scan is all new
+    with lis.lock:  # the sim's obstacle-ranger reading rides each scan into its step (aerotwin.core.rangers)
+        ranges = [st.ranges for st in lis.steps]
+    assert all(r is not None and r.shape == (6, 64) for r in ranges), [None if r is None else r.shape for r in ranges]
+    r = np.stack(ranges)
+    assert (((r > 0) & (r <= 4.0)) | np.isposinf(r)).all()  # a distance within the 4 m range, or no return
     h = lis.last_health()
     assert h.rejected == 0, h.last_error

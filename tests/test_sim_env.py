@@ -251,11 +251,12 @@ def test_the_roof_rule_masks_every_descent_onto_a_roof_the_map_has_seen():
     over the map's points, and against the sim's ground truth. A drone 0.6 m above a flat roof, flying
     level over it: the ±15° LiDAR, 1 m above the drone, sees the roof only ~6 m away and never below
     itself, so the closeness map shows no point in the descent's path while the descent would hit the
-    roof. Every such descent is masked once the map holds a point of that roof within the rule's radius."""
+    roof. Every such descent is masked once the map holds a point of that roof within the rule's radius.
+    (A drone without the obstacle rangers: with them, their downward reading takes the rule's place.)"""
     from aerotwin.core.safety import DIRECTIONS, ActionShield, SafetyParams
 
     radius_m = 6.0
-    e = gym.make(ENV_ID, city_seed=5, roof_radius=radius_m, blind_descent=False).unwrapped
+    e = gym.make(ENV_ID, city_seed=5, roof_radius=radius_m, blind_descent=False, rangers=False).unwrapped
     city, sim = e.sim.city, e.sim
     v, t, g = city.vertices, city.triangles, city.groups
     start = roof = None

@@ -72,7 +72,8 @@ def test_altitude_lock_actions_map_to_bus_ids():
 
 def test_bus_observation_equals_the_envs_own():
     """A Step built from the env's own outputs, plus the accepted points as map/points carries them,
-    gives the trainer the env's observation exactly: maps, explorer state, top-down view and mask."""
+    gives the trainer the env's observation exactly: maps, explorer state, top-down view and mask (with the
+    obstacle rangers' reading the Step carries)."""
     gym = pytest.importorskip("gymnasium")
     pytest.importorskip("pybullet")
     import aerotwin.sim  # noqa: F401
@@ -93,7 +94,8 @@ def test_bus_observation_equals_the_envs_own():
         seen = len(pts)
         step = Step(t=0.0, seq=k, episode=1, step=k, density=obs["density"].reshape(n, m),
                     closeness=obs["closeness"].reshape(n, m), position=u.sim.last_frame.measured_position,
-                    collision=info["collision"], reward=r, new_points=info["new_points"], done=done)
+                    collision=info["collision"], reward=r, new_points=info["new_points"], done=done,
+                    ranges=u.sim.last_frame.ranges)
         return tracker.accept("f", "d0", step, 0.0, bounds).obs
 
     got = bus_step(0, obs, info)
@@ -141,6 +143,32 @@ def test_eval_logs_each_collision_with_the_sims_truth():
         moved = np.asarray(r["stop"]) - np.asarray(r["position"])
         assert np.linalg.norm(moved) <= 2.0 + 1e-6  # stopped at or before one C_step
         assert {"swept_top_seen", "swept_known_free", "surface_below", "hit", "points_within_1m_of_contact"} <= set(r)
+
+
+def test_the_shielded_frontier_explorer_only_makes_moves_the_mask_allows():
+    """``frontier-shield`` plans its first move among the ones the env's mask allows: over two cities' episodes
+    every action it picks is allowed (so the env's shield never replaces one), and it still explores."""
+    gym = pytest.importorskip("gymnasium")
+    pytest.importorskip("pybullet")
+    import aerotwin.sim  # noqa: F401
+    from aerotwin.trainer.evaluate import make_policy
+
+    pol = make_policy("frontier-shield", 7, 0)
+    moves = 0
+    for city in (1000, 1003):  # cities where the plain frontier explorer picks masked moves (37 and 146 of 150)
+        env = gym.make("aerotwin/DroneLidar-v0", city_seed=city, max_steps=80, **pol.env_kwargs)
+        obs, info = env.reset(seed=city)
+        pol.reset(env)
+        for _ in range(80):
+            a = pol.act(obs, env, info)
+            assert info["action_mask"][a], (city, a, info["action_mask"])
+            moves += a != 6
+            obs, r, term, trunc, info = env.step(a)
+            assert not info["shielded"]
+            if term or trunc:
+                break
+        env.close()
+    assert moves > 30, moves
 
 
 @pytest.mark.parametrize("name", ["dqn.pt", "dqn_lock.pt"])

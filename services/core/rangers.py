@@ -23,7 +23,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .safety import DIRECTIONS
+AXES = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1]], float)
+"""The six move axes in ``bus_schema.ACTIONS`` order (+x, −x, +y, −y, +z, −z): sensor k looks along AXES[k]."""
 
 
 @dataclass(frozen=True)
@@ -38,7 +39,7 @@ class RangerParams:
     """maximum range, m: more than a move sweeps ahead (C_step + radius + margin = 2.75 m)."""
 
     def directions(self) -> np.ndarray:
-        """(6, zones², 3) unit ray directions, body frame, sensor k along ``DIRECTIONS[k]``."""
+        """(6, zones², 3) unit ray directions, body frame, sensor k along ``AXES[k]``."""
         z = self.zones
         half = math.radians(self.fov_deg) / 2
         a = np.tan(np.linspace(-half, half, 2 * z + 1)[1::2])  # zone centres
@@ -47,7 +48,7 @@ class RangerParams:
         fan /= np.linalg.norm(fan, axis=1, keepdims=True)
         out = np.empty((6, z * z, 3))
         for k in range(6):
-            d = DIRECTIONS[k]
+            d = AXES[k]
             up = np.array([0.0, 0.0, 1.0]) if abs(d[2]) < 0.5 else np.array([1.0, 0.0, 0.0])
             s = np.cross(d, up)
             s /= np.linalg.norm(s)

@@ -67,8 +67,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .rangers import AXES, RANGERS
+
 # bus_schema.ACTIONS order: +x, -x, +y, -y, +z, -z, hover
-DIRECTIONS = np.array([[1, 0, 0], [-1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1], [0, 0, -1], [0, 0, 0]], float)
+DIRECTIONS = np.vstack([AXES, np.zeros((1, 3))])
 
 
 @dataclass(frozen=True)
@@ -187,8 +189,6 @@ class ActionShield:
 
     def ranger_clear(self, ranges: np.ndarray) -> np.ndarray:
         """(6,) bool over ±x, ±y, ±z: no ranger return lies within ρ_r of the move's segment."""
-        from .rangers import RANGERS
-
         q = RANGERS.offsets(ranges)  # relative to the drone: the segment runs from 0 to C_step·d
         ok = np.ones(6, bool)
         if len(q) == 0:

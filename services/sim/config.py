@@ -50,4 +50,6 @@ class SimConfig(ServiceConfig):
     ray_threads: int = option(1, "pybullet ray-cast threads (0: all cores); 1 leaves the cores to the other services")
     export_city: str = option("", "write the city's ground-truth mesh to this PLY file (world ENU) and exit, for "
                                   "accuracy scoring; no bus")
+    rangers: bool = option(True, "cast the drone's six obstacle rangers (aerotwin.core.rangers) with each scan and send "
+                                 "them as Scan.ranges, for the policy's shield; off: a drone with the LiDAR alone")
     eval_truth: bool = option(True, "attach the ground-truth pose to scans/telemetry in the EVALUATION-ONLY fields")

@@ -25,7 +25,7 @@ Safety (beyond the paper): ``info["action_mask"]`` is :class:`aerotwin.core.safe
 mask over this env's actions from the closeness map, the bounds, the drone's obstacle rangers
 (:mod:`aerotwin.core.rangers`) and (explorer observation) the obstacle memory of the coverage map (True =
 allowed); the roof rule (``roof_radius``, ``blind_descent``, ``blind_above``) stands in for the downward
-ranger only on a sim built without rangers. Also
+ranger only on a drone built without rangers (``rangers=False``). Also
 ``action_masks()``; with ``shield=True`` a masked action is replaced by hover (``info["shielded"]``).
 
 A collision ends the episode by default (DESIGN.md §4.4); ``max_steps`` truncates it.
@@ -63,14 +63,14 @@ class DroneLidarEnv(gym.Env):
                  safety_margin: float = SafetyParams.margin,
                  descend_known_free: bool = SafetyParams.descend_known_free,
                  roof_radius: float = SafetyParams.roof_radius, blind_descent: bool = SafetyParams.blind_descent,
-                 blind_above: float = SafetyParams.blind_above,
+                 blind_above: float = SafetyParams.blind_above, rangers: bool = True,
                  render_mode: str | None = None,
                  **params):
         unknown = set(params) - _PARAM_NAMES
         if unknown:
             raise TypeError(f"unknown DroneLidarEnv arguments {sorted(unknown)}; ExplorationParams has {sorted(_PARAM_NAMES)}")
         self.sim = make_simulator(city_seed, city_file, city_size, lidar, noise, c_step=c_step, radius=radius,
-                                  altitude_lock=altitude_lock)
+                                  altitude_lock=altitude_lock, rangers=rangers)
         self.params = ExplorationParams(**params)
         self.core = ExplorationCore(self.params)
         self.max_steps, self.end_on_collision, self.reward_scale = int(max_steps), end_on_collision, reward_scale

@@ -188,7 +188,7 @@ def run(cfg: SimConfig) -> int:
         return 2
     sim = make_simulator(cfg.city_seed, cfg.city_file, cfg.city_size, cfg.lidar, cfg.noise, cfg.c_step, cfg.speed,
                          cfg.radius, cfg.telemetry_hz, cfg.seed, cfg.altitude_lock, cfg.ray_threads, tuple(g),
-                         start_altitude=tuple(cfg.start_altitude))
+                         start_altitude=tuple(cfg.start_altitude), rangers=cfg.rangers)
     if cfg.export_city:
         path = sim.city.export_ply(cfg.export_city)
         log.info("city mesh written to %s (%d triangles)", path, len(sim.city.triangles))

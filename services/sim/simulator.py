@@ -187,9 +187,10 @@ def make_simulator(city_seed: int = 7, city_file: str = "", city_size: float = 1
                    noise: str = "ideal", c_step: float = 2.0, speed: float = 4.0, radius: float = 0.5,
                    telemetry_hz: float = 200.0, seed: int = 0, altitude_lock: bool = False,
                    ray_threads: int = 1, geo_zero: tuple | None = None,
-                   start_altitude: tuple = DroneParams.start_altitude) -> Simulator:
+                   start_altitude: tuple = DroneParams.start_altitude, rangers: bool = True) -> Simulator:
     """The one factory from plain values (the node passes its config's fields, the env its kwargs).
-    ``geo_zero`` places GeoJSON footprints (lon/lat) in the fleet's local frame."""
+    ``geo_zero`` places GeoJSON footprints (lon/lat) in the fleet's local frame; ``rangers`` off: a drone
+    without the obstacle rangers (frames carry no ``ranges``)."""
     from pathlib import Path
 
     from aerotwin.core.lidar import preset
@@ -205,4 +206,4 @@ def make_simulator(city_seed: int = 7, city_file: str = "", city_size: float = 1
     params = DroneParams(c_step=c_step, radius=radius, speed=speed, telemetry_hz=telemetry_hz,
                          start_altitude=tuple(start_altitude))
     return Simulator(city, preset(lidar), profile(noise), params, seed=seed, altitude_lock=altitude_lock,
-                     ray_threads=ray_threads)
+                     ray_threads=ray_threads, rangers=RANGERS if rangers else None)

@@ -118,8 +118,11 @@ class FrontierExplorer:
 
     name = "frontier"
 
-    def __init__(self, rng: np.random.Generator, altitude: float = 6.0, c_step: float = SCENARIO.c_step, band: float = 2.0):
+    def __init__(self, rng: np.random.Generator, altitude: float = 6.0, c_step: float = SCENARIO.c_step, band: float = 2.0,
+                 use_mask: bool = False):
         self.rng, self.altitude, self.c_step, self.band = rng, float(altitude), float(c_step), float(band)
+        self.use_mask = bool(use_mask)
+        """behind the shield: plan only first moves ``info["action_mask"]`` allows (the DQN's own shield)."""
 
     def reset(self, env) -> None:
         u = env.unwrapped
@@ -144,15 +147,20 @@ class FrontierExplorer:
         self.grid.integrate(x, new, x[2])
         band = new[np.abs(new[:, 2] - x[2]) <= self.band] if len(new) else new
         self.grid.clear_sweep(x, band[:, :2] if len(band) else np.zeros((0, 2)), self.sweep)
+        mask = None
+        if self.use_mask and info is not None and "action_mask" in info and not self.altitude_lock:
+            mask = np.asarray(info["action_mask"], bool)
         if not self.altitude_lock and abs(x[2] - self.altitude) > self.c_step / 2:
-            return 4 if x[2] < self.altitude else 5  # +z / -z to the survey altitude first
-        step = self._first_step_to_frontier(self.grid.index(x))
+            z = 4 if x[2] < self.altitude else 5  # +z / -z to the survey altitude first
+            if mask is None or mask[z]:
+                return z
+        step = self._first_step_to_frontier(self.grid.index(x), mask)
         if step is None:
             return 6 if not self.altitude_lock else 4  # hover
         a = _XY_MOVES[step]
         return a
 
-    def _first_step_to_frontier(self, start) -> tuple[int, int] | None:
+    def _first_step_to_frontier(self, start, mask: np.ndarray | None = None) -> tuple[int, int] | None:
         g, frontier = self.grid.grid, self.grid.frontier_mask()
         start = (int(start[0]), int(start[1]))
         first: dict = {start: None}
@@ -169,6 +177,8 @@ class FrontierExplorer:
                     continue
                 if g[nxt] == UNKNOWN and c != start:
                     continue  # plan through known-free space only
+                if c == start and mask is not None and not mask[_XY_MOVES[(dx, dy)]]:
+                    continue  # the shield forbids this first move
                 first[nxt] = (dx, dy) if c == start else first[c]
                 queue.append(nxt)
         return None
@@ -201,10 +211,11 @@ class DQNEvalPolicy:
 # ---------------------------------------------------------------- Stable-Baselines3
 
 SB3_CHECKPOINT = str(Path(__file__).resolve().parent / "checkpoints" / "sb3_dqn.zip")
+SB3_PPO_CHECKPOINT = str(Path(__file__).resolve().parent / "checkpoints" / "sb3_ppo.zip")
 
 
 class SB3Policy:
-    """SB3's DQN, greedy, on the default (explorer) env with the shield on. The maps are (n·m,) vectors and
+    """SB3's DQN (or PPO, ``algo="ppo"``), greedy, on the default (explorer) env with the shield on. The maps are (n·m,) vectors and
     the top-down view a (C, 48, 48) uint8 image: SB3's MultiInputPolicy takes them as they are."""
 
     name = "sb3"
@@ -214,10 +225,10 @@ class SB3Policy:
     # 413 to 125 mean reward on the 20 eval cities)
     env_kwargs = {"shield": True, "roof_radius": 0.0}
 
-    def __init__(self, path: str | Path = SB3_CHECKPOINT):
-        from stable_baselines3 import DQN
+    def __init__(self, path: str | Path = SB3_CHECKPOINT, algo: str = "dqn"):
+        from stable_baselines3 import DQN, PPO
 
-        self.model = DQN.load(str(path), device="cpu")
+        self.model = (PPO if algo == "ppo" else DQN).load(str(path), device="cpu")
         self.n_actions = int(self.model.action_space.n)
 
     def reset(self, env) -> None:

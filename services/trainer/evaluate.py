@@ -80,6 +80,10 @@ def _before_move(u, action: int, info: dict, obs: dict) -> dict:
         r = np.where(c < 1.0, c * sh.params.c_range, np.inf)
         gap = r - sh._reach[aid]  # > 0 everywhere: no point of M_c inside the move's capsule
         rec["closeness_gap_m"] = None if not np.isfinite(gap).any() else round(float(gap[np.isfinite(gap)].min()), 2)
+    ranges = u.sim.last_frame.ranges
+    if ranges is not None and aid < 6:
+        r = np.asarray(ranges[aid], float)
+        rec["ranger_nearest_m"] = None if not np.isfinite(r).any() else round(float(r[np.isfinite(r)].min()), 2)
     if cov is not None:
         rho, end = sh.rho, x + DIRECTIONS[aid] * sh.params.c_step
         lo, hi = np.minimum(x, end) - rho, np.maximum(x, end) + rho
@@ -133,10 +137,18 @@ def make_policy(spec: str, n_actions: int, seed: int):
         return walk
     if spec == "frontier":
         return baselines.FrontierExplorer(rng)
+    if spec == "frontier-shield":  # the frontier explorer planning behind the DQN's shield (first moves it allows)
+        frontier = baselines.FrontierExplorer(rng, use_mask=True)
+        frontier.env_kwargs = {"shield": True}
+        return frontier
     if spec == "sb3":
         return baselines.SB3Policy()
     if spec.startswith("sb3:"):
         return baselines.SB3Policy(spec[4:])
+    if spec == "sb3-ppo":
+        return baselines.SB3Policy(baselines.SB3_PPO_CHECKPOINT, "ppo")
+    if spec.startswith("sb3-ppo:"):
+        return baselines.SB3Policy(spec[8:], "ppo")
     path, _, eps = spec.partition("@")  # CKPT@0.1: override the checkpoint's deploy ε
     return baselines.DQNEvalPolicy(DEFAULT_CHECKPOINT if path == "dqn" else path, float(eps) if eps else None, rng)
 
@@ -211,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--policy", action="append", default=[],
                    help="CKPT path | dqn (the committed checkpoint) | random | random-shield (behind the shield) | "
-                        "frontier | sb3 | sb3:PATH; repeatable; "
+                        "frontier | frontier-shield | sb3 | sb3:PATH | sb3-ppo | sb3-ppo:PATH; repeatable; "
                         "CKPT@EPS or dqn@EPS sets the DQN's ε (default: the checkpoint's deploy ε)")
     p.add_argument("--city-seeds", default="1000-1019", help="city seeds A-B (training used 0-199)")
     p.add_argument("--episodes", type=int, default=20, help="episodes per policy (spread over the city seeds)")
@@ -226,6 +238,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="the shield's roof rule radius, m (0 = off; default: aerotwin.core.safety.SafetyParams)")
     p.add_argument("--blind-descent", action=argparse.BooleanOptionalAction, default=None,
                    help="with the roof rule: allow a descent where nothing has been seen within the radius")
+    p.add_argument("--rangers", action=argparse.BooleanOptionalAction, default=None,
+                   help="the drone's obstacle rangers in the shield (aerotwin.core.rangers; default on); "
+                        "--no-rangers: the LiDAR alone, with the roof rule standing in for the downward ranger")
     p.add_argument("--seed", type=int, default=0, help="seeds the episodes' starts and the random policies")
     p.add_argument("--radius", type=float, default=0.5, help="coverage radius, m")
     p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
@@ -248,6 +263,8 @@ def main(argv: list[str] | None = None) -> int:
         env_kw["roof_radius"] = a.roof_radius
     if a.env == ENV_ID and a.blind_descent is not None:
         env_kw["blind_descent"] = a.blind_descent
+    if a.env == ENV_ID and a.rangers is not None:
+        env_kw["rangers"] = a.rangers
     log_rows = [] if a.collisions else None
     res = evaluate(specs, parse_seed_range(a.city_seeds), a.episodes, a.env, env_kw, a.seed, a.radius, a.progress,
                    log_rows)
