@@ -588,7 +588,10 @@ def test_browser_shows_real_points_and_a_mesh_tile(live_viewer, artifacts_dir):
     for ix in (-1, 0):  # a 40 m × 40 m block of four mesh tiles in the middle of the scan
         for iy in (-1, 0):
             mesh = _heightfield_tile(allp, ix, iy)
-            s.put(keys.map_mesh("autzen", mesh.tile), mesh.encode())
+            # Block: the contract lets the bus drop a mesh under congestion (the next build supersedes it), and
+            # this test has no next build; 110,000 points went out just ahead of these four
+            s.put(keys.map_mesh("autzen", mesh.tile), mesh.encode(),
+                  congestion_control=__import__("zenoh").CongestionControl.BLOCK)
     tel = s.declare_publisher(keys.telemetry("autzen", "d0"))
     for k in range(40):  # a drone flying 20 m east at 40 m
         tel.put(Telemetry(t=time.time(), seq=k, position=np.array([-10.0 + k * 0.5, 0.0, 40.0]), attitude=np.zeros(3),
