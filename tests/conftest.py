@@ -140,3 +140,16 @@ def assert_same_weights(a, b) -> None:
             assert torch.equal(x, y), net
     sa, sb = a.optimizer.state_dict()["state"], b.optimizer.state_dict()["state"]
     assert sa.keys() == sb.keys() and all(torch.equal(sa[k]["exp_avg"], sb[k]["exp_avg"]) for k in sa)
+
+
+def sweep_collides(sim, x, d, c_step: float, radius: float) -> bool:
+    """Ground truth: the drone's own sphere at samples along one move (as ``Drone.step`` takes them); leaving
+    the area's bounds counts as a collision."""
+    import numpy as np
+
+    n = max(1, int(np.ceil(c_step / (0.5 * radius))))
+    path = np.asarray(x, float) + np.outer(np.arange(1, n + 1) / n, np.asarray(d, float) * c_step)
+    b = sim.drone.bounds
+    if ((path < b[:3] + radius) | (path > b[3:] - radius)).any():
+        return True
+    return any(sim.scene.sphere_hits(p, radius) for p in path)

@@ -15,15 +15,9 @@ from aerotwin.core.safety import DIRECTIONS, ActionShield, SafetyParams
 pytest.importorskip("pybullet")
 
 from aerotwin.sim.simulator import make_simulator
+from conftest import sweep_collides
 
 SP = SafetyParams()
-
-
-def _sweep_collides(sim, x: np.ndarray, d: np.ndarray, c_step: float, radius: float) -> bool:
-    """Ground truth: the drone's own sphere at samples along one move (as ``Drone.step`` takes them)."""
-    n = max(1, int(np.ceil(c_step / (0.5 * radius))))
-    path = x + np.outer(np.arange(1, n + 1) / n, d * c_step)
-    return any(sim.scene.sphere_hits(p, radius) for p in path)
 
 
 def _objects(city, lo: float, hi: float):
@@ -60,7 +54,7 @@ def test_rangers_mask_every_move_into_a_pole_or_a_roof_the_lidar_cannot_see():
             if not sim.drone.free(x):
                 continue
             frame = sim.reset(seed=0, start=x)
-            assert _sweep_collides(sim, x, DIRECTIONS[k], SP.c_step, SP.radius), (centre, k)
+            assert sweep_collides(sim, x, DIRECTIONS[k], SP.c_step, SP.radius), (centre, k)
             cases += 1
             ok = shield.ranger_clear(frame.ranges)
             masked += not ok[k]
@@ -80,7 +74,7 @@ def test_rangers_mask_every_move_into_a_pole_or_a_roof_the_lidar_cannot_see():
         if sim.scene.segment_hit(x, x - [0, 0, 2.5]) is None:  # not over its roof (an L or a tower)
             continue
         frame = sim.reset(seed=0, start=x)
-        assert _sweep_collides(sim, x, DIRECTIONS[5], SP.c_step, SP.radius)
+        assert sweep_collides(sim, x, DIRECTIONS[5], SP.c_step, SP.radius)
         assert not shield.ranger_clear(frame.ranges)[5], x
         assert shield.ranger_clear(frame.ranges)[4]
         roofs += 1
@@ -195,7 +189,7 @@ def test_obstacle_memory_keeps_a_pole_seen_once():
             x[2] = top * 0.6
             if not sim.drone.free(x):
                 continue
-            assert _sweep_collides(sim, x, DIRECTIONS[k], SP.c_step, SP.radius)
+            assert sweep_collides(sim, x, DIRECTIONS[k], SP.c_step, SP.radius)
             ok = shield.remembered_clear(cov, x)
             assert not ok[k] and ok[k ^ 1], (centre, k, ok)
             far = centre - DIRECTIONS[k] * 1.4 + np.cross(DIRECTIONS[k], [0, 0, 1]) * 2.0  # 2 m to the side

@@ -7,12 +7,12 @@ from __future__ import annotations
 
 import warnings
 
+import aerotwin.sim  # noqa: F401  (registers the id)
 import gymnasium as gym
 import numpy as np
 import pytest
-
-import aerotwin.sim  # noqa: F401  (registers the id)
 from aerotwin.sim import ENV_ID
+from conftest import sweep_collides
 
 
 @pytest.fixture(params=[False, True], ids=["7-actions", "altitude-lock"])
@@ -236,16 +236,6 @@ def test_the_mask_never_allows_a_move_the_closeness_map_shows_would_collide():
     assert not m[5] and m[4]
 
 
-def _sweep_collides(sim, x: np.ndarray, d: np.ndarray, c_step: float, radius: float) -> bool:
-    """Ground truth: the drone's own sphere samples along one move (as ``Drone.step`` takes them)."""
-    n = max(1, int(np.ceil(c_step / (0.5 * radius))))
-    path = x + np.outer(np.arange(1, n + 1) / n, d * c_step)
-    b = sim.drone.bounds
-    if ((path < b[:3] + radius) | (path > b[3:] - radius)).any():
-        return True
-    return any(sim.scene.sphere_hits(p, radius) for p in path)
-
-
 def test_the_roof_rule_masks_every_descent_onto_a_roof_the_map_has_seen():
     """The roof rule (beyond the closeness mask, :meth:`ActionShield.roof_clear`) against a brute force
     over the map's points, and against the sim's ground truth. A drone 0.6 m above a flat roof, flying
@@ -295,7 +285,7 @@ def test_the_roof_rule_masks_every_descent_onto_a_roof_the_map_has_seen():
         known_free = e.coverage.known_free(x + [-rho, -rho, -sp.c_step - rho], x + [rho, rho, -rho])
         closeness_ok = bool(plain.mask(obs["closeness"], x, city.bounds)[5])
         assert bool(info["action_mask"][5]) == (closeness_ok and (known_free or (seen and not band))), x
-        hits_roof = _sweep_collides(sim, sim.drone.position.copy(), DIRECTIONS[5], sp.c_step, sp.radius)
+        hits_roof = sweep_collides(sim, sim.drone.position.copy(), DIRECTIONS[5], sp.c_step, sp.radius)
         on_roof = pts[np.abs(pts[:, 2] - roof) < 0.1] if len(pts) else pts
         if hits_roof and len(on_roof) and np.hypot(*(on_roof[:, :2] - x[:2]).T).min() <= radius_m:
             assert not info["action_mask"][5], x  # the roof is below and the map has seen it nearby: no descent

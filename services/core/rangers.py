@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -62,17 +63,14 @@ class RangerParams:
         if r.shape != (6, self.zones * self.zones):
             raise ValueError(f"ranges must be (6, {self.zones * self.zones}), got {r.shape}")
         hit = np.isfinite(r)
-        return _directions(self)[hit] * r[hit][:, None]
+        return self.rays[hit] * r[hit][:, None]
 
-
-_CACHE: dict = {}
-
-
-def _directions(p: RangerParams) -> np.ndarray:
-    d = _CACHE.get(p)
-    if d is None:
-        d = _CACHE[p] = p.directions()
-    return d
+    @cached_property
+    def rays(self) -> np.ndarray:
+        """:meth:`directions`, computed once per instance (read-only)."""
+        d = self.directions()
+        d.flags.writeable = False
+        return d
 
 
 RANGERS = RangerParams()

@@ -104,7 +104,7 @@ class Simulator:
                  rangers: RangerParams | None = RANGERS):
         self.city, self.lidar, self.noise = city, lidar, noise
         self.rangers = rangers
-        self._ranger_rays = None if rangers is None else rangers.directions().reshape(-1, 3)
+        self._ranger_rays = None if rangers is None else rangers.rays.reshape(-1, 3)
         self.scene = BulletScene(city)
         self.drone = Drone(self.scene, city.bounds, drone, altitude_lock)
         self.caster = RayCaster(self.scene.client, ray_threads)

@@ -121,8 +121,7 @@ class FrontierExplorer:
     def __init__(self, rng: np.random.Generator, altitude: float = 6.0, c_step: float = SCENARIO.c_step, band: float = 2.0,
                  use_mask: bool = False):
         self.rng, self.altitude, self.c_step, self.band = rng, float(altitude), float(c_step), float(band)
-        self.use_mask = bool(use_mask)
-        """behind the shield: plan only first moves ``info["action_mask"]`` allows (the DQN's own shield)."""
+        self.use_mask = bool(use_mask)  # behind the shield: plan only first moves info["action_mask"] allows
 
     def reset(self, env) -> None:
         u = env.unwrapped
@@ -215,8 +214,9 @@ SB3_PPO_CHECKPOINT = str(Path(__file__).resolve().parent / "checkpoints" / "sb3_
 
 
 class SB3Policy:
-    """SB3's DQN (or PPO, ``algo="ppo"``), greedy, on the default (explorer) env with the shield on. The maps are (n·m,) vectors and
-    the top-down view a (C, 48, 48) uint8 image: SB3's MultiInputPolicy takes them as they are."""
+    """SB3's DQN (or PPO, ``algo="ppo"``), greedy, on the default (explorer) env with the shield on. The maps
+    are (n·m,) vectors and the top-down view a (C, 48, 48) uint8 image: SB3's MultiInputPolicy takes them as
+    they are."""
 
     name = "sb3"
     flatten_maps = True

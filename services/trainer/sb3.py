@@ -24,6 +24,8 @@ def train_sb3(cfg, total_steps: int, out: str | Path, n_envs: int = 4, algo: str
     """SB3 DQN with the same Table-2 settings, schedule and training cities as ours (same env steps); or
     (``algo="ppo"``) SB3's PPO with SB3's own defaults (an on-policy learner has none of Table 2's replay
     settings), the same env, cities, reward scale and env steps."""
+    if algo not in ("dqn", "ppo"):
+        raise ValueError(f"algo must be 'dqn' or 'ppo', got {algo!r}")
     import torch
     from stable_baselines3 import DQN, PPO
     from stable_baselines3.common.vec_env import DummyVecEnv
@@ -40,8 +42,6 @@ def train_sb3(cfg, total_steps: int, out: str | Path, n_envs: int = 4, algo: str
     venv = DummyVecEnv([lambda i=i: one(i) for i in range(n_envs)])
     if algo == "ppo":
         model = PPO("MultiInputPolicy", venv, gamma=cfg.gamma, seed=cfg.seed, device="cpu", verbose=0)
-    elif algo != "dqn":
-        raise ValueError(f"algo must be 'dqn' or 'ppo', got {algo!r}")
     else:
         model = DQN("MultiInputPolicy", venv, learning_rate=cfg.learning_rate, buffer_size=min(cfg.buffer_size, total_steps),
                     learning_starts=cfg.learning_starts, batch_size=cfg.batch_size, tau=cfg.tau, gamma=cfg.gamma,
