@@ -1,4 +1,4 @@
-"""The wire encoding (DESIGN.md §3.2): one msgpack map with string keys per payload.
+"""The wire encoding (docs/design.md §3.2): one msgpack map with string keys per payload.
 
 A numpy array travels as the map ``{"dtype": "<f4", "shape": [N, 3], "data": <bin>}``:
 little-endian, C order, so any language's msgpack library can decode it. Everything that can go

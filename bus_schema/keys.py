@@ -1,4 +1,4 @@
-"""Every key expression of the bus (DESIGN.md §3.1), as functions and wildcard constants.
+"""Every key expression of the bus (docs/design.md §3.1), as functions and wildcard constants.
 
 No other module writes a literal key string: build it here, parse it here.
 

@@ -1,4 +1,4 @@
-"""One typed, versioned message class per kind of payload (DESIGN.md §3.1–3.3).
+"""One typed, versioned message class per kind of payload (docs/design.md §3.1–3.3).
 
 Every message is a frozen dataclass. ``msg.encode()`` gives the msgpack bytes;
 ``Kind.decode(payload)`` validates (version, kind, every field's presence, type, dtype, shape and
@@ -29,7 +29,7 @@ import numpy as np
 from .codec import READABLE_VERSIONS, SCHEMA_VERSION, SchemaError, decode_array, encode_array, pack, unpack
 
 ACTIONS = ("+x", "-x", "+y", "-y", "+z", "-z", "hover")
-"""Discrete actions 0..6 (DESIGN.md §4.4): ±x, ±y, ±z by C_step in the world frame, and hover."""
+"""Discrete actions 0..6 (docs/design.md §4.4): ±x, ±y, ±z by C_step in the world frame, and hover."""
 
 ACTION_RESET = -1
 """``Cmd.action`` of a reset command."""
@@ -264,7 +264,7 @@ class Telemetry(Message):
     the bus carries tens of messages per second at a 200 Hz sensor rate.
 
     A block is validated whole: non-increasing times, arrays of different lengths, NaN or infinite
-    values, or another schema version reject the whole block (DESIGN.md §3.3). Version 1 payloads (one
+    values, or another schema version reject the whole block (docs/design.md §3.3). Version 1 payloads (one
     sample: ``position`` [3], no ``times``) are read as a block of one. Constructing with one sample's
     arrays ([3], ``times`` omitted) gives a block of one at ``t``, too."""
 
@@ -464,7 +464,7 @@ class Health(Message):
     instance: str = S("instance name, unique per service")
     received: int = I("messages received")
     published: int = I("messages published")
-    rejected: int = I("messages rejected as bad input (DESIGN.md §3.3)")
+    rejected: int = I("messages rejected as bad input (docs/design.md §3.3)")
     queue_depth: int = I("messages waiting in the service's queues")
     uptime_s: float = F("seconds since the service started", "s")
     last_error: str = S("the last rejection's reason ('' if none)", default="")

@@ -1,4 +1,4 @@
-"""``aerotwin up``: the whole stack on this machine, without Docker (DESIGN.md §3.4).
+"""``aerotwin up``: the whole stack on this machine, without Docker (docs/design.md §3.4).
 
 One zenoh router (a Python session in router mode) and every service as a child process connected
 to it as a client. Prints where the viewer is, watches the heartbeats, stops everything cleanly on

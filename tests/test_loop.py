@@ -35,7 +35,7 @@ GEO = (35.0456, -85.3097, 210.0)
 
 def filterpy_track(t, z, v, p: KalmanParams) -> np.ndarray:
     """The oracle: filterpy's KalmanFilter, one predict(F, Q) + update(z) per sample, the 6-state model as
-    DESIGN.md §4.6 states it. Rows: filtered [x, y, z, vx, vy, vz] after each sample."""
+    docs/design.md §4.6 states it. Rows: filtered [x, y, z, vx, vy, vz] after each sample."""
     from filterpy.kalman import KalmanFilter
 
     nz = 6 if p.use_velocity else 3

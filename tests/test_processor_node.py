@@ -1,5 +1,5 @@
 """The processor over a real zenoh router: steps and map points per scan, map/cloud, kill -9
-recovery from the store, and bad input (DESIGN.md §3.3)."""
+recovery from the store, and bad input (docs/design.md §3.3)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The novelty filter equals a brute-force Algorithm 1 (DESIGN.md §4.1), exact-δ and duplicates included."""
+"""The novelty filter equals a brute-force Algorithm 1 (docs/design.md §4.1), exact-δ and duplicates included."""
 
 from __future__ import annotations
 

@@ -70,7 +70,7 @@ def _convert(tp: Any, raw: str) -> Any:
 
 @dataclass
 class ServiceConfig:
-    """The flags every service takes (DESIGN.md §3.4)."""
+    """The flags every service takes (docs/design.md §3.4)."""
 
     SERVICE: typing.ClassVar[str] = "service"
 

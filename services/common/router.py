@@ -1,4 +1,4 @@
-"""``aerotwin router``: a zenoh router as a Python session in router mode (DESIGN.md §3.4).
+"""``aerotwin router``: a zenoh router as a Python session in router mode (docs/design.md §3.4).
 
 compose.yaml runs the ``eclipse/zenoh`` router image instead; this one needs nothing but the
 Python binding, so the local stack and the tests run without Docker.

@@ -6,7 +6,7 @@ policy, counted publishers, a 1 Hz heartbeat, and a clean shutdown on SIGINT/SIG
         points = node.publisher(keys.map_points(cfg.fleet), block=True)
         node.spin()                                                   # until SIGINT/SIGTERM or node.stop()
 
-Bad input (DESIGN.md §3.3) never reaches a handler: a payload that fails to decode is logged as one
+Bad input (docs/design.md §3.3) never reaches a handler: a payload that fails to decode is logged as one
 line (key, publisher, reason) and counted in ``rejected``. A handler may raise :class:`SchemaError`
 itself for input that decodes but makes no sense (an unknown drone); that is counted the same way.
 """

@@ -1,6 +1,6 @@
 """A top-down coverage/occupancy grid of one map, updated exactly from the accepted points, and the
 drone-centred view of it that an explorer policy sees (beyond the paper: its state is only the two
-Gall–Peters maps and the position; DESIGN.md §4.1).
+Gall–Peters maps and the position; docs/design.md §4.1).
 
     cov = CoverageMap(bounds)                 # (xmin, ymin, zmin, xmax, ymax, zmax)
     cov.add(accepted_points)                  # the points Algorithm 1 accepted this step

@@ -1,4 +1,4 @@
-"""The paper's Section 5 (DESIGN.md §4.11): how the eight error sources reach a map point.
+"""The paper's Section 5 (docs/design.md §4.11): how the eight error sources reach a map point.
 
 Georeferencing equation, world point of one return:
 

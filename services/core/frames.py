@@ -1,4 +1,4 @@
-"""Frames: the one rotation convention and scan → world (DESIGN.md §2).
+"""Frames: the one rotation convention and scan → world (docs/design.md §2).
 
 Attitudes are (roll, pitch, yaw) in radians applied Z·Y·X: R = Rz(yaw) · Ry(pitch) · Rx(roll), body frame
 x forward, y left, z up, world frame local ENU. A sensor-frame point s lands at

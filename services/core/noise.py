@@ -1,4 +1,4 @@
-"""The error model of the paper's Section 5 (DESIGN.md §4.11) as named, cited profiles.
+"""The error model of the paper's Section 5 (docs/design.md §4.11) as named, cited profiles.
 
 Every σ is one standard deviation of a zero-mean Gaussian, drawn independently per sample (white):
 

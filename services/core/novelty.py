@@ -1,4 +1,4 @@
-"""The novelty filter (the paper's Algorithm 1, DESIGN.md §4.1) on an incremental voxel hash.
+"""The novelty filter (the paper's Algorithm 1, docs/design.md §4.1) on an incremental voxel hash.
 
 A new point p of scan P_t is kept iff it lies within C_range of the drone and its distance to every
 point of O_{t-1} ∪ V_t (the map so far, plus the points of this scan accepted before it) is at

@@ -1,4 +1,4 @@
-"""Information gain (Eq. 1) and the Gall–Peters observation maps (Eqs. 2–7), DESIGN.md §4.2–4.3.
+"""Information gain (Eq. 1) and the Gall–Peters observation maps (Eqs. 2–7), docs/design.md §4.2–4.3.
 
 For the points E_t of the map within C_range of the drone at x, with (dx, dy, dz) = p − x:
 

@@ -1,4 +1,4 @@
-"""Outlier removal (DESIGN.md §4.7, the paper's 3.4.1), in both modes.
+"""Outlier removal (docs/design.md §4.7, the paper's 3.4.1), in both modes.
 
 A point is removed when the mean distance to its ω nearest neighbours (itself excluded) exceeds a
 threshold Ω:

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 @dataclass
 class ExplorationParams:
-    """The paper's open constants (DESIGN.md §4.12), each with the reason for its default."""
+    """The paper's open constants (docs/design.md §4.12), each with the reason for its default."""
 
     delta_ob: float = 0.25
     """δ_ob, m: about the range noise of a consumer LiDAR plus the spacing a 0.25 m mesh needs."""

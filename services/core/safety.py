@@ -17,7 +17,7 @@ A ray from x at angle θ to d leaves the convex capsule K_d (which contains x) a
 which decreases as θ grows. With θ_ij the smallest angle between d and the cell's rectangle, the
 cell can hold a point inside K_d only if r_ij < s(θ_ij); the move is masked if any cell can. So an
 allowed move provably keeps every map point farther than ρ from the swept segment. A move whose end
-point lies less than ρ inside the bounds along its own axis is masked too (the bounds count as walls, DESIGN.md §4.4).
+point lies less than ρ inside the bounds along its own axis is masked too (the bounds count as walls, docs/design.md §4.4).
 Hover never moves and is always allowed, so a mask always allows at least one action.
 
 What the map has not seen (a wall between two sparse beams, a roof right below the sensor's ±15°

@@ -1,7 +1,7 @@
 """Geodetic ↔ local ENU around a geographic zero, UTM, attitude frames and altitude zeroing.
 
 Numpy in, numpy out; no bus. The world frame of aerotwin is local ENU in metres around the fleet's
-geographic zero (lat0 deg, lon0 deg, h0 m, WGS84 ellipsoidal height), DESIGN.md §2. pymap3d does
+geographic zero (lat0 deg, lon0 deg, h0 m, WGS84 ellipsoidal height), docs/design.md §2. pymap3d does
 the geodetic ↔ ENU conversion; UTM (used by the Argoverse 2 and Boreas logs) is Krüger's series
 (Karney 2011, "Transverse Mercator with an accuracy of a few nanometers", to third order in n:
 sub-millimetre inside a zone).

@@ -4,6 +4,8 @@
     aerotwin import kitti-oxts DRIVE_DIR OUT.mcap       # KITTI raw OXTS packets (GNSS/INS), telemetry only
     aerotwin import boreas SEQUENCE_DIR OUT.mcap        # Boreas applanix/lidar_poses.csv, telemetry only
     aerotwin import av2 LOG_DIR OUT.mcap                # Argoverse 2 sweeps + city_SE3_egovehicle poses
+    aerotwin import pcap IN.pcap OUT.mcap               # Velodyne / Ouster packet captures (aerotwin.field.pcap_import)
+    aerotwin import rosbag IN OUT.mcap --points TOPIC   # ROS 1 / ROS 2 bags, ROS MCAP (aerotwin.field.rosbag_import)
 
 Each writes Telemetry (position/attitude/velocity in local ENU around ``--geo-zero``) and, where
 the data has points, Scan (points in the sensor frame, the mount in the body frame), published on
@@ -329,6 +331,18 @@ def write_track(track: Track, out: str | Path, fleet: str, drone: str, source: s
 
 
 def main(argv: list[str] | None = None) -> int:
+    import sys
+
+    argv = sys.argv[1:] if argv is None else list(argv)
+    # 3D LiDAR captures and ROS bags have importers of their own (their options differ)
+    if argv and argv[0] == "pcap":
+        from .pcap_import import main as pcap_main
+
+        return pcap_main(argv[1:])
+    if argv and argv[0] == "rosbag":
+        from .rosbag_import import main as rosbag_main
+
+        return rosbag_main(argv[1:])
     from aerotwin.core.scenario import SCENARIO
 
     p = argparse.ArgumentParser(prog="aerotwin import", description=__doc__,

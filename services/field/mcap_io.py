@@ -1,7 +1,7 @@
 """Recording and replay of bus topics in MCAP (readable by Foxglove and the ``mcap`` tools).
 
 A recording holds our raw msgpack payloads, one MCAP channel per key expression, message encoding
-``msgpack`` (schema-less: every payload names its own kind and version, DESIGN.md §3.2). A
+``msgpack`` (schema-less: every payload names its own kind and version, docs/design.md §3.2). A
 message's log time is when it was seen on the bus (recording) or its capture time (importers);
 replay republishes with those gaps, divided by ``--speed``.
 

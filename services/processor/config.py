@@ -1,4 +1,4 @@
-"""The processor's config: bus flags (ServiceConfig) plus the paper's open constants (DESIGN.md §4.12)."""
+"""The processor's config: bus flags (ServiceConfig) plus the paper's open constants (docs/design.md §4.12)."""
 
 from __future__ import annotations
 
@@ -43,7 +43,7 @@ class ProcessorConfig(ServiceConfig):
     c_col: float = option(EXPLORATION.c_col, "collision penalty C_col (< 0): ~200 new points at 10 m, more than one scan brings")
     episode_steps: int = option(0, "a step with index ≥ this is truncated (set it to the sims' --episode-steps); "
                                    "0 = never (the sims' default: episodes end on collision or a reset cmd)")
-    done_on_collision: bool = option(True, "a collision ends the episode (DESIGN.md §4.4)")
+    done_on_collision: bool = option(True, "a collision ends the episode (docs/design.md §4.4)")
     sigma_xy: float = option(KALMAN.sigma_xy, "telemetry horizontal σ per axis, m (consumer GPS 2.5 m CEP)")
     sigma_z: float = option(KALMAN.sigma_z, "telemetry vertical σ, m (barometer)")
     sigma_v: float = option(KALMAN.sigma_v, "telemetry velocity σ, m/s (GNSS Doppler)")

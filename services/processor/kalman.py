@@ -1,4 +1,4 @@
-"""Position smoothing (DESIGN.md §4.6, the paper's 3.4.1): a linear Kalman filter per drone, run over
+"""Position smoothing (docs/design.md §4.6, the paper's 3.4.1): a linear Kalman filter per drone, run over
 whole telemetry blocks at once.
 
 State [x, y, z, vx, vy, vz] with a constant-velocity model per axis driven by white acceleration
@@ -18,7 +18,7 @@ Each scan is placed with the pose at its capture time: the filtered positions (a
 attitudes, yaw unwrapped) of the two telemetry samples around it, linearly interpolated; a scan a
 little newer than the latest telemetry is extrapolated with the filtered velocity.
 
-Bad telemetry (DESIGN.md §3.3) never corrupts the filter. A sample not newer than the previous one
+Bad telemetry (docs/design.md §3.3) never corrupts the filter. A sample not newer than the previous one
 (``out_of_order``) or farther than ``jump_m`` from the prediction (``jump``) is held aside, and
 decided by what comes next: a good sample after it makes it a stray (reported by
 :meth:`PoseTracker.take_strays`, to be counted as bad input); ``relocate_after`` held samples that

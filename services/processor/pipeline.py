@@ -5,7 +5,7 @@ Per drone: a Kalman :class:`~aerotwin.processor.kalman.PoseTracker`. Per map: an
 (reset with its episode), one shared by all drones of a mapping fleet (persisted in a
 :class:`~aerotwin.processor.store.MapStore`, rebuilt from it on start).
 
-Bad input (DESIGN.md §3.3) raises :class:`BadInput` (a ``SchemaError``: the node runtime logs one
+Bad input (docs/design.md §3.3) raises :class:`BadInput` (a ``SchemaError``: the node runtime logs one
 line and counts it) after counting its kind in :attr:`Pipeline.bad`; nothing accepted is touched.
 An empty scan is counted and logged but still makes a step (a trainer waits for every step).
 

@@ -3,7 +3,7 @@
     aerotwin clean IN OUT [--mean-k K --std-ratio S | --threshold OMEGA --neighbours W]
     aerotwin export --fleet F OUT.ply|OUT.las|OUT.laz [--store DIR | --connect ENDPOINT]
 
-``clean`` reads PCD, PLY, LAS and LAZ, removes outliers (DESIGN.md §4.7) and writes the kept points
+``clean`` reads PCD, PLY, LAS and LAZ, removes outliers (docs/design.md §4.7) and writes the kept points
 (with their other attributes) in the format of OUT's extension. ``export`` writes a fleet's map from
 its store on disk, or from the running processor's ``map/cloud`` queryable; LAS/LAZ files are in
 ECEF (EPSG:4978, WKT in the header) computed from the geographic zero, which is also kept in an
@@ -79,7 +79,7 @@ def write_subset(src: str | Path, dst: str | Path, keep: np.ndarray) -> None:
 
 def clean_main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="aerotwin clean", description="Remove outliers from a PCD/PLY/LAS/LAZ file "
-                                "(DESIGN.md §4.7): statistical (PCL/Open3D) by default, or a fixed Ω (the paper).")
+                                "(docs/design.md §4.7): statistical (PCL/Open3D) by default, or a fixed Ω (the paper).")
     p.add_argument("input")
     p.add_argument("output")
     p.add_argument("--mean-k", type=int, default=50, help="neighbours of the statistical mode (PCL's tutorial value)")

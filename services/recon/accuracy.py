@@ -1,4 +1,4 @@
-"""Accuracy (the paper's Section 5 and Table 4, DESIGN.md §4.11).
+"""Accuracy (the paper's Section 5 and Table 4, docs/design.md §4.11).
 
 * Table 4: the mean distance of points to their plane of best fit over planar patches, before and after
   processing (outlier removal + WLOP), with the point counts.

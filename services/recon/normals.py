@@ -1,6 +1,6 @@
 """Normals: an Open3D local-plane fit, then Eq. 8's orientation toward each point's own sensor origin.
 
-The paper's Eq. 8 keeps v when v · (p − x) ≥ 0; DESIGN.md §4.8 reads it the other way round, with the
+The paper's Eq. 8 keeps v when v · (p − x) ≥ 0; docs/design.md §4.8 reads it the other way round, with the
 normal facing the sensor, v · (x − p) ≥ 0: the outward convention Open3D's screened Poisson expects
 (a surface is seen from outside, so the sensor lies on the outer side of it). One dot product per
 point: linear time, against the minimum-spanning-tree propagation the paper timed at 4 h for 10⁴ points.

@@ -1,6 +1,6 @@
 """The per-tile pipeline of the paper's 3.4.2, numpy in, numpy out, no bus:
 
-1. outlier removal (the processor's statistical filter, DESIGN.md §4.7);
+1. outlier removal (the processor's statistical filter, docs/design.md §4.7);
 2. WLOP (§4.9) of the inliers;
 3. normals (Open3D) of the WLOP points, each oriented by Eq. 8 toward the sensor origin of its nearest
    original point (WLOP keeps points on the surface those sensors saw, and its output is smoother, so
@@ -83,7 +83,7 @@ def degeneracy(points: np.ndarray, origins: np.ndarray, min_points: int) -> str 
 
 
 def inlier_mask(points: np.ndarray, k: int, std_ratio: float) -> np.ndarray:
-    """The processor's statistical outlier filter (DESIGN.md §4.7), used in-process, never copied."""
+    """The processor's statistical outlier filter (docs/design.md §4.7), used in-process, never copied."""
     try:
         from aerotwin.core.outliers import statistical_outlier_mask
     except ImportError as e:  # the processor package is absent from this install: say so, keep going

@@ -1,4 +1,4 @@
-"""The drone: the discrete action model (DESIGN.md §4.4), collisions with the city and the area
+"""The drone: the discrete action model (docs/design.md §4.4), collisions with the city and the area
 bounds, collision-free start poses, and the motion between steps sampled for telemetry.
 
 Actions move the drone by C_step along a world axis (+x, -x, +y, -y, +z, -z) or hover, the ids of

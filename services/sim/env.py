@@ -28,7 +28,7 @@ allowed); the roof rule (``roof_radius``, ``blind_descent``, ``blind_above``) st
 ranger only on a drone built without rangers (``rangers=False``). Also
 ``action_masks()``; with ``shield=True`` a masked action is replaced by hover (``info["shielded"]``).
 
-A collision ends the episode by default (DESIGN.md §4.4); ``max_steps`` truncates it.
+A collision ends the episode by default (docs/design.md §4.4); ``max_steps`` truncates it.
 """
 
 from __future__ import annotations

@@ -100,7 +100,7 @@ class TrainerConfig(ServiceConfig):
     queue_size: int = option(1024, "bounded transition queue between the bus and the learner; full = back-pressure, "
                                    "never a drop")
     stall_timeout_s: float = option(10.0, "a sim whose step is this late is reported stalled (its cmd is re-sent)")
-    metrics_period_s: float = option(1.0, "period of trainer/metrics messages (~1 Hz per DESIGN.md §3.1)")
+    metrics_period_s: float = option(1.0, "period of trainer/metrics messages (~1 Hz per docs/design.md §3.1)")
 
     def dqn_params(self) -> DQNParams:
         return DQNParams(learning_rate=self.learning_rate, batch_size=self.batch_size, buffer_size=self.buffer_size,

@@ -3,7 +3,7 @@ plus every service's health. Pure state (numpy, bus_schema messages in, scene op
 
 Every world position is re-expressed around the fleet's display zero (the first geographic zero seen for that
 fleet), so a map made in two sessions over one site lands in one seamless scene even when their zeros differ
-(DESIGN.md §2).
+(docs/design.md §2).
 """
 
 from __future__ import annotations

@@ -7,7 +7,7 @@ triangle's normal: the city's triangles are counter-clockwise seen from outside,
 ground-truth outward normal of every point.
 
 A scan is measured from the true pose and placed with the measured (noisy) pose, as the processor
-places it (georeferencing equation p = x + R·d·u, DESIGN.md §4.11); each point keeps the measured
+places it (georeferencing equation p = x + R·d·u, docs/design.md §4.11); each point keeps the measured
 sensor origin, as the map does.
 """
 
