@@ -5,9 +5,11 @@ from __future__ import annotations
 
 import copy
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
+from gymnasium import spaces
 
 from conftest import assert_same_weights
 
@@ -296,23 +298,65 @@ class _MaskedToy(ToyExploreEnv):
         return obs, r, term, trunc, info
 
 
-def test_short_training_run_improves_over_its_own_start():
-    """The kept Rainbow parts together (3-step returns, dueling, double DQN, masked acting and targets):
-    the last episodes of a short run earn more than its first (ε = 1) episodes, and a masked
-    learner never takes a masked action."""
-    import gymnasium as gym
+class _Corridor(gym.Env):
+    """A corridor of ``length`` cells whose optimum is known: +x every step from any start (the goal at the far end
+    pays 1, every step costs 0.1). Only +x, -x and hover are allowed (the rest masked; -x masked at the near end).
+    The maps carry the position as a one-hot column, so the learner's convolutional path sees it too."""
 
+    def __init__(self, length: int = 6, n: int = 16, m: int = 8, max_steps: int = 30):
+        self.length, self.n, self.m, self.max_steps = length, n, m, max_steps
+        self.observation_space = spaces.Dict({
+            "density": spaces.Box(0.0, 1.0, (n, m), np.float32),
+            "closeness": spaces.Box(0.0, 1.0, (n, m), np.float32),
+            "state": spaces.Box(-1.0, 1.0, (4,), np.float32)})
+        self.action_space = spaces.Discrete(7)
+
+    def _obs(self) -> dict:
+        d = np.zeros((self.n, self.m), np.float32)
+        d[self.x, :] = 1.0
+        state = np.array([self.x / (self.length - 1) * 2 - 1, 0, 0, 0], np.float32)
+        return {"density": d, "closeness": 1.0 - d, "state": state}
+
+    def _mask(self) -> np.ndarray:
+        ok = np.zeros(7, bool)
+        ok[[0, 6]] = True
+        ok[1] = self.x > 0
+        return ok
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self.x, self.t = int(self.np_random.integers(self.length - 1)), 0
+        return self._obs(), {"action_mask": self._mask()}
+
+    def step(self, action):
+        self.t += 1
+        self.x = int(np.clip(self.x + {0: 1, 1: -1}.get(int(action), 0), 0, self.length - 1))
+        goal = self.x == self.length - 1
+        return (self._obs(), (1.0 if goal else 0.0) - 0.1, goal, self.t >= self.max_steps and not goal,
+                {"action_mask": self._mask()})
+
+
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_short_training_run_finds_the_known_optimum(seed):
+    """The kept Rainbow parts together (3-step returns, dueling, double DQN, masked acting and targets) on a problem
+    whose optimal policy is known: after a short run the greedy, masked policy moves +x from every start, for each
+    of three seeds (no seed chosen: the problem is learned with a margin, not by luck); a masked learner never
+    stores a masked action."""
     from aerotwin.trainer.learner import run_vector_env
 
-    p = DQNParams(buffer_size=10000, learning_starts=300, total_steps=2500, target_update_interval=250,
-                  learning_rate=5e-4, eps_fraction=0.5, n_step=3, dueling=True, double_dqn=True)
-    envs = gym.vector.SyncVectorEnv([lambda i=i: _MaskedToy(city_seed=i) for i in range(2)])
-    # seed 1: at this 2,500-step budget the last/first ratio varies with the seed (six seeds, 0.98-1.33)
-    L = make_learner((16, 8), 4, 7, p, seed=1, mask=True)
-    run_vector_env(L, envs, p.total_steps, seed=1)
-    first = np.mean([e.reward for e in L.episodes[:20]])
-    last = np.mean([e.reward for e in L.episodes[-20:]])
-    assert last > 1.2 * first, (first, last)  # masked random (the start) already avoids every collision
+    p = DQNParams(buffer_size=10000, learning_starts=200, total_steps=2000, target_update_interval=100,
+                  learning_rate=5e-4, eps_fraction=0.4, n_step=3, dueling=True, double_dqn=True)
+    envs = gym.vector.SyncVectorEnv([lambda: _Corridor() for _ in range(2)])
+    L = make_learner((16, 8), 4, 7, p, seed=seed, mask=True)
+    run_vector_env(L, envs, p.total_steps, seed=seed)
+    env = _Corridor()
+    env.reset(seed=0)
+    obs = []
+    for x in range(env.length - 1):
+        env.x = x
+        obs.append({**env._obs(), "mask": env._mask()})
+    batch = {k: np.stack([o[k] for o in obs]) for k in obs[0]}
+    assert L.dqn.greedy(batch).tolist() == [0] * (env.length - 1), seed  # the optimum: +x from every start
     n = min(L.buffer.written, L.buffer.capacity)
     b = L.buffer
     allowed = b.masks[b.s_seq[:n] % b.obs_capacity, b.actions[:n]]
