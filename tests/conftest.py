@@ -153,3 +153,40 @@ def sweep_collides(sim, x, d, c_step: float, radius: float) -> bool:
     if ((path < b[:3] + radius) | (path > b[3:] - radius)).any():
         return True
     return any(sim.scene.sphere_hits(p, radius) for p in path)
+
+
+# ---------------------------------------------------------------- lanes
+# `make test-fast` runs the pure-code tests (`-m "not process and not browser"`); `make test` runs everything. A
+# test is in the `process` lane when its body, or a fixture it uses, starts a process or opens a zenoh session or
+# router, and in the `browser` lane when it drives chromium. Read from the source, so a new test needs no marker;
+# an explicit `pytest.mark.process` / `pytest.mark.browser` adds one where the source does not show it.
+_PROCESS_WORDS = ("subprocess", "Popen", "proc_guard", "sys.executable", "zenoh_router", "client_session",
+                  "zenoh.open", "run_cli", "spawn")
+_BROWSER_WORDS = ("playwright", "chromium", "viewer_page", "tiles_page")
+
+
+def _source_words(fn) -> str:
+    import inspect
+
+    try:
+        return inspect.getsource(fn)
+    except (OSError, TypeError):
+        return ""
+
+
+def pytest_collection_modifyitems(config, items):
+    cache: dict = {}
+    for item in items:
+        fn = getattr(item, "function", None)
+        texts = [_source_words(fn)] if fn is not None else []
+        info = getattr(item, "_fixtureinfo", None)
+        for defs in (info.name2fixturedefs.values() if info is not None else ()):
+            for d in defs:
+                if d.func not in cache:
+                    cache[d.func] = _source_words(d.func) + " " + d.argname
+                texts.append(cache[d.func])
+        text = " ".join(texts)
+        if any(w in text for w in _PROCESS_WORDS):
+            item.add_marker(pytest.mark.process)
+        if any(w in text for w in _BROWSER_WORDS):
+            item.add_marker(pytest.mark.browser)

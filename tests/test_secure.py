@@ -394,8 +394,8 @@ def test_a_new_topic_without_a_rule_fails(tmp_path, monkeypatch):
 
 
 def test_readme_renders_the_table():
-    readme = (REPO / "README.md").read_text()
-    assert acl.markdown() in readme, "README's identity table is stale: paste aerotwin.common.acl.markdown()"
+    readme = (REPO / "docs" / "security.md").read_text()
+    assert acl.markdown() in readme, "docs/security.md's identity table is stale: paste aerotwin.common.acl.markdown()"
 
 
 # ---------------------------------------------------------------------------------------------- a real router

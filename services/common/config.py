@@ -23,6 +23,10 @@ from dataclasses import dataclass, field
 from typing import Any, Sequence, TypeVar
 
 ENV_PREFIX = "AEROTWIN_"
+STRICT_ENV = ENV_PREFIX + "STRICT_ENV"
+# AEROTWIN_* variables that are no service's option: the tests' and benchmarks' own, and the strict switch itself
+NOT_OPTIONS = frozenset({STRICT_ENV, "AEROTWIN_DATA", "AEROTWIN_ARTIFACTS", "AEROTWIN_FAST", "AEROTWIN_LIMIT",
+                         "AEROTWIN_RATE", "AEROTWIN_TEST_TRAIN_S", "AEROTWIN_RECON_IN", "AEROTWIN_RECON_OUT"})
 T = TypeVar("T", bound="ServiceConfig")
 
 
@@ -51,6 +55,14 @@ def _parse_bool(s: str) -> bool:
     raise ValueError(f"not a boolean: {s!r}")
 
 
+def _env_error(prog: str, message: str) -> typing.NoReturn:
+    """A bad environment variable: one line naming it (argparse's usage would bury it), exit 2 as argparse."""
+    import sys
+
+    print(f"{prog}: error: {message}", file=sys.stderr)
+    raise SystemExit(2)
+
+
 def _convert(tp: Any, raw: str) -> Any:
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)
@@ -73,6 +85,10 @@ class ServiceConfig:
     """The flags every service takes (docs/design.md §3.4)."""
 
     SERVICE: typing.ClassVar[str] = "service"
+    # With AEROTWIN_STRICT_ENV=true (the images set it) an AEROTWIN_* variable that is no option of this program stops
+    # it in one line: in a container, a mistyped variable is otherwise silently a default. A helper that runs
+    # beside a service in its environment (the health check) says False.
+    STRICT: typing.ClassVar[bool] = True
 
     mode: str = option("peer", "zenoh mode: peer, client or router (the launcher runs services as clients of its router)",
                        choices=("peer", "client", "router"))
@@ -102,7 +118,9 @@ class ServiceConfig:
                 p.add_argument(f.name, nargs="?", default=argparse.SUPPRESS, help=help_)
                 continue
             flag = _flag_name(f)
-            if tp is bool:
+            if tp is bool and flag.startswith("--no-"):  # a negative name reads as English only one way round
+                p.add_argument(flag, dest=f.name, action="store_true", default=argparse.SUPPRESS, help=help_)
+            elif tp is bool:
                 p.add_argument(flag, dest=f.name, action=argparse.BooleanOptionalAction, default=argparse.SUPPRESS,
                                help=help_)
             elif typing.get_origin(tp) in (list, tuple):
@@ -121,16 +139,17 @@ class ServiceConfig:
         hints = typing.get_type_hints(cls)
         values: dict[str, Any] = {}
         parser = cls.parser(prog, description)
+        cls.check_env(env, parser.prog)
         for f in dataclasses.fields(cls):
             name = _env_name(f)
             if name in env:
                 try:
                     values[f.name] = _convert(hints[f.name], env[name])
                 except (ValueError, TypeError) as e:
-                    parser.error(f"environment variable {name}={env[name]!r}: {e}")
+                    _env_error(parser.prog, f"environment variable {name}={env[name]!r}: {e}")
                 choices = f.metadata.get("choices")
                 if choices and values[f.name] not in choices:
-                    parser.error(f"environment variable {name}={env[name]!r}: not one of {list(choices)}")
+                    _env_error(parser.prog, f"environment variable {name}={env[name]!r}: not one of {list(choices)}")
         ns = parser.parse_args(list(argv) if argv is not None else None)
         for k, v in vars(ns).items():
             if isinstance(v, list) and typing.get_origin(hints[k]) in (list, tuple):  # --x a,b --x c
@@ -168,6 +187,25 @@ class ServiceConfig:
         except CertError as e:
             print(f"aerotwin {self.SERVICE}: error: {e}", file=sys.stderr)
             raise SystemExit(2) from None
+
+    @classmethod
+    def check_env(cls, env: typing.Mapping[str, str], prog: str) -> None:
+        """Strict mode (``AEROTWIN_STRICT_ENV``): every ``AEROTWIN_*`` variable is an option of this program."""
+        try:
+            strict = cls.STRICT and _parse_bool(env.get(STRICT_ENV, ""))
+        except ValueError:
+            _env_error(prog, f"environment variable {STRICT_ENV}={env[STRICT_ENV]!r}: not a boolean")
+        if not strict:
+            return
+        known = cls.env_vars()
+        unknown = sorted(k for k in env if k.startswith(ENV_PREFIX) and k not in known and k not in NOT_OPTIONS)
+        if unknown:
+            import difflib
+
+            near = difflib.get_close_matches(unknown[0], sorted(known), n=1)
+            _env_error(prog, f"environment variable {unknown[0]} is no option of {prog}"
+                             + (f" (did you mean {near[0]}?)" if near else "")
+                             + (f"; also unknown: {', '.join(unknown[1:])}" if unknown[1:] else ""))
 
     @classmethod
     def env_vars(cls) -> set[str]:
