@@ -1,0 +1,260 @@
+"""``aerotwin import pcap``: a Velodyne / Ouster packet capture → our telemetry + scan recording (MCAP).
+
+    aerotwin import pcap IN.pcap OUT.mcap [--metadata SENSOR.json] [--calibration FILE] [--fleet F --drone D]
+
+The sensor is detected from the packets: 1206-byte datagrams with Velodyne's block flag are Velodyne data
+(product from the factory byte), 512-byte ones on port 8308 its position packets (NMEA → GNSS track); with
+``--metadata`` (the sensor's JSON) datagrams on its lidar / IMU ports are Ouster packets. One Scan per rotation
+(:class:`aerotwin.field.sweeps.SweepAssembler`), deskewed with each point's own time and the telemetry, stamped
+with the rotation's last point; telemetry blocks as the field adapter sends them (``importers.track_messages``).
+
+Telemetry: with GNSS fixes in the capture, the positions of the fixes (held between and beyond them), the
+geographic zero at the first fix; without, the sensor standing at the zero (``--geo-zero``, default the sim's),
+so the processor places every rotation. Attitude is unknown from packets alone (zero: the sensor level, facing
+east — give ``--mount-rpy`` for its real heading).
+
+Bad input never stops the import: a truncated file, an unknown product or return mode, packets that do not
+match the metadata — one line names the file and what was wrong (with how many packets), the rest is imported.
+
+:class:`PacketStream` — datagrams in, sweeps / fixes / IMU samples out — is the same code the live node runs
+(``aerotwin field --lidar velodyne://…``), so a replayed capture gives the Scans its import gives.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+
+from .sweeps import Sweep, SweepAssembler, deskew
+
+log = logging.getLogger(__name__)
+
+BATCH = 32  # packets decoded together (the decode is vectorised over them; results do not depend on it)
+
+
+class PacketStream:
+    """UDP payloads of one LiDAR (and its GPS / IMU) in arrival order → sweeps, GNSS fixes, IMU samples.
+
+    ``kind``: "auto" (Velodyne by its packets; Ouster when ``metadata`` is given), "velodyne" or "ouster".
+    Bad packets are dropped and counted; each distinct reason is kept once in ``errors`` with its count."""
+
+    def __init__(self, kind: str = "auto", metadata=None, calibration=None, source: str = "", batch: int = BATCH):
+        from .ouster import OusterDecoder
+        from .velodyne import VelodyneDecoder
+
+        self.kind, self.source, self.batch = kind, source, batch
+        self.velodyne = VelodyneDecoder(calibration) if kind in ("auto", "velodyne") else None
+        self.ouster = OusterDecoder(metadata) if metadata is not None and kind in ("auto", "ouster") else None
+        self.assembler: SweepAssembler | None = None
+        self.sensor = ""
+        self._pending: list[bytes] = []
+        self._pending_t: list[float] = []
+        self._pending_kind = ""
+        self.fixes: list = []
+        self.imu: list = []
+        self.counters = Counter()
+        self.errors: Counter = Counter()
+
+    def _error(self, msg: str) -> None:
+        if msg not in self.errors:
+            log.error("%s: %s", self.source or "packets", msg)
+        self.errors[msg] += 1
+        self.counters["bad_packets"] += 1
+
+    def _classify(self, dport: int, payload: bytes) -> str:
+        from .ouster import IMU_BYTES
+        from .velodyne import PACKET_BYTES, POSITION_BYTES, POSITION_PORT
+
+        if self.ouster is not None:
+            info = self.ouster.info
+            if dport == info.lidar_port or (dport != info.imu_port and len(payload) == info.packet_bytes):
+                return "ouster"
+            if dport == info.imu_port or len(payload) == IMU_BYTES:
+                return "ouster_imu"
+        if self.velodyne is not None:
+            if len(payload) == PACKET_BYTES or (len(payload) > 2 and payload[:2] == b"\xff\xee"):
+                return "velodyne"
+            if len(payload) == POSITION_BYTES or dport == POSITION_PORT:
+                return "velodyne_position"
+        if self.ouster is None and dport in (7502, 7503):
+            return "ouster_no_metadata"
+        return "other"
+
+    def add(self, t_host: float, dport: int, payload: bytes) -> list[Sweep]:
+        kind = self._classify(dport, payload)
+        self.counters[kind] += 1
+        out: list[Sweep] = []
+        if kind in ("velodyne", "ouster"):
+            if self._pending_kind and kind != self._pending_kind:
+                self._error(f"{kind} packets among {self._pending_kind} ones: one LiDAR per stream, ignored")
+                return out
+            self._pending_kind = kind
+            self._pending.append(payload)
+            self._pending_t.append(t_host)
+            if len(self._pending) >= self.batch:
+                out = self.decode_pending()
+        elif kind == "velodyne_position":
+            from .velodyne import parse_position_packet
+
+            fix = parse_position_packet(payload)
+            if fix is None:
+                self.counters["position_no_fix"] += 1
+            elif not self.fixes or fix.t != self.fixes[-1].t:  # the receiver repeats a sentence until the next
+                self.fixes.append(fix)
+        elif kind == "ouster_imu":
+            try:
+                self.imu.append(self.ouster.decode_imu(payload, t_host))
+            except ValueError as e:
+                self._error(str(e))
+        elif kind == "ouster_no_metadata":
+            if self.counters[kind] == 1:
+                log.error("%s: packets on Ouster's ports 7502/7503 but no --metadata SENSOR.json: not decoded",
+                          self.source or "packets")
+        return out
+
+    def decode_pending(self) -> list[Sweep]:
+        if not self._pending:
+            return []
+        payloads, times = self._pending, self._pending_t
+        self._pending, self._pending_t = [], []
+        errs: list[str] = []
+        if self._pending_kind == "velodyne":
+            pts = self.velodyne.decode_each(payloads, times, errs)
+            product = self.velodyne.product
+        else:
+            pts = self.ouster.decode_each(payloads, times, errs)
+            product = self.ouster.product
+        for e in errs:
+            self._error(e)
+        self.counters["packets_decoded"] += pts.packets
+        if self.assembler is None:
+            if not product:
+                return []
+            self.sensor = product
+            self.assembler = SweepAssembler(product)
+        return self.assembler.add(pts)
+
+    def flush(self) -> list[Sweep]:
+        out = self.decode_pending()
+        if self.assembler is not None:
+            out += self.assembler.flush()
+        return out
+
+    def report(self) -> str:
+        c = self.counters
+        parts = [f"{c['packets_decoded']} {self.sensor or 'LiDAR'} packets decoded"]
+        for k, what in (("velodyne_position", "position packets"), ("ouster_imu", "IMU packets"),
+                        ("bad_packets", "bad packets"), ("other", "other datagrams")):
+            if c[k]:
+                parts.append(f"{c[k]} {what}")
+        if self.fixes:
+            parts.append(f"{len(self.fixes)} GNSS fixes")
+        return ", ".join(parts)
+
+
+def telemetry_for(sweeps: list[Sweep], fixes: list, geo_zero=None):
+    """(times, positions, attitudes, velocities, fix quality, geo_zero, what they are) covering every sweep:
+    the GNSS fixes' positions held between and beyond them, or the sensor standing at the zero."""
+    from aerotwin.core.scenario import SCENARIO
+
+    from .geodesy import geodetic_to_enu
+
+    span = [float(s.t.min()) for s in sweeps if len(s.t)] + [s.t_ref() for s in sweeps if len(s.t)]
+    good = [f for f in fixes if f.valid]
+    if good:
+        f0 = good[0]
+        h0 = next((f.height for f in good if f.height is not None), None)
+        zero = tuple(geo_zero) if geo_zero else (f0.lat, f0.lon, float(h0) if h0 is not None else 0.0)
+        if h0 is None and not geo_zero:
+            log.warning("the capture's NMEA ($GPRMC) carries no altitude: the zero's height is 0 m (give --geo-zero "
+                        "lat,lon,h for the real one)")
+        ft = np.asarray([f.t for f in good])
+        fp = geodetic_to_enu([f.lat for f in good], [f.lon for f in good],
+                             [f.height if f.height is not None else zero[2] for f in good], zero).reshape(-1, 3)
+        t = np.unique(np.concatenate([ft, span]))
+        pos = np.stack([np.interp(t, ft, fp[:, k]) for k in range(3)], 1)
+        vel = np.zeros_like(pos)
+        if len(ft) > 1:
+            from .importers import finite_difference_velocity
+
+            vel = finite_difference_velocity(t, pos)
+        return t, pos, np.zeros_like(pos), vel, np.ones(len(t), int), zero, "GNSS fixes of the capture (NMEA)"
+    zero = tuple(geo_zero) if geo_zero else tuple(SCENARIO.geo_zero)
+    t = np.unique(np.asarray(span, float))
+    z = np.zeros((len(t), 3))
+    return t, z, z.copy(), z.copy(), np.ones(len(t), int), zero, "none: the sensor standing at the zero (no GNSS)"
+
+
+def sweeps_to_track(sweeps: list[Sweep], fixes: list, geo_zero=None, mount_offset=(0.0, 0.0, 0.0),
+                    mount_rpy=(0.0, 0.0, 0.0), min_points: int = 1):
+    """Sweeps (deskewed here with the telemetry) and fixes → an ``importers.Track``."""
+    from .importers import Track
+
+    sweeps = [s for s in sweeps if len(s.t) >= min_points]
+    if not sweeps:
+        raise ValueError("no LiDAR rotations decoded")
+    t, pos, att, vel, fix, zero, truth = telemetry_for(sweeps, fixes, geo_zero)
+    scans = [(s.t_ref(), deskew(s, t, pos, att, mount_offset, mount_rpy)) for s in sweeps]
+    return Track(zero, t, pos, att, vel, fix, scans, np.asarray(mount_offset, float), np.asarray(mount_rpy, float),
+                 truth)
+
+
+def read_pcap(path, metadata=None, calibration=None, kind: str = "auto") -> PacketStream:
+    """Every datagram of a capture through a :class:`PacketStream`; the stream's ``sweeps`` hold the result."""
+    from .pcap import PcapStats, read_datagrams
+
+    stats = PcapStats()
+    stream = PacketStream(kind, metadata, calibration, source=str(path))
+    sweeps: list[Sweep] = []
+    for g in read_datagrams(path, stats):
+        sweeps += stream.add(g.t, g.dport, g.payload)
+    sweeps += stream.flush()
+    stream.sweeps = sweeps
+    stream.pcap_stats = stats
+    return stream
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="aerotwin import pcap", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("input", help="the packet capture (pcap or pcapng)")
+    p.add_argument("output", help="the MCAP file to write")
+    p.add_argument("--metadata", default=None, help="the Ouster sensor's metadata JSON (needed for Ouster packets)")
+    p.add_argument("--calibration", default=None, help="Velodyne calibration: ROS/nebula YAML or db.xml (default: "
+                   "the product's angles from its manual)")
+    p.add_argument("--fleet", default="field", help="fleet of the written keys")
+    p.add_argument("--drone", default="d0", help="drone of the written keys")
+    p.add_argument("--geo-zero", default="", help="lat,lon,h of the world frame; default: the first GNSS fix, "
+                   "else the sim's zero")
+    p.add_argument("--mount-offset", default="0,0,0", help="the LiDAR's position in the body frame, m")
+    p.add_argument("--mount-rpy", default="0,0,0", help="the LiDAR's roll,pitch,yaw in the body frame, rad")
+    args = p.parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
+    from .importers import write_track
+    from .ouster import OusterError
+    from .pcap import PcapError
+
+    try:
+        stream = read_pcap(args.input, args.metadata, args.calibration)
+    except (PcapError, OusterError, OSError) as e:
+        print(f"error: {e}")
+        return 2
+    zero = [float(v) for v in args.geo_zero.split(",")] if args.geo_zero else None
+    try:
+        track = sweeps_to_track(stream.sweeps, stream.fixes, zero, [float(v) for v in args.mount_offset.split(",")],
+                                [float(v) for v in args.mount_rpy.split(",")])
+    except ValueError as e:
+        print(f"error: {args.input}: {e} ({stream.report()})")
+        return 2
+    n_tel, n_scan = write_track(track, args.output, args.fleet, args.drone, f"pcap:{Path(args.input).name}")
+    for msg, n in stream.errors.items():
+        print(f"{args.input}: {msg} ({n} packets)")
+    for e in stream.pcap_stats.errors:
+        print(e)
+    print(f"{args.output}: {n_tel} telemetry + {n_scan} scans from the {stream.sensor} ({stream.report()}), "
+          f"{track.t[-1] - track.t[0]:.2f} s, geo zero {track.geo_zero}")
+    return 0
