@@ -11,13 +11,16 @@ DEBS_RUN := libusb-1.0-0 libgomp1 libgl1
 DEBS_TEST := chromium nodejs
 JS := tests/js
 
-.PHONY: up test debs-run debs-test bench clean-state
+.PHONY: up test test-fast debs-run debs-test bench clean-state
 
 up: debs-run $(STAMP)
 	$(VENV)/bin/aerotwin up $(ARGS)
 
 test: debs-test $(STAMP) $(JS)/node_modules/.installed
 	$(PY) -m pytest $(PYTEST_ARGS)
+
+test-fast: debs-run $(STAMP)  # the inner loop: the tests that start no process, router or browser (tests/conftest.py)
+	$(PY) -m pytest -m "not process and not browser" $(PYTEST_ARGS)
 
 $(JS)/node_modules/.installed: $(JS)/package-lock.json  # pinned; --ignore-scripts: no package fetches anything
 	@command -v npm >/dev/null || ./.ci/debs.sh npm  # Debian splits npm out; nodesource's nodejs bundles it

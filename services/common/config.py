@@ -214,6 +214,29 @@ class ServiceConfig:
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
+    def write_resolved(self, folder: str | os.PathLike) -> str:
+        """Write the resolved configuration beside a run's results (``FOLDER/config.json``), as KISS-ICP saves its
+        config with its results, so any figure can be reproduced: ``Cfg.read_resolved(path)`` rebuilds it.
+        Atomic (a temporary file renamed), so a reader never sees half of one."""
+        path = os.path.join(os.fspath(folder), "config.json")
+        os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+        tmp = f"{path}.tmp{os.getpid()}"
+        with open(tmp, "w") as f:
+            json.dump({"service": self.SERVICE, "config": self.to_dict()}, f, indent=1, sort_keys=True, default=str)
+            f.write("\n")
+        os.replace(tmp, path)
+        return path
+
+    @classmethod
+    def read_resolved(cls: type[T], path: str | os.PathLike) -> T:
+        """The config a run wrote with :meth:`write_resolved` (its service must be this class's)."""
+        with open(path) as f:
+            data = json.load(f)
+        if data.get("service") != cls.SERVICE:
+            raise ValueError(f"{path}: a {data.get('service')!r} configuration, not {cls.SERVICE!r}")
+        names = {f.name for f in dataclasses.fields(cls)}
+        return cls(**{k: v for k, v in data["config"].items() if k in names})
+
     def bus_args(self) -> list[str]:
         """The bus flags of this config, to hand on to a child process."""
         out = ["--mode", self.mode]

@@ -83,6 +83,7 @@ class TrainingRun:
         self.cfg, self.meta = cfg, dict(meta)
         self.out = Path(cfg.out)
         self.out.mkdir(parents=True, exist_ok=True)
+        cfg.write_resolved(self.out)  # beside the checkpoints: the run can be reproduced from its folder
         self.state_path = self.out / "state.pt"
         params = cfg.dqn_params()
         self.learner: Learner = make_learner(map_shape, state_dim, n_actions, params, cfg.seed, cfg.device,
