@@ -1,0 +1,604 @@
+"""``aerotwin import rosbag`` on the shared real recordings, each against an oracle:
+
+- the ROS 1 MCAP's PointCloud2 (Ouster OS1-64, 64 × 2048 organised) against a hand-written ROS 1 deserialiser of
+  the raw MCAP records (the documented PointCloud2 layout, struct by struct): the same returns, times, rings;
+- the same clouds through a ROS 1 ``.bag``, a rosbag2 folder in MCAP storage and a bare ROS 2 MCAP (written here
+  with rosbags from the real clouds): the same points as the ROS 1 MCAP path;
+- PointCloud2 layouts the drivers use (float64, big-endian, padded points and rows, unorganised, NaN no-returns,
+  float seconds ``time``) built from the real points: the same returns;
+- the VLP-32C VelodyneScan rosbag2 (no embedded definitions) against SENSORS' decoder on the packet bytes read
+  straight from its sqlite file (a hand-written CDR reader), an independent per-rotation return count, and the
+  VLP-32C's documented geometry (laser 0 at −25°, the top laser at +15°);
+- the mount from ``/tf_static`` against the transforms composed by hand; ``--list`` against the mcap library's
+  summary / the bag's metadata.yaml;
+- bad input built from the real files: a topic that does not exist, an unknown type without a definition, a
+  definition that does not parse, a cloud of an unreadable layout, a truncated message: one line naming the file
+  and topic, the rest imported, ``--list`` still works;
+- the imported scans replayed into a real processor (a subprocess on a real zenoh router): its map/cloud holds
+  the scans' points where the recorded poses put them.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import os
+import sqlite3
+import struct
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from conftest import REPO, bus_argv, client_session, need_data, wait_for
+
+OUSTER = ("f_3d_lidar_recordings", "ouster_os1_64_ros1.mcap")
+VLP32 = ("f_3d_lidar_recordings", "vlp32_velodynescan_rosbag2")
+VLP32_CAL = ("f_3d_lidar_recordings", "vlp32_nebula_calibration.yaml")
+POINTS, IMU_TOPIC, VSCAN = "/os1_cloud_node/points", "/os1_cloud_node/imu", "/sensing/lidar/front/velodyne_packets"
+
+
+# ---------------------------------------------------------------- oracles: hand-written decoders
+
+class _Buf:
+    """Little-endian reader of a serialised ROS 1 message (the ROS 1 wire format: no alignment)."""
+
+    def __init__(self, data: bytes):
+        self.b, self.o = memoryview(data), 0
+
+    def take(self, fmt: str):
+        v = struct.unpack_from("<" + fmt, self.b, self.o)
+        self.o += struct.calcsize("<" + fmt)
+        return v if len(v) > 1 else v[0]
+
+    def string(self) -> str:
+        n = self.take("I")
+        s = bytes(self.b[self.o:self.o + n]).decode()
+        self.o += n
+        return s
+
+    def blob(self) -> bytes:
+        n = self.take("I")
+        s = bytes(self.b[self.o:self.o + n])
+        self.o += n
+        return s
+
+
+def ros1_pointcloud2(raw: bytes) -> dict:
+    """sensor_msgs/PointCloud2 (ROS 1): Header{seq, stamp, frame_id}, height, width, PointField[] {name, offset,
+    datatype, count}, is_bigendian, point_step, row_step, uint8[] data, is_dense."""
+    b = _Buf(raw)
+    _seq, sec, nsec = b.take("III")
+    frame = b.string()
+    h, w = b.take("II")
+    fields = {}
+    for _ in range(b.take("I")):
+        name = b.string()
+        off, dt, cnt = b.take("IBI")
+        fields[name] = (off, dt, cnt)
+    big = b.take("B")
+    step, row = b.take("II")
+    data = b.blob()
+    return dict(stamp=sec + nsec * 1e-9, frame=frame, h=h, w=w, fields=fields, big=big, step=step, row=row, data=data)
+
+
+def oracle_returns(cloud: dict) -> dict:
+    """Every point's x, y, z, t, ring by struct at the offsets the message's own fields give; returns only
+    (finite and not 0, 0, 0)."""
+    assert not cloud["big"]
+    f = cloud["fields"]
+    assert f["x"][1] == 7 and f["t"][1] == 6 and f["ring"][1] == 2  # float32 xyz, uint32 t, uint8 ring
+    rows = []
+    for r in range(cloud["h"]):
+        for c in range(cloud["w"]):
+            o = r * cloud["row"] + c * cloud["step"]
+            x, y, z = struct.unpack_from("<fff", cloud["data"], o + f["x"][0])
+            if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)) or (x == 0 and y == 0 and z == 0):
+                continue
+            t = struct.unpack_from("<I", cloud["data"], o + f["t"][0])[0]
+            ring = cloud["data"][o + f["ring"][0]]
+            rows.append((x, y, z, t, ring))
+    a = np.array(rows, dtype=np.float64)
+    return dict(xyz=a[:, :3].astype(np.float32), t=cloud["stamp"] + a[:, 3] * 1e-9, ring=a[:, 4].astype(int))
+
+
+def raw_ros1_messages(path, topic):
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        return [(m.log_time, m.data) for _s, _c, m in make_reader(f).iter_messages(topics=[topic])]
+
+
+def cdr_velodyne_scans(db3) -> list[list[tuple[float, bytes]]]:
+    """velodyne_msgs/VelodyneScan rows of the rosbag2 sqlite file, by hand (CDR little-endian, 4-byte
+    encapsulation header, fields aligned to their size from the header's end): Header{Time{int32 sec, uint32
+    nanosec}, string frame_id}, sequence<VelodynePacket{Time stamp, uint8[1206] data}>."""
+    con = sqlite3.connect(f"file:{db3}?mode=ro", uri=True)
+    out = []
+    for (data,) in con.execute("SELECT data FROM messages ORDER BY timestamp"):
+        b = memoryview(data)[4:]
+        o = 8
+        n = struct.unpack_from("<I", b, o)[0]
+        o += 4 + n
+        o = (o + 3) & ~3
+        count = struct.unpack_from("<I", b, o)[0]
+        o += 4
+        pk = []
+        for _ in range(count):
+            o = (o + 3) & ~3
+            sec, nsec = struct.unpack_from("<iI", b, o)
+            o += 8
+            pk.append((sec + nsec * 1e-9, bytes(b[o:o + 1206])))
+            o += 1206
+        out.append(pk)
+    con.close()
+    return out
+
+
+# ---------------------------------------------------------------- fixtures
+
+@pytest.fixture(scope="module")
+def ouster_mcap():
+    return need_data(*OUSTER)
+
+
+@pytest.fixture(scope="module")
+def ouster_oracle(ouster_mcap):
+    return [(ns, oracle_returns(ros1_pointcloud2(raw))) for ns, raw in raw_ros1_messages(ouster_mcap, POINTS)]
+
+
+@pytest.fixture(scope="module")
+def ouster_raw(ouster_mcap):
+    from aerotwin.field.rosbag_import import read_rosbag
+
+    return read_rosbag(ouster_mcap, POINTS, imu=IMU_TOPIC, deskew_scans=False)
+
+
+def _ros1_to_ros2(obj, ts2):
+    """A rosbags ROS 1 message object as the ROS 2 (Humble) type of the same name (ROS 1 Header's seq dropped)."""
+    name = getattr(obj, "__msgtype__", None)
+    if name is None:
+        return obj
+    if isinstance(obj, list):
+        return [_ros1_to_ros2(o, ts2) for o in obj]
+    cls = ts2.types[name]
+    kw = {}
+    for fname, _desc in ts2.fielddefs[name][1]:
+        v = getattr(obj, fname)
+        kw[fname] = [_ros1_to_ros2(x, ts2) for x in v] if isinstance(v, list) else _ros1_to_ros2(v, ts2)
+    return cls(**kw)
+
+
+@pytest.fixture(scope="module")
+def ros2_messages(ouster_mcap):
+    """The MCAP's clouds, IMU and /tf_static as ROS 2 message objects with their log times."""
+    from rosbags.typesys import Stores, get_typestore
+
+    from aerotwin.field.rosbag_import import open_recording
+
+    ts2 = get_typestore(Stores.ROS2_HUMBLE)
+    rec = open_recording(ouster_mcap)
+    out = [(t, ns, _ros1_to_ros2(m, ts2)) for t, ns, m in rec.messages([POINTS, IMU_TOPIC, "/tf_static"])]
+    return ts2, out, {t: rec.topics[t].msgtype for t in (POINTS, IMU_TOPIC, "/tf_static")}
+
+
+def write_rosbag2(path, ts2, messages, types, storage="mcap", extra=()):
+    from rosbags.rosbag2 import StoragePlugin, Writer
+
+    plugin = StoragePlugin.MCAP if storage == "mcap" else StoragePlugin.SQLITE3
+    with Writer(path, version=9, storage_plugin=plugin) as w:
+        conns = {t: w.add_connection(t, ty, typestore=ts2) for t, ty in types.items()}
+        for topic, msgtype, msgdef in extra:  # topics of types the bag does not define
+            conns[topic] = w.add_connection(topic, msgtype, msgdef=msgdef, rihs01="RIHS01_" + "0" * 64)
+        for topic, ns, msg in messages:
+            w.write(conns[topic], ns, ts2.serialize_cdr(msg, types[topic]) if not isinstance(msg, bytes) else msg)
+
+
+def _same_scans(a, b, atol=0.0, times=True):
+    """Same points (and stamps: not where one import has fewer topics, so another clock)."""
+    assert len(a.scans) == len(b.scans)
+    for (ta, pa), (tb, pb) in zip(a.scans, b.scans):
+        assert not times or ta == pytest.approx(tb, abs=1e-6)
+        np.testing.assert_allclose(pa, pb, atol=atol)
+
+
+# ---------------------------------------------------------------- --list
+
+def test_list_prints_topics_types_and_counts(ouster_mcap, capsys):
+    import yaml
+    from mcap.reader import make_reader
+
+    from aerotwin.field.rosbag_import import main
+
+    assert main([str(ouster_mcap), "--list"]) == 0
+    out = capsys.readouterr().out
+    with open(ouster_mcap, "rb") as f:
+        s = make_reader(f).get_summary()
+    counts: dict[str, int] = {}
+    for cid, ch in s.channels.items():
+        counts[ch.topic] = counts.get(ch.topic, 0) + s.statistics.channel_message_counts[cid]
+    for cid, ch in s.channels.items():
+        pkg, name = s.schemas[ch.schema_id].name.split("/")
+        line = next(ln for ln in out.splitlines() if ln.split()[:1] == [ch.topic])
+        assert line.split()[1:3] == [f"{pkg}/msg/{name}", str(counts[ch.topic])], line
+    assert "unreadable" not in out
+
+    bag = need_data(*VLP32)
+    assert main([str(bag), "--list"]) == 0
+    out = capsys.readouterr().out
+    meta = yaml.safe_load((bag / "metadata.yaml").read_text())["rosbag2_bagfile_information"]
+    for t in meta["topics_with_message_count"]:
+        line = next(ln for ln in out.splitlines() if ln.split()[:1] == [t["topic_metadata"]["name"]])
+        assert line.split()[1:3] == [t["topic_metadata"]["type"], str(t["message_count"])]
+    assert "sqlite3" in out and "unreadable" not in out  # VelodyneScan read by its documented definition
+
+
+# ---------------------------------------------------------------- PointCloud2
+
+def test_mcap_pointcloud2_against_a_hand_written_ros1_decode(ouster_raw, ouster_oracle, tmp_path):
+    """Every return of both clouds, its time and ring, as the documented layout gives them; written to the
+    output MCAP as Scans of exactly those points."""
+    from aerotwin.bus_schema import Scan
+    from aerotwin.field.importers import write_track
+    from aerotwin.field.mcap_io import read_recording
+    from aerotwin.field.pointcloud2 import decode_pointcloud2
+    from aerotwin.field.rosbag_import import open_recording
+
+    track, rep = ouster_raw
+    assert rep.scans == len(ouster_oracle) == 2 and not rep.problems
+    # decode_pointcloud2 on its own: points, per-point times (stamp + t ns), rings
+    rec = open_recording(need_data(*OUSTER))
+    for (_t, _ns, msg), (_ns2, want) in zip(rec.messages([POINTS]), ouster_oracle):
+        c = decode_pointcloud2(msg)
+        np.testing.assert_array_equal(c.xyz, want["xyz"])
+        np.testing.assert_allclose(c.t, want["t"], atol=1e-7)
+        np.testing.assert_array_equal(c.ring, want["ring"])
+        assert c.n_points == 64 * 2048 and c.n_points - c.n_nan - c.n_zero == len(want["xyz"])
+    # the import: one Scan per cloud, its points those returns, stamped at its last point's time moved onto the
+    # recorder's clock (this MCAP's IMU stamps count from the sensor's boot, its clouds' from another epoch)
+    out = tmp_path / "o.mcap"
+    n_tel, n_scan = write_track(track, out, "bags", "d0")
+    scans = [Scan.decode(p) for k, _ns, p in read_recording(out) if k.endswith("/scan")]
+    assert n_scan == len(scans) == 2
+    for s, (log_ns, want) in zip(scans, ouster_oracle):
+        np.testing.assert_array_equal(s.points, want["xyz"])
+        assert abs(log_ns * 1e-9 - s.t) < 0.2  # on the recorder's clock, within a rotation of when it was logged
+    assert rep.clock.startswith("log times")
+
+
+def test_mount_from_tf_static_composed_by_hand(ouster_raw):
+    """/tf_static: os1_sensor → os1_imu (translation, identity) and os1_sensor → os1_lidar (translation, 180° about
+    z). The body is the IMU's frame, so the LiDAR sits at t_lidar − t_imu, turned 180° in yaw."""
+    track, _ = ouster_raw
+    t_imu, t_lidar = np.array([0.006253, -0.011775, 0.007645]), np.array([0.0, 0.0, 0.03618])
+    np.testing.assert_allclose(track.mount_offset, t_lidar - t_imu, atol=1e-9)
+    np.testing.assert_allclose(np.cos(track.mount_rpy[:2]), 1.0, atol=1e-9)
+    assert abs(abs(track.mount_rpy[2]) - math.pi) < 1e-9
+
+
+def test_deskew_moves_points_by_no_more_than_the_imu_turned(ouster_mcap, ouster_raw):
+    """With the IMU's rates the deskewed points differ from the raw ones by at most what the body can have turned
+    between a point's time and the scan's end: (max |ω| + the AHRS correction) · Δt · range."""
+    from aerotwin.field.rosbag_import import AHRS_GAIN, read_rosbag
+
+    raw_track, _ = ouster_raw
+    track, rep = read_rosbag(ouster_mcap, POINTS, imu=IMU_TOPIC)
+    rec_w = []
+    from aerotwin.field.rosbag_import import open_recording
+
+    for _t, _ns, m in open_recording(ouster_mcap).messages([IMU_TOPIC]):
+        rec_w.append(np.linalg.norm([m.angular_velocity.x, m.angular_velocity.y, m.angular_velocity.z]))
+    w_max = max(rec_w) + AHRS_GAIN * 0.05  # the tilt error after averaging the first 20 samples: < 0.05 rad
+    assert "complementary" in track.truth
+    moved_any = False
+    for (t, p), (_t2, p_raw) in zip(track.scans, raw_track.scans):
+        d = np.linalg.norm(p - p_raw, axis=1)
+        bound = w_max * 0.11 * np.linalg.norm(p_raw, axis=1) + 1e-4  # a rotation lasts 0.1 s at 10 Hz
+        assert (d <= bound).all()
+        moved_any |= bool(d.max() > 1e-4)
+    assert moved_any  # the IMU did turn a little (gyro bias): deskew is applied
+
+
+def test_same_points_through_ros1_bag_rosbag2_mcap_and_ros2_mcap(ouster_mcap, ouster_raw, ros2_messages, tmp_path):
+    """A rosbag2 in MCAP storage and a ROS 1 .bag written from the real clouds, and the bare ROS 2 MCAP inside the
+    rosbag2 folder, import to the same scans as the ROS 1 MCAP."""
+    from rosbags.rosbag1 import Writer as Writer1
+
+    from aerotwin.field.rosbag_import import list_recording, read_rosbag
+
+    ts2, msgs, types = ros2_messages
+    bag2 = tmp_path / "ouster_rosbag2"
+    write_rosbag2(bag2, ts2, msgs, types, storage="mcap")
+    bag1 = tmp_path / "ouster.bag"
+    from mcap.reader import make_reader
+
+    with open(ouster_mcap, "rb") as f, Writer1(bag1) as w:
+        conns = {}
+        for sc, ch, m in make_reader(f).iter_messages(topics=[POINTS, IMU_TOPIC, "/tf_static"]):
+            if ch.topic not in conns:
+                pkg, name = sc.name.split("/")
+                conns[ch.topic] = w.add_connection(ch.topic, f"{pkg}/msg/{name}", msgdef=sc.data.decode(),
+                                                   md5sum=ch.metadata["md5sum"])
+            w.write(conns[ch.topic], m.log_time, m.data)
+    ref, _ = ouster_raw
+    bare = next(bag2.glob("*.mcap"))
+    for path, kind in ((bag2, "rosbag2 (MCAP storage)"), (bag1, "ROS 1 bag"), (bare, "MCAP (ROS 2 encoding)")):
+        assert kind in list_recording(path)[0]
+        track, rep = read_rosbag(path, POINTS, imu=IMU_TOPIC, deskew_scans=False)
+        assert not rep.problems, rep.problems
+        _same_scans(track, ref)
+        np.testing.assert_allclose(track.mount_offset, ref.mount_offset)
+
+
+def _pc2(ts2, like, xyz, extra_fields=(), dtype="<f4", point_step=None, row_pad=0, height=1, big=False):
+    """A ROS 2 PointCloud2 of ``xyz`` (+ (name, numpy dtype code, PointField datatype, values) fields) in the given
+    layout: float32/float64, padded points and rows, organised or not, either byte order."""
+    PF = ts2.types["sensor_msgs/msg/PointField"]
+    order = ">" if big else "<"
+    names, formats, offsets, fields = [], [], [], []
+    off = 0
+    for name, code, dt, _v in [("x", dtype[1:], 7 if dtype[-1] == "4" else 8, None),
+                               ("y", dtype[1:], 7 if dtype[-1] == "4" else 8, None),
+                               ("z", dtype[1:], 7 if dtype[-1] == "4" else 8, None), *extra_fields]:
+        names.append(name), formats.append(order + code), offsets.append(off)
+        fields.append(PF(name=name, offset=off, datatype=dt, count=1))
+        off += np.dtype(code).itemsize + 2  # two bytes of padding after every field
+    step = point_step or off + 4
+    dt = np.dtype({"names": names, "formats": formats, "offsets": offsets, "itemsize": step})
+    n = len(xyz)
+    width = n // height
+    a = np.zeros(n, dt)
+    for k, name in enumerate("xyz"):
+        a[name] = xyz[:, k]
+    for name, _code, _dt, v in extra_fields:
+        a[name] = v
+    rows = a.view(np.uint8).reshape(height, width * step)
+    rows = np.concatenate([rows, np.full((height, row_pad), 0xAB, np.uint8)], 1)
+    return ts2.types["sensor_msgs/msg/PointCloud2"](
+        header=like.header, height=height, width=width, fields=fields, is_bigendian=big, point_step=step,
+        row_step=width * step + row_pad, data=rows.reshape(-1).copy(), is_dense=False)
+
+
+def test_pointcloud2_layouts_the_drivers_use(ros2_messages, ouster_oracle):
+    """The real returns, with NaN rows for no-returns, in other layouts: float64, big-endian, padded points and
+    rows, organised 4 × N/4, unorganised, a float32 seconds ``time`` (Velodyne) or float64 absolute ``timestamp``
+    (Hesai): the same returns and times back."""
+    from aerotwin.field.pointcloud2 import decode_pointcloud2
+
+    ts2, msgs, _ = ros2_messages
+    like = next(m for t, _ns, m in msgs if t == POINTS)
+    want = ouster_oracle[0][1]
+    n = (len(want["xyz"]) // 8) * 8
+    xyz = want["xyz"][:n].astype(np.float64)
+    nan_rows = np.zeros((n // 4, 3)) + np.nan
+    all_xyz = np.concatenate([xyz, nan_rows])
+    t_rel = np.concatenate([want["t"][:n] - like.header.stamp.sec - like.header.stamp.nanosec * 1e-9, np.zeros(n // 4)])
+    stamp = like.header.stamp.sec + like.header.stamp.nanosec * 1e-9
+    ring = np.concatenate([want["ring"][:n], np.zeros(n // 4, int)])
+    layouts = [
+        dict(dtype="<f8"), dict(dtype="<f4", big=True), dict(dtype="<f8", big=True, point_step=64, row_pad=12),
+        dict(dtype="<f4", height=4, row_pad=7),
+    ]
+    for kw in layouts:
+        for tfield in [("time", "f4", 7, t_rel), ("timestamp", "f8", 8, stamp + t_rel)]:
+            msg = _pc2(ts2, like, all_xyz, [tfield, ("ring", "u2", 4, ring)], **kw)
+            c = decode_pointcloud2(msg)
+            assert c.n_nan == n // 4 and c.time_field == tfield[0], kw
+            np.testing.assert_allclose(c.xyz, xyz.astype(np.float32), err_msg=str(kw))
+            np.testing.assert_allclose(c.t, want["t"][:n], atol=2e-6 if tfield[1] == "f4" else 1e-6)
+            np.testing.assert_array_equal(c.ring, want["ring"][:n])
+
+
+# ---------------------------------------------------------------- VelodyneScan (rosbag2, no definitions)
+
+def test_velodynescan_bag_against_the_decoder_and_the_vlp32c_geometry():
+    from aerotwin.field.rosbag_import import read_rosbag
+    from aerotwin.field.sweeps import SweepAssembler
+    from aerotwin.field.velodyne import VelodyneDecoder
+
+    bag, cal = need_data(*VLP32), need_data(*VLP32_CAL)
+    track, rep = read_rosbag(bag, VSCAN, calibration=cal, deskew_scans=False)
+    assert not rep.problems, rep.problems
+    # the same packet bytes, read from the sqlite file by hand, through SENSORS' decoder and assembler
+    scans = cdr_velodyne_scans(next(bag.glob("*.db3")))
+    assert [len(s) for s in scans] == [76, 76, 76, 75, 76]
+    dec = VelodyneDecoder(cal)
+    asm = SweepAssembler("VLP-32C")
+    sweeps = []
+    for s in scans:
+        sweeps += asm.add(dec.decode_batch([p for _t, p in s], [t for t, _p in s]))
+    sweeps += asm.flush()
+    assert dec.product == "VLP-32C"
+    assert len(track.scans) == len(sweeps)
+    for (t, pts), sw in zip(track.scans, sweeps):
+        assert t == pytest.approx(sw.t_ref(), abs=1e-6)
+        np.testing.assert_array_equal(pts, sw.xyz)
+    # an independent count: every return (distance ≠ 0) of every block is a point of the import
+    assert sum(len(p) for _t, p in track.scans) == sum(block_level_rotations(scans))
+    # the VLP-32C's manual: laser 0 at −25°, the highest laser at +15° (vertical offsets are 0 in this file)
+    allp = np.concatenate([sw.xyz for sw in sweeps])
+    ring = np.concatenate([sw.ring for sw in sweeps])
+    elev = np.degrees(np.arctan2(allp[:, 2], np.hypot(allp[:, 0], allp[:, 1])))
+    assert np.abs(elev[ring == 0] + 25.0).max() < 0.05
+    assert elev.max() == pytest.approx(15.0, abs=0.05)
+    # its timing: laser 0 fires once per 55.296 µs firing sequence, so its returns' times differ by multiples of it
+    t0 = np.sort(np.concatenate([sw.t[sw.ring == 0] for sw in sweeps]))
+    k = np.diff(t0) / 55.296e-6
+    assert np.abs(k - np.round(k)).max() < 0.02 and np.round(k).min() >= 1
+
+
+def block_level_rotations(scans) -> list[int]:
+    """Returns (distance ≠ 0) per rotation, by hand: every block's 32 distances, a rotation cut where the block
+    azimuth falls by more than 180°."""
+    per_rot, cur, last_az = [], 0, None
+    for s in scans:
+        for _t, p in s:
+            for b in range(12):
+                blk = p[b * 100:(b + 1) * 100]
+                assert blk[0:2] == b"\xff\xee"
+                az = struct.unpack_from("<H", blk, 2)[0]
+                if last_az is not None and az < last_az - 18000:
+                    per_rot.append(cur)
+                    cur = 0
+                last_az = az
+                cur += int((np.frombuffer(blk[4:], np.dtype([("d", "<u2"), ("i", "u1")]))["d"] > 0).sum())
+    per_rot.append(cur)
+    return per_rot
+
+
+@pytest.mark.xfail(reason="SENSORS' VelodyneDecoder interpolates the firing azimuths of the block before the "
+                          "VLP-32C's field-of-view gap (90° -> 270° within a packet) across the gap, so one "
+                          "rotation of this bag is cut in two (asked of SENSORS in the BAGS report)", strict=False)
+def test_velodynescan_rotations_cut_where_the_blocks_wrap():
+    """Per-rotation return counts against the block-level count: equal up to one block (32 returns) at each cut
+    (the decoder cuts at the firing within a block, the count at the block)."""
+    from aerotwin.field.rosbag_import import read_rosbag
+
+    bag, cal = need_data(*VLP32), need_data(*VLP32_CAL)
+    track, _ = read_rosbag(bag, VSCAN, calibration=cal, deskew_scans=False)
+    want = block_level_rotations(cdr_velodyne_scans(next(bag.glob("*.db3"))))
+    got = [len(p) for _t, p in track.scans]
+    assert len(got) == len(want), (got, want)
+    assert all(abs(a - b) <= 64 for a, b in zip(got, want)), (got, want)
+
+
+# ---------------------------------------------------------------- bad input
+
+def test_missing_topic_unknown_type_and_bad_definition(ouster_mcap, ouster_raw, ros2_messages, tmp_path, capsys):
+    from mcap.reader import make_reader
+    from mcap.writer import Writer
+
+    from aerotwin.field.rosbag_import import list_recording, main, read_rosbag
+
+    ref, _ = ouster_raw
+    # a topic that does not exist: one line naming the file and the topic; the points import without it
+    track, rep = read_rosbag(ouster_mcap, POINTS, imu="/no/such/imu", deskew_scans=False)
+    assert len(rep.problems) == 1 and str(ouster_mcap) in rep.problems[0] and "/no/such/imu" in rep.problems[0]
+    _same_scans(track, ref, times=False)
+    # no points topic at all: the CLI says so in one line and exits 1 (no traceback)
+    assert main([str(ouster_mcap), str(tmp_path / "x.mcap"), "--points", "/nope"]) == 1
+    err = capsys.readouterr().err
+    assert "/nope" in err and "Traceback" not in err
+
+    # a rosbag2 with a topic of a type nobody defines, next to the real clouds
+    ts2, msgs, types = ros2_messages
+    bag = tmp_path / "unknown_type"
+    write_rosbag2(bag, ts2, msgs + [("/acme/widget", msgs[0][1], b"\x00\x01\x00\x00\x2a\x00\x00\x00")], types,
+                  storage="sqlite3", extra=[("/acme/widget", "acme_msgs/msg/Widget", "")])
+    lines = list_recording(bag)
+    assert any("/acme/widget" in ln and "unreadable" in ln and "acme_msgs/msg/Widget" in ln for ln in lines)
+    track, rep = read_rosbag(bag, POINTS, imu="/acme/widget", deskew_scans=False)
+    assert len(rep.problems) == 1 and "/acme/widget" in rep.problems[0] and "no definition" in rep.problems[0]
+    _same_scans(track, ref, times=False)
+
+    # the ROS 1 MCAP with the IMU's embedded definition garbled, and one cloud cut short (a truncated record)
+    bad = tmp_path / "garbled.mcap"
+    with open(ouster_mcap, "rb") as f, open(bad, "wb") as g:
+        w = Writer(g)
+        w.start(profile="ros1", library="test")
+        ids, chans = {}, {}
+        n_cloud = 0
+        for sc, ch, m in make_reader(f).iter_messages():
+            if sc.id not in ids:
+                data = b"float64 [oops\n!!" if ch.topic == IMU_TOPIC else sc.data
+                ids[sc.id] = w.register_schema(sc.name, sc.encoding, data)
+            if ch.id not in chans:
+                chans[ch.id] = w.register_channel(ch.topic, ch.message_encoding, ids[sc.id], ch.metadata)
+            data = m.data
+            if ch.topic == POINTS:
+                n_cloud += 1
+                if n_cloud == 1:
+                    data = data[:len(data) // 3]
+            w.add_message(chans[ch.id], m.log_time, data, m.publish_time)
+        w.finish()
+    lines = list_recording(bad)
+    assert any(IMU_TOPIC in ln and "does not parse" in ln for ln in lines)
+    assert any(POINTS in ln and "unreadable" not in ln for ln in lines)
+    track, rep = read_rosbag(bad, POINTS, imu=IMU_TOPIC, deskew_scans=False)
+    assert any(IMU_TOPIC in p and "does not parse" in p for p in rep.problems)
+    assert any(POINTS in p and "did not deserialise" in p for p in rep.problems)
+    assert len(track.scans) == 1
+    np.testing.assert_array_equal(track.scans[0][1], ref.scans[1][1])
+
+
+def test_pointcloud2_of_an_unreadable_layout_is_skipped_alone(ros2_messages, ouster_raw, tmp_path):
+    """Three clouds: one with no z, one whose data is short of height × row_step, one real: one line each, the real
+    one imported."""
+    from aerotwin.field.rosbag_import import read_rosbag
+
+    ref, _ = ouster_raw
+    ts2, msgs, types = ros2_messages
+    clouds = [(t, ns, m) for t, ns, m in msgs if t == POINTS]
+    no_z = dataclasses.replace(clouds[0][2], fields=[f for f in clouds[0][2].fields if f.name != "z"])
+    short = dataclasses.replace(clouds[0][2], data=clouds[0][2].data[:1000])
+    others = [(t, ns, m) for t, ns, m in msgs if t != POINTS]
+    bag = tmp_path / "bad_layout"
+    write_rosbag2(bag, ts2, others + [(POINTS, clouds[0][1] - 2, no_z), (POINTS, clouds[0][1] - 1, short),
+                                      clouds[1]], types, storage="sqlite3")
+    track, rep = read_rosbag(bag, POINTS, imu=IMU_TOPIC, deskew_scans=False)
+    assert rep.counters["clouds_bad_layout"] == 2
+    assert any("no 'z' field" in p and POINTS in p and str(bag) in p for p in rep.problems)
+    assert len(track.scans) == 1
+    np.testing.assert_array_equal(track.scans[0][1], ref.scans[1][1])
+
+
+# ---------------------------------------------------------------- into the processor
+
+@pytest.fixture
+def processor(zenoh_router):
+    if not (REPO / "services" / "processor" / "__main__.py").exists():
+        pytest.skip("the processor service is not in this tree")
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    cmd = [sys.executable, "-m", "aerotwin.processor", "--fleet", "bags", "--store", "", "--delta-ob", "0.1",
+           "--c-range", "40", *bus_argv(zenoh_router), "--log-level", "WARNING"]
+    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
+    try:
+        yield proc
+    finally:
+        proc.terminate()
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def test_imported_scans_through_the_processor(zenoh_router, processor, ouster_mcap, tmp_path):
+    """``aerotwin import rosbag`` (the CLI, a subprocess) → replay onto a real router → the processor's map/cloud
+    holds points, each where the recorded pose puts a return of the scans (oracle: the scans placed directly)."""
+    from scipy.spatial import cKDTree
+
+    from aerotwin.bus_schema import MapPoints, Scan, Telemetry, keys
+    from aerotwin.common.bus import query_all
+    from aerotwin.core.frames import scan_to_world
+    from aerotwin.field.mcap_io import read_recording
+    from test_field_replay import _replay, _try_cloud
+
+    out = tmp_path / "ouster.mcap"
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    r = subprocess.run([sys.executable, "-m", "aerotwin.cli", "import", "rosbag", str(ouster_mcap), str(out),
+                        "--points", POINTS, "--imu", IMU_TOPIC, "--fleet", "bags"], cwd=REPO, env=env,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "2 scans" in r.stdout
+    tel, scans = [], []
+    for k, _ns, p in read_recording(out):
+        (scans if k.endswith("/scan") else tel).append(Scan.decode(p) if k.endswith("/scan") else Telemetry.decode(p))
+    t = np.concatenate([b.times for b in tel])
+    pos, att = np.concatenate([b.position for b in tel]), np.concatenate([b.attitude for b in tel])
+    direct = np.concatenate([scan_to_world(s.points, pos[np.searchsorted(t, s.t)], att[np.searchsorted(t, s.t)],
+                                           s.mount_offset, s.mount_rpy) for s in scans])
+    steps = []
+    with client_session(zenoh_router) as s:
+        sub = s.declare_subscriber(keys.step("bags", "d0"), lambda x: steps.append(1))
+        wait_for(lambda: _try_cloud(s, "bags"), timeout=90, what="the processor's map/cloud queryable of bags")
+        _replay(zenoh_router, out)
+        wait_for(lambda: len(steps) >= len(scans), timeout=60, progress=lambda: len(steps),
+                 what=lambda: f"a step for each of the {len(scans)} scans (got {len(steps)})")
+        chunks = [MapPoints.decode(p) for p in query_all(s, keys.map_cloud("bags"), timeout=10)]
+        sub.undeclare()
+    pts = np.concatenate([np.asarray(c.points) for c in chunks])
+    assert len(pts) > 1000
+    d, _ = cKDTree(direct).query(pts)
+    assert np.percentile(d, 99) < 0.05
