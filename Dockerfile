@@ -1,28 +1,66 @@
-# One Dockerfile, one image per service: --build-arg EXTRA=<sim|processor|trainer|recon|viewer|field|all> installs
-# the base (contract, runtime, CLI, router, field adapters, recording) plus that service's extra, nothing more.
-# compose.yaml builds each service's image with its own EXTRA and picks the subcommand.
-FROM python:3.11-slim-bookworm
+# One Dockerfile, one image per service (compose.yaml, generated from services/stack.py, builds each):
+#   --build-arg EXTRA=<sim|processor|trainer|recon|viewer|field|all>  the base install plus that service's extra
+#   --target router                                                     the base install, ENTRYPOINT `aerotwin router`
+#                                                                        (the offline stand-in for eclipse/zenoh)
+# Layers, most shared first: the base install's dependencies (the same layer in every image), the extra's system
+# libraries and dependencies, then the source (a code change rebuilds only that last layer).
+#
+# BASE: the official image by default; a machine without a registry builds one from Debian's archive
+# (.ci/compose/check.py: mmdebstrap, Debian's python3 3.11). PIP_FIND_LINKS / PIP_EXTRA_INDEX_URL: hand pip local
+# wheel folders or indexes (pip reads them from the environment). TORCH_INDEX: where the trainer's torch comes from:
+# PyTorch's CPU wheels, not PyPI's default build with several GB of CUDA libraries; '' = only the indexes above
+# (a wheel folder holding torch's CPU build).
+ARG BASE=python:3.11-slim-bookworm
 
+FROM ${BASE} AS deps
+ARG PIP_FIND_LINKS=""
+ARG PIP_EXTRA_INDEX_URL=""
+ENV PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    PIP_ROOT_USER_ACTION=ignore \
+    PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1
+WORKDIR /app
+COPY pyproject.toml ./
+COPY .ci/compose/requirements.py /usr/local/share/aerotwin/requirements.py
+RUN python3 /usr/local/share/aerotwin/requirements.py pyproject.toml > /tmp/base.txt \
+    && python3 -m pip install -r /tmp/base.txt "setuptools>=68" \
+    && rm /tmp/base.txt
+
+# The base install as `aerotwin router`: what the offline compose stack runs in place of eclipse/zenoh.
+FROM deps AS router
+COPY README.md ./
+COPY bus_schema ./bus_schema
+COPY services ./services
+RUN python3 -m pip install --no-deps --no-build-isolation . && rm -rf build *.egg-info
+ENV AEROTWIN_MODE=router \
+    AEROTWIN_NO_MULTICAST_SCOUTING=true \
+    AEROTWIN_STRICT_ENV=true
+ENTRYPOINT ["aerotwin", "router"]
+CMD ["--listen", "tcp/0.0.0.0:7447"]
+
+FROM deps AS service
 ARG EXTRA=all
+ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
 # open3d (processor, recon) needs libusb-1.0-0, libgomp1 and libgl1 at import time; the others need no system package.
 RUN case ",${EXTRA}," in *,processor,*|*,recon,*|*,all,*) \
       apt-get update \
-      && apt-get install -y --no-install-recommends libusb-1.0-0 libgomp1 libgl1 \
+      && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends libusb-1.0-0 libgomp1 libgl1 \
       && rm -rf /var/lib/apt/lists/* ;; esac
-
-WORKDIR /app
-# torch first, only where the extra needs it: pass --build-arg TORCH_INDEX=<PyTorch's CPU wheel index> for the
-# small CPU build; left empty, pip takes the default (CUDA) build of the same version.
-ARG TORCH_INDEX=""
-RUN case ",${EXTRA}," in *,trainer,*|*,all,*) \
-      pip install --no-cache-dir torch==2.13.0 ${TORCH_INDEX:+--index-url "$TORCH_INDEX"} ;; esac
-COPY pyproject.toml README.md ./
+RUN python3 /usr/local/share/aerotwin/requirements.py pyproject.toml "${EXTRA}" > /tmp/extra.txt \
+    && if grep -q '^torch==' /tmp/extra.txt && [ -n "${TORCH_INDEX}" ]; then \
+         set -- --extra-index-url "${TORCH_INDEX}"; fi \
+    && python3 -m pip install -r /tmp/extra.txt "$@" \
+    && rm /tmp/extra.txt
+COPY README.md ./
 COPY bus_schema ./bus_schema
 COPY services ./services
-RUN pip install --no-cache-dir ".[${EXTRA}]"
+RUN python3 -m pip install --no-deps --no-build-isolation . && rm -rf build *.egg-info
 
-ENV PYTHONUNBUFFERED=1 \
-    AEROTWIN_MODE=client \
-    AEROTWIN_NO_MULTICAST_SCOUTING=true
+# Every service is a client of the stack's router, by explicit endpoint (multicast does not cross container
+# networks); AEROTWIN_STRICT_ENV: an AEROTWIN_* variable that is no option of the service stops it in one line.
+ENV AEROTWIN_MODE=client \
+    AEROTWIN_NO_MULTICAST_SCOUTING=true \
+    AEROTWIN_STRICT_ENV=true
 ENTRYPOINT ["aerotwin"]
 CMD ["--help"]

@@ -22,13 +22,9 @@ import webbrowser
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from aerotwin.bus_schema import keys
+from aerotwin.stack import DEFAULT_CHECKPOINT, StackOptions, plan as stack_plan
 
 log = logging.getLogger("aerotwin.up")
-
-PACKAGE = Path(__file__).resolve().parent
-DEFAULT_CHECKPOINT = PACKAGE / "trainer" / "checkpoints" / "dqn.pt"
-
 
 @dataclass
 class Supervision:
@@ -100,27 +96,28 @@ class Child:
 def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p = argparse.ArgumentParser(prog="aerotwin up", description=__doc__,
                                 formatter_class=argparse.ArgumentDefaultsHelpFormatter)
-    p.add_argument("--drones", type=int, default=2, help="simulated drones mapping one shared fleet")
+    d = StackOptions()  # the defaults, each with its reason, live in the stack's declaration (services/stack.py)
+    p.add_argument("--drones", type=int, default=d.drones, help="simulated drones mapping one shared fleet")
     p.add_argument("--duration", type=float, default=None, help="stop after this many seconds (default: until Ctrl-C)")
     p.add_argument("--no-browser", action="store_true", help="do not open the viewer in a browser")
-    p.add_argument("--port", type=int, default=8080, help="viewer HTTP port")
-    p.add_argument("--router", default="tcp/127.0.0.1:7447", help="endpoint the local zenoh router listens on")
-    p.add_argument("--fleet", default=keys.DEFAULT_FLEET, help="the mapping fleet the drones share")
-    p.add_argument("--city-seed", type=int, default=7, help="procedural city seed")
-    p.add_argument("--lidar", default="paper", help="LiDAR preset of the sims (the policy was trained with 'paper')")
+    p.add_argument("--port", type=int, default=d.port, help="viewer HTTP port")
+    p.add_argument("--router", default=d.router, help="endpoint the local zenoh router listens on")
+    p.add_argument("--fleet", default=d.fleet, help="the mapping fleet the drones share")
+    p.add_argument("--city-seed", type=int, default=d.city_seed, help="procedural city seed")
+    p.add_argument("--lidar", default=d.lidar, help="LiDAR preset of the sims (the policy was trained with 'paper')")
     # The demo's twin (issue 13): the policy keeps the paper LiDAR and the per-episode maps it was trained on, in a
     # fleet of its own; each sim also casts a mapping LiDAR at the same poses into the twin's fleet (README, "The
-    # live twin"). 8 m: a horizontal VLP-16 (±15°) sees the ground from 30 m out and the facades around it.
-    p.add_argument("--map-lidar", default="vlp16", help="the twin's mapping LiDAR, cast at every step beside --lidar "
+    # live twin").
+    p.add_argument("--map-lidar", default=d.map_lidar, help="the twin's mapping LiDAR, cast at every step beside --lidar "
                    "('' = the twin maps the policy's own scans)")
-    p.add_argument("--map-range", type=float, default=40.0, help="C_range of the twin's map, m: a third of a VLP-16's "
+    p.add_argument("--map-range", type=float, default=d.map_range, help="C_range of the twin's map, m: a third of a VLP-16's "
                    "range, across a third of the 120 m city, while the ground far outside it stays out (the "
                    "policy's maps keep the paper's 10 m)")
-    p.add_argument("--altitude", default="6,10", metavar="LO,HI",
+    p.add_argument("--altitude", default=",".join(f"{x:g}" for x in d.altitude), metavar="LO,HI",
                    help="start altitudes of the drones, m (held with --altitude-lock); within the policy's 4-25 m")
-    p.add_argument("--episode-steps", type=int, default=150,
+    p.add_argument("--episode-steps", type=int, default=d.episode_steps,
                    help="steps per episode, as the policy was trained; each new episode starts somewhere else")
-    p.add_argument("--altitude-lock", action=argparse.BooleanOptionalAction, default=False,
+    p.add_argument("--altitude-lock", action=argparse.BooleanOptionalAction, default=d.altitude_lock,
                    help="sims hold their altitude (five actions; for checkpoints/dqn_lock.pt); the committed "
                         "policy flies the paper's seven actions")
     p.add_argument("--checkpoint", default=str(DEFAULT_CHECKPOINT), help="DQN policy the drones fly (after a --train "
@@ -130,11 +127,16 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    "(checkpoints and TensorBoard in STATE_DIR/train, its curve in the viewer's trainer panel)")
     p.add_argument("--train-steps", type=int, default=None, help="with --train: environment steps of the run, all "
                    "sims together (default: the trainer's --total-steps); when the trainer is done the stack stops")
-    p.add_argument("--buffer-size", type=int, default=150_000, help="with --train: replay transitions (the committed "
+    p.add_argument("--buffer-size", type=int, default=d.buffer_size, help="with --train: replay transitions (the committed "
                    "checkpoint's recipe, ~2 GiB with the explorer's observation, committed at start; the trainer's "
                    "own default is the paper's 10^6, ~12.5 GiB)")
-    p.add_argument("--state-dir", default="var", help="map store, logs (relative to the working directory)")
+    p.add_argument("--foxglove", nargs="?", type=int, const=0, default=None, metavar="PORT", help="also run the "
+                   "Foxglove bridge (aerotwin foxglove: the mapping fleet in Foxglove's well-known schemas) on PORT, "
+                   "default the bridge's own (8765)")
+    p.add_argument("--state-dir", default=d.state_dir, help="map store, logs (relative to the working directory)")
     p.add_argument("--fresh", action="store_true", help="start with an empty map (delete the fleet's store first)")
+    p.add_argument("--capacity-check", action=argparse.BooleanOptionalAction, default=True, help="say at start whether "
+                   "this machine serves the drones at full rate (a ~1 s measurement), and when a service drops")
     p.add_argument("--secure", action="store_true", help="mutual TLS on every link (the router on tls/, the --router "
                    "port) and access control by certificate, default deny (README, \"Secure bus\")")
     p.add_argument("--certs", default=None, help="with --secure: the `aerotwin certs` folder (default: STATE_DIR/certs, "
@@ -153,93 +155,22 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     return a
 
 
-def plan(a: argparse.Namespace) -> list[tuple[str, list[str]]]:
-    """(name, argv) of every child, router first."""
-    py = [sys.executable, "-m"]
-    bus = ["--mode", "client", "--connect", a.router, "--no-multicast-scouting"]
-    store = str(Path(a.state_dir) / "store")
-    drones = [f"d{i}" for i in range(a.drones)]
-    out = [("router", py + ["aerotwin.common.router", "--listen", a.router, "--no-multicast-scouting",
-                            "--instance", "local"])]
-    if getattr(a, "train", False):
-        return out + train_plan(a, py, bus)
-    # With a mapping LiDAR the policy's loop (scans, steps, cmds) runs in fleet {fleet}-policy, with a processor
-    # of its own in training mode (one map per drone and episode: what the policy learned on); the twin is {fleet}.
-    policy = f"{a.fleet}-policy" if a.map_lidar else a.fleet
-    mapping = ["--map-lidar", a.map_lidar, "--map-fleet", a.fleet] if a.map_lidar else []
-    for d in drones:
-        out.append((f"sim-{d}", py + ["aerotwin.sim", *bus, "--instance", d, "--fleet", policy, "--drone", d,
-                                      "--city-seed", str(a.city_seed), "--lidar", a.lidar, "--run", "lockstep",
-                                      *(["--altitude-lock"] if a.altitude_lock else []), *mapping,
-                                      "--start-altitude", a.altitude, "--episode-steps", str(a.episode_steps)]))
-    out.append(("processor", py + ["aerotwin.processor", *bus, "--instance", "local", "--fleet", a.fleet,
-                                   "--store", store, *(["--c-range", str(a.map_range)] if a.map_lidar else [])]))
-    if a.map_lidar:
-        out.append(("processor-policy", py + ["aerotwin.processor", *bus, "--instance", "policy", "--fleet", policy,
-                                              "--training", "--store", "", "--episode-steps", str(a.episode_steps)]))
-    deploy = ["--deploy", a.checkpoint, "--fleet", policy]
-    for d in drones:
-        deploy += ["--drone", d]
-    out.append(("trainer", py + ["aerotwin.trainer", *bus, "--instance", "local", *deploy]))
-    # one tile per rebuild round, every 2 s: the first mesh tile is out seconds after its points, not after four
-    out.append(("recon", py + ["aerotwin.recon", *bus, "--instance", "local", "--fleet", a.fleet,
-                               "--max-tiles-per-round", "1", "--rebuild-period-s", "2"]))
-    out.append(("viewer", py + ["aerotwin.viewer", *bus, "--instance", "local", "--fleet", a.fleet,
-                                "--port", str(a.port)]))
-    return [(name, argv_ + _identity_args(a, name)) for name, argv_ in out] if a.secure else out
-
-
-def _identity_args(a: argparse.Namespace, child: str) -> list[str]:
-    """``--certs --identity`` of one child: the router as ``router``, ``sim-{d}`` as ``drone-{d}``, a service (and a
-    second instance of it, ``processor-policy``) by its name."""
-    if child.startswith("sim-"):
-        ident = "drone-" + child[len("sim-"):]
-    else:
-        ident = child.split("-", 1)[0]
-    return ["--certs", a.certs, "--identity", ident]
-
-
-def ensure_certs(a: argparse.Namespace) -> None:
-    """``--secure``: the certificates of every identity this stack runs, made (or completed) in ``a.certs``, then
-    checked as each child will check its own (a bad one stops ``up`` here, in one line)."""
-    from aerotwin.common.certs import CertError, check_identity, ensure, identities
-
-    drones = [f"d{i}" for i in range(a.drones)]
+def options(a: argparse.Namespace) -> StackOptions:
+    """The launcher's flags as the stack's options (services/stack.py, the one wiring declaration)."""
     try:
-        issued = ensure(a.certs, drones)
-        for ident in identities(drones):
-            check_identity(a.certs, ident)
-    except CertError as e:
-        raise SystemExit(f"aerotwin up: {e}") from None
-    log.info("secure bus: certificates in %s%s", a.certs, f" (issued {', '.join(issued)})" if issued else "")
+        lo, hi = (float(x) for x in str(a.altitude).split(","))
+    except ValueError:
+        raise SystemExit(f"aerotwin up: --altitude LO,HI in metres, not {a.altitude!r}") from None
+    return StackOptions(drones=a.drones, fleet=a.fleet, city_seed=a.city_seed, lidar=a.lidar, map_lidar=a.map_lidar,
+                        map_range=a.map_range, altitude=(lo, hi), episode_steps=a.episode_steps,
+                        altitude_lock=a.altitude_lock, checkpoint=a.checkpoint, port=a.port, router=a.router,
+                        state_dir=a.state_dir, secure=a.secure, certs=a.certs or "", train=a.train,
+                        train_steps=a.train_steps, buffer_size=a.buffer_size)
 
 
-def train_plan(a: argparse.Namespace, py: list[str], bus: list[str]) -> list[tuple[str, list[str]]]:
-    """``--train``: N lock-step sims in training fleets {fleet}-train{i} (city seed + i each), one processor in
-    training mode serving them all (per-drone maps reset every episode, truncated at --episode-steps), the
-    trainer learning from every fleet into STATE_DIR/train (state.pt, policy.pt, tb/), recon idle on the mapping
-    fleet and the viewer on the training fleets (their drones, points and the trainer panel)."""
-    fleets = [f"{a.fleet}-train{i}" for i in range(a.drones)]
-    lock = ["--altitude-lock"] if a.altitude_lock else []
-    altitude = ["--start-altitude", a.altitude] if getattr(a, "altitude", None) else []
-    episode = str(getattr(a, "episode_steps", 150))  # the env's 150-step episodes (SCENARIO.max_steps)
-    out = []
-    for i, f in enumerate(fleets):
-        out.append((f"sim-d{i}", py + ["aerotwin.sim", *bus, "--instance", f"d{i}", "--fleet", f, "--drone", "d0",
-                                       "--city-seed", str(a.city_seed + i), "--lidar", a.lidar, "--run", "lockstep",
-                                       "--seed", str(i), *lock, *altitude]))
-    out.append(("processor", py + ["aerotwin.processor", *bus, "--instance", "local", "--fleet", ",".join(fleets),
-                                   "--training", "--store", "", "--episode-steps", episode]))
-    steps = ["--total-steps", str(a.train_steps)] if getattr(a, "train_steps", None) else []
-    out.append(("trainer", py + ["aerotwin.trainer", *bus, "--instance", "local", "--fleets", ",".join(fleets), *lock,
-                                 "--max-steps", episode, "--out", str(Path(a.state_dir) / "train"), "--no-progress",
-                                 "--buffer-size", str(a.buffer_size), "--learner-thread", *steps]))
-    # --learner-thread: ~1.3x the env steps/s on 2 cores (bench/loop.py); bus training is not bit-reproducible anyway
-    # (which sims' steps share a batch depends on timing), so nothing is given up by acting one update behind
-    out.append(("recon", py + ["aerotwin.recon", *bus, "--instance", "local", "--fleet", a.fleet]))
-    out.append(("viewer", py + ["aerotwin.viewer", *bus, "--instance", "local", "--fleet", ",".join(fleets),
-                                "--port", str(a.port), "--per-episode"]))
-    return out
+def plan(a: argparse.Namespace) -> list[tuple[str, list[str]]]:
+    """(name, argv) of every child, router first: the stack's plan (services/stack.py) as processes."""
+    return stack_plan(options(a)).children(sys.executable)
 
 
 def _endpoint_addr(endpoint: str) -> tuple[str, int]:
@@ -382,8 +313,15 @@ def main(argv: list[str] | None = None) -> int:
         import shutil
         shutil.rmtree(state / "store" / a.fleet, ignore_errors=True)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
-    children = [Child(name, argv_, logs / f"{name}.log", job=a.train and name == "trainer")
-                for name, argv_ in plan(a)]
+    stack = stack_plan(options(a))
+    jobs = {s.name for s in stack.services if s.job}
+    children = [Child(name, argv_, logs / f"{name}.log", job=name in jobs) for name, argv_ in stack.children()]
+    if a.foxglove is not None:  # one more router client; with --secure it reads as the viewer (its rights)
+        children.append(Child("foxglove", [sys.executable, "-m", "aerotwin.viewer.foxglove", "--mode", "client",
+                                           "--connect", a.router, "--no-multicast-scouting", "--instance", "local",
+                                           "--fleet", a.fleet] + (["--port", str(a.foxglove)] if a.foxglove else [])
+                                + (["--certs", a.certs, "--identity", "viewer"] if a.secure else []),
+                                logs / "foxglove.log"))
 
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
@@ -396,9 +334,13 @@ def main(argv: list[str] | None = None) -> int:
         log.error("the zenoh router did not come up on %s (port in use?):\n%s", a.router, router.tail())
         _stop_all(children)
         return 1
+    from aerotwin.common import capacity  # issue 32: whether the drones fit, then a line when a service drops
+
+    overload = capacity.on_up(a) if a.capacity_check else None  # noqa: F841 (it watches the heartbeats)
     for c in services:
         c.start(env)
-    watch = HealthWatch(a.router, {"sim", "processor", "trainer", "recon", "viewer"}, a.certs if a.secure else None)
+    watch = HealthWatch(a.router, stack.expected | ({"foxglove"} if a.foxglove is not None else set()),
+                        a.certs if a.secure else None)
     url = f"http://127.0.0.1:{a.port}"
     log.info("aerotwin is up: %d drones in fleet %r; router %s; logs in %s; %s", a.drones, a.fleet, a.router, logs,
              f"children restarted after {sup.backoff_s:g} s doubling to {sup.backoff_max_s:g} s, a crash loop "

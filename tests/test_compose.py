@@ -1,6 +1,6 @@
-"""compose.yaml, checked statically (no Docker engine runs here): every service's command is a real
+"""compose.yaml, checked statically (`make compose-check` runs it for real): every service's command is a real
 subcommand that answers --help, every environment variable it sets is one that service reads, and
-images, endpoints, ports and volumes are consistent."""
+images, endpoints, ports and volumes are consistent. (tests/test_stack_plan.py: the file is `aerotwin compose`.)"""
 
 from __future__ import annotations
 
@@ -21,6 +21,11 @@ COMPOSE = yaml.safe_load((REPO / "compose.yaml").read_text())
 SERVICES = {k: v for k, v in COMPOSE["services"].items() if k != "router"}
 
 
+def command_of(svc: dict) -> list[str]:
+    """The aerotwin subcommand and flags a container runs: the router target's entrypoint is `aerotwin router`."""
+    return ["router", *svc["command"]] if svc.get("image", "").startswith("aerotwin-router:") else svc["command"]
+
+
 def config_class(command: str) -> type[ServiceConfig]:
     module, _ = COMMANDS[command][0].split(":")
     package = module.rsplit(".", 1)[0] if module.endswith("__main__") else module
@@ -32,14 +37,19 @@ def config_class(command: str) -> type[ServiceConfig]:
 
 
 def test_router_image_matches_python_binding():
-    image = COMPOSE["services"]["router"]["image"]
-    assert image == f"eclipse/zenoh:{importlib.metadata.version('eclipse-zenoh')}"
-    assert "tcp/0.0.0.0:7447" in COMPOSE["services"]["router"]["command"]
+    """eclipse/zenoh at the binding's version by default; offline, the project's router image takes the same
+    arguments (its entrypoint is `aerotwin router`, which answers them)."""
+    router = COMPOSE["services"]["router"]
+    assert router["image"] == f"${{AEROTWIN_ROUTER_IMAGE:-eclipse/zenoh:{importlib.metadata.version('eclipse-zenoh')}}}"
+    assert "tcp/0.0.0.0:7447" in router["command"] and "--no-multicast-scouting" in router["command"]
+    r = subprocess.run([sys.executable, "-m", "services", "router", *router["command"], "--help"], cwd=REPO,
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
 
 
 @pytest.mark.parametrize("name", sorted(SERVICES))
 def test_service_command_answers_help(name):
-    cmd = SERVICES[name]["command"]
+    cmd = command_of(SERVICES[name])
     assert cmd[0] in COMMANDS, f"{name}: {cmd[0]!r} is not an aerotwin subcommand"
     r = subprocess.run([sys.executable, "-m", "services", *cmd, "--help"], cwd=REPO, capture_output=True,
                        text=True, timeout=120)
@@ -51,12 +61,12 @@ def test_service_command_answers_help(name):
 def test_service_environment_is_read(name):
     svc = SERVICES[name]
     env = svc.get("environment", {})
-    cls = config_class(svc["command"][0])
+    cls = config_class(command_of(svc)[0])
     unknown = set(env) - cls.env_vars()
     assert not unknown, f"{name} sets {sorted(unknown)}, which {cls.__name__} never reads"
     # Containers reach the router by explicit endpoint (multicast does not cross container networks); the secure
     # profile's over mutual TLS (tests/test_secure.py checks that profile further).
-    if svc["command"][0] != "router":
+    if command_of(svc)[0] != "router":
         want = "tls/router-secure:7447" if "secure" in svc.get("profiles", []) else "tcp/router:7447"
         assert env.get("AEROTWIN_CONNECT") == want
 
@@ -68,14 +78,19 @@ def test_image_defaults_are_read_by_every_service():
 
 
 def test_ports_and_volumes_are_consistent():
-    viewer = SERVICES["viewer"]
-    port = viewer["command"][viewer["command"].index("--port") + 1]
-    assert viewer["ports"] == [f"{port}:{port}"]
+    from aerotwin.viewer.config import ViewerConfig
+
+    for name in ("viewer", "viewer-secure"):
+        env = {k: v for k, v in SERVICES[name]["environment"].items() if k != "AEROTWIN_CERTS"}  # no files here
+        port = ViewerConfig.from_args([], env=env).port
+        assert SERVICES[name]["ports"] == [f"{port}:{port}"]
     declared = set(COMPOSE.get("volumes", {}))
     for svc in SERVICES.values():
         for v in svc.get("volumes", []):
             assert v.split(":")[0] in declared
-    for name, svc in SERVICES.items():  # one image per service, built with its own extra
+    for name, svc in SERVICES.items():  # one image per service, built with its own extra (the router: its target)
+        command = command_of(svc)[0]
+        assert svc["image"].startswith(f"aerotwin-{command}:"), (name, svc["image"])
         if "build" in svc:
-            assert svc["image"].startswith(f"aerotwin-{name}:"), (name, svc["image"])
-            assert svc["build"]["args"]["EXTRA"] in {name, "all"}, name
+            assert svc["build"].get("target") == "router" if command == "router" else \
+                svc["build"]["args"]["EXTRA"] == command, name

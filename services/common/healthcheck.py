@@ -26,6 +26,7 @@ class HealthcheckConfig(ServiceConfig):
     """Wait for one heartbeat of SERVICE from this host."""
 
     SERVICE = "healthcheck"
+    STRICT = False  # it runs in the service's container, beside it, in its environment (the service's variables)
     service: str = option("*", "the service to check (sim, processor, ...); default any: a container runs one",
                           positional=True)
     max_age_s: float = option(5.0, "wait this long for a heartbeat: five 1 Hz heartbeats missed means unhealthy")
