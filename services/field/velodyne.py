@@ -15,7 +15,8 @@ strongest, 0x38 last, 0x39 dual) and product id (0x21 HDL-32E, 0x22 VLP-16, 0x24
   sequence per block; HDL-32E fires 32 lasers 1.152 µs apart, one 46.08 µs sequence per block. In dual-return
   mode two consecutive blocks (last, strongest) hold the same firing.
 * Each firing's azimuth is interpolated between its block's and the next firing block's azimuth by its time
-  (the manuals' "precise azimuth"); the packet's last firing block uses the gap before it.
+  (the manuals' "precise azimuth"); the packet's last firing block uses the gap before it, and a step over
+  ``MAX_STEP_RATIO`` × the packet's median (a stale block) the median.
 * Point (the manual's spherical → Cartesian, with the calibration's per-laser corrections as the ROS
   driver's calibration files define them): α = azimuth − rot_correction, ω = vert_correction,
   d = raw·resolution + dist_correction, xy = d·cos ω − vert_offset·sin ω, then in the sensor frame x forward,
@@ -47,6 +48,7 @@ PACKET_BYTES = 1206
 POSITION_BYTES = 512
 DATA_PORT, POSITION_PORT = 2368, 8308
 SYNC_TOLERANCE_S = 2.0  # a sensor clock within this of the host's is taken as synced (GPS / PTP)
+MAX_STEP_RATIO = 4.0  # a firing block's azimuth step beyond this × its packet's median is not the rotation
 RETURN_MODES = {0x37: "strongest", 0x38: "last", 0x39: "dual"}
 
 
@@ -65,9 +67,12 @@ class Product:
     sequence_dt: float  # s per firing sequence
     elevation_deg: tuple  # default vertical angle of each laser id
     azimuth_offset_deg: tuple  # default horizontal offset of each laser id (α = azimuth + offset)
+    vert_offset_mm: tuple = ()  # default vertical offset of each laser's origin (the VLP-16 manual's table)
 
 
 _VLP16_ELEV = (-15, 1, -13, 3, -11, 5, -9, 7, -7, 9, -5, 11, -3, 13, -1, 15)
+# VLP-16 manual, table "laser ID, vertical angle, vertical correction (mm)": the lasers' origins are offset
+_VLP16_VERT_MM = (11.2, -0.7, 9.7, -2.2, 8.1, -3.7, 6.6, -5.1, 5.1, -6.6, 3.7, -8.1, 2.2, -9.7, 0.7, -11.2)
 _HIRES_ELEV = (-10.0, 0.67, -8.67, 2.0, -7.33, 3.33, -6.0, 4.67, -4.67, 6.0, -3.33, 7.33, -2.0, 8.67, -0.67, 10.0)
 _HDL32_ELEV = (-30.67, -9.33, -29.33, -8.0, -28.0, -6.67, -26.67, -5.33, -25.33, -4.0, -24.0, -2.67, -22.67, -1.33,
                -21.33, 0.0, -20.0, 1.33, -18.67, 2.67, -17.33, 4.0, -16.0, 5.33, -14.67, 6.67, -13.33, 8.0, -12.0,
@@ -80,7 +85,7 @@ _VLP32C_AZ = (1.4, -4.2, 1.4, -1.4, 1.4, -1.4, 4.2, -1.4, 1.4, -4.2, 1.4, -1.4, 
               1.4, -4.2, 4.2, -1.4, 1.4, -1.4, 1.4, -1.4, 1.4, -4.2, 4.2, -1.4, 1.4, -1.4)
 
 PRODUCTS = {
-    0x22: Product("VLP-16", 16, 2, 0.002, 2.304e-6, False, 55.296e-6, _VLP16_ELEV, (0.0,) * 16),
+    0x22: Product("VLP-16", 16, 2, 0.002, 2.304e-6, False, 55.296e-6, _VLP16_ELEV, (0.0,) * 16, _VLP16_VERT_MM),
     0x24: Product("Puck Hi-Res", 16, 2, 0.002, 2.304e-6, False, 55.296e-6, _HIRES_ELEV, (0.0,) * 16),
     0x28: Product("VLP-32C", 32, 1, 0.004, 2.304e-6, True, 55.296e-6, _VLP32C_ELEV, _VLP32C_AZ),
     0x21: Product("HDL-32E", 32, 1, 0.002, 1.152e-6, False, 46.08e-6, _HDL32_ELEV, (0.0,) * 32),
@@ -99,10 +104,18 @@ class Calibration:
     horiz_offset: np.ndarray  # (L,) m
     resolution: float | None = None  # m per distance unit, where the file says
 
+    def lasers(self, n: int, product: str) -> "Calibration":
+        """The first ``n`` lasers' corrections (a db.xml lists 64)."""
+        if len(self.vert) < n:
+            raise VelodyneError(f"the calibration has {len(self.vert)} lasers, the {product} {n}")
+        return Calibration(self.vert[:n], self.rot[:n], self.dist[:n], self.vert_offset[:n], self.horiz_offset[:n],
+                           self.resolution)
+
     @staticmethod
     def of_product(p: Product) -> "Calibration":
         n = p.lasers
-        return Calibration(np.radians(p.elevation_deg), -np.radians(p.azimuth_offset_deg), np.zeros(n), np.zeros(n),
+        vo = np.asarray(p.vert_offset_mm, float) * 1e-3 if p.vert_offset_mm else np.zeros(n)
+        return Calibration(np.radians(p.elevation_deg), -np.radians(p.azimuth_offset_deg), np.zeros(n), vo,
                            np.zeros(n), p.resolution)
 
 
@@ -120,16 +133,8 @@ def load_calibration(path: str | Path) -> Calibration:
             g = {c.tag.rstrip("_"): float(c.text) for c in px if c.text is not None}
             rows[int(g["id"])] = g
         lsb = root.find(".//distLSB_")
-        enabled = [e.text for e in root.iter("enabled_")]
-        n = len(rows)
-        if enabled and len(enabled) == 1 and enabled[0] is not None:  # a count only
-            n = len(rows)
-        # db.xml files list 64 entries; the lasers a product has are the first ones with a non-default angle
-        ids = sorted(rows)
-        used = [i for i in ids if any(rows[i].get(k, 0.0) != 0.0 for k in ("vertCorrection", "rotCorrection"))]
-        n = max(used) + 1 if used else n
-        n = 16 if n <= 16 else 32 if n <= 32 else n
-        g = [rows[i] for i in ids[:n]]
+        # a db.xml lists 64 lasers (an HDL-64's); a product with fewer uses the first ones (Calibration.lasers)
+        g = [rows[i] for i in sorted(rows)]
         cm = 0.01
         return Calibration(np.radians([r["vertCorrection"] for r in g]), np.radians([r["rotCorrection"] for r in g]),
                            np.asarray([r.get("distCorrection", 0.0) * cm for r in g]),
@@ -182,17 +187,22 @@ class VelodyneDecoder:
         tab = self._tables.get(code)
         if tab is None:
             p = PRODUCTS[code]
-            cal = self.calibration or Calibration.of_product(p)
-            if len(cal.vert) != p.lasers:
-                raise VelodyneError(f"calibration has {len(cal.vert)} lasers, the {p.name} {p.lasers}")
+            cal = (self.calibration or Calibration.of_product(p)).lasers(p.lasers, p.name)
             res = cal.resolution or p.resolution
             lid = np.arange(p.lasers)
             k = lid // 2 if p.pairs else lid
             seq = np.arange(p.sequences)
-            # (sequences, lasers): time of each firing after its block's first, and the laser ids
-            dt = seq[:, None] * p.sequence_dt + k[None, :] * p.laser_dt
+            # per channel of a block (sequences × lasers): its firing's time after the block's first, its laser
+            dt = (seq[:, None] * p.sequence_dt + k[None, :] * p.laser_dt).reshape(-1)
+            ids = np.tile(lid, p.sequences)
             block_dt = p.sequences * p.sequence_dt
-            tab = (p, cal, res, dt.reshape(-1), np.tile(lid, p.sequences), block_dt)
+            f32 = np.float32
+            corrected = bool(np.any(cal.dist) or np.any(cal.vert_offset) or np.any(cal.horiz_offset))
+            per = dict(frac=(dt / block_dt).astype(f32), rot=cal.rot[ids].astype(f32),
+                       cos_vert=np.cos(cal.vert[ids]).astype(f32), sin_vert=np.sin(cal.vert[ids]).astype(f32),
+                       dist=cal.dist[ids].astype(f32), vert_offset=cal.vert_offset[ids].astype(f32),
+                       horiz_offset=cal.horiz_offset[ids].astype(f32), corrected=corrected)
+            tab = (p, cal, res, dt, ids.astype(np.uint16), block_dt, per)
             self._tables[code] = tab
         return tab
 
@@ -236,68 +246,81 @@ class VelodyneDecoder:
         if not len(payloads):
             return empty_points()
         if isinstance(payloads, np.ndarray):
-            raw = payloads
+            buf = np.ascontiguousarray(payloads, np.uint8).reshape(-1)
         else:
             for j, p in enumerate(payloads):
                 if len(p) != PACKET_BYTES:
                     raise VelodyneError(f"packet {j}: {len(p)} bytes, a Velodyne data packet has {PACKET_BYTES}")
-            raw = np.frombuffer(b"".join(payloads), np.uint8).reshape(-1, PACKET_BYTES)
-        pk = raw.view(_PACKET).reshape(-1)
-        P = len(pk)
-        blocks = pk["blocks"]
-        if (blocks["flag"] != 0xEEFF).any():
-            j = int(np.flatnonzero((blocks["flag"] != 0xEEFF).any(axis=1))[0])
-            raise VelodyneError(f"packet {j}: block flag {int(blocks['flag'][j][blocks['flag'][j] != 0xEEFF][0]):#06x}"
-                                f" is not 0xEEFF (an upper-block HDL-64 or not a Velodyne packet)")
-        codes = np.unique(pk["product"]) if self.forced is None else np.array([self.forced])
+            buf = np.frombuffer(b"".join(payloads), np.uint8)
+        P = len(buf) // PACKET_BYTES
+
+        def view(dtype, offset, shape, strides):  # a field of every packet / block / channel, no copy
+            return np.ndarray(shape, dtype, buffer=buf, offset=offset, strides=strides)
+
+        flags = view("<u2", 0, (P, 12), (PACKET_BYTES, 100))
+        if (flags != 0xEEFF).any():
+            j, k = (int(v[0]) for v in np.nonzero(flags != 0xEEFF))
+            raise VelodyneError(f"packet {j}: block flag {int(flags[j, k]):#06x} is not 0xEEFF (an upper-block "
+                                f"HDL-64 or not a Velodyne packet)")
+        product = view("u1", 1205, (P,), (PACKET_BYTES,))
+        codes = np.unique(product) if self.forced is None else np.array([self.forced])
         if len(codes) != 1 or int(codes[0]) not in PRODUCTS:
             bad = [int(c) for c in codes if int(c) not in PRODUCTS] or [int(c) for c in codes]
             raise VelodyneError(f"unknown Velodyne product id {bad[0]:#04x} (known: "
                                 + ", ".join(f"{c:#04x} {p.name}" for c, p in PRODUCTS.items()) + ")")
-        modes = np.unique(pk["mode"])
+        modes = np.unique(view("u1", 1204, (P,), (PACKET_BYTES,)))
         if len(modes) != 1 or int(modes[0]) not in RETURN_MODES:
-            raise VelodyneError(f"unknown return mode {int(modes[0]):#04x} (known: 0x37 strongest, 0x38 last, 0x39 dual)")
+            raise VelodyneError(f"unknown return mode {int(modes[0]):#04x} (known: 0x37 strongest, 0x38 last, "
+                                f"0x39 dual)")
         code, mode = int(codes[0]), int(modes[0])
-        p, cal, res, fire_dt, lid, block_dt = self._table(code)
+        p, cal, res, fire_dt, lid, block_dt, tab = self._table(code)
         self.product, self.return_mode = p.name, RETURN_MODES[mode]
         dual = mode == 0x39
-        L, S = p.lasers, p.sequences
-        # (P, 12, S*L) distances and intensities: 32 channels of a block are S sequences of L lasers
-        d = blocks["ch"]["d"].reshape(P, 12, 32)[:, :, :S * L]
-        inten = blocks["ch"]["i"].reshape(P, 12, 32)[:, :, :S * L]
-        az = blocks["azimuth"].astype(np.float64) * (np.pi / 18000.0)  # (P, 12) rad
-        # a firing block: every block, or the first of each pair in dual mode
+        n_ch = p.sequences * p.lasers  # channels of a block that carry data (32 on all supported products)
+        d = view("<u2", 4, (P, 12, n_ch), (PACKET_BYTES, 100, 3))
+        az = view("<u2", 2, (P, 12), (PACKET_BYTES, 100)).astype(np.float32) * np.float32(np.pi / 18000.0)
+        # a firing block: every block, or the first of each pair in dual mode (last, strongest of one firing)
         firing = np.arange(12) // 2 if dual else np.arange(12)
-        step = 2 if dual else 1
-        az_f = az[:, ::step]  # (P, F) the firing blocks' azimuths
+        az_f = az[:, ::2] if dual else az
         gap = np.empty_like(az_f)
-        gap[:, :-1] = np.mod(az_f[:, 1:] - az_f[:, :-1], 2 * np.pi)
+        gap[:, :-1] = np.mod(az_f[:, 1:] - az_f[:, :-1], np.float32(2 * np.pi))
         gap[:, -1] = gap[:, -2]
-        gap = gap[:, firing]  # (P, 12)
-        frac = fire_dt / block_dt  # (S*L,) share of the block's turn at each firing
-        azimuth = az[:, :, None] + gap[:, :, None] * frac[None, None, :]  # (P, 12, S*L)
-        # times: the packet stamp (µs past the hour) + firing block · block time + the firing's offset
-        base = self._packet_times(pk["stamp"], t_host)
-        t = base[:, None, None] + (firing * block_dt)[None, :, None] + fire_dt[None, None, :]
-        # geometry
-        ids = np.broadcast_to(lid, d.shape)
-        dist = d.astype(np.float64) * res + cal.dist[ids]
-        alpha = azimuth - cal.rot[ids]
-        cw, sw = np.cos(cal.vert)[ids], np.sin(cal.vert)[ids]
-        vo, ho = cal.vert_offset[ids], cal.horiz_offset[ids]
-        xy = dist * cw - vo * sw
-        ca, sa = np.cos(alpha), np.sin(alpha)
+        # a step larger than a firing can turn (a stale or spliced block: seen in recorded VLP-32C packets) is not
+        # the rotation: such a firing takes its packet's median step
+        med = np.median(gap, axis=1, keepdims=True)
+        gap = np.where(gap > MAX_STEP_RATIO * med + np.float32(1e-4), med, gap)
+        if dual:
+            gap = np.repeat(gap, 2, axis=1)
         keep = d > 0
         if dual:  # the second block of a pair repeats a return that is both the last and the strongest
-            same = np.zeros_like(keep)
-            same[:, 1::2] = d[:, 1::2] == d[:, 0::2]
-            keep &= ~same
-        keep = keep.reshape(-1)
-        xyz = np.stack([(xy * ca + ho * sa).reshape(-1)[keep], (-xy * sa + ho * ca).reshape(-1)[keep],
-                        (dist * sw + vo * cw).reshape(-1)[keep]], 1).astype(np.float32)
-        return PacketPoints(t.reshape(-1)[keep], xyz, inten.reshape(-1)[keep].astype(np.float32),
-                            ids.reshape(-1)[keep].astype(np.uint16), np.mod(azimuth.reshape(-1)[keep], 2 * np.pi),
-                            None, P)
+            keep[:, 1::2] &= d[:, 1::2] != d[:, 0::2]
+        idx = np.flatnonzero(keep)
+        ch, pb = idx % n_ch, idx // n_ch  # channel in its block, (packet, block) flat
+        # times: the packet stamp (µs past the hour) + firing block · block time + the firing's offset
+        base = self._packet_times(view("<u4", 1200, (P,), (PACKET_BYTES,)), t_host)
+        t_pb = (base[:, None] + firing[None, :] * block_dt).reshape(-1)
+        t = t_pb[pb] + fire_dt[ch]
+        azimuth = az.reshape(-1)[pb] + gap.reshape(-1)[pb] * tab["frac"][ch]  # the precise firing azimuth
+        alpha = azimuth - tab["rot"][ch]
+        dist = d.reshape(-1)[idx].astype(np.float32) * np.float32(res)
+        if tab["corrected"]:
+            dist += tab["dist"][ch]
+        ca, sa = np.cos(alpha), np.sin(alpha)
+        xyz = np.empty((len(idx), 3), np.float32)
+        if tab["corrected"]:
+            xy = dist * tab["cos_vert"][ch] - tab["vert_offset"][ch] * tab["sin_vert"][ch]
+            ho = tab["horiz_offset"][ch]
+            xyz[:, 0] = xy * ca + ho * sa
+            xyz[:, 1] = -xy * sa + ho * ca
+            xyz[:, 2] = dist * tab["sin_vert"][ch] + tab["vert_offset"][ch] * tab["cos_vert"][ch]
+        else:
+            xy = dist * tab["cos_vert"][ch]
+            xyz[:, 0] = xy * ca
+            xyz[:, 1] = -xy * sa
+            xyz[:, 2] = dist * tab["sin_vert"][ch]
+        inten = view("u1", 6, (P, 12, n_ch), (PACKET_BYTES, 100, 3)).reshape(-1)[idx].astype(np.float32)
+        azimuth = np.where(azimuth >= np.float32(2 * np.pi), azimuth - np.float32(2 * np.pi), azimuth)
+        return PacketPoints(t, xyz, inten, lid[ch], azimuth.astype(np.float64), None, P)
 
     def decode_each(self, payloads, t_host=None, errors: list[str] | None = None) -> PacketPoints:
         """As :meth:`decode_batch`, but a bad packet is dropped (its reason appended to ``errors``) and the

@@ -1,0 +1,391 @@
+"""3D LiDAR packets (issue 26): Velodyne and Ouster decoders, pcap import, NMEA → geographic zero, bad input.
+
+Oracles: Velodyne points against an independent, deliberately simple per-spec decode written here (a loop over
+blocks and channels with the manuals' timing tables and spherical → Cartesian formula in Velodyne's own frame)
+and against velodyne-decoder; Ouster points against ouster-sdk's own ``XYZLut`` on the same packets. Both
+libraries run in a separate environment the test builds (``.venv-oracle/``: ouster-sdk 1.0.1 pins packages this
+project cannot share), in a subprocess; the tests that need it skip with the reason when it cannot be built.
+Every file of ``f_3d_lidar_recordings`` is decoded.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import re
+import struct
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import REPO, need_data
+
+REC = "f_3d_lidar_recordings"
+ORACLE_VENV = Path(os.environ.get("AEROTWIN_ORACLE_VENV", REPO / ".venv-oracle"))
+ORACLE_PACKAGES = ["ouster-sdk==1.0.1", "velodyne-decoder==3.1.0"]
+
+
+def rec(name: str) -> Path:
+    return need_data(REC, name)
+
+
+# ---------------------------------------------------------------- the oracle environment
+
+_oracle_state: dict = {}
+
+
+def oracle_python() -> Path:
+    """The oracle venv's python (built once, cached in .venv-oracle/); skip the test when it cannot be built."""
+    if "python" in _oracle_state:
+        return _oracle_state["python"]
+    if "skip" in _oracle_state:
+        pytest.skip(_oracle_state["skip"])
+    py = ORACLE_VENV / "bin" / "python"
+    probe = [str(py), "-c", "import ouster.sdk.core, velodyne_decoder"]
+    try:
+        if not (py.exists() and subprocess.run(probe, capture_output=True, timeout=120).returncode == 0):
+            subprocess.run([sys.executable, "-m", "venv", "--clear", str(ORACLE_VENV)], check=True, capture_output=True,
+                           timeout=120)
+            r = subprocess.run([str(py), "-m", "pip", "install", "-q", *ORACLE_PACKAGES], capture_output=True,
+                               text=True, timeout=600)
+            if r.returncode != 0:
+                raise RuntimeError(r.stderr.strip().splitlines()[-1] if r.stderr.strip() else "pip failed")
+            if subprocess.run(probe, capture_output=True, timeout=120).returncode != 0:
+                raise RuntimeError("the installed packages do not import")
+    except (OSError, subprocess.SubprocessError, RuntimeError) as e:
+        _oracle_state["skip"] = f"oracle venv {ORACLE_VENV} with {' '.join(ORACLE_PACKAGES)} cannot be built: {e}"
+        pytest.skip(_oracle_state["skip"])
+    _oracle_state["python"] = py
+    return py
+
+
+def run_oracle(script: str, out: Path, *args) -> dict:
+    py = oracle_python()
+    src = out.with_name(f"oracle_{out.stem}.py")  # not named as a package it imports
+    src.write_text(textwrap.dedent(script))
+    r = subprocess.run([str(py), str(src), str(out), *map(str, args)], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    return dict(np.load(out, allow_pickle=False))
+
+
+OUSTER_ORACLE = """
+    import sys, numpy as np
+    from ouster.sdk import core, pcap
+    out, pcap_path, meta = sys.argv[1:4]
+    res = {}
+    src = pcap.PcapFrameSetSource(pcap_path, meta=[meta])
+    lut = core.XYZLut(src.sensor_info[0])
+    k = 0
+    for fs in src:
+        sc = fs[0]
+        if sc is None:
+            continue
+        for ret, field in enumerate(("RANGE", "RANGE2")):
+            if not sc.has_field(field):
+                continue
+            r = sc.field(field)
+            xyz = lut(r)
+            beam, col = np.nonzero(r > 0)
+            res[f"f{k}_{ret}_frame"] = np.array([sc.frame_id])
+            res[f"f{k}_{ret}_beam"], res[f"f{k}_{ret}_col"] = beam, col
+            res[f"f{k}_{ret}_xyz"] = xyz[beam, col]
+            res[f"f{k}_{ret}_ts"] = sc.timestamp[col].astype(np.int64)
+        k += 1
+    imu = []
+    for _, p in pcap.PcapPacketSource(pcap_path, meta=[meta]):
+        if isinstance(p, core.ImuPacket):
+            imu.append(np.concatenate([np.asarray(p.accel()).reshape(-1), np.asarray(p.gyro()).reshape(-1)]))
+    res["imu"] = np.asarray(imu)
+    np.savez(out, **res)
+"""
+
+VELODYNE_ORACLE = """
+    import sys, numpy as np, velodyne_decoder as vd
+    out, model, calib, packets = sys.argv[1:5]
+    cfg = vd.Config(model=getattr(vd.Model, model))
+    if calib != "-":
+        cfg.calibration = vd.Calibration.read(calib)
+    data = np.load(packets)
+    dec = vd.StreamDecoder(cfg)
+    clouds = []
+    for t, p in zip(data["t"], data["payload"]):
+        r = dec.decode(float(t), p.tobytes())
+        if r is not None:
+            clouds.append(r[1])
+    r = dec.finish()
+    if r is not None:
+        clouds.append(r[1])
+    np.savez(out, xyz=np.concatenate(clouds)[:, :3], n=np.array([len(c) for c in clouds]))
+"""
+
+
+# ---------------------------------------------------------------- the packets of each recording
+
+def pcap_packets(name: str, port: int):
+    from aerotwin.field.pcap import read_datagrams
+
+    return [(g.t, g.payload) for g in read_datagrams(rec(name)) if g.dport == port]
+
+
+def vlp32_packets():
+    """The VLP-32C's raw packets from the rosbag2 (velodyne_msgs/VelodyneScan; the bag has no definitions)."""
+    pytest.importorskip("rosbags")
+    from rosbags.rosbag2 import Reader
+    from rosbags.typesys import Stores, get_types_from_msg, get_typestore
+
+    ts = get_typestore(Stores.ROS2_HUMBLE)
+    ts.register(get_types_from_msg("builtin_interfaces/Time stamp\nuint8[1206] data", "velodyne_msgs/msg/VelodynePacket"))
+    ts.register(get_types_from_msg("std_msgs/Header header\nvelodyne_msgs/VelodynePacket[] packets",
+                                   "velodyne_msgs/msg/VelodyneScan"))
+    out = []
+    with Reader(rec("vlp32_velodynescan_rosbag2")) as r:
+        for conn, _t, raw in r.messages():
+            for p in ts.deserialize_cdr(raw, conn.msgtype).packets:
+                out.append((p.stamp.sec + p.stamp.nanosec * 1e-9, bytes(p.data)))
+    return out
+
+
+# ---------------------------------------------------------------- the independent Velodyne decode
+
+# from the manuals: laser vertical angles (deg); VLP-32C from the calibration file the test reads itself
+VLP16_ELEVATION = [-15, 1, -13, 3, -11, 5, -9, 7, -7, 9, -5, 11, -3, 13, -1, 15]
+VLP16_VERTICAL_MM = [11.2, -0.7, 9.7, -2.2, 8.1, -3.7, 6.6, -5.1, 5.1, -6.6, 3.7, -8.1, 2.2, -9.7, 0.7, -11.2]
+
+
+def vlp32_calibration():
+    import yaml
+
+    doc = yaml.safe_load(rec("vlp32_nebula_calibration.yaml").read_text())
+    lasers = sorted(doc["lasers"], key=lambda r: r["laser_id"])
+    return ([math.degrees(r["vert_correction"]) for r in lasers], [-math.degrees(r["rot_correction"]) for r in lasers],
+            float(doc["distance_resolution"]))
+
+
+def spec_decode(packets, elevation, az_offset, unit_m, product, vertical_m=None):
+    """Loop over blocks and channels, as the manuals describe the packet. Returns per return
+    (packet index, laser, time offset µs from the packet stamp, azimuth deg, x, y, z in x-forward/y-left)."""
+    rows = []
+    for k, (_t, p) in enumerate(packets):
+        assert len(p) == 1206 and p[1205] == product
+        dual = p[1204] == 0x39
+        az = [struct.unpack_from("<H", p, 100 * b + 2)[0] / 100.0 for b in range(12)]
+        firing_steps = [(az[(f + 1) * (2 if dual else 1)] - az[f * (2 if dual else 1)]) % 360.0
+                        for f in range((12 if not dual else 6) - 1)]
+        firing_steps.append(firing_steps[-1])
+        med = float(np.median(firing_steps))
+        for b in range(12):
+            assert p[100 * b] == 0xFF and p[100 * b + 1] == 0xEE
+            fb = b // 2 if dual else b  # the firing this block belongs to
+            nxt = (fb + 1) * (2 if dual else 1)  # the next firing's block
+            prv = (fb - 1) * (2 if dual else 1)
+            gap = (az[nxt] - az[b]) % 360.0 if nxt < 12 else (az[b] - az[prv]) % 360.0
+            if gap > 4.0 * med + 1e-4 * 180 / math.pi:  # a stale block: not how far the head turned
+                gap = med
+            for c in range(32):
+                d = struct.unpack_from("<H", p, 100 * b + 4 + 3 * c)[0]
+                if d == 0:
+                    continue
+                if dual and b % 2 == 1 and d == struct.unpack_from("<H", p, 100 * (b - 1) + 4 + 3 * c)[0]:
+                    continue  # the same return as last and strongest
+                if product == 0x22:  # VLP-16: 2 sequences of 16 lasers per block, 55.296 µs each, 2.304 µs apart
+                    seq, laser = divmod(c, 16)
+                    t_off = 55.296 * (2 * fb + seq) + 2.304 * laser
+                    in_block = (55.296 * seq + 2.304 * laser) / 110.592
+                else:  # VLP-32C: one 55.296 µs sequence of 32 lasers firing in pairs 2.304 µs apart
+                    laser = c
+                    t_off = 55.296 * fb + 2.304 * (c // 2)
+                    in_block = 2.304 * (c // 2) / 55.296
+                azimuth = az[b] + gap * in_block
+                R = d * unit_m
+                w, a = math.radians(elevation[laser]), math.radians(azimuth + az_offset[laser])
+                vc = vertical_m[laser] if vertical_m else 0.0  # the laser origin's height above the sensor's
+                horiz = R * math.cos(w) - vc * math.sin(w)
+                X, Y, Z = horiz * math.sin(a), horiz * math.cos(a), R * math.sin(w) + vc * math.cos(w)
+                rows.append((k, laser, t_off, azimuth % 360.0, Y, -X, Z))  # Velodyne's Y is forward, X right
+    return np.asarray(rows)
+
+
+def stale_block(p: bytes) -> bool:
+    az = np.asarray([struct.unpack_from("<H", p, 100 * b + 2)[0] for b in range(12)], float)
+    step = np.mod(np.diff(az), 36000.0)
+    return bool(step.max() > 4 * np.median(step) + 1)
+
+
+def spec_rotation_counts(rows) -> list[int]:
+    """Returns per rotation: a rotation ends where the firing azimuth falls back past 0."""
+    counts, n, last = [], 0, None
+    for az in rows[:, 3]:
+        if last is not None and az < last - 180.0:
+            counts.append(n)
+            n = 0
+        n += 1
+        last = az
+    return counts + [n]
+
+
+VELODYNE_CASES = {
+    "vlp16_gps_almeria.pcap": dict(product=0x22, name="VLP-16"),
+    "vlp16_example.pcap": dict(product=0x22, name="VLP-16"),
+    "vlp32_velodynescan_rosbag2": dict(product=0x28, name="VLP-32C"),
+}
+
+
+def velodyne_case(name):
+    from aerotwin.field.velodyne import VelodyneDecoder
+
+    if name.endswith(".pcap"):
+        packets = pcap_packets(name, 2368)
+        return packets, VelodyneDecoder(), (VLP16_ELEVATION, [0.0] * 16, 0.002, [v * 1e-3 for v in VLP16_VERTICAL_MM])
+    cal = vlp32_calibration()
+    return vlp32_packets(), VelodyneDecoder(rec("vlp32_nebula_calibration.yaml")), cal + (None,)
+
+
+@pytest.mark.parametrize("name", sorted(VELODYNE_CASES))
+def test_velodyne_against_a_per_spec_decode(name):
+    from aerotwin.field.sweeps import SweepAssembler
+
+    case = VELODYNE_CASES[name]
+    packets, dec, (elev, az_off, unit, vertical) = velodyne_case(name)
+    assert len(packets) > 50
+    oracle = spec_decode(packets, elev, az_off, unit, case["product"], vertical)
+    # our decode, in batches of a size that does not divide the packet count (results must not depend on it)
+    parts = [dec.decode_batch([p for _, p in packets[i:i + 37]], [t for t, _ in packets[i:i + 37]])
+             for i in range(0, len(packets), 37)]
+    assert dec.product == case["name"]
+    from aerotwin.field.sweeps import PacketPoints
+
+    ours = PacketPoints.concat(parts)
+    # point for point, in firing order
+    assert len(ours) == len(oracle)
+    np.testing.assert_array_equal(ours.ring, oracle[:, 1].astype(int))
+    np.testing.assert_allclose(ours.xyz, oracle[:, 4:7], atol=1e-3)  # float32 math, mm
+    stamps = np.asarray([struct.unpack_from("<I", p, 1200)[0] for _, p in packets], float)
+    t_spec = stamps[oracle[:, 0].astype(int)] * 1e-6 + oracle[:, 2] * 1e-6
+    np.testing.assert_allclose(ours.t - ours.t[0], t_spec - t_spec[0], atol=1e-6)  # float64 epoch s: 0.24 µs ulp
+    # per rotation return counts
+    asm = SweepAssembler(dec.product)
+    sweeps = asm.add(ours) + asm.flush()
+    assert [len(s.t) for s in sweeps] == spec_rotation_counts(oracle)
+    # a known laser's elevation (the manual's table, not the code's): VLP-16 laser 0 at −15°, 15 at +15°;
+    # VLP-32C laser 0 at −25°, laser 29 at +15°
+    known = {0: -15.0, 15: 15.0} if case["product"] == 0x22 else {0: -25.0, 29: 15.0}
+    for laser, deg in known.items():
+        p = ours.xyz[ours.ring == laser].astype(float)
+        assert len(p) > 100
+        w, vc = math.radians(deg), (vertical[laser] if vertical else 0.0)  # seen from the laser's own origin
+        el = np.degrees(np.arctan2(p[:, 2] - vc * math.cos(w), np.hypot(p[:, 0], p[:, 1]) + vc * math.sin(w)))
+        assert np.abs(el - deg).max() < 0.01, (laser, el.min(), el.max())
+    # azimuth order: within a rotation each laser's returns turn clockwise (seen from above), never back: the
+    # forward steps between them (which may skip a cropped field of view) add up to less than one turn
+    for s in sweeps:
+        for laser in np.unique(s.ring):
+            q = s.xyz[s.ring == laser].astype(float)
+            if len(q) > 2:
+                step = np.mod(np.diff(np.arctan2(-q[:, 1], q[:, 0])), 2 * np.pi)
+                assert (step > 0).all() and step.sum() < 2 * np.pi, (laser, step.min(), step.sum())
+
+
+def test_vlp32c_defaults_agree_with_the_calibration_file():
+    """The VLP-32C's default angles (its manual's table, typed in the decoder) against nebula's calibration."""
+    from aerotwin.field.velodyne import PRODUCTS, load_calibration
+
+    elev, az_off, unit = vlp32_calibration()
+    p = PRODUCTS[0x28]
+    np.testing.assert_allclose(p.elevation_deg, elev, atol=0.01)
+    np.testing.assert_allclose(p.azimuth_offset_deg, az_off, atol=0.01)
+    assert unit == p.resolution
+    cal = load_calibration(rec("velodyne_default_calib_VLP-16.xml"))  # db.xml, degrees
+    np.testing.assert_allclose(np.degrees(cal.lasers(16, "VLP-16").vert), VLP16_ELEVATION, atol=1e-6)
+    assert cal.resolution == pytest.approx(0.002)
+
+
+@pytest.mark.parametrize("name", sorted(VELODYNE_CASES))
+def test_velodyne_against_velodyne_decoder(name, tmp_path):
+    """The same packets through velodyne-decoder (its own VLP-16 / VLP-32C calibration): the same returns."""
+    from scipy.spatial import cKDTree
+
+    packets, dec, _ = velodyne_case(name)
+    # packets with a stale block (a step far beyond the others': the VLP-32C bag's last packet of each message)
+    # are decoded differently by design (we take the median step, velodyne-decoder interpolates over the jump)
+    clean = [(t, p) for t, p in packets if not stale_block(p)]
+    assert len(clean) >= 0.98 * len(packets)
+    packets = clean
+    np.savez(tmp_path / "packets.npz", t=np.asarray([t for t, _ in packets]),
+             payload=np.frombuffer(b"".join(p for _, p in packets), np.uint8).reshape(len(packets), 1206))
+    model = "VLP16" if name.endswith(".pcap") else "VLP32C"
+    calib = "-" if model == "VLP16" else rec("vlp32_nebula_calibration.yaml")
+    ref = run_oracle(VELODYNE_ORACLE, tmp_path / "vd.npz", model, calib, tmp_path / "packets.npz")
+    ours = dec.decode_batch([p for _, p in packets], [t for t, _ in packets])
+    # velodyne-decoder drops returns closer than its min_range (and its scans cut at its own angle): compare
+    # the returns both keep, nearest neighbour, both ways
+    r_ref = np.linalg.norm(ref["xyz"], axis=1)
+    mine = ours.xyz[np.linalg.norm(ours.xyz, axis=1) >= max(r_ref.min(), 0.0) - 1e-3]
+    assert abs(len(mine) - len(ref["xyz"])) <= 0.001 * len(mine), (len(mine), len(ref["xyz"]))
+    d, _ = cKDTree(ref["xyz"]).query(mine)
+    assert np.quantile(d, 0.999) < 0.01 and np.median(d) < 0.002, (np.median(d), d.max())
+
+
+# ---------------------------------------------------------------- Ouster against ouster-sdk
+
+OUSTER_CASES = {
+    "OS-1-128_v2.3.0_1024x10_lb_n3.pcap": "OS-1-128_v2.3.0_1024x10.json",
+    "OS-0-32-U1_v2.2.0_1024x10.pcap": "OS-0-32-U1_v2.2.0_1024x10.json",
+}
+
+
+@pytest.mark.parametrize("name", sorted(OUSTER_CASES))
+def test_ouster_against_ouster_sdk_xyzlut(name, tmp_path):
+    from aerotwin.field.ouster import OusterDecoder
+    from aerotwin.field.sweeps import PacketPoints
+
+    meta = rec(OUSTER_CASES[name])
+    ref = run_oracle(OUSTER_ORACLE, tmp_path / "ouster.npz", rec(name), meta)
+    dec = OusterDecoder(meta)
+    W = dec.info.columns_per_frame
+    packets = pcap_packets(name, 7502)
+    ours = PacketPoints.concat([dec.decode_lidar_batch([p for _, p in packets[i:i + 10]],
+                                                       [t for t, _ in packets[i:i + 10]])
+                                for i in range(0, len(packets), 10)])
+    col = np.rint(ours.azimuth * W / (2 * np.pi)).astype(int) % W
+    frames = sorted({int(k.split("_")[0][1:]) for k in ref if k.startswith("f")})
+    assert frames
+    compared = 0
+    for k in frames:
+        fid = int(ref[f"f{k}_0_frame"][0])
+        sel = ours.frame_id == fid
+        rets = [r for r in (0, 1) if f"f{k}_{r}_xyz" in ref]
+        beam = np.concatenate([ref[f"f{k}_{r}_beam"] for r in rets])
+        rcol = np.concatenate([ref[f"f{k}_{r}_col"] for r in rets])
+        rxyz = np.concatenate([ref[f"f{k}_{r}_xyz"] for r in rets])
+        assert sel.sum() == len(rxyz), (fid, sel.sum(), len(rxyz))
+        a = np.lexsort((rxyz[:, 0], rcol, beam))
+        b = np.lexsort((ours.xyz[sel, 0], col[sel], ours.ring[sel]))
+        np.testing.assert_array_equal(ours.ring[sel][b], beam[a])
+        np.testing.assert_array_equal(col[sel][b], rcol[a])
+        np.testing.assert_allclose(ours.xyz[sel][b], rxyz[a], atol=5e-4)  # 0.5 mm: float32 against float64
+        # each point keeps its column's timestamp
+        ts = np.concatenate([ref[f"f{k}_{r}_ts"] for r in rets])[a] * 1e-9
+        np.testing.assert_allclose(ours.t[sel][b] - ours.t[sel][b].min(), ts - ts.min(), atol=1e-6)
+        compared += len(rxyz)
+    assert compared > 20000
+    imu = [dec.decode_imu(p) for _, p in pcap_packets(name, 7503)]
+    assert len(imu) == len(ref["imu"]) > 5
+    np.testing.assert_allclose([s.accel for s in imu], ref["imu"][:, :3], rtol=1e-6, atol=1e-6)  # m/s²
+    np.testing.assert_allclose([s.gyro for s in imu], ref["imu"][:, 3:], rtol=1e-6, atol=1e-7)  # rad/s
+
+
+def test_ouster_frames_are_rotations():
+    """One sweep per frame id; each complete one holds its frame's columns over one turn (0.1 s at 1024x10)."""
+    from aerotwin.field.pcap_import import read_pcap
+
+    name = "OS-1-128_v2.3.0_1024x10_lb_n3.pcap"
+    s = read_pcap(rec(name), rec(OUSTER_CASES[name]))
+    assert s.sensor == "OS-1-128" and len(s.sweeps) == 3 and len(s.imu) == 30
+    for sw in s.sweeps:
+        assert 0.099 <= sw.t.max() - sw.t.min() <= 0.1
+        assert set(np.unique(sw.ring)) == set(range(128))
