@@ -66,6 +66,21 @@ def load_state(learner, path: str | os.PathLike) -> dict:
     return sd.get("extra", {})
 
 
+def policy_meta(cfg, *, source: str, map_shape, n_actions: int, observation: str, area_bounds=None,
+                **extra) -> dict:
+    """What a checkpoint says of how it was trained, built once for bus and in-process training: the shapes, the
+    observation, the shield's settings and every DQN parameter (``params``), so a policy can be deployed and its
+    training repeated from the file alone. ``extra``: what only one path knows (its fleets, env, city seeds)."""
+    meta = {"map_shape": list(map_shape), "n_actions": int(n_actions), "source": source, "observation": observation,
+            "mask": bool(cfg.mask), "max_steps": cfg.max_steps, "altitude_lock": cfg.altitude_lock,
+            "descend_known_free": bool(cfg.descend_known_free), "deploy_epsilon": cfg.deploy_epsilon,
+            "params": {k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(cfg.dqn_params()).items()}}
+    if area_bounds is not None:
+        meta["area_bounds"] = [float(b) for b in np.asarray(area_bounds, dtype=float).ravel()]
+    meta.update(extra)
+    return meta
+
+
 def save_policy(dqn, path: str | os.PathLike, meta: dict | None = None) -> Path:
     """Weights + network spec + ``meta`` (plain numbers/strings: area bounds, training summary)."""
     obj = {"format": "aerotwin-dqn-policy-1", "net_spec": dqn.q.spec(),

@@ -58,157 +58,194 @@ class _Cmds:
 
 
 def run_deploy(cfg) -> int:
-    from .policy import load_or_random
-
-    policy = load_or_random(cfg.deploy, 5 if cfg.altitude_lock else 7, np.random.default_rng(cfg.seed))
-    bounds = cfg.area_bounds or policy.meta.get("area_bounds") or SIM_DEFAULT_BOUNDS
-    shape = policy.meta.get("map_shape")
-    observation = policy.meta.get("observation", "paper")
-    tracker = StreamTracker((cfg.fleet,), tuple(cfg.drone), cfg.stall_timeout_s, tuple(shape) if shape else None,
-                            observation=observation, bounds=tuple(bounds), n_actions=policy.n_actions,
-                            max_steps=int(policy.meta.get("max_steps", SCENARIO.max_steps)),
-                            shared_map=cfg.shared_map,
-                            safety=SafetyParams(descend_known_free=bool(policy.meta.get("descend_known_free"))))
-    lock = threading.Lock()  # the points worker and the step worker share the views
-    with Node("trainer", cfg) as node:
-        cmds = _Cmds(node, cfg.seed, policy.n_actions)
-        node.values.update(mode="deploy", policy=policy.name, checkpoint=str(cfg.deploy), observation=observation)
-
-        def on_step(msg: Step, key: str) -> None:
-            fleet, drone, _ = keys.parse_drone_key(key)
-            with lock:
-                inp = tracker.accept(fleet, drone, msg, time.monotonic(), bounds)  # SchemaError: unknown drone
-                if inp is None:  # a lock-step sim re-published: our cmd was lost or late
-                    cmds.resend(fleet, drone, tracker.last_cmd((fleet, drone)))
-                    return
-                action = None if msg.done else policy.act(inp.obs)
-                tracker.sent((fleet, drone), cmds.send(fleet, drone, action, msg.step), time.monotonic())
-            node.values["actions"] = node.values.get("actions", 0) + 1
-
-        def on_points(msg: MapPoints, key: str) -> None:
-            with lock:
-                tracker.add_points(cfg.fleet, msg.drone, msg.points, msg.episode, msg.sensor_origins)
-
-        if observation == "explorer":  # FIFO: the coverage view must see every accepted point
-            node.subscribe(keys.map_points(cfg.fleet), MapPoints, on_points, policy=FIFO)
-        # FIFO: every step gets its action, in order (a lock-step drone waits for it)
-        node.subscribe(keys.step(cfg.fleet, "*"), Step, on_step, policy=FIFO)
-        node.spin()
-    return 0
+    return DeployNode(cfg).run()
 
 
 def run_bus_training(cfg) -> int:
-    from .learner import Progress
-    from .run import TrainingRun
+    return BusTrainerNode(cfg).run()
 
-    n_actions = 5 if cfg.altitude_lock else 7
-    bounds = cfg.area_bounds or SIM_DEFAULT_BOUNDS
-    tracker = StreamTracker(tuple(cfg.fleets), tuple(cfg.drone), cfg.stall_timeout_s, observation=cfg.observation,
-                            bounds=tuple(bounds), n_actions=n_actions, max_steps=cfg.max_steps,
-                            safety=SafetyParams(descend_known_free=cfg.descend_known_free))
-    transitions: queue.Queue = queue.Queue(maxsize=cfg.queue_size)
-    holder: dict = {}
-    with Node("trainer", cfg) as node:
-        cmds = _Cmds(node, cfg.seed + 1, n_actions)
-        metrics = {f: node.publisher(keys.trainer_metrics(f)) for f in cfg.fleets}
 
-        def on_step(msg: Step, key: str) -> None:
-            fleet, drone, _ = keys.parse_drone_key(key)
-            tracker.check(fleet, drone, msg)  # SchemaError: unknown drone or wrong map shape
-            # never drop: a full queue blocks this worker, then the bus (congestion Block)
-            transitions.put((fleet, drone, msg))
+class DeployNode:
+    """A checkpoint flying drones: each step of a drone gets the policy's action (a reset after a done)."""
 
-        def on_points(msg: MapPoints, key: str) -> None:  # in the same queue: in order with the steps
-            fleet = key.split("/")[1]
-            transitions.put((fleet, msg.drone, msg))
+    def __init__(self, cfg):
+        from .policy import load_or_random
 
-        def publish_metrics() -> None:
-            run_ = holder.get("run")
-            if run_ is None:
+        self.cfg = cfg
+        self.policy = load_or_random(cfg.deploy, 5 if cfg.altitude_lock else 7, np.random.default_rng(cfg.seed))
+        meta = self.policy.meta
+        self.bounds = cfg.area_bounds or meta.get("area_bounds") or SIM_DEFAULT_BOUNDS
+        shape = meta.get("map_shape")
+        self.observation = meta.get("observation", "paper")
+        self.tracker = StreamTracker((cfg.fleet,), tuple(cfg.drone), cfg.stall_timeout_s,
+                                     tuple(shape) if shape else None, observation=self.observation,
+                                     bounds=tuple(self.bounds), n_actions=self.policy.n_actions,
+                                     max_steps=int(meta.get("max_steps", SCENARIO.max_steps)),
+                                     shared_map=cfg.shared_map,
+                                     safety=SafetyParams(descend_known_free=bool(meta.get("descend_known_free"))))
+        self.lock = threading.Lock()  # the points worker and the step worker share the views
+
+    def run(self) -> int:
+        cfg = self.cfg
+        with Node("trainer", cfg) as node:
+            self.node = node
+            self.cmds = _Cmds(node, cfg.seed, self.policy.n_actions)
+            node.values.update(mode="deploy", policy=self.policy.name, checkpoint=str(cfg.deploy),
+                               observation=self.observation)
+            if self.observation == "explorer":  # FIFO: the coverage view must see every accepted point
+                node.subscribe(keys.map_points(cfg.fleet), MapPoints, self.on_points, policy=FIFO)
+            # FIFO: every step gets its action, in order (a lock-step drone waits for it)
+            node.subscribe(keys.step(cfg.fleet, "*"), Step, self.on_step, policy=FIFO)
+            node.spin()
+        return 0
+
+    def on_step(self, msg: Step, key: str) -> None:
+        fleet, drone, _ = keys.parse_drone_key(key)
+        with self.lock:
+            inp = self.tracker.accept(fleet, drone, msg, time.monotonic(), self.bounds)  # SchemaError: unknown drone
+            if inp is None:  # a lock-step sim re-published: our cmd was lost or late
+                self.cmds.resend(fleet, drone, self.tracker.last_cmd((fleet, drone)))
                 return
-            L = run_.learner
-            m = TrainerMetrics(t=time.time(), seq=L.global_step, global_step=L.global_step,
-                               episodes=len(L.episodes), epsilon=L.epsilon, steps_per_s=run_.steps_per_s,
-                               episode_reward=L.episodes[-1].reward if L.episodes else None, loss=L.last_loss,
-                               values={"live_sims": tracker.live(), "stalls": tracker.stalls,
-                                       "duplicates": tracker.duplicates, "queue": transitions.qsize(),
-                                       "points_held": tracker.points_held, "points_late": tracker.points_late})
-            for pub in metrics.values():
-                pub.put(m)
-            node.values.update(global_step=L.global_step, steps_per_s=round(run_.steps_per_s, 2),
-                               stalls=tracker.stalls, live_sims=tracker.live())
+            action = None if msg.done else self.policy.act(inp.obs)
+            self.tracker.sent((fleet, drone), self.cmds.send(fleet, drone, action, msg.step), time.monotonic())
+        self.node.values["actions"] = self.node.values.get("actions", 0) + 1
 
-        for fleet in cfg.fleets:
-            node.subscribe(keys.step(fleet, "*"), Step, on_step, policy=FIFO, maxsize=cfg.queue_size)
-            if cfg.observation == "explorer":
-                node.subscribe(keys.map_points(fleet), MapPoints, on_points, policy=FIFO, maxsize=cfg.queue_size)
-        node.every(cfg.metrics_period_s, publish_metrics, name="metrics")
-        node.ready()  # wired: heartbeats start (this loop replaces node.spin())
-        log.info("training over the bus on fleets %s for %d steps", ",".join(cfg.fleets), cfg.total_steps)
-        bar = Progress(cfg.total_steps, cfg.progress)
-        held: list = []  # steps that came before their own map/points batch: (since, fleet, drone, msg)
-        while not node.stopping.is_set():
-            # gather the steps of every live sim (they were sent their cmds together): one forward pass for all,
-            # their next cmds out together, so the sims step in parallel as a vector env's envs do
-            batch = _drain(transitions, 0.2 if not held else 0.05,
-                           want=max(1, tracker.live() - len(held)), gather_s=GATHER_S)
-            now = time.monotonic()
-            inputs, last_step, batch_shape = [], {}, {}
-            # points first: a batch's map/points belong to its steps or earlier ones (lock-step), never later
-            for fleet, drone, msg in batch:
-                if isinstance(msg, MapPoints):
-                    tracker.add_points(fleet, drone, msg.points, msg.episode, msg.sensor_origins)
-            steps = held + [(now, f, d, m) for f, d, m in batch if not isinstance(m, MapPoints)]
-            held = []
-            for since, fleet, drone, msg in steps:
-                if tracker.points_missing(fleet, drone, msg):
-                    if now - since < POINTS_WAIT_S:
-                        tracker.points_held += since == now
-                        held.append((since, fleet, drone, msg))
-                        continue
-                    tracker.points_late += 1
-                    log.warning("step %d of %s/%s: its map/points batch did not come within %.1f s; observed "
-                                "without it", msg.step, fleet, drone, POINTS_WAIT_S)
-                inp = tracker.accept(fleet, drone, msg, now, bounds)
-                if inp is None:
-                    cmds.resend(fleet, drone, tracker.last_cmd((fleet, drone)))
+    def on_points(self, msg: MapPoints, key: str) -> None:
+        with self.lock:
+            self.tracker.add_points(self.cfg.fleet, msg.drone, msg.points, msg.episode, msg.sensor_origins)
+
+
+class BusTrainerNode:
+    """DQN learning from lock-step sims over the bus. The subscriptions only queue; one loop (``run``) gathers the
+    live sims' steps, acts for all of them in one forward pass, sends their cmds, then learns."""
+
+    def __init__(self, cfg):
+        self.cfg = cfg
+        self.n_actions = 5 if cfg.altitude_lock else 7
+        self.bounds = cfg.area_bounds or SIM_DEFAULT_BOUNDS
+        self.tracker = StreamTracker(tuple(cfg.fleets), tuple(cfg.drone), cfg.stall_timeout_s,
+                                     observation=cfg.observation, bounds=tuple(self.bounds),
+                                     n_actions=self.n_actions, max_steps=cfg.max_steps,
+                                     safety=SafetyParams(descend_known_free=cfg.descend_known_free))
+        # never drop: a full queue blocks the subscription's worker, then the bus (congestion Block)
+        self.transitions: queue.Queue = queue.Queue(maxsize=cfg.queue_size)
+        self.training = None  # the TrainingRun, made when the first step shows the network's shapes
+        self.held: list = []  # steps that came before their own map/points batch: (since, fleet, drone, msg)
+
+    def run(self) -> int:
+        from .learner import Progress
+
+        cfg = self.cfg
+        with Node("trainer", cfg) as node:
+            self.node = node
+            self.cmds = _Cmds(node, cfg.seed + 1, self.n_actions)
+            self.metrics = {f: node.publisher(keys.trainer_metrics(f)) for f in cfg.fleets}
+            for fleet in cfg.fleets:
+                node.subscribe(keys.step(fleet, "*"), Step, self.on_step, policy=FIFO, maxsize=cfg.queue_size)
+                if cfg.observation == "explorer":
+                    node.subscribe(keys.map_points(fleet), MapPoints, self.on_points, policy=FIFO,
+                                   maxsize=cfg.queue_size)
+            node.every(cfg.metrics_period_s, self.publish_metrics, name="metrics")
+            node.ready()  # wired: heartbeats start (this loop replaces node.spin())
+            log.info("training over the bus on fleets %s for %d steps", ",".join(cfg.fleets), cfg.total_steps)
+            bar = Progress(cfg.total_steps, cfg.progress)
+            while not node.stopping.is_set() and not self.round(bar):
+                pass
+            bar.close()
+            if self.training is not None:
+                self.training.finish()
+                log.info("bus training done: %s", self.training.summary())
+        return 0
+
+    def on_step(self, msg: Step, key: str) -> None:
+        fleet, drone, _ = keys.parse_drone_key(key)
+        self.tracker.check(fleet, drone, msg)  # SchemaError: unknown drone or wrong map shape
+        self.transitions.put((fleet, drone, msg))
+
+    def on_points(self, msg: MapPoints, key: str) -> None:  # in the same queue: in order with the steps
+        self.transitions.put((key.split("/")[1], msg.drone, msg))
+
+    def round(self, bar) -> bool:
+        """One round: the steps of every live sim (sent their cmds together) observed in one forward pass, their
+        next cmds out together (the sims step in parallel as a vector env's envs do), then the gradient steps
+        that fell due. True when training is done."""
+        batch = _drain(self.transitions, 0.2 if not self.held else 0.05,
+                       want=max(1, self.tracker.live() - len(self.held)), gather_s=GATHER_S)
+        now = time.monotonic()
+        # points first: a batch's map/points belong to its steps or earlier ones (lock-step), never later
+        for fleet, drone, msg in batch:
+            if isinstance(msg, MapPoints):
+                self.tracker.add_points(fleet, drone, msg.points, msg.episode, msg.sensor_origins)
+        steps = self.held + [(now, f, d, m) for f, d, m in batch if not isinstance(m, MapPoints)]
+        self.held = []
+        inputs, last_step, shapes = self._inputs(steps, now)
+        if inputs and self.training is None:  # the network's shapes come from the first step
+            self._start(inputs[0], shapes[inputs[0].stream])
+        done = False
+        if self.training is not None and inputs:
+            # the cmds go out before the gradient steps that fell due: the sims step while the learner learns
+            # (the same order as in-process: act, then learn; Learner.observe's docstring)
+            learner = self.training.learner
+            for stream, action in learner.observe(inputs, defer=True).items():
+                self.tracker.sent(stream, self.cmds.send(*stream, action, last_step[stream]), time.monotonic())
+            learner.learn()
+            self.training.tick()
+            bar.update(learner)
+            done = learner.global_step >= self.cfg.total_steps
+        for stream in self.tracker.stalled(now):
+            log.warning("sim %s/%s stopped answering (no step for %.0f s); training goes on with %d others",
+                        *stream, self.cfg.stall_timeout_s, self.tracker.live())
+            if self.training is not None:
+                self.training.learner.drop_stream(stream)
+        return done
+
+    def _inputs(self, steps: list, now: float) -> tuple[list, dict, dict]:
+        """The steps ready to observe (a step whose map/points batch has not come waits up to POINTS_WAIT_S), with
+        each stream's last step index and map shape."""
+        tracker, inputs, last_step, shapes = self.tracker, [], {}, {}
+        for since, fleet, drone, msg in steps:
+            if tracker.points_missing(fleet, drone, msg):
+                if now - since < POINTS_WAIT_S:
+                    tracker.points_held += since == now
+                    self.held.append((since, fleet, drone, msg))
                     continue
-                inputs.append(inp)
-                last_step[inp.stream] = msg.step
-                batch_shape[inp.stream] = msg.density.shape
-            if inputs and "run" not in holder:  # the network's shape comes from the first step
-                shape = tuple(batch_shape[inputs[0].stream])
-                tracker.map_shape = shape
-                o = inputs[0].obs
-                td = tuple(o["topdown"].shape) if "topdown" in o else None
-                holder["run"] = TrainingRun(cfg, shape, len(o["state"]), n_actions,
-                                            {"area_bounds": list(bounds), "map_shape": list(shape),
-                                             "n_actions": n_actions, "source": "bus", "fleets": list(cfg.fleets),
-                                             "observation": cfg.observation, "mask": bool(cfg.mask),
-                                             "max_steps": cfg.max_steps, "altitude_lock": cfg.altitude_lock,
-                                             "descend_known_free": bool(cfg.descend_known_free),
-                                             "deploy_epsilon": cfg.deploy_epsilon}, td, cfg.mask)
-            run_ = holder.get("run")
-            if run_ is not None and inputs:
-                # the cmds go out before the gradient steps that fell due: the sims step while the learner
-                # learns (the same order as in-process: act, then learn; Learner.observe's docstring)
-                for stream, action in run_.learner.observe(inputs, defer=True).items():
-                    tracker.sent(stream, cmds.send(*stream, action, last_step[stream]), time.monotonic())
-                run_.learner.learn()
-                run_.tick()
-                bar.update(run_.learner)
-                if run_.learner.global_step >= cfg.total_steps:
-                    break
-            for stream in tracker.stalled(now):
-                log.warning("sim %s/%s stopped answering (no step for %.0f s); training goes on with %d others",
-                            *stream, cfg.stall_timeout_s, tracker.live())
-                if run_ is not None:
-                    run_.learner.drop_stream(stream)
-        bar.close()
-        if "run" in holder:
-            holder["run"].finish()
-            log.info("bus training done: %s", holder["run"].summary())
-    return 0
+                tracker.points_late += 1
+                log.warning("step %d of %s/%s: its map/points batch did not come within %.1f s; observed "
+                            "without it", msg.step, fleet, drone, POINTS_WAIT_S)
+            inp = tracker.accept(fleet, drone, msg, now, self.bounds)
+            if inp is None:
+                self.cmds.resend(fleet, drone, tracker.last_cmd((fleet, drone)))
+                continue
+            inputs.append(inp)
+            last_step[inp.stream] = msg.step
+            shapes[inp.stream] = tuple(msg.density.shape)
+        return inputs, last_step, shapes
+
+    def _start(self, first, shape: tuple) -> None:
+        from .checkpoint import policy_meta
+        from .run import TrainingRun
+
+        cfg, o = self.cfg, first.obs
+        self.tracker.map_shape = shape
+        td = tuple(o["topdown"].shape) if "topdown" in o else None
+        meta = policy_meta(cfg, source="bus", map_shape=shape, n_actions=self.n_actions,
+                           observation=cfg.observation, area_bounds=self.bounds, fleets=list(cfg.fleets))
+        self.training = TrainingRun(cfg, shape, len(o["state"]), self.n_actions, meta, td, cfg.mask)
+
+    def publish_metrics(self) -> None:
+        if self.training is None:
+            return
+        L, tracker = self.training.learner, self.tracker
+        m = TrainerMetrics(t=time.time(), seq=L.global_step, global_step=L.global_step,
+                           episodes=len(L.episodes), epsilon=L.epsilon, steps_per_s=self.training.steps_per_s,
+                           episode_reward=L.episodes[-1].reward if L.episodes else None, loss=L.last_loss,
+                           values={"live_sims": tracker.live(), "stalls": tracker.stalls,
+                                   "duplicates": tracker.duplicates, "queue": self.transitions.qsize(),
+                                   "points_held": tracker.points_held, "points_late": tracker.points_late})
+        for pub in self.metrics.values():
+            pub.put(m)
+        self.node.values.update(global_step=L.global_step, steps_per_s=round(self.training.steps_per_s, 2),
+                                stalls=tracker.stalls, live_sims=tracker.live())
 
 
 POINTS_WAIT_S = 1.0

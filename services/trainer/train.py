@@ -8,6 +8,7 @@ import threading
 
 import numpy as np
 
+from .checkpoint import policy_meta
 from .config import parse_seed_range
 from .envs import obs_layout, vector_env
 from .learner import run_vector_env
@@ -44,17 +45,11 @@ def train_inprocess(cfg) -> int:
     layout = obs_layout(space, envs.envs[0])
     shape = layout["map_shape"]
     n_actions = int(envs.single_action_space.n)
-    meta = {"map_shape": list(shape), "n_actions": n_actions, "env": cfg.env, "lidar": cfg.lidar,
-            "city_seeds": cfg.city_seeds, "max_steps": cfg.max_steps, "source": "in-process",
-            "observation": "explorer" if "topdown" in space.spaces else "paper",
-            "mask": bool(cfg.mask), "descend_known_free": bool(cfg.descend_known_free)}
     city = getattr(getattr(envs.envs[0].unwrapped, "sim", None), "city", None)
-    bounds = getattr(city, "bounds", None)
-    meta.update(altitude_lock=cfg.altitude_lock, guide=cfg.guide, guide_fraction=cfg.guide_fraction,
-                deploy_epsilon=cfg.deploy_epsilon,
-                params={k: (list(v) if isinstance(v, tuple) else v) for k, v in vars(cfg.dqn_params()).items()})
-    if bounds is not None:
-        meta["area_bounds"] = [float(b) for b in np.asarray(bounds).ravel()]
+    meta = policy_meta(cfg, source="in-process", map_shape=shape, n_actions=n_actions,
+                       observation="explorer" if "topdown" in space.spaces else "paper",
+                       area_bounds=getattr(city, "bounds", None), env=cfg.env, lidar=cfg.lidar,
+                       city_seeds=cfg.city_seeds, guide=cfg.guide, guide_fraction=cfg.guide_fraction)
     run = TrainingRun(cfg, shape, layout["state_dim"], n_actions, meta, layout["topdown_shape"], cfg.mask)
     run.learner.guide_fraction = cfg.guide_fraction if cfg.guide else 0.0
     log.info("in-process training: %d × %s, city seeds %s, %d steps", cfg.envs, cfg.env, cfg.city_seeds,
