@@ -19,6 +19,31 @@ def _type(spec: Spec) -> str:
     return _WIRE[spec.wire]
 
 
+TF_FRAMES = (
+    ("map", "", "the fleet's world frame: local ENU (x east, y north, z up), metres, around the fleet's geographic "
+                "zero; map points, mesh tiles and trajectories are in it"),
+    ("drone/{drone}", "map", "the drone's body (x forward, y left, z up): translation = telemetry `position`, "
+                             "rotation = `attitude` (R = Rz(yaw)·Ry(pitch)·Rx(roll)) of the newest sample"),
+    ("drone/{drone}/lidar", "drone/{drone}", "the LiDAR's sensor frame (x forward, y left, z up): translation = "
+                                             "scan `mount_offset`, rotation = `mount_rpy`; a scan's points are in it"),
+)
+"""One TF tree for every tool outside the bus (the Foxglove bridge, Foxglove recordings, rosbag2 exports):
+(frame, parent, what it is); ``{drone}`` is the drone's key chunk. A scan point s lands in ``map`` at
+x + R·(mount_offset + R_mount·s), as on the bus."""
+
+
+def frames_section() -> str:
+    """The TF tree of :data:`TF_FRAMES` as a README section."""
+    out = ["## Frames outside the bus: one TF tree\n",
+           "The Foxglove bridge (`aerotwin foxglove`), Foxglove recordings (`aerotwin record --foxglove`, "
+           "`aerotwin convert --foxglove`) and ROS 2 bags (`--format rosbag2`) share one tree, rooted at `map` "
+           "(ROS REP 105's name for a fixed world frame; ENU as REP 103 asks). Rotations are unit quaternions "
+           "(x, y, z, w) of the same Z·Y·X rotation.\n",
+           "| frame | parent | what it is |", "|---|---|---|"]
+    out += [f"| `{name}` | {f'`{parent}`' if parent else '(root)'} | {what} |" for name, parent, what in TF_FRAMES]
+    return "\n".join(out) + "\n"
+
+
 def tables() -> str:
     out = []
     for kind, cls in MESSAGE_TYPES.items():
@@ -36,6 +61,7 @@ def tables() -> str:
                                 or f.default_factory is not dataclasses.MISSING) else "yes"
             out.append(f"| `{f.name}` | {_type(spec)} | {spec.unit} | {spec.frame} | {required} | {spec.doc} |")
         out.append("")
+    out.append(frames_section())
     return "\n".join(out)
 
 

@@ -15,7 +15,7 @@ import pytest
 REPO = Path(__file__).resolve().parent.parent
 PKG = REPO / "services"
 SERVICES = ("sim", "processor", "trainer", "recon", "viewer", "field")
-SHARED = ("aerotwin.bus_schema", "aerotwin.common", "aerotwin.core")
+SHARED = ("aerotwin.bus_schema", "aerotwin.common", "aerotwin.core", "aerotwin.formats")  # formats: file/wire formats
 
 
 def _imports(path: Path, package: str) -> list[tuple[int, str]]:
@@ -56,9 +56,10 @@ def test_no_service_imports_another_service():
 
 def test_the_core_and_the_contract_import_no_service_and_no_bus():
     bad = []
-    for folder, allowed in ((PKG / "core", ("aerotwin.core",)), (REPO / "bus_schema", ("aerotwin.bus_schema",))):
+    for folder, allowed in ((PKG / "core", ("aerotwin.core",)), (REPO / "bus_schema", ("aerotwin.bus_schema",)),
+                            (PKG / "formats", ("aerotwin.formats", "aerotwin.bus_schema", "aerotwin.core"))):
         for f in sorted(folder.rglob("*.py")):
-            pkg = "aerotwin.core" if folder.name == "core" else "aerotwin.bus_schema"
+            pkg = {"core": "aerotwin.core", "formats": "aerotwin.formats"}.get(folder.name, "aerotwin.bus_schema")
             for line, name in _imports(f, pkg):
                 if name.split(".")[0] == "zenoh" or (name.startswith("aerotwin") and not name.startswith(allowed)):
                     bad.append(f"{f.relative_to(REPO)}:{line} imports {name}")

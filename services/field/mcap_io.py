@@ -40,6 +40,7 @@ class McapRecorder:
             self._w.add_metadata("aerotwin", {str(k): str(v) for k, v in metadata.items()})
         self._channels: dict[str, int] = {}
         self._seq: dict[str, int] = {}
+        self._schemas: dict[str, int] = {}
         self._lock = threading.Lock()
         self.count = 0
 
@@ -52,6 +53,21 @@ class McapRecorder:
             self._w.add_message(ch, int(log_time_ns), bytes(payload),
                                 int(publish_time_ns if publish_time_ns is not None else log_time_ns), self._seq[key])
             self._seq[key] += 1
+            self.count += 1
+
+    def add_typed(self, topic: str, schema: tuple[str, str, str, bytes], payload: bytes, log_time_ns: int) -> None:
+        """A message of another encoding on its own channel: ``schema`` is (name, schema encoding, message
+        encoding, schema data), e.g. a Foxglove well-known schema (aerotwin.field.foxglove_mcap)."""
+        with self._lock:
+            ch = self._channels.get(topic)
+            if ch is None:
+                sid = self._schemas.get(schema[0])
+                if sid is None:
+                    sid = self._schemas[schema[0]] = self._w.register_schema(schema[0], schema[1], schema[3])
+                ch = self._channels[topic] = self._w.register_channel(topic, schema[2], sid)
+                self._seq[topic] = 0
+            self._w.add_message(ch, int(log_time_ns), bytes(payload), int(log_time_ns), self._seq[topic])
+            self._seq[topic] += 1
             self.count += 1
 
     def close(self) -> None:
@@ -138,6 +154,9 @@ class RecordConfig(ServiceConfig):
     keys: list[str] = option([keys.ALL_TELEMETRY, keys.ALL_SCANS],
                              "key expressions to record; default the sensor stream (what replay feeds a processor)")
     duration: float = option(0.0, "stop after this many seconds (0: until SIGINT/SIGTERM)")
+    foxglove: bool = option(False, "also write the topics in Foxglove's well-known schemas (map tiles, meshes, TF, "
+                                   "trajectories, scans, logs: aerotwin.field.foxglove_mcap); replay reads only "
+                                   "the msgpack channels")
 
 
 @dataclass
@@ -164,12 +183,19 @@ def record_main(argv: list[str] | None = None) -> int:
     cfg = RecordConfig.from_args(argv)
     setup_logging(cfg.log_level)
     rec = McapRecorder(cfg.out)
+    tap = rec
+    if cfg.foxglove:
+        from .foxglove_mcap import FoxgloveTap
+
+        tap = FoxgloveTap(rec)
     with Node("record", cfg) as node:
         for k in cfg.keys:
             # never drop: a recording with holes replays as a different flight
-            node.subscribe(k, None, lambda payload, key: rec.add(key, payload, time.time_ns()), policy=FIFO, maxsize=4096)
+            node.subscribe(k, None, lambda payload, key: tap.add(key, payload, time.time_ns()), policy=FIFO, maxsize=4096)
         node.every(1.0, lambda: node.values.update(recorded=rec.count), name="figures")
         node.on_close(rec.close)
+        if tap is not rec:
+            node.on_close(tap.close)  # closers run last first: the Foxglove tiles are written before the file ends
         log.info("recording %s to %s", ", ".join(cfg.keys), cfg.out)
         node.spin(cfg.duration if cfg.duration > 0 else None)
     log.info("%d messages written to %s", rec.count, cfg.out)

@@ -2,6 +2,7 @@
 
     aerotwin clean IN OUT [--mean-k K --std-ratio S | --threshold OMEGA --neighbours W]
     aerotwin export --fleet F OUT.ply|OUT.las|OUT.laz [--store DIR | --connect ENDPOINT]
+    aerotwin export --fleet F OUT_BAG --format rosbag2     (a ROS 2 bag: PointCloud2 on /F/map, in frame map)
 
 ``clean`` reads PCD, PLY, LAS and LAZ, removes outliers (docs/design.md §4.7) and writes the kept points
 (with their other attributes) in the format of OUT's extension. ``export`` writes a fleet's map from
@@ -170,12 +171,14 @@ def export_main(argv: list[str] | None = None) -> int:
                           positional=True)
         store: str = option("var/store", "the processor's store directory; '' = ask the running processor")
         format: str = option("auto", "auto: by OUT's extension; 3dtiles: OUT_DIR gets tileset.json with recon's "
-                                     "mesh tiles (asked on map/mesh/*) and the points no mesh covers",
-                             choices=("auto", "3dtiles"))
+                                     "mesh tiles (asked on map/mesh/*) and the points no mesh covers; rosbag2: "
+                                     "OUT_DIR is a ROS 2 bag (MCAP, CDR) of the map as sensor_msgs/PointCloud2 (a "
+                                     "recording's poses and paths too: aerotwin convert IN.mcap OUT --rosbag2)",
+                             choices=("auto", "3dtiles", "rosbag2"))
         mesh_timeout_s: float = option(10.0, "3dtiles: how long recon's map/mesh/* answer may take")
 
     cfg = ExportConfig.from_args(argv, prog="aerotwin export")
-    if cfg.format != "3dtiles" and _ext(cfg.out) not in (".ply", ".las", ".laz"):
+    if cfg.format == "auto" and _ext(cfg.out) not in (".ply", ".las", ".laz"):
         print(f"aerotwin export: {cfg.out}: use .ply, .las or .laz (or --format 3dtiles OUT_DIR)", file=sys.stderr)
         return 2
     if cfg.store:
@@ -200,6 +203,17 @@ def export_main(argv: list[str] | None = None) -> int:
         geo = chunks[0].geo_zero if chunks else None
     if cfg.format == "3dtiles":
         return export_tiles(cfg, pts, geo)
+    if cfg.format == "rosbag2":  # the map as one PointCloud2 in frame map (aerotwin.formats.rosbag2)
+        import time
+
+        from aerotwin.formats.rosbag2 import write_map
+
+        if Path(cfg.out).exists():
+            print(f"aerotwin export: {cfg.out}: exists (a rosbag2 is a new directory)", file=sys.stderr)
+            return 2
+        write_map(cfg.out, cfg.fleet, time.time(), pts)  # stamped with the export's time: the map as of now
+        print(f"fleet {cfg.fleet}: exported {len(pts)} points to the rosbag2 {cfg.out} (/{cfg.fleet}/map)")
+        return 0
     if _ext(cfg.out) == ".ply":
         write_ply(cfg.out, pts, org)
     else:

@@ -1,0 +1,263 @@
+"""``aerotwin foxglove``: the live twin for Foxglove, through Foxglove's own WebSocket server (``foxglove-sdk``).
+
+The bridge is a bus node like the viewer: it subscribes to one fleet's map points, mesh tiles, telemetry,
+scans, trajectories, trainer metrics and every heartbeat, turns them into Foxglove's well-known schemas
+(``aerotwin.formats.foxglove``: the topic table is there) and logs them on the SDK's channels, which the
+server sends to every client subscribed to them. Open ``ws://HOST:8765`` in Foxglove (Open connection →
+Foxglove WebSocket); the 3D panel shows the map tiles, the meshes and the drones' frames as they come.
+
+What a client that joins late sees: on start the bridge asks the processor for the whole map (``map/cloud``)
+and recon for every tile's newest mesh (``map/mesh/*``), so it holds the current map; a client that
+subscribes to a tile's topic gets that tile's whole cloud at the next flush.
+
+Bounded, the slow client pays (docs/design.md §3.3): the SDK keeps ``--backlog`` messages per client and drops
+the oldest when a client falls behind; the bus side never waits on a client. A map tile's message is the whole
+tile, so a dropped one is superseded by that tile's next, and one tile per flush is sent again in turn
+(round robin) so that a tile that stopped changing still reaches a client that lost its last message.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from aerotwin.bus_schema import (Health, MapPoints, MeshTile, Scan, SchemaError, Telemetry, TrainerMetrics, Trajectory,
+                                 keys)
+from aerotwin.bus_schema.keys import DEFAULT_FLEET
+from aerotwin.common.config import ServiceConfig, option
+from aerotwin.common.runtime import FIFO, LATEST
+from aerotwin.core.tiles3d import TilesetParams
+from aerotwin.formats import foxglove as fx
+
+from .colors import drone_colors, height_colors
+from .config import ViewerConfig
+
+log = logging.getLogger(__name__)
+
+_VIEWER = ViewerConfig()
+LATCHED = (fx.SCENE_UPDATE, fx.POSES_IN_FRAME, fx.METRICS)
+"""State, not events: the newest message of each bus key on these topics is sent again to a client that subscribes
+(each mesh tile's SceneUpdate, each trajectory, the metrics); poses, scans and logs are live only."""
+OVERLAP_S = 10.0
+"""Live map points are checked against those held until this long after the map/cloud answer was filed (the
+processor's map holds a scan's points a moment before their map-points message goes out): the viewer's rule."""
+
+
+@dataclass
+class FoxgloveConfig(ServiceConfig):
+    """aerotwin foxglove: a Foxglove WebSocket server with the twin in Foxglove's well-known schemas."""
+
+    SERVICE = "foxglove"
+
+    fleet: str = option(DEFAULT_FLEET, "the fleet to serve: one world, one `map` frame (the launcher's mapping fleet)")
+    port: int = option(8765, "WebSocket port: 8765 is Foxglove's default for a Foxglove WebSocket connection")
+    host: str = option("0.0.0.0", "interface to listen on: all, so a laptop on the drone's network can connect")
+    backlog: int = option(256, "messages queued per client before its oldest are dropped: ~10 s of a two-drone "
+                               "stack's poses and scans; a slow client loses old updates, the bus never waits")
+    flush_hz: float = option(4.0, "how often changed map tiles go out (each as its whole cloud): a 20 m tile grows "
+                                  "by a scan's worth between flushes instead of one message per scan")
+    tile_size: float = option(TilesetParams.point_tile_size, "edge of the square map tiles, m: recon's grid, so a "
+                                                            "tile's points and its mesh are the same square")
+    color_by: str = option(_VIEWER.color_by, "the points' rgba: the viewer's height ramp or drone palette",
+                           choices=("height", "drone"))
+    height_range: list[float] = option(list(_VIEWER.height_range), "heights (m) at the ends of the colour ramp "
+                                                                    "(the viewer's)")
+    scans: bool = option(True, "serve each drone's newest scan in its LiDAR frame (off: less CPU on a small host)")
+    query_cloud: bool = option(True, "on start, fetch the whole map (map/cloud) and the newest mesh tiles, so a "
+                                     "bridge started late serves what was mapped before it")
+
+
+class _Listener:
+    """The SDK's server callbacks (its own threads): a client that subscribes to a map tile gets it again."""
+
+    def __init__(self, bridge: "FoxgloveBridge"):
+        self.bridge = bridge
+
+    def on_subscribe(self, client, channel) -> None:
+        self.bridge.resend(channel.topic)
+
+    def on_unsubscribe(self, client, channel) -> None:
+        return None
+
+
+class FoxgloveBridge:
+    """The bus wiring of the bridge: subscriptions → :class:`~aerotwin.formats.foxglove.FoxgloveTwin` (under one
+    lock) → the SDK's channels."""
+
+    def __init__(self, node, cfg: FoxgloveConfig):
+        import foxglove
+
+        self.node, self.cfg, self._fg = node, cfg, foxglove
+        lo, hi = (float(v) for v in cfg.height_range)
+        colorize = ((lambda p, d: height_colors(p[:, 2], lo, hi)) if cfg.color_by == "height"
+                    else (lambda p, d: drone_colors(d)))
+        self.twin = fx.FoxgloveTwin(tile_size=cfg.tile_size, colorize=colorize,
+                                    trajectory_step=_VIEWER.trajectory_step, trajectory_len=_VIEWER.trajectory_len)
+        self.lock = threading.Lock()
+        self.channels: dict[str, object] = {}
+        self._tile_topics: dict[str, tuple[str, str]] = {}
+        self.latched: dict[str, dict[str, fx.Out]] = {}  # topic -> bus key -> the newest state message from it
+        self._resend: set[str] = set()  # topics a client subscribed to since the last flush
+        self._rr = 0
+        self.overlap_until = 0.0  # live points are deduplicated against the map/cloud answer until then
+        self.sent = 0
+        self.context = foxglove.Context()
+        self.server = foxglove.start_server(name=f"aerotwin {cfg.fleet}", host=cfg.host, port=cfg.port,
+                                            server_listener=_Listener(self), message_backlog_size=cfg.backlog,
+                                            context=self.context)
+        log.info("Foxglove WebSocket server on ws://%s:%d (fleet %s)",
+                 "localhost" if cfg.host in ("0.0.0.0", "::") else cfg.host, self.server.port, cfg.fleet)
+        self.wire()
+
+    # -- bus
+    def wire(self) -> None:
+        f, node = self.cfg.fleet, self.node
+        # FIFO, never dropped: map points are increments; one lost is missing from its tile until a replace.
+        node.subscribe(keys.map_points(f), MapPoints, self.on_points, policy=FIFO, maxsize=64)
+        # LATEST per tile: a tile's new mesh replaces its previous version.
+        node.subscribe(keys.map_mesh(f), MeshTile, self.on_message, policy=LATEST)
+        # LATEST per drone: the panel draws the current pose; the trajectory samples what arrives.
+        node.subscribe(keys.telemetry(f), Telemetry, self.on_message, policy=LATEST)
+        if self.cfg.scans:
+            # LATEST per drone: only the newest scan is drawn; an older one waiting is superseded.
+            node.subscribe(keys.scan(f), Scan, self.on_message, policy=LATEST)
+        # LATEST per drone: each correction replaces the last.
+        node.subscribe(keys.trajectory(f), Trajectory, self.on_message, policy=LATEST)
+        # LATEST: a plot needs the current figures; the trainer sends ~1 Hz.
+        node.subscribe(keys.trainer_metrics(f), TrainerMetrics, self.on_message, policy=LATEST)
+        # LATEST per service instance: the log says when one appears, rejects or fails.
+        node.subscribe(keys.ALL_HEALTH, Health, self.on_message, policy=LATEST)
+        node.every(1.0 / self.cfg.flush_hz, self.flush, name="tiles")
+        node.every(1.0, self.figures, name="figures")
+        if self.cfg.query_cloud:
+            threading.Thread(target=self.fetch_state, name="cloud", daemon=True).start()
+            node.on_reconnect(lambda: threading.Thread(target=self.fetch_state, name="cloud", daemon=True).start())
+
+    def on_points(self, msg: MapPoints, key: str) -> None:
+        fleet = keys.parse_fleet_key(key)[0]
+        with self.lock:
+            skip = self._held if time.monotonic() < self.overlap_until else None
+            self.twin.cloud.add(fleet, msg, skip=skip)
+
+    def on_message(self, msg, key: str) -> None:
+        with self.lock:
+            outs = self.twin.on_message(key, msg)
+            for o in outs:
+                if o.schema in LATCHED:
+                    self.latched.setdefault(o.topic, {})[key] = o
+        self.publish(outs)
+
+    def fetch_state(self) -> None:
+        """The map and meshes made before this bridge started (or while its link was down); points it already
+        holds are left out until OVERLAP_S after the answer was filed, so each map point is served once."""
+        import zenoh
+
+        self.overlap_until = time.monotonic() + 3600.0
+        for selector, msg_type, handler in ((keys.map_cloud(self.cfg.fleet), MapPoints, self.on_points),
+                                            (keys.map_mesh(self.cfg.fleet, "*"), MeshTile, self.on_message)):
+            try:
+                replies = list(self.node.session.get(selector, consolidation=zenoh.ConsolidationMode.NONE,
+                                                     timeout=10.0))
+            except Exception as e:  # zenoh's own error type: no answer is "nothing yet", the live stream goes on
+                log.warning("query %s failed: %s", selector, e)
+                continue
+            n = 0
+            for reply in replies:
+                if reply.ok is None:
+                    log.warning("query %s: error reply %r", selector, reply.err.payload.to_bytes()[:200])
+                    continue
+                key = str(reply.ok.key_expr)
+                try:
+                    handler(msg_type.decode(reply.ok.payload.to_bytes()), key)
+                    n += 1
+                except SchemaError as e:
+                    self.node.reject(key, "query reply", str(e))
+            log.info("%s: %d replies", selector, n)
+            if msg_type is MapPoints:
+                self.overlap_until = time.monotonic() + OVERLAP_S
+
+    def _held(self, key: tuple[str, str], pts: np.ndarray) -> np.ndarray:
+        """Which rows of ``pts`` the tile already holds, exactly (the overlap of a map/cloud answer with live
+        points: the same float32 coordinates)."""
+        held, _ = self.twin.cloud.tiles[key].arrays()
+        rows = np.ascontiguousarray(held).view("V12").ravel().tolist()
+        seen = set(rows)
+        return np.fromiter((r in seen for r in np.ascontiguousarray(pts).view("V12").ravel().tolist()), bool,
+                           count=len(pts))
+
+    # -- Foxglove
+    def channel(self, topic: str, schema_name: str):
+        ch = self.channels.get(topic)
+        if ch is None:
+            enc, msg_enc, data = fx.schema(schema_name)
+            ch = self.channels[topic] = self._fg.Channel(
+                topic, schema=self._fg.Schema(name=schema_name, encoding=enc, data=data), message_encoding=msg_enc,
+                context=self.context)
+        return ch
+
+    def publish(self, outs: list[fx.Out]) -> None:
+        now = time.time_ns()
+        for o in outs:
+            self.channel(o.topic, o.schema).log(o.data, log_time=now)
+            self.sent += 1
+
+    def resend(self, topic: str) -> None:
+        """A client subscribed to ``topic`` (on the SDK's thread): at the next flush a map tile goes out whole, a
+        latched topic's newest messages again (each mesh tile's, the trajectory), so a late joiner has the state."""
+        with self.lock:
+            key = self._tile_topics.get(topic)
+            if key is not None:
+                self.twin.cloud.dirty.add(key)
+            elif topic in self.latched:
+                self._resend.add(topic)
+
+    def flush(self) -> None:
+        with self.lock:
+            outs = self.twin.tile_messages()
+            tiles = sorted(self.twin.cloud.tiles)
+            if tiles and len(outs) < len(tiles):  # one more in turn: heals a tile message a slow client lost
+                self._rr = (self._rr + 1) % len(tiles)
+                extra = self.twin.tile_message(*tiles[self._rr])
+                if extra is not None and all(o.topic != extra.topic for o in outs):
+                    outs.append(extra)
+            for fleet, tile in tiles:
+                self._tile_topics.setdefault(fx.topic_tile(fleet, tile), (fleet, tile))
+            for topic in self._resend:
+                outs += self.latched[topic].values()
+            self._resend.clear()
+        self.publish(outs)
+
+    def figures(self) -> None:
+        with self.lock:
+            self.node.values.update(points=self.twin.cloud.points, tiles=len(self.twin.cloud.tiles),
+                                    channels=len(self.channels), sent=self.sent)
+
+    def close(self) -> None:
+        try:
+            self.server.stop()
+        except Exception:  # already stopped
+            log.debug("server stop failed", exc_info=True)
+
+
+def main(argv: list[str] | None = None) -> int:
+    cfg = FoxgloveConfig.from_args(argv)  # --help exits here, before zenoh or the SDK start
+    from aerotwin.common.runtime import Node, setup_logging
+
+    setup_logging(cfg.log_level)
+    with Node(FoxgloveConfig.SERVICE, cfg) as node:
+        try:
+            bridge = FoxgloveBridge(node, cfg)
+        except RuntimeError as e:  # the SDK's error for a port it cannot bind
+            log.error("aerotwin foxglove: cannot serve on %s:%d: %s", cfg.host, cfg.port, e)
+            return 2
+        node.on_close(bridge.close)
+        node.spin()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

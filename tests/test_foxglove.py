@@ -1,0 +1,398 @@
+"""The twin in Foxglove and ROS 2 (issue 27): the message building against Foxglove's published schemas and brute
+force; a --foxglove recording, its conversion and the rosbag2 exports against a real processor's map over a real
+router; the live bridge against `aerotwin up --foxglove` with Foxglove's own client library under node."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import REPO, bus_argv, client_session, free_port, interrupt, need_data, wait_for
+
+from aerotwin.bus_schema import Health, MapPoints, MeshTile, Telemetry, keys
+from aerotwin.core.frames import rotation_zyx
+from aerotwin.formats import foxglove as fx
+from aerotwin.formats import frames
+
+pb = pytest.importorskip("foxglove_schemas_protobuf", reason="Foxglove's published protobuf schemas (test extra)")
+from foxglove_schemas_protobuf.FrameTransforms_pb2 import FrameTransforms  # noqa: E402
+from foxglove_schemas_protobuf.Log_pb2 import Log  # noqa: E402
+from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud  # noqa: E402
+from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame  # noqa: E402
+from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate  # noqa: E402
+
+JS = REPO / "tests" / "js"
+GEO = (40.46, -79.95, 230.0)
+# Foxglove's PackedElementField numeric types (foxglove/PackedElementField.proto) as numpy dtypes
+NUMERIC = {1: "u1", 2: "i1", 3: "<u2", 4: "<i2", 5: "<u4", 6: "<i4", 7: "<f4", 8: "<f8"}
+
+
+def cloud_arrays(msg) -> dict[str, np.ndarray]:
+    """A decoded foxglove.PointCloud's fields as arrays, read by its own field table (an independent decode)."""
+    n = len(msg.data) // msg.point_stride
+    assert n * msg.point_stride == len(msg.data)
+    dt = np.dtype({"names": [f.name for f in msg.fields], "formats": [NUMERIC[f.type] for f in msg.fields],
+                   "offsets": [f.offset for f in msg.fields], "itemsize": msg.point_stride})
+    rec = np.frombuffer(msg.data, dt, count=n)
+    return {name: rec[name] for name in dt.names}
+
+
+def xyz(arrays) -> np.ndarray:
+    return np.column_stack([arrays["x"], arrays["y"], arrays["z"]])
+
+
+def rows_sorted(p: np.ndarray) -> np.ndarray:
+    p = np.asarray(p, np.float32).reshape(-1, 3)
+    return p[np.lexsort((p[:, 2], p[:, 1], p[:, 0]))]
+
+
+def quat_matrix(q) -> np.ndarray:
+    """A unit quaternion (x, y, z, w) as a rotation matrix (the textbook formula)."""
+    x, y, z, w = q
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+# ---------------------------------------------------------------- frames and messages
+
+def test_the_quaternions_are_the_bus_rotation():
+    rng = np.random.default_rng(1)
+    rpy = np.column_stack([rng.uniform(-np.pi, np.pi, 500), rng.uniform(-1.5, 1.5, 500),
+                           rng.uniform(-np.pi, np.pi, 500)])
+    q = frames.quaternion_zyx(rpy)
+    assert np.allclose(np.linalg.norm(q, axis=1), 1.0)
+    for qq, R in zip(q, rotation_zyx(rpy)):
+        assert np.allclose(quat_matrix(qq), R, atol=1e-12)
+
+
+def test_the_tf_tree_is_the_one_in_the_contracts_readme():
+    from aerotwin.bus_schema.doc import frames_section
+
+    readme = (REPO / "bus_schema" / "README.md").read_text()
+    assert frames_section() in readme
+    assert (frames.MAP, frames.drone_frame("d0"), frames.lidar_frame("d0")) == ("map", "drone/d0", "drone/d0/lidar")
+    for name in ("`map`", "`drone/{drone}`", "`drone/{drone}/lidar`"):
+        assert name in frames_section()
+
+
+def test_a_point_cloud_decodes_with_foxgloves_published_schema():
+    rng = np.random.default_rng(2)
+    pts = rng.normal(0, 30, (5000, 3)).astype(np.float32)
+    drone = rng.integers(0, 3, 5000).astype(np.uint16)
+    colors = rng.integers(0, 256, (5000, 3)).astype(np.uint8)
+    msg = PointCloud.FromString(fx.point_cloud(pts, "map", 12.25, drone, colors))
+    a = cloud_arrays(msg)
+    assert msg.frame_id == "map" and (msg.timestamp.seconds, msg.timestamp.nanos) == (12, 250_000_000)
+    assert np.array_equal(xyz(a), pts) and np.array_equal(a["drone"], drone)
+    assert np.array_equal(np.column_stack([a["red"], a["green"], a["blue"]]), colors) and (a["alpha"] == 255).all()
+    assert msg.pose.orientation.w == 1.0
+    # the schema the SDK advertises is Foxglove's descriptor set of the same message
+    from google.protobuf import descriptor_pb2
+
+    enc, msg_enc, data = fx.schema(fx.POINT_CLOUD)
+    files = descriptor_pb2.FileDescriptorSet.FromString(data).file
+    assert (enc, msg_enc) == ("protobuf", "protobuf")
+    assert any(f.package == "foxglove" and any(m.name == "PointCloud" for m in f.message_type) for f in files)
+
+
+def test_tiles_hold_each_point_once_in_its_square_against_brute_force():
+    rng = np.random.default_rng(3)
+    cloud = fx.TiledCloud(tile_size=20.0)
+    sent = []
+    for i in range(30):  # live increments from three drones, over negative and positive tiles
+        p = rng.uniform(-70, 70, (rng.integers(1, 3000), 3)).astype(np.float32)
+        d = f"d{i % 3}"
+        cloud.add("f", MapPoints(t=float(i), seq=i, drone=d, points=p, sensor_origins=p, geo_zero=GEO))
+        sent += [(x, d) for x in p]
+    # a map/cloud chunk mixes drones: per-point ids into its own names (a new drone among them)
+    p = rng.uniform(-70, 70, (4000, 3)).astype(np.float32)
+    ids = rng.integers(0, 2, 4000).astype(np.uint16)
+    cloud.add("f", MapPoints(t=31.0, seq=31, drone="", points=p, sensor_origins=p, geo_zero=GEO, drone_ids=ids,
+                             drone_names={"0": "d1", "1": "d9"}))
+    sent += [(x, ("d1", "d9")[k]) for x, k in zip(p, ids)]
+    # a trajectory correction re-places d2: its earlier points go, the new ones are all of it
+    p = rng.uniform(-70, 70, (2500, 3)).astype(np.float32)
+    cloud.add("f", MapPoints(t=32.0, seq=32, drone="d2", points=p, sensor_origins=p, geo_zero=GEO, replace=True))
+    sent = [(x, d) for x, d in sent if d != "d2"] + [(x, "d2") for x in p]
+
+    want: dict[str, list] = {}
+    for x, d in sent:  # brute force: each point's tile by its own floor division
+        want.setdefault(f"{int(np.floor(x[0] / 20.0))}_{int(np.floor(x[1] / 20.0))}", []).append((x, d))
+    names = cloud.drones["f"]
+    got = {tile: t for (fleet, tile), t in cloud.tiles.items() if t.n}
+    assert set(got) == set(want)
+    for tile, rows in want.items():
+        pts, dr = got[tile].arrays()
+        order = np.lexsort((pts[:, 2], pts[:, 1], pts[:, 0]))
+        wp = np.array([x for x, _ in rows])
+        worder = np.lexsort((wp[:, 2], wp[:, 1], wp[:, 0]))
+        assert np.array_equal(pts[order], wp[worder])
+        assert [names[d] for _, d in (rows[k] for k in worder)] == dr[order].tolist()
+    assert cloud.points == len(sent)
+
+
+def test_meshes_poses_and_logs_decode_with_foxglove_schemas():
+    rng = np.random.default_rng(4)
+    v = rng.uniform(0, 20, (300, 3)).astype(np.float32)
+    tri = rng.integers(0, 300, (500, 3)).astype(np.uint32)
+    mesh = MeshTile(t=5.0, seq=0, tile="0_1", vertices=v, triangles=tri, geo_zero=GEO,
+                    bounds=np.array([0, 20, 20, 40.]), version=3)
+    tw = fx.FoxgloveTwin()
+    (out,) = tw.on_message(keys.map_mesh("f", "0_1"), mesh)
+    su = SceneUpdate.FromString(out.data)
+    (ent,) = su.entities
+    assert out.topic == "/f/map/mesh" and ent.id == "mesh/0_1" and ent.frame_id == "map"
+    (t,) = ent.triangles
+    assert np.array_equal(np.array(t.indices).reshape(-1, 3), tri)
+    assert np.allclose([[p.x, p.y, p.z] for p in t.points], v)
+
+    att = np.array([[0.1, -0.2, 1.3], [0.0, 0.1, 1.4]])
+    pos = np.array([[1.0, 2.0, 8.0], [1.0, 3.0, 8.0]])
+    tel = Telemetry(t=7.0, seq=0, times=np.array([6.9, 7.0]), position=pos, attitude=att, velocity=np.zeros((2, 3)),
+                    geo_zero=GEO)
+    outs = {o.schema: o for o in tw.on_message(keys.telemetry("f", "d0"), tel)}
+    (tf,) = FrameTransforms.FromString(outs[fx.FRAME_TRANSFORMS].data).transforms
+    assert (tf.parent_frame_id, tf.child_frame_id) == ("map", "drone/d0")
+    r = tf.rotation
+    assert np.allclose(quat_matrix((r.x, r.y, r.z, r.w)), rotation_zyx(att[-1]))
+    assert np.allclose([tf.translation.x, tf.translation.y, tf.translation.z], pos[-1])
+    poses = PosesInFrame.FromString(outs[fx.POSES_IN_FRAME].data)
+    assert poses.frame_id == "map" and [p.position.y for p in poses.poses] == [2.0, 3.0]  # 1 m apart >= 0.5 m step
+
+    def beat(seq, rejected, err=""):
+        return Health(t=100.0 + seq, seq=seq, service="processor", instance="0", received=10, published=5,
+                      rejected=rejected, queue_depth=0, uptime_s=3.0, last_error=err)
+
+    first = [Log.FromString(o.data) for o in tw.on_message(keys.health("processor", "0"), beat(0, 0))]
+    same = tw.on_message(keys.health("processor", "0"), beat(1, 0))
+    worse = [Log.FromString(o.data) for o in tw.on_message(keys.health("processor", "0"), beat(2, 2, "bad scan"))]
+    assert [m.level for m in first] == [Log.INFO] and not same
+    assert [m.level for m in worse] == [Log.WARNING] and "bad scan" in worse[0].message
+    assert worse[0].name == "processor/0"
+
+
+# ---------------------------------------------------------------- recordings and bags from a real processor
+
+PROC_FLAGS = ["--store", "", "--c-range", "40"]
+
+
+def _cloud(session, fleet) -> np.ndarray:
+    from aerotwin.common.bus import query_all
+
+    chunks = [MapPoints.decode(p) for p in query_all(session, keys.map_cloud(fleet), timeout=10)]
+    return np.concatenate([np.asarray(c.points) for c in chunks] or [np.zeros((0, 3), np.float32)])
+
+
+def _tiles_of(path: Path) -> tuple[np.ndarray, dict[str, int]]:
+    """The newest message of each map tile topic in a recording, decoded with Foxglove's published schema."""
+    from mcap.reader import make_reader
+
+    newest: dict[str, bytes] = {}
+    schemas: dict[str, int] = {}
+    with open(path, "rb") as f:
+        for schema, channel, msg in make_reader(f).iter_messages(log_time_order=True):
+            if channel.message_encoding == "msgpack":
+                continue
+            schemas[schema.name] = schemas.get(schema.name, 0) + 1
+            if "/map/tiles/" in channel.topic:
+                assert schema.name == "foxglove.PointCloud" and schema.encoding == "protobuf"
+                newest[channel.topic] = msg.data
+    parts = [xyz(cloud_arrays(PointCloud.FromString(d))) for d in newest.values()]
+    return np.concatenate(parts or [np.zeros((0, 3), np.float32)]), schemas
+
+
+def _bag_clouds(path: Path, topic: str) -> list[np.ndarray]:
+    from rosbags.highlevel import AnyReader
+
+    out = []
+    with AnyReader([path]) as r:
+        for conn, _t, raw in r.messages(connections=[c for c in r.connections if c.topic == topic]):
+            m = r.deserialize(raw, conn.msgtype)
+            assert conn.msgtype == "sensor_msgs/msg/PointCloud2" and m.header.frame_id == "map"
+            f = {x.name: x for x in m.fields}
+            assert all(f[n].datatype == 7 for n in "xyz") and not m.is_bigendian
+            dt = np.dtype({"names": list("xyz"), "formats": ["<f4"] * 3, "offsets": [f[n].offset for n in "xyz"],
+                           "itemsize": m.point_step})
+            rec = np.frombuffer(np.asarray(m.data, np.uint8).tobytes(), dt, count=m.width * m.height)
+            out.append(np.column_stack([rec["x"], rec["y"], rec["z"]]))
+    return out
+
+
+def test_a_foxglove_recording_and_the_bags_hold_the_processors_map(zenoh_router, proc_guard, tmp_path):
+    """A real av2 LiDAR log replayed into a real processor; `aerotwin record --foxglove` beside it. Oracle: the
+    processor's own map (map/cloud). The recording's newest PointCloud per tile, decoded with Foxglove's published
+    schema, is that map, point for point; so is `aerotwin convert --foxglove`'s, and the PointCloud2 of both
+    rosbag2 routes (`aerotwin export --format rosbag2`, `aerotwin convert --rosbag2`), read back by rosbags."""
+    from aerotwin.field.importers import read_av2, write_track
+    from aerotwin.field.mcap_io import ReplayConfig, replay
+    from aerotwin.common.runtime import Node
+
+    track = read_av2(need_data("a_lidar_gnss_sequence", "av2_log_7fab2350"))
+    src = tmp_path / "av2.mcap"
+    n_tel, n_scan = write_track(track, src, "av", "car")
+    proc_guard.append(subprocess.Popen([sys.executable, "-m", "aerotwin.processor", "--fleet", "av", *PROC_FLAGS,
+                                        *bus_argv(zenoh_router), "--log-level", "WARNING"], cwd=REPO))
+    out = tmp_path / "fox.mcap"
+    rec = subprocess.Popen([sys.executable, "-m", "aerotwin", "record", str(out), "--foxglove",
+                            "--keys", keys.map_points("av"), "--keys", keys.telemetry("av"), "--keys", keys.scan("av"),
+                            *bus_argv(zenoh_router), "--instance", "fx"], cwd=REPO)
+    proc_guard.append(rec)
+    with client_session(zenoh_router) as s:
+        beats = set()
+        sub = s.declare_subscriber(keys.health("*", "*"), lambda smp: beats.add(keys.parse_health_key(
+            str(smp.key_expr))[0]))
+        wait_for(lambda: {"record", "processor"} <= beats, timeout=60, what=lambda: f"heartbeats (seen {beats})")
+        wait_for(lambda: _try(lambda: _cloud(s, "av")) is not None, timeout=60, what="the processor's map/cloud")
+        cfg = ReplayConfig.from_args([str(src), *bus_argv(zenoh_router), "--speed", "0"])
+        with Node("replay", cfg, install_signals=False) as node:
+            time.sleep(0.3)
+            sent = replay(cfg, node)
+        assert sent == n_tel + n_scan
+        sizes = []  # the map is done when two answers a second apart agree (two scans: seconds at most)
+
+        def settled():
+            sizes.append(len(_cloud(s, "av")))
+            time.sleep(1.0)
+            return len(sizes) > 2 and sizes[-1] == sizes[-2] == sizes[-3] > 0
+        wait_for(settled, timeout=60, what=lambda: f"the map to settle (sizes {sizes[-5:]})")
+        the_map = _cloud(s, "av")
+        bag_export = tmp_path / "export_bag"
+        r = subprocess.run([sys.executable, "-m", "aerotwin", "export", "--fleet", "av", "--store", "", str(bag_export),
+                            "--format", "rosbag2", *bus_argv(zenoh_router)], cwd=REPO, capture_output=True, text=True,
+                           timeout=120)
+        assert r.returncode == 0, r.stderr[-2000:]
+        sub.undeclare()
+    interrupt(rec, 30.0, signal.SIGTERM)  # the recorder writes every tile's newest cloud, then closes the file
+    assert rec.returncode == 0
+
+    want = rows_sorted(the_map)
+    assert len(want) > 10_000  # two real sweeps, 40 m around the car
+    got, schemas = _tiles_of(out)
+    assert np.array_equal(rows_sorted(got), want)
+    assert {"foxglove.PointCloud", "foxglove.FrameTransforms", "foxglove.PosesInFrame"} <= set(schemas)
+    # the recording's msgpack side is the bus as it was: its map points are the map too
+    from aerotwin.field.mcap_io import read_recording
+
+    inc = [MapPoints.decode(p).points for k, _, p in read_recording(out) if k == keys.map_points("av")]
+    assert np.array_equal(rows_sorted(np.concatenate(inc)), want)
+
+    converted = tmp_path / "converted.mcap"
+    r = subprocess.run([sys.executable, "-m", "aerotwin", "convert", str(out), str(converted), "--foxglove"],
+                       cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    assert np.array_equal(rows_sorted(_tiles_of(converted)[0]), want)
+
+    (exported,) = _bag_clouds(bag_export, "/av/map")
+    assert np.array_equal(rows_sorted(exported), want)
+    bag = tmp_path / "converted_bag"
+    r = subprocess.run([sys.executable, "-m", "aerotwin", "convert", str(out), str(bag), "--rosbag2"],
+                       cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]
+    (whole,) = _bag_clouds(bag, "/av/map")
+    assert np.array_equal(rows_sorted(whole), want)
+    assert np.array_equal(rows_sorted(np.concatenate(_bag_clouds(bag, "/av/map/points"))), want)
+    _check_bag_frames(bag, track)
+
+
+def _check_bag_frames(bag: Path, track) -> None:
+    """/tf carries map -> drone/car at each telemetry block's newest pose; /tf_static the LiDAR mount once; the
+    path is in map. Oracle: the recorded poses (the importer's track) through the core's rotation."""
+    from rosbags.highlevel import AnyReader
+
+    with AnyReader([bag]) as r:
+        by = {c.topic: c for c in r.connections}
+        assert by["/tf"].msgtype == "tf2_msgs/msg/TFMessage" and by["/av/drone/car/path"].msgtype == "nav_msgs/msg/Path"
+        tfs = [r.deserialize(raw, c.msgtype).transforms[0] for c, _, raw in r.messages(connections=[by["/tf"]])]
+        static = [r.deserialize(raw, c.msgtype).transforms[0]
+                  for c, _, raw in r.messages(connections=[by["/tf_static"]])]
+    assert {(t.header.frame_id, t.child_frame_id) for t in tfs} == {("map", "drone/car")}
+    assert [(t.header.frame_id, t.child_frame_id) for t in static] == [("drone/car", "drone/car/lidar")]
+    last = tfs[-1]
+    q = last.transform.rotation
+    assert np.allclose(quat_matrix((q.x, q.y, q.z, q.w)), rotation_zyx(track.attitude[-1]), atol=1e-9)
+    assert np.allclose([last.transform.translation.x, last.transform.translation.y], track.position[-1][:2], atol=1e-6)
+
+
+def _try(fn):
+    try:
+        return fn()
+    except Exception:  # not answering yet
+        return None
+
+
+# ---------------------------------------------------------------- the live bridge, with Foxglove's own client
+
+def _node_client_ready() -> str:
+    if shutil.which("node") is None:
+        return "node is not installed"
+    if not (JS / "node_modules" / "@foxglove" / "ws-protocol").is_dir():
+        return "tests/js has no node_modules (npm ci --prefix tests/js)"
+    return ""
+
+
+def test_foxglove_client_sees_the_twin_of_aerotwin_up(tmp_path):
+    """`aerotwin up --foxglove` (2 drones, the demo's defaults) and @foxglove/ws-protocol's FoxgloveClient under node:
+    the advertised channels carry Foxglove's schema names; within 90 s it decodes >= 100,000 map points from the
+    PointCloud tiles (each by its own field table, all finite), a SceneUpdate with triangles (recon's meshes) and a
+    FrameTransform map -> drone/{d} for each drone. The points it holds are at most the processor's map (no tile
+    counted twice)."""
+    why = _node_client_ready()
+    if why:
+        pytest.skip(why)
+    router, http, fox = f"tcp/127.0.0.1:{free_port()}", free_port(), free_port()
+    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    up = subprocess.Popen([sys.executable, "-m", "aerotwin", "up", "--duration", "240", "--no-browser", "--no-restart",
+                           "--drones", "2", "--port", str(http), "--router", router, "--state-dir", str(tmp_path),
+                           "--foxglove", str(fox)], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
+                          stderr=subprocess.DEVNULL)
+    try:
+        import socket
+
+        def listening():
+            assert up.poll() is None, f"aerotwin up exited {up.returncode}: {_tail(tmp_path)}"
+            with socket.socket() as s:
+                return s.connect_ex(("127.0.0.1", fox)) == 0
+        wait_for(listening, timeout=60, what="the bridge's WebSocket port")
+        client = subprocess.run(["node", str(JS / "foxglove_client.mjs"), f"ws://127.0.0.1:{fox}", "--timeout-s", "90",
+                                 "--min-points", "100000", "--drones", "d0,d1"], cwd=JS, capture_output=True,
+                                text=True, timeout=150)
+        lines = [json.loads(ln) for ln in client.stdout.splitlines() if ln.startswith("{")]
+        assert lines, client.stderr[-2000:]
+        summary = lines[-1]
+        with client_session(router) as s:
+            map_size = len(_cloud(s, keys.DEFAULT_FLEET))
+    finally:
+        interrupt(up, 30.0)
+    channels = {c["topic"]: c["schemaName"] for ln in lines if "channels" in ln for c in ln["channels"]}
+    fleet = keys.DEFAULT_FLEET
+    assert channels[f"/{fleet}/tf"] == "foxglove.FrameTransforms"
+    assert channels[f"/{fleet}/map/mesh"] == "foxglove.SceneUpdate"
+    assert channels["/health"] == "foxglove.Log"
+    assert channels[f"/{fleet}/drone/d0/trajectory"] == "foxglove.PosesInFrame"
+    assert channels[f"/{fleet}/drone/d0/scan"] == "foxglove.PointCloud"
+    tiles = [t for t in channels if t.startswith(f"/{fleet}/map/tiles/")]
+    assert tiles and all(channels[t] == "foxglove.PointCloud" for t in tiles)
+    assert summary["why"] == "done", summary
+    assert summary["decode_errors"] == 0, summary["first_error"]
+    assert summary["points"] >= 100_000 and summary["all_finite"]
+    assert summary["points"] <= map_size, (summary["points"], map_size)
+    assert summary["triangles"] > 0
+    assert summary["frames"]["drone/d0"] == summary["frames"]["drone/d1"] == "map"
+    assert summary["frames"].get("drone/d0/lidar") == "drone/d0"
+    assert summary["fields"][:3] == ["x", "y", "z"]
+    assert {"red", "green", "blue", "alpha", "drone"} <= set(summary["fields"])
+
+
+def _tail(state: Path) -> str:
+    log = state / "logs" / "foxglove.log"
+    return log.read_text()[-2000:] if log.exists() else "(no foxglove.log)"
