@@ -469,6 +469,10 @@ class Health(Message):
     uptime_s: float = F("seconds since the service started", "s")
     last_error: str = S("the last rejection's reason ('' if none)", default="")
     values: dict = M("service-specific figures, name → number or string", default_factory=dict)
+    dropped: int = I("messages its overload policies dropped, decimated or coalesced so far (all subscriptions; "
+                     "per subscription and reason in ``values`` as dropped/{subscription}/{reason})", default=0)
+    oldest_wait_s: float = F("age of the oldest message waiting in its queues (0 when none waits)", "s", default=0.0)
+    behind: str = S("the overload policy it applied in the last minute and how much ('' when it kept up)", default="")
 
 
 MESSAGE_TYPES: dict[str, type[Message]] = {

@@ -50,6 +50,16 @@ class ProcessorConfig(ServiceConfig):
     accel_q: float = option(KALMAN.accel_q, "Kalman white-acceleration density, m²/s³ (a small drone's manoeuvres)")
     jump_m: float = option(KALMAN.jump_m, "telemetry farther than this from the filtered track is a glitch, m (≈12σ GPS)")
     cloud_chunk: int = option(200_000, "points per map/cloud reply chunk (~4.8 MB messages)")
+    # Overload (docs/design.md §3.3: input faster than we serve meets a stated policy). A mapping fleet's map is
+    # kept current: when scans arrive faster than they are placed, a drone's oldest waiting scans go first and its
+    # newest is always placed. A training fleet drops nothing: its lock-step sims wait for each step.
+    max_scans_per_drone: int = option(32, "mapping fleets: scans of one drone waiting at most; one more drops that "
+                                          "drone's oldest waiting scan (counted; 2 s of a 10 Hz LiDAR with margin)")
+    max_scan_age_s: float = option(2.0, "mapping fleets: a scan that waited longer than this is not placed, unless "
+                                        "it is its drone's newest waiting scan (counted)")
+    max_queue: int = option(4096, "messages waiting per fleet subscription at most; telemetry (never dropped: a "
+                                  "scan is placed with the pose before it) and a training fleet's scans past it "
+                                  "make the bus wait (back-pressure)")
 
     def exploration(self):
         return ExplorationParams(delta_ob=self.delta_ob, c_range=self.c_range, n=self.n, m=self.m, a=self.a,

@@ -22,6 +22,9 @@ partly written record is cut off again (the file ends on a record boundary), one
 the record waits in memory, in order, with every later one; each :meth:`MapStore.append` first retries the
 backlog, and the first that succeeds writes it all and says so in one line. The caller's map keeps serving
 every point meanwhile; only a ``kill -9`` during the outage loses what was waiting (``pending_records``).
+
+The processor's two ways to sync live here too: :class:`Outbox` (sync, then publish: nothing published before it
+is on the disk) and :class:`SyncTimer` (publish at once, sync every window).
 """
 
 from __future__ import annotations
@@ -29,12 +32,13 @@ from __future__ import annotations
 import errno
 import logging
 import os
+import queue
 import struct
 import threading
 import zlib
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
+from typing import Callable, Iterator
 
 import numpy as np
 
@@ -278,3 +282,73 @@ class MapStore:
                 os.close(self._fd)
             except OSError:
                 pass
+
+
+class Outbox:
+    """Group commit before publishing (``--fsync-window-s 0``): items (fleet, map points publisher, points, step
+    publisher, step) queue up while the disk syncs; each round syncs the stores of the fleets in it once
+    (``sync(fleet)``), then publishes every item in arrival order, so nothing is published before it is on the
+    disk. Bounded: a scan thread that gets ``maxsize`` items ahead of the disk waits (back-pressure)."""
+
+    def __init__(self, sync: Callable[[str], bool], maxsize: int = 256):
+        self.sync = sync
+        self.stopping = threading.Event()
+        self.q: queue.Queue = queue.Queue(maxsize=maxsize)
+        self.thread = threading.Thread(target=self._run, name="outbox", daemon=True)
+        self.thread.start()
+
+    def put(self, item: tuple) -> None:
+        self.q.put(item)
+
+    def _take_all(self, timeout: float) -> list[tuple]:
+        try:
+            items = [self.q.get(timeout=timeout)]
+        except queue.Empty:
+            return []
+        while True:
+            try:
+                items.append(self.q.get_nowait())
+            except queue.Empty:
+                return items
+
+    def _run(self) -> None:
+        while not self.stopping.is_set():
+            items = self._take_all(0.2)
+            if items:
+                self.publish(items)
+
+    def publish(self, items: list[tuple]) -> None:
+        for fleet in dict.fromkeys(it[0] for it in items):
+            self.sync(fleet)  # a disk that refuses: the records wait in memory; the points go out anyway
+        for _, points_pub, mp, step_pub, step in items:
+            try:
+                if mp is not None:
+                    points_pub.put(mp)
+                if step is not None:
+                    step_pub.put(step)
+            except Exception:  # a closed session at shutdown
+                log.exception("publishing a stored fleet's points failed")
+
+    def close(self) -> None:
+        """Publish what is still queued (the node is closing)."""
+        self.stopping.set()
+        self.thread.join(timeout=5.0)
+        items = self._take_all(0.0)
+        if items:
+            self.publish(items)
+
+
+class SyncTimer:
+    """Group commit after publishing (``--fsync-window-s W`` > 0): every ``window_s`` seconds, ``sync(fleet)`` for
+    each of ``stored()`` (the fleets with a store), on a thread of its own: scans go on while the disk syncs."""
+
+    def __init__(self, stored: Callable[[], list[str]], sync: Callable[[str], bool], window_s: float,
+                 stopping: threading.Event):
+        self.stored, self.sync, self.window_s, self.stopping = stored, sync, window_s, stopping
+        self.thread = threading.Thread(target=self._run, name="fsync", daemon=True)
+        self.thread.start()
+
+    def _run(self) -> None:
+        while not self.stopping.wait(self.window_s):
+            for fleet in self.stored():
+                self.sync(fleet)

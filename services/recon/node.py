@@ -1,5 +1,12 @@
 """The reconstructor on the bus: map points in, one MeshTile per rebuilt tile out; a queryable on
-``map/mesh/*`` answers every tile's newest mesh to late joiners."""
+``map/mesh/*`` answers every tile's newest mesh to late joiners.
+
+Overload policy (issue 32): map points are never dropped (each holds only the points new since the last); the
+handler only files them into tiles, so it keeps up with any processor. The expensive part coalesces: a rebuild
+round takes the due (dirty) tiles with ALL the points filed into them since their last build, however many map
+points messages brought them, so falling behind makes rebuilds rarer and larger, never a growing queue. The
+heartbeat counts it: ``coalesced``, the map points messages filed beyond one per tile rebuilt (each rebuild takes
+every message that reached its tile)."""
 
 from __future__ import annotations
 
@@ -44,6 +51,7 @@ def run(cfg: ReconConfig, session=None, install_signals: bool = True) -> int:
     with Node(ReconConfig.SERVICE, cfg, session=session, install_signals=install_signals) as node:
 
         filled = [False]  # the processor's whole map (map/cloud) is filed
+        filed = [0]  # map points messages filed since the last rebuild round
 
         def on_points(msg: MapPoints, key: str) -> None:
             if msg.replace:  # a trajectory correction moved a drone's points: file the corrected map again, whole
@@ -55,13 +63,15 @@ def run(cfg: ReconConfig, session=None, install_signals: bool = True) -> int:
                 recon.add(msg.points, msg.sensor_origins, msg.geo_zero)
             except BadPoints as e:
                 raise SchemaError(str(e)) from None
+            filed[0] += 1
 
         # FIFO, not LATEST: each MapPoints holds only the points new since the last one, so keeping
         # the latest would lose the rest for good. The handler only files points into tiles (no
         # geometry), so the queue stays short and never pushes back on the processor's Block
         # publisher; the slow work runs on the rebuild timer, which always takes each tile's latest
         # points and coalesces any number of updates into one rebuild ("keep the latest" per tile).
-        node.subscribe(keys.map_points(cfg.fleet), MapPoints, on_points, policy=FIFO, maxsize=1024)
+        node.subscribe(keys.map_points(cfg.fleet), MapPoints, on_points, policy=FIFO, maxsize=1024, name="map_points")
+        coalesced = [0]
 
         # Start-up fill from the processor's whole map (after subscribing, so nothing falls in
         # between; a point in both is removed as a duplicate at rebuild). A processor that is not up
@@ -84,7 +94,10 @@ def run(cfg: ReconConfig, session=None, install_signals: bool = True) -> int:
         def rebuild() -> None:
             if not filled[0]:
                 filled[0] = fill(node, recon, cfg.fleet, min(2.0, cfg.fill_timeout_s))
-            for b in recon.rebuild_round():
+            built = recon.rebuild_round()
+            n, filed[0] = filed[0], 0
+            coalesced[0] += max(0, n - len(built))  # messages whose points went into one rebuild with others'
+            for b in built:
                 key = keys.map_mesh(cfg.fleet, b.tile)
                 if key not in pubs:  # a mesh tile is replaced by the next one: dropping one is harmless
                     pubs[key] = node.publisher(key, block=False)
@@ -95,7 +108,7 @@ def run(cfg: ReconConfig, session=None, install_signals: bool = True) -> int:
                 pubs[key].put(latest[key])
                 if cfg.export_dir:
                     recon.export(b, cfg.export_dir, cfg.fleet)
-            node.values.update(recon.figures())
+            node.values.update(recon.figures(), coalesced=coalesced[0])
 
         node.every(cfg.rebuild_period_s, rebuild, name="rebuild")
         node.spin()

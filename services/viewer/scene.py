@@ -351,13 +351,18 @@ class Page:
         # restarts: the launcher's heartbeat counts them per child, as values restarts/{service}/{instance}
         restarts = {k[len("restarts/"):]: v for (svc, _), (h, _) in twin.health.items() if svc == "launcher"
                     for k, v in h.values.items() if k.startswith("restarts/")}
-        lines = ["| service | rx | tx | rejected | queue | restarts | age |", "|---|---|---|---|---|---|---|"]
+        lines = ["| service | rx | tx | rejected | queue | dropped | restarts | age |", "|---|---|---|---|---|---|---|---|"]
+        behind = []  # issue 32: a service that is behind is marked in its row and says why below the table
         for (svc, inst), (h, seen) in sorted(twin.health.items()):
             age = now - seen
             flag = " ⚠" if age > stale_s else ""
             n = h.values.get("restarts", "") if svc == "launcher" else restarts.get(f"{svc}/{inst}", "")
-            lines.append(f"| {svc}/{inst} | {h.received} | {h.published} | {h.rejected} | {h.queue_depth} | "
-                         f"{n} | {age:.0f} s{flag} |")
+            why = twin.behind(h)
+            if why:
+                behind.append(f"- **{svc}/{inst} is behind**: {why}")
+            lines.append(f"| {svc}/{inst}{' ⏳ behind' if why else ''} | {h.received} | {h.published} | {h.rejected} | "
+                         f"{h.queue_depth} ({h.oldest_wait_s:.1f} s) | {h.dropped} | {n} | {age:.0f} s{flag} |")
+        lines += [""] + behind if behind else []
         self._set(self.health_md, "\n".join(lines) if twin.health else "no heartbeats yet")
 
     def _legend(self, twin: Twin) -> None:

@@ -19,6 +19,9 @@ from .geo import reframe
 from .tiles import DropChunk, PutChunk, TileCloud, tile_key
 
 
+BEHIND_WAIT_S = 5.0
+"""A service whose oldest waiting message is older than this is marked behind even when it drops nothing (a FIFO
+that pushes back): issue 32's bound on how old the twin may be."""
 INBOX_MAX_POINTS = 100_000
 """Updates bigger than this (about three VLP-16 scans) skip the inbox: filing them into tiles at once is cheaper
 than sending them twice, and they cannot push the page past its point budget."""
@@ -386,6 +389,17 @@ class Twin:
 
     def add_health(self, msg: Health, now: float) -> None:
         self.health[(msg.service, msg.instance)] = (msg, now)
+
+    @staticmethod
+    def behind(msg: Health) -> str:
+        """Why a service is behind, for the health panel ('' while it keeps up): the overload policy it applied
+        within the last minute and the amount (its heartbeat's ``behind``), or a queue whose oldest message waited
+        longer than BEHIND_WAIT_S."""
+        if msg.behind:
+            return msg.behind
+        if msg.oldest_wait_s > BEHIND_WAIT_S:
+            return f"oldest waiting message {msg.oldest_wait_s:.0f} s old"
+        return ""
 
     # ---------------------------------------------------------------- controls
     def set_color_by(self, mode: str) -> list:

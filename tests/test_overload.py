@@ -1,0 +1,177 @@
+"""Graceful overload (issue 32): a real processor process on a real zenoh router, fed scans several times faster
+than it places them, keeps its queue bounded, places each drone's newest scans within the age bound, counts
+every scan it did not place, and is current again once the load drops.
+
+The oracle is what the test sent against what came out: every scan carries one marker point at a lattice site of
+its own (nothing else lands there), so each placed scan gives exactly one MapPoints holding it; sent = placed
+(seen on the bus) + counted (the heartbeat's ``dropped``). Rates and deadlines come from the processor's rate,
+measured here first."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import numpy as np
+import zenoh
+from conftest import client_session, wait_for
+
+from aerotwin.bus_schema import Health, MapPoints, Scan, Telemetry, keys
+
+from test_processor_node import GEO, start
+
+FLEET = "ov"
+MAX_SCANS = 4  # --max-scans-per-drone
+MAX_AGE_S = 1.5  # --max-scan-age-s
+MAX_QUEUE = 64  # --max-queue: telemetry past it makes the bus wait
+BULK = 20_000  # points a scan, in one box below the drone: the novelty filter's work (soon nothing new there)
+K = 20  # telemetry samples a block (0.1 s at 200 Hz), one block before each scan, as the sim sends them
+HOVER = np.array([0.0, 0.0, 20.0])
+
+
+class Drone:
+    """A drone hovering at HOVER that sends one telemetry block and one scan per call of :meth:`send`."""
+
+    def __init__(self, session, name: str, index: int, rng: np.random.Generator):
+        block = zenoh.CongestionControl.BLOCK
+        self.name, self.index, self.rng = name, index, rng
+        self.tel = session.declare_publisher(keys.telemetry(FLEET, name), congestion_control=block)
+        self.scan = session.declare_publisher(keys.scan(FLEET, name), congestion_control=block)
+        self.k = 0
+        self.sent: dict[float, float] = {}  # scan t -> monotonic time it was sent
+
+    def marker(self) -> np.ndarray:
+        """This scan's lattice site (1 m spacing, above the drone, 5-15 m up): unique per (drone, scan)."""
+        j = self.index * 2601 * 3 + self.k
+        x, y, z = j % 51 - 25, (j // 51) % 51 - 25, 5 + (j // 2601) % 11
+        return np.array([[x, y, z]], np.float32)
+
+    def send(self) -> float:
+        t0 = self.k * 0.1
+        times = np.round(t0 + 0.005 * np.arange(1, K + 1), 6)
+        self.tel.put(Telemetry(t=float(times[-1]), seq=self.k, times=times, position=np.tile(HOVER, (K, 1)),
+                               attitude=np.zeros((K, 3)), velocity=np.zeros((K, 3)), geo_zero=GEO).encode())
+        bulk = self.rng.uniform([-15, -15, -20], [15, 15, -12], (BULK, 3)).astype(np.float32)
+        t = float(times[-1])
+        self.scan.put(Scan(t=t, seq=self.k, points=np.vstack([bulk, self.marker()]), step=self.k).encode())
+        self.sent[t] = time.monotonic()
+        self.k += 1
+        return t
+
+
+class Watch:
+    """Map points (drone, scan t) -> when they came, and the processor's heartbeats."""
+
+    def __init__(self, session):
+        self.lock = threading.Lock()
+        self.placed: dict[tuple[str, float], float] = {}
+        self.duplicates = 0
+        self.health: list[Health] = []
+        self.subs = [session.declare_subscriber(keys.map_points(FLEET), self._points),
+                     session.declare_subscriber(keys.health("processor", "t"), self._health)]
+
+    def _points(self, sample) -> None:
+        m = MapPoints.decode(sample.payload.to_bytes())
+        with self.lock:
+            if (m.drone, m.t) in self.placed:
+                self.duplicates += 1
+            self.placed[(m.drone, m.t)] = time.monotonic()
+
+    def _health(self, sample) -> None:
+        with self.lock:
+            self.health.append(Health.decode(sample.payload.to_bytes()))
+
+    def has(self, drone: Drone, t: float) -> bool:
+        with self.lock:
+            return (drone.name, t) in self.placed
+
+    def last(self) -> Health | None:
+        with self.lock:
+            return self.health[-1] if self.health else None
+
+
+def test_a_processor_fed_faster_than_it_places_stays_bounded_current_and_counts_every_scan(
+        zenoh_router, tmp_path, proc_guard):
+    s = client_session(zenoh_router)
+    watch = Watch(s)
+    proc_guard.append(start(zenoh_router, "--fleet", FLEET, "--store", "", "--delta-ob", "0.5",
+                            "--max-scans-per-drone", str(MAX_SCANS), "--max-scan-age-s", str(MAX_AGE_S),
+                            "--max-queue", str(MAX_QUEUE), log=tmp_path / "processor.log"))
+    wait_for(lambda: (h := watch.last()) is not None and h.seq >= 1, 60, what="the processor's heartbeat")
+    rng = np.random.default_rng(32)
+
+    # 1. Its rate: one drone's scans with at most MAX_SCANS - 1 waiting (none dropped), 30 of them after a warm-up.
+    probe = Drone(s, "m", 9, rng)
+    time.sleep(0.5)  # the new publishers routed
+    for _ in range(3):
+        t = probe.send()
+        wait_for(lambda: watch.has(probe, t), 30, what="a warm-up scan's map points")
+    t0, n = time.monotonic(), 30
+    for _ in range(n):
+        wait_for(lambda: sum(not watch.has(probe, t) for t in probe.sent) < MAX_SCANS - 1, 30,
+                 what="the probe's scans placed", period=0.002)
+        probe.send()
+    wait_for(lambda: all(watch.has(probe, t) for t in probe.sent), 30, what="every probe scan placed", period=0.002)
+    rate = n / (time.monotonic() - t0)  # scans/s
+
+    # 2. Overload: three drones at 4x that rate together, for 6 s.
+    drones = [Drone(s, f"d{i}", i, rng) for i in range(3)]
+    time.sleep(0.5)
+    start_t, period, sent = time.monotonic(), 1.0 / (4 * rate), 0
+    while time.monotonic() - start_t < 6.0:
+        drones[sent % 3].send()
+        sent += 1
+        time.sleep(max(0.0, start_t + sent * period - time.monotonic()))
+    injected = sent / (time.monotonic() - start_t)
+    assert injected >= 3 * rate, f"the sender reached only {injected:.1f} scans/s against the processor's {rate:.1f}"
+    overload_end = time.monotonic()
+
+    # Each drone's newest scan is placed (its newest always is), and the queue drains.
+    round_s = len(drones) / rate  # one scan of every drone
+    drain_s = MAX_AGE_S + (MAX_SCANS + 1) * round_s
+    for d in drones:
+        newest = max(d.sent)
+        wait_for(lambda: watch.has(d, newest), drain_s + 30, what=f"{d.name}'s newest scan")
+    wait_for(lambda: (h := watch.last()) is not None and h.queue_depth == 0 and h.t > time.time() - 1.0,
+             drain_s + 30, what="an empty queue after the overload")
+    drained_s = time.monotonic() - overload_end
+
+    # 3. Load drops: 3 drones at a third of its rate together; every scan is placed, promptly.
+    before = watch.last().dropped
+    calm = []
+    for k in range(9):
+        d = drones[k % 3]
+        calm.append((d, d.send()))
+        time.sleep(1.0 / (rate / 3))
+    for d, t in calm:
+        wait_for(lambda: watch.has(d, t), 30, what=f"{d.name}'s scan t={t} after the load dropped")
+    wait_for(lambda: watch.last().queue_depth == 0 and watch.last().t > time.time() - 1.0, 30, what="idle")
+    time.sleep(1.5)  # one more heartbeat after the last placement
+    h = watch.last()
+
+    # The oracle: every scan sent was placed (its marker on the bus) or counted, none both, none twice.
+    with watch.lock:
+        placed = dict(watch.placed)
+        beats = list(watch.health)
+    everyone = [probe, *drones]
+    sent_keys = {(d.name, t) for d in everyone for t in d.sent}
+    assert set(placed) <= sent_keys and watch.duplicates == 0
+    counted = sum(v for k, v in h.values.items() if k.startswith(f"dropped/{FLEET}/"))
+    assert h.dropped == counted and counted > 0, h.values
+    assert len(sent_keys) == len(placed) + h.dropped, (len(sent_keys), len(placed), h.values)
+    assert h.dropped == before, "a scan was dropped after the load dropped"
+    assert not any(k.startswith("bad/") and v for k, v in h.values.items()), h.values  # every scan had its pose
+    # Bounded: the stated bound (non-droppable messages ≤ --max-queue, each drone's waiting scans ≤ its cap).
+    depth = max(b.queue_depth for b in beats)
+    assert depth <= MAX_QUEUE + (len(everyone)) * MAX_SCANS, depth
+    assert any(b.behind for b in beats) and "newest always placed" in next(b.behind for b in beats if b.behind)
+    # Current: each drone was served throughout, and every scan it placed had waited no longer than the age bound
+    # plus what the scans ahead of it cost (the cap of its own and one round of the others').
+    bound = MAX_AGE_S + (MAX_SCANS + 1) * round_s + 0.5
+    for d in drones:
+        lat = [placed[(d.name, t)] - sent_t for t, sent_t in d.sent.items() if (d.name, t) in placed]
+        assert len(lat) >= 6, f"{d.name} placed only {len(lat)} scans of {len(d.sent)} in 6 s of overload"
+        assert max(lat) <= bound, (d.name, max(lat), bound, rate)
+    assert max(b.oldest_wait_s for b in beats) <= bound
+    assert drained_s <= drain_s + 5.0, (drained_s, drain_s)
+    s.close()
