@@ -266,6 +266,7 @@ def test_a_foxglove_recording_and_the_bags_hold_the_processors_map(zenoh_router,
             return len(sizes) > 2 and sizes[-1] == sizes[-2] == sizes[-3] > 0
         wait_for(settled, timeout=60, what=lambda: f"the map to settle (sizes {sizes[-5:]})")
         the_map = _cloud(s, "av")
+        late = _late_joiner(zenoh_router, proc_guard, "av", len(the_map))
         bag_export = tmp_path / "export_bag"
         r = subprocess.run([sys.executable, "-m", "aerotwin", "export", "--fleet", "av", "--store", "", str(bag_export),
                             "--format", "rosbag2", *bus_argv(zenoh_router)], cwd=REPO, capture_output=True, text=True,
@@ -277,6 +278,8 @@ def test_a_foxglove_recording_and_the_bags_hold_the_processors_map(zenoh_router,
 
     want = rows_sorted(the_map)
     assert len(want) > 10_000  # two real sweeps, 40 m around the car
+    if late is not None:  # a bridge started after the map was made serves all of it, each point once
+        assert late["why"] == "done" and late["points"] == len(want) and late["decode_errors"] == 0, late
     got, schemas = _tiles_of(out)
     assert np.array_equal(rows_sorted(got), want)
     assert {"foxglove.PointCloud", "foxglove.FrameTransforms", "foxglove.PosesInFrame"} <= set(schemas)
@@ -302,6 +305,30 @@ def test_a_foxglove_recording_and_the_bags_hold_the_processors_map(zenoh_router,
     assert np.array_equal(rows_sorted(whole), want)
     assert np.array_equal(rows_sorted(np.concatenate(_bag_clouds(bag, "/av/map/points"))), want)
     _check_bag_frames(bag, track)
+
+
+def _late_joiner(endpoint: str, proc_guard, fleet: str, n_points: int) -> dict | None:
+    """A bridge started now (the map already made) and Foxglove's client: its summary (None without node)."""
+    if _node_client_ready():
+        return None
+    port = free_port()
+    proc_guard.append(subprocess.Popen([sys.executable, "-m", "aerotwin.viewer.foxglove", *bus_argv(endpoint),
+                                        "--fleet", fleet, "--port", str(port), "--host", "127.0.0.1", "--no-scans"],
+                                       cwd=REPO))
+    wait_for(lambda: _listening(port), timeout=60, what="the late bridge's WebSocket port")
+    r = subprocess.run(["node", str(JS / "foxglove_client.mjs"), f"ws://127.0.0.1:{port}", "--timeout-s", "60",
+                        "--min-points", str(n_points), "--min-triangles", "0"],
+                       cwd=JS, capture_output=True, text=True, timeout=120)
+    lines = [json.loads(ln) for ln in r.stdout.splitlines() if ln.startswith("{")]
+    assert lines, r.stderr[-2000:]
+    return lines[-1]
+
+
+def _listening(port: int) -> bool:
+    import socket
+
+    with socket.socket() as s:
+        return s.connect_ex(("127.0.0.1", port)) == 0
 
 
 def _check_bag_frames(bag: Path, track) -> None:
@@ -356,12 +383,9 @@ def test_foxglove_client_sees_the_twin_of_aerotwin_up(tmp_path):
                            "--foxglove", str(fox)], cwd=REPO, env=env, stdout=subprocess.DEVNULL,
                           stderr=subprocess.DEVNULL)
     try:
-        import socket
-
         def listening():
             assert up.poll() is None, f"aerotwin up exited {up.returncode}: {_tail(tmp_path)}"
-            with socket.socket() as s:
-                return s.connect_ex(("127.0.0.1", fox)) == 0
+            return _listening(fox)
         wait_for(listening, timeout=60, what="the bridge's WebSocket port")
         client = subprocess.run(["node", str(JS / "foxglove_client.mjs"), f"ws://127.0.0.1:{fox}", "--timeout-s", "90",
                                  "--min-points", "100000", "--drones", "d0,d1"], cwd=JS, capture_output=True,

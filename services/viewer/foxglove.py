@@ -104,6 +104,7 @@ class FoxgloveBridge:
         self._resend: set[str] = set()  # topics a client subscribed to since the last flush
         self._rr = 0
         self.overlap_until = 0.0  # live points are deduplicated against the map/cloud answer until then
+        self._seen: dict[tuple[str, str], set] = {}  # during the overlap: each tile's rows held, as bytes
         self.sent = 0
         self.context = foxglove.Context()
         self.server = foxglove.start_server(name=f"aerotwin {cfg.fleet}", host=cfg.host, port=cfg.port,
@@ -141,6 +142,8 @@ class FoxgloveBridge:
         fleet = keys.parse_fleet_key(key)[0]
         with self.lock:
             skip = self._held if time.monotonic() < self.overlap_until else None
+            if skip is None and self._seen:
+                self._seen.clear()
             self.twin.cloud.add(fleet, msg, skip=skip)
 
     def on_message(self, msg, key: str) -> None:
@@ -183,11 +186,14 @@ class FoxgloveBridge:
     def _held(self, key: tuple[str, str], pts: np.ndarray) -> np.ndarray:
         """Which rows of ``pts`` the tile already holds, exactly (the overlap of a map/cloud answer with live
         points: the same float32 coordinates)."""
-        held, _ = self.twin.cloud.tiles[key].arrays()
-        rows = np.ascontiguousarray(held).view("V12").ravel().tolist()
-        seen = set(rows)
-        return np.fromiter((r in seen for r in np.ascontiguousarray(pts).view("V12").ravel().tolist()), bool,
-                           count=len(pts))
+        seen = self._seen.get(key)
+        if seen is None:
+            held, _ = self.twin.cloud.tiles[key].arrays()
+            seen = self._seen[key] = set(np.ascontiguousarray(held).view("V12").ravel().tolist())
+        rows = np.ascontiguousarray(pts).view("V12").ravel().tolist()
+        mask = np.fromiter((r in seen for r in rows), bool, count=len(rows))
+        seen.update(rows)  # what is not skipped now is filed: held from here on
+        return mask
 
     # -- Foxglove
     def channel(self, topic: str, schema_name: str):

@@ -3,12 +3,13 @@
 // tests/test_foxglove.py and bench/foxglove.py run it.
 //
 //   node foxglove_client.mjs ws://127.0.0.1:8765 [--timeout-s 90] [--min-points 100000] [--drones a,b]
-//                            [--stamps]
+//                            [--min-triangles 1] [--stamps]
 //
-// Subscribes to every advertised channel. Stops when the map tiles hold --min-points points, a SceneUpdate with
-// triangles came and every --drones drone has a FrameTransform from `map` (or at --timeout-s). Prints one JSON
-// object per line: {"channels": [...]} once, {"stamp": ...} per map tile message with --stamps, and the summary
-// last: the newest message of each tile topic decoded, points counted and checked finite.
+// Subscribes to every advertised channel. Stops when the map tiles hold --min-points points, SceneUpdates with
+// --min-triangles triangles came and every --drones drone has a FrameTransform from `map` (or at --timeout-s).
+// Prints one JSON object per line: {"channels": [...]} per advertisement, {"stamp": ...} per map tile message
+// with --stamps, and the summary last: the newest message of each tile topic decoded, points counted and
+// checked finite.
 import wsProtocol from '@foxglove/ws-protocol';
 import WebSocket from 'ws';
 import protobuf from 'protobufjs';
@@ -25,6 +26,7 @@ const opt = (name, dflt) => {
 const timeoutS = Number(opt('--timeout-s', '90'));
 const minPoints = Number(opt('--min-points', '100000'));
 const drones = (opt('--drones', '') || '').split(',').filter((s) => s);
+const minTriangles = Number(opt('--min-triangles', '1'));
 const stamps = args.includes('--stamps');
 
 const t0 = Date.now();
@@ -75,7 +77,7 @@ function mapPoints() {
 }
 
 function done() {
-  return mapPoints() >= minPoints && triangles > 0 && drones.every((d) => frames.get(`drone/${d}`) === 'map');
+  return mapPoints() >= minPoints && triangles >= minTriangles && drones.every((d) => frames.get(`drone/${d}`) === 'map');
 }
 
 function finish(client, why) {
