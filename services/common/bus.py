@@ -72,11 +72,16 @@ def open_session(cfg) -> zenoh.Session:
                                    getattr(cfg, "certs", None) or None, getattr(cfg, "identity", None) or None))
 
 
-def query_all(session: zenoh.Session, selector: str, timeout: float = 10.0) -> Iterator[bytes]:
-    """Every reply payload of a query, unconsolidated (the default keeps only the last reply per key,
-    which would drop all but one chunk of a chunked answer). Error replies raise SchemaError."""
+def query_replies(session: zenoh.Session, selector: str, timeout: float = 10.0) -> Iterator[tuple[str, bytes]]:
+    """Every reply of a query as (its key, its payload), unconsolidated (the default keeps only the last reply per
+    key, which would drop all but one chunk of a chunked answer). Error replies raise SchemaError."""
     for reply in session.get(selector, consolidation=zenoh.ConsolidationMode.NONE, timeout=timeout):
         if reply.ok is not None:
-            yield reply.ok.payload.to_bytes()
+            yield str(reply.ok.key_expr), reply.ok.payload.to_bytes()
         else:
             raise SchemaError(f"query {selector}: error reply {reply.err.payload.to_bytes()[:200]!r}")
+
+
+def query_all(session: zenoh.Session, selector: str, timeout: float = 10.0) -> Iterator[bytes]:
+    """Every reply payload of a query (:func:`query_replies` without the keys)."""
+    return (payload for _, payload in query_replies(session, selector, timeout))

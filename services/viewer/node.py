@@ -29,86 +29,107 @@ INBOX_HARD_CAP = 40
 
 
 def run(cfg: ViewerConfig) -> int:
-    log.info("decimation seed %d", cfg.seed)
-    twin = Twin(tile_size=cfg.tile_size, point_budget=cfg.point_budget, chunks_per_tile=cfg.chunks_per_tile,
-                height_range=tuple(cfg.height_range), color_by=cfg.color_by, trajectory_step=cfg.trajectory_step,
-                trajectory_len=cfg.trajectory_len, rng=np.random.default_rng(cfg.seed),
-                footprint=tuple(cfg.footprint), coverage_cell=cfg.coverage_cell, per_episode=cfg.per_episode)
-    page = Page(cfg.host, cfg.port, cfg.point_size, footprint=tuple(cfg.footprint),
-                height_range=tuple(cfg.height_range))
-    page.color_dd.value = cfg.color_by
-    log.info("viewer page on http://%s:%d", "localhost" if cfg.host in ("0.0.0.0", "::") else cfg.host, page.port)
-    lock = threading.Lock()
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    return ViewerNode(cfg).run()
 
-    # The page comes up first and says so while the bus cannot be reached (a client with no router fails to open).
-    session = None
-    while session is None and not stop.is_set():
+
+class ViewerNode:
+    """The live twin's page: the subscriptions file what they receive into :class:`Twin` under one lock, a
+    ``points`` thread batches map points into scene updates, and a timer renders the page."""
+
+    def __init__(self, cfg: ViewerConfig):
+        self.cfg = cfg
+        log.info("decimation seed %d", cfg.seed)
+        self.twin = Twin(tile_size=cfg.tile_size, point_budget=cfg.point_budget, chunks_per_tile=cfg.chunks_per_tile,
+                         height_range=tuple(cfg.height_range), color_by=cfg.color_by,
+                         trajectory_step=cfg.trajectory_step, trajectory_len=cfg.trajectory_len,
+                         rng=np.random.default_rng(cfg.seed), footprint=tuple(cfg.footprint),
+                         coverage_cell=cfg.coverage_cell, per_episode=cfg.per_episode)
+        self.page = Page(cfg.host, cfg.port, cfg.point_size, footprint=tuple(cfg.footprint),
+                         height_range=tuple(cfg.height_range))
+        self.page.color_dd.value = cfg.color_by
+        log.info("viewer page on http://%s:%d", "localhost" if cfg.host in ("0.0.0.0", "::") else cfg.host,
+                 self.page.port)
+        self.lock = threading.Lock()
+        self.stop = threading.Event()
+        self.batcher = PointBatcher(max_points=500_000)
+        self.mark = None  # the page's message mark right after the newest inbox node was queued
+        self.fleets = ["*"] if "*" in cfg.fleet or not cfg.fleet else list(cfg.fleet)
+
+    def run(self) -> int:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, lambda *_: self.stop.set())
+        session = self._open()
+        if session is None:
+            self.page.close()
+            return 0
         try:
-            session = open_session(cfg)
-        except Exception as e:  # zenoh raises its own error type; any failure means "not yet"
-            with lock:
-                page.render(twin, False, f"cannot open a zenoh session to {cfg.connect or 'the network'} ({e})",
-                            time.monotonic(), cfg.stale_s)
-            stop.wait(1.0)
-    if session is None:
-        page.close()
+            with Node(ViewerConfig.SERVICE, self.cfg, session=session) as node:
+                self.node = node
+                self.wire()
+                while not self.stop.is_set() and not node.stopping.is_set():
+                    node.spin(0.2)
+        finally:
+            session.close()
+            self.page.close()
         return 0
-    try:
-        with Node(ViewerConfig.SERVICE, cfg, session=session) as node:
-            wire(node, cfg, twin, page, lock)
-            while not stop.is_set() and not node.stopping.is_set():
-                node.spin(0.2)
-    finally:
-        session.close()
-        page.close()
-    return 0
 
+    def _open(self):
+        """The page comes up first and says so while the bus cannot be reached (a client with no router fails to
+        open); None if stopped before a session opened."""
+        while not self.stop.is_set():
+            try:
+                return open_session(self.cfg)
+            except Exception as e:  # zenoh raises its own error type; any failure means "not yet"
+                with self.lock:
+                    self.page.render(self.twin, False, f"cannot open a zenoh session to "
+                                     f"{self.cfg.connect or 'the network'} ({e})", time.monotonic(), self.cfg.stale_s)
+                self.stop.wait(1.0)
+        return None
 
-def wire(node: Node, cfg: ViewerConfig, twin: Twin, page: Page, lock: threading.Lock) -> None:
-    me = (ViewerConfig.SERVICE, node.instance)
+    def wire(self) -> None:
+        node = self.node
+        threading.Thread(target=self.flush, name="points", daemon=True).start()
+        for f in self.fleets:
+            # FIFO, never dropped: map points are increments; one dropped is missing from the page for good.
+            node.subscribe(keys.map_points(f), MapPoints, self.on_points, policy=FIFO, maxsize=64)
+            # LATEST per key: a tile's new mesh replaces its previous version, so only the newest per tile matters.
+            node.subscribe(keys.map_mesh(f), MeshTile, self.on_mesh, policy=LATEST)
+            # LATEST per drone: 200 Hz, only the current pose is drawn; the trajectory is sampled from what arrives.
+            node.subscribe(keys.telemetry(f), Telemetry, self.on_telemetry, policy=LATEST)
+            # LATEST: the panel shows the current figures only.
+            node.subscribe(keys.trainer_metrics(f), TrainerMetrics, self.on_metrics, policy=LATEST)
+        # LATEST per service instance: the panel shows each one's latest counters and how old they are.
+        node.subscribe(keys.ALL_HEALTH, Health, self.on_health, policy=LATEST)
+        node.every(1.0 / self.cfg.render_hz, self.render, name="render")
+        if self.cfg.query_cloud:
+            self._fetch_in_background()
+            # A lost router (or link) that comes back: what was published meanwhile never arrives; ask again.
+            node.on_reconnect(self._fetch_in_background)
 
-    batcher = PointBatcher(max_points=500_000)
-    marks = [None]  # the page's message mark right after the newest inbox node was queued
+    # ------------------------------------------------------------------ subscriptions
+    def on_points(self, msg: MapPoints, key: str) -> None:
+        self.batcher.put(keys.parse_fleet_key(key)[0], key, msg)
 
-    def on_points(msg: MapPoints, key: str) -> None:
-        batcher.put(keys.parse_fleet_key(key)[0], key, msg)
+    def on_mesh(self, msg: MeshTile, key: str) -> None:
+        fleet, tile = keys.parse_mesh_key(key)
+        with self.lock:
+            self.page.apply([(fleet, op) for op in self.twin.add_mesh(fleet, tile, msg)])
 
-    def update(fleet: str, items: list) -> int:
-        """File one fleet's queued map updates as few scene updates as their order allows; returns the points."""
-        with lock:
-            prepared, done = [], [0]
+    def on_telemetry(self, msg: Telemetry, key: str) -> None:
+        fleet, drone, _ = keys.parse_drone_key(key)
+        with self.lock:
+            self.twin.add_telemetry(fleet, drone, msg, time.monotonic())
 
-            def file_prepared() -> None:  # what came before a drop goes out before it
-                if prepared:
-                    page.apply([(fleet, op) for op in twin.add_prepared(fleet, prepared, time.monotonic())])
-                    done[0] += sum(len(p) for p, _ in prepared)
-                    prepared.clear()
+    def on_metrics(self, msg: TrainerMetrics, key: str) -> None:
+        with self.lock:
+            self.twin.add_metrics(keys.parse_fleet_key(key)[0], msg, time.monotonic())
 
-            for key, msg in items:
-                if msg.replace:  # a trajectory correction moved the drone's points
-                    file_prepared()
-                    try:
-                        page.apply([(fleet, op) for op in twin.replace_points(fleet, msg)])
-                        done[0] += len(msg.points)
-                    except SchemaError as e:
-                        node.reject(key, "map points", str(e))
-                    continue
-                reset = twin.episode_change(fleet, msg)
-                if reset:  # the drone's earlier episode leaves the page before the new one's points arrive
-                    file_prepared()
-                    page.apply([(fleet, op) for op in reset])
-                try:
-                    prepared.append(twin.prepare_points(fleet, msg))
-                except SchemaError as e:
-                    node.reject(key, "map points", str(e))
-            file_prepared()
-            marks[0] = page.mark()
-        return done[0]
+    def on_health(self, msg: Health, key: str) -> None:
+        with self.lock:
+            self.twin.add_health(msg, time.monotonic())
 
-    def flush() -> None:
+    # ------------------------------------------------------------------ map points → scene updates
+    def flush(self) -> None:
         """Everything that queued up while the last update was being built goes out as one update: one message
         at a time while the viewer keeps up (lowest latency), bigger batches when it falls behind.
 
@@ -116,61 +137,67 @@ def wire(node: Node, cfg: ViewerConfig, twin: Twin, page: Page, lock: threading.
         stream has taken the newest of them: viser drops a node created and removed before it was sent, and
         its points would then reach the page only with the tile chunks, later. A page that stays behind for
         INBOX_HARD_CAP nodes gets them filed anyway (its node count stays bounded)."""
-        while not node.stopping.is_set():
-            with lock:
+        twin, page = self.twin, self.page
+        while not self.node.stopping.is_set():
+            with self.lock:
                 waiting = twin.inbox_nodes()
-            held = waiting and not page.delivered(marks[0])
-            batches = batcher.take(timeout=0.02 if held else 0.2)
-            with lock:
-                if page.delivered(marks[0]) or twin.inbox_nodes() >= INBOX_HARD_CAP:
+            held = waiting and not page.delivered(self.mark)
+            batches = self.batcher.take(timeout=0.02 if held else 0.2)
+            with self.lock:
+                if page.delivered(self.mark) or twin.inbox_nodes() >= INBOX_HARD_CAP:
                     page.apply(twin.commit_due(time.monotonic()))
             while batches:
-                n = update(*batches.popitem())  # popped: the payloads are freed once it is done
+                n = self.update(*batches.popitem())  # popped: the payloads are freed once it is done
                 if n >= 100_000:
                     release_memory()
-            batcher.done()
+            self.batcher.done()
 
-    threading.Thread(target=flush, name="points", daemon=True).start()
+    def update(self, fleet: str, items: list) -> int:
+        """File one fleet's queued map updates as few scene updates as their order allows; returns the points."""
+        twin, page = self.twin, self.page
+        prepared: list = []
+        done = 0
 
-    def on_mesh(msg: MeshTile, key: str) -> None:
-        fleet, tile = keys.parse_mesh_key(key)
-        with lock:
-            page.apply([(fleet, op) for op in twin.add_mesh(fleet, tile, msg)])
+        def file_prepared() -> int:  # what came before a drop goes out before it
+            if not prepared:
+                return 0
+            page.apply([(fleet, op) for op in twin.add_prepared(fleet, prepared, time.monotonic())])
+            n = sum(len(p) for p, _ in prepared)
+            prepared.clear()
+            return n
 
-    def on_telemetry(msg: Telemetry, key: str) -> None:
-        fleet, drone, _ = keys.parse_drone_key(key)
-        with lock:
-            twin.add_telemetry(fleet, drone, msg, time.monotonic())
+        with self.lock:
+            for key, msg in items:
+                if msg.replace:  # a trajectory correction moved the drone's points
+                    done += file_prepared()
+                    try:
+                        page.apply([(fleet, op) for op in twin.replace_points(fleet, msg)])
+                        done += len(msg.points)
+                    except SchemaError as e:
+                        self.node.reject(key, "map points", str(e))
+                    continue
+                reset = twin.episode_change(fleet, msg)
+                if reset:  # the drone's earlier episode leaves the page before the new one's points arrive
+                    done += file_prepared()
+                    page.apply([(fleet, op) for op in reset])
+                try:
+                    prepared.append(twin.prepare_points(fleet, msg))
+                except SchemaError as e:
+                    self.node.reject(key, "map points", str(e))
+            done += file_prepared()
+            self.mark = page.mark()
+        return done
 
-    def on_metrics(msg: TrainerMetrics, key: str) -> None:
-        with lock:
-            twin.add_metrics(keys.parse_fleet_key(key)[0], msg, time.monotonic())
+    # ------------------------------------------------------------------ the page
+    def link_up(self) -> bool:
+        info = self.node.session.info
+        return self.cfg.mode == "router" or bool(list(info.routers_zid())) or bool(list(info.peers_zid()))
 
-    def on_health(msg: Health, key: str) -> None:
-        with lock:
-            twin.add_health(msg, time.monotonic())
-
-    fleets = ["*"] if "*" in cfg.fleet or not cfg.fleet else list(cfg.fleet)
-    for f in fleets:
-        # FIFO, never dropped: map points are increments; one dropped is missing from the page for good.
-        node.subscribe(keys.map_points(f), MapPoints, on_points, policy=FIFO, maxsize=64)
-        # LATEST per key: a tile's new mesh replaces its previous version, so only the newest per tile matters.
-        node.subscribe(keys.map_mesh(f), MeshTile, on_mesh, policy=LATEST)
-        # LATEST per drone: 200 Hz, only the current pose is drawn; the trajectory is sampled from what arrives.
-        node.subscribe(keys.telemetry(f), Telemetry, on_telemetry, policy=LATEST)
-        # LATEST: the panel shows the current figures only.
-        node.subscribe(keys.trainer_metrics(f), TrainerMetrics, on_metrics, policy=LATEST)
-    # LATEST per service instance: the panel shows each one's latest counters and how old they are.
-    node.subscribe(keys.ALL_HEALTH, Health, on_health, policy=LATEST)
-
-    def link_up() -> bool:
-        info = node.session.info
-        return cfg.mode == "router" or bool(list(info.routers_zid())) or bool(list(info.peers_zid()))
-
-    def render() -> None:
+    def render(self) -> None:
+        twin, page = self.twin, self.page
         asked = page.take_pending()
         now = time.monotonic()
-        with lock:
+        with self.lock:
             ops = []
             if "color_by" in asked:
                 ops += twin.set_color_by(asked["color_by"])
@@ -181,50 +208,34 @@ def wire(node: Node, cfg: ViewerConfig, twin: Twin, page: Page, lock: threading.
             if "fleet" in asked:
                 page.select_fleet(asked["fleet"])
             page.apply(ops)
-            ok, why = twin.bus_status(now, link_up(), cfg.stale_s, me)
-            page.render(twin, ok, why, now, cfg.stale_s, fit=asked.get("fit"))
-            node.values.update(twin.stats(), bus_ok=int(ok), clients=page.clients(), points_waiting=batcher.waiting)
+            ok, why = twin.bus_status(now, self.link_up(), self.cfg.stale_s, (ViewerConfig.SERVICE, self.node.instance))
+            page.render(twin, ok, why, now, self.cfg.stale_s, fit=asked.get("fit"))
+            self.node.values.update(twin.stats(), bus_ok=int(ok), clients=page.clients(),
+                                    points_waiting=self.batcher.waiting)
 
-    node.every(1.0 / cfg.render_hz, render, name="render")
-    if cfg.query_cloud:
-        def fetch_state() -> None:
-            # The answer overlaps what arrives live meanwhile (and, after a reconnect, what came before the
-            # outage): points already held are dropped until a while after the answer was filed, so every map
-            # point is counted and drawn once.
-            with lock:
-                twin.expect_overlap(time.monotonic() + 3600.0)
-            fetch(node, [keys.map_cloud(f) for f in fleets], MapPoints, on_points)
-            batcher.drained(timeout=60.0)
-            with lock:
-                twin.dedupe_until = 0.0
-                twin.expect_overlap(time.monotonic() + OVERLAP_S)
-            fetch(node, [keys.map_mesh(f, "*") for f in fleets], MeshTile, on_mesh)
+    # ------------------------------------------------------------------ late join
+    def _fetch_in_background(self) -> None:
+        threading.Thread(target=self.fetch_state, name="cloud", daemon=True).start()
 
-        threading.Thread(target=fetch_state, name="cloud", daemon=True).start()
-        # A lost router (or link) that comes back: what was published meanwhile never arrives; ask again.
-        node.on_reconnect(lambda: threading.Thread(target=fetch_state, name="cloud", daemon=True).start())
+    def fetch_state(self) -> None:
+        """What was made before this viewer started: the processor's map/cloud chunks and recon's newest mesh tiles,
+        from their queryables (replies keep their key, so one wildcard query serves every fleet).
 
+        The answer overlaps what arrives live meanwhile (and, after a reconnect, what came before the outage):
+        points already held are dropped until a while after the answer was filed, so every map point is counted
+        and drawn once."""
+        with self.lock:
+            self.twin.expect_overlap(time.monotonic() + 3600.0)
+        self._fetch([keys.map_cloud(f) for f in self.fleets], MapPoints, self.on_points)
+        self.batcher.drained(timeout=60.0)
+        with self.lock:
+            self.twin.dedupe_until = 0.0
+            self.twin.expect_overlap(time.monotonic() + OVERLAP_S)
+        self._fetch([keys.map_mesh(f, "*") for f in self.fleets], MeshTile, self.on_mesh)
 
-def fetch(node: Node, selectors: list[str], msg_type, handler) -> None:
-    """What was made before this viewer started: the processor's map/cloud chunks and recon's newest mesh tiles,
-    from their queryables (replies keep their key, so one wildcard query serves every fleet)."""
-    import zenoh
-
-    for selector in selectors:
-        try:
-            replies = list(node.session.get(selector, consolidation=zenoh.ConsolidationMode.NONE, timeout=10.0))
-        except Exception as e:
-            log.warning("query %s failed: %s", selector, e)
-            continue
-        n = 0
-        for reply in replies:
-            if reply.ok is None:
-                log.warning("query %s: error reply %r", selector, reply.err.payload.to_bytes()[:200])
-                continue
-            key = str(reply.ok.key_expr)
-            try:
-                handler(msg_type.decode(reply.ok.payload.to_bytes()), key)
-                n += 1
-            except SchemaError as e:
-                node.reject(key, "query reply", str(e))
-        log.info("%s: %d replies", selector, n)
+    def _fetch(self, selectors: list[str], msg_type, handler) -> None:
+        for selector in selectors:
+            replies = self.node.query(selector, msg_type, timeout=10.0, with_keys=True)
+            for key, msg in replies:
+                handler(msg, key)
+            log.info("%s: %d replies", selector, len(replies))
