@@ -27,7 +27,6 @@ import sqlite3
 import struct
 import subprocess
 import sys
-import time
 
 import numpy as np
 import pytest
@@ -429,6 +428,13 @@ def test_velodynescan_bag_against_the_decoder_and_the_vlp32c_geometry():
     assert np.abs(k - np.round(k)).max() < 0.02 and np.round(k).min() >= 1
 
 
+def _sweep_times(bag, cal):
+    from aerotwin.field.rosbag_import import ImportReport, _sweeps, open_recording
+
+    rec = open_recording(bag)
+    return [sw.t for sw in _sweeps(rec, VSCAN, rec.topics[VSCAN].msgtype, cal, None, ImportReport(), bag)]
+
+
 def block_level_rotations(scans) -> list[int]:
     """Returns (distance ≠ 0) per rotation, by hand: every block's 32 distances, a rotation cut where the block
     azimuth falls by more than 180°."""
@@ -448,12 +454,11 @@ def block_level_rotations(scans) -> list[int]:
     return per_rot
 
 
-@pytest.mark.xfail(reason="SENSORS' VelodyneDecoder interpolates the firing azimuths of the block before the "
-                          "VLP-32C's field-of-view gap (90° -> 270° within a packet) across the gap, so one "
-                          "rotation of this bag is cut in two (asked of SENSORS in the BAGS report)", strict=False)
 def test_velodynescan_rotations_cut_where_the_blocks_wrap():
     """Per-rotation return counts against the block-level count: equal up to one block (32 returns) at each cut
-    (the decoder cuts at the firing within a block, the count at the block)."""
+    (the decoder cuts at the firing within a block, the count at the block). This bag's VLP-32C fires over a
+    limited field of view (270° → 90°: one packet steps from 90° to 270° between two blocks): the step is no
+    rotation; and a complete rotation spans no more than the 0.1 s of a turn at 600 rpm."""
     from aerotwin.field.rosbag_import import read_rosbag
 
     bag, cal = need_data(*VLP32), need_data(*VLP32_CAL)
@@ -462,6 +467,8 @@ def test_velodynescan_rotations_cut_where_the_blocks_wrap():
     got = [len(p) for _t, p in track.scans]
     assert len(got) == len(want), (got, want)
     assert all(abs(a - b) <= 64 for a, b in zip(got, want)), (got, want)
+    spans = [sw_t.max() - sw_t.min() for sw_t in _sweep_times(bag, cal)[1:-1]]
+    assert all(0.05 < s < 0.1 for s in spans), spans
 
 
 # ---------------------------------------------------------------- bad input
@@ -602,3 +609,177 @@ def test_imported_scans_through_the_processor(zenoh_router, processor, ouster_mc
     assert len(pts) > 1000
     d, _ = cKDTree(direct).query(pts)
     assert np.percentile(d, 99) < 0.05
+
+
+# ---------------------------------------------------------------- ouster_ros packets (from the OS-1-128 capture)
+
+def test_ouster_packets_bag_against_the_decoder(tmp_path):
+    """The OS-1-128 capture's lidar and IMU datagrams recorded as ouster_ros does (PacketMsg ``buf`` one byte past
+    the packet): the import's sweeps are SENSORS' decoder's on the same payloads; the metadata from --metadata or
+    from an ouster_ros 2 ``metadata`` topic (std_msgs/String); without it, one line and no crash."""
+    import json
+
+    from rosbags.typesys import Stores, get_typestore
+
+    from aerotwin.field.ouster import OusterDecoder
+    from aerotwin.field.pcap import read_datagrams
+    from aerotwin.field.rosbag_import import DRIVER_MESSAGES, read_rosbag
+    from aerotwin.field.sweeps import SweepAssembler
+
+    pcap = need_data("f_3d_lidar_recordings", "OS-1-128_v2.3.0_1024x10_lb_n3.pcap")
+    meta = need_data("f_3d_lidar_recordings", "OS-1-128_v2.3.0_1024x10.json")
+    dgrams = [d for d in read_datagrams(pcap) if d.dport in (7502, 7503)]
+    from rosbags.typesys import get_types_from_msg
+
+    ts2 = get_typestore(Stores.ROS2_HUMBLE)
+    ts2.register(get_types_from_msg(DRIVER_MESSAGES["ouster_ros/msg/PacketMsg"], "ouster_ros/msg/PacketMsg"))
+    Pk, Str = ts2.types["ouster_ros/msg/PacketMsg"], ts2.types["std_msgs/msg/String"]
+    types = {"/os_node/lidar_packets": "ouster_ros/msg/PacketMsg", "/os_node/imu_packets": "ouster_ros/msg/PacketMsg",
+             "/os_node/metadata": "std_msgs/msg/String"}
+    msgs = [("/os_node/metadata", int(dgrams[0].t * 1e9) - 1, Str(data=meta.read_text()))]
+    msgs += [("/os_node/lidar_packets" if d.dport == 7502 else "/os_node/imu_packets", int(round(d.t * 1e9)),
+              Pk(buf=np.frombuffer(d.payload + b"\x00", np.uint8))) for d in dgrams]
+    bag = tmp_path / "ouster_packets"
+    write_rosbag2(bag, ts2, msgs, types, storage="sqlite3")
+
+    dec = OusterDecoder(meta)
+    asm = SweepAssembler(dec.product)
+    lidar = [d for d in dgrams if d.dport == 7502]
+    want = asm.add(dec.decode_lidar_batch([d.payload for d in lidar], [round(d.t * 1e9) * 1e-9 for d in lidar]))
+    want += asm.flush()
+    for kw in (dict(metadata=str(meta)), dict()):
+        track, rep = read_rosbag(bag, "/os_node/lidar_packets", imu="/os_node/imu_packets", deskew_scans=False, **kw)
+        assert not rep.problems, rep.problems
+        assert len(track.scans) == len(want) >= 3
+        # the sensor's clock is put on the recorder's by its first packet (here an IMU packet, there a lidar
+        # one): the same for every scan, within a packet interval
+        d = [t - sw.t_ref() for (t, _p), sw in zip(track.scans, want)]
+        assert np.ptp(d) < 1e-6 and abs(d[0]) < 0.05
+        for (_t, pts), sw in zip(track.scans, want):
+            np.testing.assert_array_equal(pts, sw.xyz)
+        assert "complementary" in track.truth  # the IMU packets gave the attitude
+    # a bag without the metadata topic and no --metadata: one line per packet topic, no crash
+    bag2 = tmp_path / "ouster_no_meta"
+    write_rosbag2(bag2, ts2, msgs[1:], {k: v for k, v in types.items() if "metadata" not in k}, storage="sqlite3")
+    with pytest.raises(ValueError, match="lidar_packets"):
+        read_rosbag(bag2, "/os_node/lidar_packets", imu="/os_node/imu_packets")
+    assert json.loads(meta.read_text())  # (the metadata file itself is fine)
+
+
+# ---------------------------------------------------------------- Odometry, NavSatFix, Imu orientation: deskew
+
+def _quat_xyzw(rpy):
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_euler("ZYX", [rpy[2], rpy[1], rpy[0]]).as_quat()  # x, y, z, w
+
+
+@pytest.mark.parametrize("sources", ["odom", "gnss+odom", "imu-orientation"])
+def test_a_moving_sensor_deskewed_by_the_recorded_poses(ros2_messages, ouster_oracle, tmp_path, sources):
+    """The real cloud as a moving sensor would record it: each return seen from the pose at its own time (the body
+    moves at 3 m/s and turns at 0.5 rad/s; the LiDAR is mounted upside down, 0.2 m above the body, turned 90°, by
+    /tf_static). Odometry (and GNSS fixes of an antenna 0.3 m ahead, 0.5 m up at 10 Hz, or the IMU's orientation
+    alone, turning in place) recorded beside it: the deskewed scan is the cloud as seen at its end (oracle: the
+    motion we applied, computed with scipy's rotations); without deskew it is off by centimetres to decimetres."""
+    from scipy.spatial.transform import Rotation
+    import pymap3d
+
+    from aerotwin.field.rosbag_import import read_rosbag
+
+    ts2, msgs, _ = ros2_messages
+    T = ts2.types
+    like = next(m for t, _ns, m in msgs if t == POINTS)
+    want = ouster_oracle[0][1]
+    P = want["xyz"].astype(np.float64)  # the cloud as seen at the scan's end
+    t_pts = want["t"]
+    t_end = t_pts.max()
+    v = np.zeros(3) if sources == "imu-orientation" else np.array([3.0, 1.0, 0.2])
+    rate = 0.5
+
+    def pose(t):
+        t = np.asarray(t, float)
+        x = np.array([5.0, -2.0, 30.0]) + (t - t_end)[..., None] * v
+        rpy = np.stack(np.broadcast_arrays(0.05, -0.03, 0.3 + rate * (t - t_end)), -1)
+        return x, Rotation.from_euler("ZYX", rpy[..., ::-1])
+
+    m_off, m_rot = np.array([0.0, 0.0, 0.2]), Rotation.from_euler("ZYX", [np.pi / 2, 0.0, np.pi])
+    x_end, R_end = pose(t_end)
+    world = R_end.apply(m_rot.apply(P) + m_off) + x_end  # where the returns are
+    x_i, R_i = pose(t_pts)
+    seen = m_rot.inv().apply(R_i.inv().apply(world - x_i) - m_off)  # what the sensor recorded at each time
+    stamp = like.header.stamp.sec + like.header.stamp.nanosec * 1e-9
+    cloud = _pc2(ts2, like, seen, [("t", "u4", 6, np.round((t_pts - stamp) * 1e9)), ("ring", "u2", 4, want["ring"])])
+    cloud = dataclasses.replace(cloud, header=T["std_msgs/msg/Header"](stamp=like.header.stamp, frame_id="lidar"))
+
+    def header(t, frame):
+        return T["std_msgs/msg/Header"](stamp=T["builtin_interfaces/msg/Time"](sec=int(t), nanosec=int(round(
+            (t - int(t)) * 1e9))), frame_id=frame)
+
+    V3, Q = T["geometry_msgs/msg/Vector3"], T["geometry_msgs/msg/Quaternion"]
+    q = m_rot.as_quat()
+    tf = T["tf2_msgs/msg/TFMessage"](transforms=[T["geometry_msgs/msg/TransformStamped"](
+        header=header(stamp, "base_link"), child_frame_id="lidar",
+        transform=T["geometry_msgs/msg/Transform"](translation=V3(x=0.0, y=0.0, z=0.2),
+                                                   rotation=Q(x=q[0], y=q[1], z=q[2], w=q[3]))),
+        T["geometry_msgs/msg/TransformStamped"](  # the GNSS antenna 0.3 m ahead of and 0.5 m above the body
+            header=header(stamp, "base_link"), child_frame_id="gps",
+            transform=T["geometry_msgs/msg/Transform"](translation=V3(x=0.3, y=0.0, z=0.5),
+                                                       rotation=Q(x=0.0, y=0.0, z=0.0, w=1.0)))])
+    antenna = np.array([0.3, 0.0, 0.5])
+    out = [("/tf_static", int(stamp * 1e9) - 10**8, tf), (POINTS, int(t_end * 1e9) + 10**7, cloud)]
+    types = {"/tf_static": "tf2_msgs/msg/TFMessage", POINTS: "sensor_msgs/msg/PointCloud2"}
+    zero = (36.84, -2.46, 100.0)
+    for k, t in enumerate(np.arange(stamp - 0.3, t_end + 0.3, 0.01)):
+        x, R = pose(t)
+        qx, qy, qz, qw = R.as_quat()
+        ns = int(round(t * 1e9))
+        if sources == "imu-orientation":
+            out.append(("/imu", ns, T["sensor_msgs/msg/Imu"](
+                header=header(t, "base_link"), orientation=Q(x=qx, y=qy, z=qz, w=qw),
+                orientation_covariance=np.full(9, 0.01), angular_velocity=V3(x=0.0, y=0.0, z=rate),
+                angular_velocity_covariance=np.zeros(9), linear_acceleration=V3(x=0.0, y=0.0, z=9.81),
+                linear_acceleration_covariance=np.zeros(9))))
+            continue
+        out.append(("/odom", ns, T["nav_msgs/msg/Odometry"](
+            header=header(t, "odom"), child_frame_id="base_link",
+            pose=T["geometry_msgs/msg/PoseWithCovariance"](pose=T["geometry_msgs/msg/Pose"](
+                position=T["geometry_msgs/msg/Point"](x=x[0], y=x[1], z=x[2]), orientation=Q(x=qx, y=qy, z=qz, w=qw)),
+                covariance=np.zeros(36)),
+            twist=T["geometry_msgs/msg/TwistWithCovariance"](twist=T["geometry_msgs/msg/Twist"](
+                linear=V3(x=0.0, y=0.0, z=0.0), angular=V3(x=0.0, y=0.0, z=rate)), covariance=np.zeros(36)))))
+        if sources == "gnss+odom" and k % 10 == 0:
+            lat, lon, h = pymap3d.enu2geodetic(*(x + R.apply(antenna)), *zero)  # the antenna's position
+            out.append(("/fix", ns, T["sensor_msgs/msg/NavSatFix"](
+                header=header(t, "gps"), status=T["sensor_msgs/msg/NavSatStatus"](status=2, service=1),
+                latitude=float(lat), longitude=float(lon), altitude=float(h), position_covariance=np.zeros(9),
+                position_covariance_type=0)))
+    types.update({"/odom": "nav_msgs/msg/Odometry", "/fix": "sensor_msgs/msg/NavSatFix", "/imu": "sensor_msgs/msg/Imu"})
+    out.sort(key=lambda m: m[1])
+    bag = tmp_path / f"moving_{sources}"
+    write_rosbag2(bag, ts2, out, {k: v for k, v in types.items() if any(m[0] == k for m in out)}, storage="sqlite3")
+
+    kw = {"odom": dict(odom="/odom"), "gnss+odom": dict(odom="/odom", gnss="/fix"),
+          "imu-orientation": dict(imu="/imu")}[sources]
+    track, rep = read_rosbag(bag, POINTS, **kw)
+    assert not rep.problems, rep.problems
+    assert rep.clock == "header stamps"
+    np.testing.assert_allclose(track.mount_offset, m_off, atol=1e-9)
+    (t_scan, pts), = track.scans
+    assert t_scan == pytest.approx(t_end, abs=1e-6)
+    assert np.abs(pts - P).max() < 2e-3  # float32 points at up to 15 m, poses interpolated linearly
+    raw, _ = read_rosbag(bag, POINTS, deskew_scans=False, **kw)
+    assert np.abs(raw.scans[0][1] - P).max() > 0.02  # the motion matters
+    # the telemetry: the pose at the scan's end (ENU around the first fix with GNSS)
+    k = int(np.argmin(np.abs(track.t - t_end)))
+    x_want = x_end
+    if sources == "gnss+odom":
+        first_fix = min(m[1] for m in out if m[0] == "/fix") * 1e-9
+        x0, R0 = pose(first_fix)
+        x_want = x_end - (x0 + R0.apply(antenna))  # the body, around the first fix (the antenna's position)
+        lat0, lon0, h0 = pymap3d.enu2geodetic(*(x0 + R0.apply(antenna)), *zero)
+        np.testing.assert_allclose(track.geo_zero, (lat0, lon0, h0), atol=1e-9)
+        assert set(track.fix.tolist()) == {4}  # GBAS_FIX: RTK
+    if sources != "imu-orientation":
+        np.testing.assert_allclose(track.position[k], x_want, atol=1e-3)
+    R_track = Rotation.from_euler("ZYX", track.attitude[k][::-1])
+    assert (R_track.inv() * R_end).magnitude() < 1e-6

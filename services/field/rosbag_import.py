@@ -78,6 +78,7 @@ DRIVER_MESSAGES = {
 
 CLOCK_TOLERANCE_S = 1.0  # topics whose stamps agree within this share the header clock
 EXTRAPOLATE_S = 0.5  # a scan this far outside the telemetry's span still gets the nearest pose; further: dropped
+OUSTER_BATCH = 64  # lidar packets decoded at once (one 1024-column frame is 64 packets of 16 columns)
 AHRS_GAIN = 0.5  # rad/s per rad of tilt error: the complementary filter's pull towards the accelerometer's gravity
 NAVSAT_FIX_QUALITY = {-1: 0, 0: 1, 1: 2, 2: 4}  # NavSatStatus NO_FIX, FIX, SBAS_FIX, GBAS_FIX → NMEA GGA quality
 
@@ -407,7 +408,8 @@ def read_rosbag(path: str | Path, points: str, imu: str | None = None, gnss: str
     rec = open_recording(path)
     rep = ImportReport()
     roles = {"points": points, "imu": imu, "gnss": gnss, "odom": odom}
-    expected = {"points": (POINTCLOUD2, VELODYNE_SCAN, *OUSTER_PACKETS), "imu": (IMU,), "gnss": (NAVSATFIX,),
+    expected = {"points": (POINTCLOUD2, VELODYNE_SCAN, *OUSTER_PACKETS), "imu": (IMU, *OUSTER_PACKETS),
+                "gnss": (NAVSATFIX,),
                 "odom": (ODOMETRY,)}
     use: dict[str, str] = {}
     for role, topic in roles.items():
@@ -425,27 +427,58 @@ def read_rosbag(path: str | Path, points: str, imu: str | None = None, gnss: str
     if "points" not in use:
         raise ValueError(f"{path}: nothing to import: the --points topic {points!r} cannot be read")
     tf_topics = [n for n, tp in rec.topics.items() if tp.msgtype == TF and not tp.problem]
+    if metadata is None and any(rec.topics[use[r]].msgtype in OUSTER_PACKETS for r in use):
+        metadata = metadata_from_topic(rec)
+    ouster = None  # one decoder for the lidar and IMU packets: one sensor clock
+    if metadata is not None and any(rec.topics[use[r]].msgtype in OUSTER_PACKETS for r in use):
+        from .ouster import OusterDecoder
+
+        try:
+            ouster = OusterDecoder(metadata)
+        except (ValueError, OSError) as e:
+            rep.problem(f"{path}: the Ouster metadata {metadata if not isinstance(metadata, dict) else ''} cannot "
+                        f"be used ({e})")
+    imu_dec = None
+    if "imu" in use and rec.topics[use["imu"]].msgtype in OUSTER_PACKETS:
+        if ouster is None:
+            rep.problem(f"{path}: --imu {use.pop('imu')}: Ouster IMU packets need the sensor's metadata JSON "
+                        "(--metadata)")
+        else:
+            from .ouster import IMU_BYTES
+
+            imu_dec = ouster
 
     # pass 1: telemetry, transforms and every topic's stamps against its log times
     tree = FrameTree()
     offsets: dict[str, list[float]] = defaultdict(list)
     gnss_rows, odom_rows, imu_rows, imu_q_rows = [], [], [], []
     frames: dict[str, str] = {}
-    first_points_stamp: dict = {}
     ptype = rec.topics[use["points"]].msgtype
     telemetry_topics = [use[r] for r in ("imu", "gnss", "odom") if r in use]
     for topic, ns, msg in rec.messages(tf_topics + telemetry_topics + [use["points"]]):
         if topic in tf_topics:
             tree.add_tf_message(msg)
             continue
+        if imu_dec is not None and topic == use["imu"]:  # ouster_ros IMU packets (48 bytes + ouster_ros' one)
+            try:
+                sample = imu_dec.decode_imu(bytes(msg.buf)[:IMU_BYTES], ns * 1e-9)
+            except ValueError as e:
+                if not rep.counters["imu_packets_bad"]:
+                    rep.problem(f"{path}: {topic}: an Ouster IMU packet does not decode ({e}); skipped")
+                rep.counters["imu_packets_bad"] += 1
+                continue
+            offsets[topic].append(0.0)
+            imu_rows.append((sample.t, *sample.gyro, *sample.accel))
+            continue
         st = _msg_stamp(msg)
         if st is None:
             st = ns * 1e-9  # an unstamped message is placed at its log time
         offsets[topic].append(ns * 1e-9 - st)
-        frames.setdefault(topic, msg.header.frame_id.lstrip("/"))
+        header = getattr(msg, "header", None)
+        frames.setdefault(topic, header.frame_id.lstrip("/") if header is not None else "")
         if topic == use["points"]:
-            first_points_stamp.setdefault(topic, st)
-        elif topic == use.get("gnss"):
+            continue
+        if topic == use.get("gnss"):
             if int(msg.status.status) < 0 or not (np.isfinite(msg.latitude) and np.isfinite(msg.longitude)):
                 rep.counters["gnss_no_fix"] += 1
                 continue
@@ -517,25 +550,43 @@ def read_rosbag(path: str | Path, points: str, imu: str | None = None, gnss: str
         att_t, att = attitude_of(imu_q.frame, imu_q.t, quaternion_to_rotation(imu_q.values))
         truth = "IMU orientation"
     elif imu_s is not None and len(imu_s.t) >= 2:
-        att_t, att = attitude_of(imu_s.frame, imu_s.t,
-                                 rotation_zyx(complementary_attitude(imu_s.t, imu_s.values[:, :3], imu_s.values[:, 3:])))
+        ahrs = complementary_attitude(imu_s.t, imu_s.values[:, :3], imu_s.values[:, 3:])
+        att_t, att = attitude_of(imu_s.frame, imu_s.t, rotation_zyx(ahrs))
         truth = "IMU gyro + accelerometer (complementary filter)"
     else:
         att_t, att, truth = None, None, "none"
+    def lever_arm(frame: str, t: np.ndarray, p: np.ndarray, R_world_frame=None) -> np.ndarray:
+        """Body positions from a source's positions of its own ``frame`` (a GNSS antenna, the odometry's child):
+        p_body = p_frame + R_world_frame · (body in frame), with the attitude at those times where the source
+        has none of its own. Unchanged where /tf_static does not connect the frames."""
+        T = tree.transform(frame, body) if frame and body and frame != body else None
+        if T is None or not np.any(T[1]):
+            return p
+        if R_world_frame is None:
+            if att_t is None:
+                rep.problem(f"{path}: the {frame!r} → {body!r} lever arm needs an attitude source; not applied")
+                return p
+            a = np.unwrap(att, axis=0)
+            R_body = rotation_zyx(np.stack([np.interp(t, att_t, a[:, k]) for k in range(3)], 1))
+            R_world_frame = R_body @ T[0].T  # R_world_frame = R_world_body · R_body_frame
+        return p + np.einsum("nij,j->ni", R_world_frame, T[1])
+
     if gnss_s is not None:
         pos_t = gnss_s.t
         pos = geodetic_to_enu(gnss_s.values[:, 0], gnss_s.values[:, 1], gnss_s.values[:, 2], geo_zero).reshape(-1, 3)
+        pos = lever_arm(frames.get(use["gnss"], ""), pos_t, pos)
         fix_q = gnss_s.values[:, 3].astype(int)
         truth = f"GNSS (sensor_msgs/NavSatFix) positions, attitude: {truth}"
     elif odom_s is not None:
-        pos_t, pos, fix_q = odom_s.t, odom_s.values[:, :3], np.zeros(len(odom_s.t), int)
+        pos_t, fix_q = odom_s.t, np.zeros(len(odom_s.t), int)
+        pos = lever_arm(odom_s.frame, pos_t, odom_s.values[:, :3], quaternion_to_rotation(odom_s.values[:, 3:7]))
         truth = "odometry (nav_msgs/Odometry): positions and attitude"
     else:
         pos_t, pos, fix_q = None, None, None
         truth = f"no position source (standing at the zero), attitude: {truth}"
 
     # pass 2: the points, one sweep per cloud / rotation
-    sweeps = list(_sweeps(rec, use["points"], ptype, calibration, metadata, rep, path))
+    sweeps = list(_sweeps(rec, use["points"], ptype, calibration, ouster, rep, path))
     p_shift = shift.get(use["points"], 0.0)
     for sw in sweeps:
         sw.t = sw.t + p_shift
@@ -578,8 +629,9 @@ def read_rosbag(path: str | Path, points: str, imu: str | None = None, gnss: str
     return track, rep
 
 
-def _sweeps(rec: Recording, topic: str, ptype: str, calibration, metadata, rep: ImportReport, path) -> Iterator:
-    """Sweeps of the points topic (times on the topic's stamp clock)."""
+def _sweeps(rec: Recording, topic: str, ptype: str, calibration, ouster, rep: ImportReport, path) -> Iterator:
+    """Sweeps of the points topic (times on the topic's stamp clock); ``ouster``: the OusterDecoder of the
+    sensor's metadata (None: Ouster packets cannot be decoded)."""
     from .sweeps import Sweep, SweepAssembler
 
     if ptype == POINTCLOUD2:
@@ -622,24 +674,51 @@ def _sweeps(rec: Recording, topic: str, ptype: str, calibration, metadata, rep: 
             yield from asm.flush()
         return
     # ouster_ros lidar packets
-    if metadata is None:
+    if ouster is None:
         rep.problem(f"{path}: {topic}: Ouster packets need the sensor's metadata JSON (--metadata); "
                     "the recording does not carry it")
         return
-    from .ouster import OusterDecoder
+    dec = ouster
+    asm = SweepAssembler(dec.product or "Ouster")
+    size = dec.info.packet_bytes
+    batch: list[bytes] = []
+    t_host: list[float] = []
 
-    dec = OusterDecoder(metadata)
-    asm = SweepAssembler(getattr(dec, "product", "") or "Ouster")
-    for _t, _ns, msg in rec.messages([topic]):
-        try:
-            pts = dec.decode_lidar(bytes(msg.buf))
-        except Exception as e:
+    def decode():
+        errors: list[str] = []
+        pts = dec.decode_each(batch, t_host, errors)
+        if errors:
             if not rep.counters["packets_bad"]:
-                rep.problem(f"{path}: {topic}: an Ouster lidar packet does not decode ({e}); skipped")
-            rep.counters["packets_bad"] += 1
-            continue
-        yield from asm.add(pts)
+                rep.problem(f"{path}: {topic}: an Ouster lidar packet does not decode ({errors[0]}); skipped")
+            rep.counters["packets_bad"] += len(errors)
+        batch.clear(), t_host.clear()
+        return asm.add(pts) if len(pts) else []
+
+    for _t, ns, msg in rec.messages([topic]):
+        buf = bytes(msg.buf)
+        # ouster_ros sizes its buffer one byte past the packet (os_node's packet_bytes + 1): that byte is not data
+        batch.append(buf[:size] if len(buf) == size + 1 else buf)
+        t_host.append(ns * 1e-9)  # a PacketMsg has no header: the recorder's time fixes the sensor clock's epoch
+        if len(batch) >= OUSTER_BATCH:
+            yield from decode()
+    if batch:
+        yield from decode()
     yield from asm.flush()
+
+
+def metadata_from_topic(rec: Recording) -> dict | None:
+    """The sensor metadata JSON that ouster_ros 2 publishes (std_msgs/String on ``…/metadata``), if recorded."""
+    import json
+
+    for name, tp in rec.topics.items():
+        if tp.msgtype == "std_msgs/msg/String" and name.rstrip("/").endswith("metadata") and not tp.problem:
+            for _t, _ns, msg in rec.messages([name]):
+                try:
+                    return json.loads(msg.data)
+                except ValueError:
+                    log.warning("%s: %s: not JSON metadata", rec.path, name)
+                    return None
+    return None
 
 
 def main(argv: list[str] | None = None) -> int:
