@@ -31,6 +31,15 @@ class FieldConfig(ServiceConfig):
     lidar_pwm: int = option(660, "motor PWM duty (Slamtec's default for ~10 Hz)")
     lidar_max_range: float = option(16.0, "A2M8's rated range, m; farther returns are noise")
     lidar_min_range: float = option(0.15, "A2's blind zone, m")
+    lidar: str = option("", "3D LiDAR over UDP: velodyne://HOST:PORT (HOST to bind, e.g. velodyne://0.0.0.0:2368; "
+                            "?position=PORT for its GPS packets, default 8308) or ouster://SENSOR[:PORT] (with "
+                            "--metadata); one Scan per rotation, deskewed with the MAVLink poses; empty: none")
+    metadata: str = option("", "the Ouster's metadata JSON (beam angles, packet format), as ouster-cli / the "
+                               "sensor's web page save it")
+    calibration: str = option("", "Velodyne calibration, ROS/nebula YAML or db.xml; default: the product's angles "
+                                  "from its manual (the product is read from the packets)")
+    emulate_pcap: str = option("", "replay this capture's packets over UDP to --lidar at the recorded rate (the "
+                                   "live path without a sensor)")
     mavlink: str = option("", "MAVLink connection: serial device or e.g. udpin:0.0.0.0:14550; empty: no telemetry")
     telemetry_block_s: float = option(0.05, "telemetry goes out in blocks of this many seconds of samples (~20 "
                                             "messages/s at any sensor rate; each scan flushes the block before it)")

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import logging
 import threading
+from collections import deque
 
 import numpy as np
 
@@ -18,6 +19,7 @@ from .config import FieldConfig
 from .geodesy import AltitudeZero
 from .mavlink import TelemetryBlocker, TelemetryTracker, connect, iter_telemetry
 from .rplidar import RPLidar, revolution_points
+from .sweeps import deskew_samples, sweep_scan
 
 log = logging.getLogger(__name__)
 
@@ -36,6 +38,24 @@ def run(cfg: FieldConfig, session=None, ready: threading.Event | None = None, st
         lidar_port, mav_device = emulators[0].path, emulators[1].path
         for e in emulators:
             e.start()
+    if cfg.emulate_pcap and not cfg.lidar:  # the sensor only: the capture's packets to its own ports on this host
+        from .pcap import PcapReplayer
+
+        rp = PcapReplayer(cfg.emulate_pcap).start()
+        while not rp.done.wait(0.5) and not (stop is not None and stop.is_set()):
+            pass
+        rp.close()
+        log.info("%s: %d datagrams replayed to 127.0.0.1", cfg.emulate_pcap, rp.sent)
+        return 0
+    lidar_addr = None
+    if cfg.lidar:  # a 3D LiDAR's UDP stream (Velodyne / Ouster): a bad address is one line, not a retry loop
+        from .pcap import parse_lidar_address
+
+        try:
+            lidar_addr = parse_lidar_address(cfg.lidar, cfg.metadata or None)
+        except ValueError as e:
+            log.error("%s", e)
+            return 2
     ground = cfg.ground_height if cfg.ground_height is not None else geo_zero[2]
     tracker = TelemetryTracker(geo_zero, cfg.sysid, AltitudeZero(ground))
     held = {"scans_held": 0}
@@ -52,7 +72,8 @@ def run(cfg: FieldConfig, session=None, ready: threading.Event | None = None, st
                                  node.publisher(keys.trajectory(cfg.fleet, cfg.drone), block=True).put)
             tel_pub, scan_pub = live.telemetry_port, live.scan_port
         seq = {"tel": 0, "scan": 0}
-        devices: dict[str, RPLidar] = {}
+        devices: dict = {}
+        history: deque = deque(maxlen=512)  # recent MAVLink poses: a 3D LiDAR's rotation is deskewed with them
 
         blocker, block_lock = TelemetryBlocker(cfg.telemetry_block_s), threading.Lock()
 
@@ -67,6 +88,7 @@ def run(cfg: FieldConfig, session=None, ready: threading.Event | None = None, st
             conn = connect(mav_device, cfg.mavlink_baud)
             try:
                 for s in iter_telemetry(conn, tracker, node.stopping):
+                    history.append(s)
                     with block_lock:
                         put_blocks(blocker.add(s))
             finally:
@@ -94,6 +116,27 @@ def run(cfg: FieldConfig, session=None, ready: threading.Event | None = None, st
             finally:
                 lidar.close()
 
+        def udp_lidar_loop() -> None:
+            from .pcap import UdpReceiver, replayer_for
+            from .pcap_import import PacketStream
+
+            stream = devices["udp"] = PacketStream(lidar_addr.kind, cfg.metadata or None, cfg.calibration or None,
+                                                   source=cfg.lidar)
+            with UdpReceiver(lidar_addr) as rx:
+                devices["udp_rx"] = rx
+                if cfg.emulate_pcap and "replayer" not in devices:  # once, not again on a reconnect
+                    devices["replayer"] = replayer_for(cfg.emulate_pcap, lidar_addr, rx.ports()).start()
+                    emulators.append(devices["replayer"])
+                for sweep in rx.sweeps(stream, node.stopping):
+                    if mav_device and (tracker.stats.accepted == 0 or not tracker.fix_ok):
+                        held["scans_held"] += 1  # no placeable pose
+                        continue
+                    pts = deskew_samples(sweep, list(history), cfg.mount_offset, cfg.mount_rpy)
+                    with block_lock:  # the telemetry up to the rotation's end goes first
+                        put_blocks([blocker.flush()])
+                    scan_pub.put(sweep_scan(sweep, seq["scan"], pts, cfg.mount_offset, cfg.mount_rpy))
+                    seq["scan"] += 1
+
         def guarded(fn):
             """A device that fails (unplugged, not answering) is retried every 2 s; the node stays up."""
             def wrapper() -> None:
@@ -107,7 +150,7 @@ def run(cfg: FieldConfig, session=None, ready: threading.Event | None = None, st
             return wrapper
 
         threads = []
-        for dev, fn in ((mav_device, mavlink_loop), (lidar_port, lidar_loop)):
+        for dev, fn in ((mav_device, mavlink_loop), (lidar_port, lidar_loop), (lidar_addr, udp_lidar_loop)):
             if dev:
                 th = threading.Thread(target=guarded(fn), name=fn.__name__, daemon=True)
                 th.start()
@@ -124,6 +167,12 @@ def run(cfg: FieldConfig, session=None, ready: threading.Event | None = None, st
                                telemetry_accepted=st.accepted, foreign_sysid=st.foreign_sysid, fix_lost=st.fix_lost,
                                positions_held=st.held_no_fix, scans_held=held["scans_held"], scans=seq["scan"],
                                mavlink_bad_data=st.bad_data)
+            udp, rx = devices.get("udp"), devices.get("udp_rx")
+            if udp is not None:
+                node.values.update(lidar_packets=udp.counters["packets_decoded"],
+                                   lidar_bad_packets=udp.counters["bad_packets"], gnss_fixes=len(udp.fixes),
+                                   lidar_dropped=rx.dropped if rx else 0, lidar_foreign=rx.foreign if rx else 0)
+                lidar_bad += udp.counters["bad_packets"]
             # bad input from the devices counts as rejected input of this service (DESIGN §3.3)
             node.counters.rejected = st.foreign_sysid + st.bad_data + lidar_bad
 

@@ -307,3 +307,151 @@ class PcapReplayer:
         self._stop.set()
         if self._th is not None:
             self._th.join(timeout=2.0)
+
+
+# ---------------------------------------------------------------- live: the sensor's UDP stream (aerotwin field --lidar)
+
+@dataclass
+class LidarAddress:
+    """``velodyne://HOST:PORT[?position=PORT]`` or ``ouster://HOST[:PORT][?imu=PORT]`` parsed: the kind, the
+    address to bind, the ports to listen on and (Ouster) the sensor host whose datagrams are kept."""
+
+    kind: str
+    bind: str
+    ports: dict[str, int]
+    sensor_host: str = ""
+
+
+def parse_lidar_address(url: str, metadata: str | None = None) -> LidarAddress:
+    """Velodyne: HOST is the local address to bind (0.0.0.0: every interface), PORT the data port (2368);
+    position packets on ``position`` (default 8308, 0: none). Ouster: HOST is the sensor (its datagrams only;
+    0.0.0.0 or empty: any sender), PORT the lidar port, ``imu`` the IMU port (defaults: the metadata's
+    udp_port_lidar / udp_port_imu, else 7502 / 7503). The sensor must already send to this machine (its
+    ``udp_dest``)."""
+    from urllib.parse import parse_qs, urlsplit
+
+    u = urlsplit(url)
+    q = {k: v[-1] for k, v in parse_qs(u.query).items()}
+    try:
+        port = u.port
+    except ValueError:
+        raise ValueError(f"--lidar {url}: bad port") from None
+    if u.scheme == "velodyne":
+        ports = {"data": port or 2368, "position": int(q.get("position", 8308))}
+        return LidarAddress("velodyne", u.hostname or "0.0.0.0", {k: v for k, v in ports.items() if v})
+    if u.scheme == "ouster":
+        if not metadata:
+            raise ValueError(f"--lidar {url}: an Ouster needs --metadata SENSOR.json (its beam angles and packet "
+                             f"format)")
+        from .ouster import OusterDecoder
+
+        info = OusterDecoder(metadata).info
+        ports = {"lidar": port or info.lidar_port, "imu": int(q.get("imu", info.imu_port))}
+        host = u.hostname or ""
+        return LidarAddress("ouster", "0.0.0.0", {k: v for k, v in ports.items() if v},
+                            "" if host in ("", "0.0.0.0") else socket.gethostbyname(host))
+    raise ValueError(f"--lidar {url}: expected velodyne://HOST:PORT or ouster://HOST[:PORT]")
+
+
+def replayer_for(path, addr: LidarAddress, ports: list[int], speed: float = 1.0) -> PcapReplayer:
+    """A :class:`PcapReplayer` of a capture onto a live receiver's ports (the capture's standard ports mapped
+    onto the receiver's, in order: data/lidar first, then position/IMU)."""
+    std = {"data": [2368], "position": [8308], "lidar": [7502], "imu": [7503]}
+    port_map = {}
+    for (name, _), port in zip(addr.ports.items(), ports):
+        for p in std.get(name, []):
+            port_map[p] = port
+    host = "127.0.0.1" if addr.bind in ("0.0.0.0", "") else addr.bind
+    return PcapReplayer(path, host, port_map, speed=speed)
+
+
+SO_RXQ_OVFL = getattr(socket, "SO_RXQ_OVFL", 40)  # Linux: the kernel's count of datagrams dropped on a full buffer
+
+
+class UdpReceiver:
+    """The sensor's datagrams on its ports, in arrival order, stamped with the host clock.
+
+    Queue policy: the socket's receive buffer (``rcvbuf`` bytes, ~2 s of a VLP-16 or an OS-1-128's 1024×10) is
+    the bounded queue; when decoding falls behind, the kernel drops the newest datagrams, and their count
+    (SO_RXQ_OVFL, Linux) is kept in ``dropped``."""
+
+    def __init__(self, addr: LidarAddress, rcvbuf: int = 1 << 25):
+        import selectors
+
+        self.addr = addr
+        self.sel = selectors.DefaultSelector()
+        self.socks = []
+        self.dropped = 0
+        self.foreign = 0  # datagrams from another host than the sensor's
+        self._ovfl: dict[int, int] = {}
+        for name, port in addr.ports.items():
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, rcvbuf)
+            try:
+                s.setsockopt(socket.SOL_SOCKET, SO_RXQ_OVFL, 1)
+            except OSError:
+                pass
+            s.bind((addr.bind, port))
+            s.setblocking(False)
+            self.sel.register(s, 1, port)
+            self.socks.append(s)
+
+    def ports(self) -> list[int]:
+        return [s.getsockname()[1] for s in self.socks]
+
+    def receive(self, timeout: float) -> list[tuple[float, int, bytes]]:
+        """Every datagram waiting (up to a few hundred), or [] after ``timeout`` s without one."""
+        out = []
+        for key, _ in self.sel.select(timeout):
+            s, port = key.fileobj, key.data
+            for _ in range(256):
+                try:
+                    data, anc, _flags, src = s.recvmsg(65535, 64)
+                except BlockingIOError:
+                    break
+                for level, kind, val in anc:
+                    if level == socket.SOL_SOCKET and kind == SO_RXQ_OVFL and len(val) >= 4:
+                        total = struct.unpack("I", val[:4])[0]
+                        self.dropped += max(0, total - self._ovfl.get(port, 0))
+                        self._ovfl[port] = total
+                if self.addr.sensor_host and src[0] != self.addr.sensor_host:
+                    self.foreign += 1
+                    continue
+                out.append((time.time(), port, data))
+        out.sort(key=lambda r: r[0])
+        return out
+
+    def sweeps(self, stream, stop: threading.Event, idle_s: float = 0.2, end_s: float = 1.0):
+        """Datagrams through a :class:`aerotwin.field.pcap_import.PacketStream`, its sweeps yielded as they
+        complete. Waiting packets are decoded after ``idle_s`` without new ones; after ``end_s`` (the sensor
+        stopped) the rotation in progress is given out as it is."""
+        ports = {v: k for k, v in self.addr.ports.items()}
+        std = {"data": 2368, "position": 8308, "lidar": 7502, "imu": 7503}
+        if getattr(stream, "ouster", None) is not None:
+            std.update(lidar=stream.ouster.info.lidar_port, imu=stream.ouster.info.imu_port)
+        quiet_since = None
+        while not stop.is_set():
+            got = self.receive(idle_s)
+            if got:
+                quiet_since = None
+                for t, port, data in got:
+                    # the stream classifies by the sensor's standard ports: map ours onto them
+                    yield from stream.add(t, std.get(ports.get(port, ""), port), data)
+            elif quiet_since is None:
+                quiet_since = time.monotonic()
+                yield from stream.decode_pending()
+            elif time.monotonic() - quiet_since >= end_s and stream.assembler is not None:
+                yield from stream.flush()
+                quiet_since = float("inf")  # once per silence
+
+    def close(self) -> None:
+        for s in self.socks:
+            self.sel.unregister(s)
+            s.close()
+
+    def __enter__(self) -> "UdpReceiver":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()

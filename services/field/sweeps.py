@@ -137,6 +137,8 @@ def deskew(sweep: Sweep, times, positions, attitudes, mount_offset=(0.0, 0.0, 0.
     one pose)."""
     if times is None or len(times) < 2 or len(sweep.t) == 0:
         return sweep.xyz.astype(np.float32, copy=False)
+    if not (np.ptp(np.asarray(positions, float), axis=0).any() or np.ptp(np.asarray(attitudes, float), axis=0).any()):
+        return sweep.xyz.astype(np.float32, copy=False)  # standing still: nothing to undo
     m = np.asarray(mount_offset, np.float64).reshape(3)
     Rm = rotation_zyx(mount_rpy)
     t = np.concatenate([sweep.t, [sweep.t_ref()]])
@@ -146,6 +148,15 @@ def deskew(sweep: Sweep, times, positions, attitudes, mount_offset=(0.0, 0.0, 0.
     world = np.einsum("nij,nj->ni", Rb[:-1], s_body) + pos[:-1]
     local = (world - pos[-1]) @ Rb[-1]  # R_ref^T·(p − x_ref), row-wise
     return ((local - m) @ Rm).astype(np.float32)
+
+
+def deskew_samples(sweep: Sweep, samples, mount_offset=(0.0, 0.0, 0.0), mount_rpy=(0.0, 0.0, 0.0)) -> np.ndarray:
+    """:func:`deskew` with telemetry samples (``.t``, ``.position``, ``.attitude``: the live node's recent
+    MAVLink poses, time-ordered); identity without two of them."""
+    if len(samples) < 2:
+        return sweep.xyz.astype(np.float32, copy=False)
+    return deskew(sweep, np.asarray([s.t for s in samples]), np.asarray([s.position for s in samples]),
+                  np.asarray([s.attitude for s in samples]), mount_offset, mount_rpy)
 
 
 def sweep_scan(sweep: Sweep, seq: int, points: np.ndarray | None = None, mount_offset=(0.0, 0.0, 0.0),
