@@ -12,6 +12,16 @@ node (the interface of issue 26; keep the signatures stable):
 * :func:`deskew` moves every point into the sensor frame at the sweep's reference time ``t_ref()`` (its
   last point's time) with the body poses interpolated at each point's own time (aerotwin.core.frames), and
   :func:`sweep_scan` makes the Scan the bus carries (stamped ``t_ref()``, intensity scaled to 0..1).
+
+The decoders (all return PacketPoints; the batch forms are the same points, faster, and what the importers use):
+``VelodyneDecoder(calibration=None).decode(payload, t_host=None)`` / ``.decode_batch(payloads, t_hosts)`` /
+``.decode_each(payloads, t_hosts, errors)`` (drops and names bad packets), ``velodyne.parse_position_packet``;
+``OusterDecoder(metadata).decode_lidar(payload, t_host=None)`` / ``.decode_lidar_batch`` / ``.decode_each`` /
+``.decode_imu(payload, t_host=None)``. ``t_host`` (s, epoch: the packet's arrival or its ROS stamp) fixes the
+clock: a sensor clock that agrees with it within 2 s is kept (GPS / PTP synced), otherwise one offset fixed at
+the first packet maps the sensor's time onto it. ``pcap_import.PacketStream`` (datagrams → sweeps, fixes, IMU)
+and ``pcap_import.sweeps_to_track`` (sweeps + fixes → ``importers.Track``, deskewed) serve the importers and the
+live node alike.
 """
 
 from __future__ import annotations
