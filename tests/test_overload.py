@@ -175,3 +175,77 @@ def test_a_processor_fed_faster_than_it_places_stays_bounded_current_and_counts_
     assert max(b.oldest_wait_s for b in beats) <= bound
     assert drained_s <= drain_s + 5.0, (drained_s, drain_s)
     s.close()
+
+
+def test_lane_intake_keeps_each_lanes_order_bounds_and_newest_against_a_ledger():
+    """LaneIntake alone, driven by random offers and takes (several seeds): the ledger of what was offered is the
+    oracle. Every message is handed on, dropped (counted) or still waiting, never two of these; a lane's messages
+    come out in the order they went in; no lane ever holds more than its cap of droppable messages; nothing that is
+    not droppable is dropped; a droppable message handed on had waited no longer than the age bound unless it was
+    its lane's newest; and each lane's newest droppable message is handed on."""
+    from aerotwin.common.runtime import Item, LaneIntake
+
+    stop = threading.Event()
+    for seed in range(5):
+        rng = np.random.default_rng(seed)
+        q = LaneIntake(lambda k: None if k.startswith("skip") else k.split("/")[0], lambda k: k.endswith("/scan"),
+                       max_per_lane=3, max_age_s=1.0, maxsize=10_000, policy="test", ends_turn=None)
+        offered, out, lane_of = [], [], {}
+        for i in range(3000):
+            if rng.random() < 0.55:
+                lane = f"l{rng.integers(3)}"
+                kind = "skip" if rng.random() < 0.05 else ("scan" if rng.random() < 0.5 else "tel")
+                key = f"skip/{i}" if kind == "skip" else f"{lane}/{i}/{kind}"
+                age = float(rng.uniform(0.0, 2.0))
+                q.offer(Item(b"", key, "", time.monotonic() - age), stop)
+                if kind != "skip":
+                    offered.append(key)
+                    lane_of[key] = lane
+                    assert max(q.droppables.values(), default=0) <= 3
+            else:
+                newest = {ln: next((it.key for it, d, _ in reversed(dq) if d), None) for ln, dq in q.lanes.items()}
+                it = q.take(0.0)
+                if it is not None:
+                    newest = newest[lane_of[it.key]] == it.key
+                    assert not it.key.endswith("/scan") or newest or time.monotonic() - it.arrived <= 1.0 + 0.05
+                    out.append(it.key)
+        while (it := q.take(0.0)) is not None:
+            out.append(it.key)
+        handed = set(out)
+        assert len(handed) == len(out) and handed <= set(offered)
+        dropped = set(offered) - handed
+        assert all(k.endswith("/scan") for k in dropped)  # telemetry never
+        assert len(dropped) == q.dropped["count"] + q.dropped["age"] and q.depth() == 0 and q.skipped > 0
+        for ln in ("l0", "l1", "l2"):
+            mine = [k for k in out if lane_of[k] == ln]
+            assert mine == [k for k in offered if lane_of[k] == ln and k in handed]  # in order
+            scans = [k for k in offered if lane_of[k] == ln and k.endswith("/scan")]
+            assert scans[-1] in out  # its newest
+
+
+def test_the_viewers_health_panel_marks_a_service_that_is_behind():
+    """On a real viser page: a service whose heartbeat names a policy it applied (``behind``), or whose oldest
+    waiting message is older than the bound, is marked and says why; one that keeps up is not."""
+    from conftest import free_port
+
+    from aerotwin.viewer.scene import Page
+    from aerotwin.viewer.twin import BEHIND_WAIT_S, Twin
+
+    tw = Twin(tile_size=20.0, point_budget=10**6, chunks_per_tile=8, height_range=(0, 40), color_by="height",
+              trajectory_step=0.5, trajectory_len=100, rng=np.random.default_rng(0))
+    beat = dict(t=0.0, seq=0, received=10, published=5, rejected=0, queue_depth=3, uptime_s=9.0)
+    tw.add_health(Health(service="processor", instance="local", dropped=40, oldest_wait_s=1.9,
+                         behind="city: keep the map current: dropped 40 by age", **beat), 10.0)
+    tw.add_health(Health(service="viewer", instance="local", oldest_wait_s=BEHIND_WAIT_S + 2.0, **beat), 10.0)
+    tw.add_health(Health(service="recon", instance="local", oldest_wait_s=0.1, **beat), 10.0)
+    page = Page("127.0.0.1", free_port(), 0.25)
+    try:
+        page.render(tw, True, "3 services heard", 10.5, 3.0)
+        md = page.health_md.content
+    finally:
+        page.close()
+    rows = {ln.split("|")[1].strip(): ln for ln in md.splitlines() if ln.startswith("| ") and "/" in ln.split("|")[1]}
+    assert "behind" in rows["processor/local ⏳ behind"] and "| 40 |" in rows["processor/local ⏳ behind"]
+    assert "viewer/local ⏳ behind" in rows and "recon/local" in rows
+    assert "**processor/local is behind**: city: keep the map current: dropped 40 by age" in md
+    assert f"oldest waiting message {BEHIND_WAIT_S + 2.0:.0f} s old" in md
