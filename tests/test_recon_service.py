@@ -131,6 +131,10 @@ def test_service_fills_from_cloud_meshes_tiles_and_survives_bad_input(zenoh_rout
             assert abs(np.median(m.vertices[:, 2]) - z) < 0.1
             assert (m.normals[:, 2] > 0).mean() > 0.9                      # outward: toward the sensor above
         assert (export / f"{fleet}_0_0.glb").exists() and (export / f"{fleet}_1_0.glb").exists()
+        from aerotwin.recon.config import ReconConfig  # beside the export: the configuration that made it
+
+        made = ReconConfig.read_resolved(export / "config.json")
+        assert made.fleet == fleet and (made.tile_size, made.min_new_points, made.poisson_depth) == (20, 500, 6)
         # A late joiner asks map/mesh/* and gets every tile's newest mesh, exactly as it was published.
         import zenoh
 

@@ -47,69 +47,82 @@ def fill(node: Node, recon: Reconstructor, fleet: str, timeout: float) -> bool:
 
 
 def run(cfg: ReconConfig, session=None, install_signals: bool = True) -> int:
-    recon = build(cfg)
-    with Node(ReconConfig.SERVICE, cfg, session=session, install_signals=install_signals) as node:
+    return ReconNode(cfg).run(session, install_signals)
 
-        filled = [False]  # the processor's whole map (map/cloud) is filed
-        filed = [0]  # map points messages filed since the last rebuild round
 
-        def on_points(msg: MapPoints, key: str) -> None:
-            if msg.replace:  # a trajectory correction moved a drone's points: file the corrected map again, whole
-                if msg.chunk == 0:
-                    recon.clear()
-                    filled[0] = False  # the next round fills from map/cloud (the processor's map is corrected)
-                return
-            try:
-                recon.add(msg.points, msg.sensor_origins, msg.geo_zero)
-            except BadPoints as e:
-                raise SchemaError(str(e)) from None
-            filed[0] += 1
+class ReconNode:
+    """Map points filed into tiles as they come; a timer rebuilds the due tiles and publishes their meshes."""
 
-        # FIFO, not LATEST: each MapPoints holds only the points new since the last one, so keeping
-        # the latest would lose the rest for good. The handler only files points into tiles (no
-        # geometry), so the queue stays short and never pushes back on the processor's Block
-        # publisher; the slow work runs on the rebuild timer, which always takes each tile's latest
-        # points and coalesces any number of updates into one rebuild ("keep the latest" per tile).
-        node.subscribe(keys.map_points(cfg.fleet), MapPoints, on_points, policy=FIFO, maxsize=1024, name="map_points")
-        coalesced = [0]
+    def __init__(self, cfg: ReconConfig):
+        self.cfg = cfg
+        self.recon = build(cfg)
+        self.filled = False  # the processor's whole map (map/cloud) is filed
+        self.filed = 0  # map points messages filed since the last rebuild round
+        self.coalesced = 0
+        self.pubs: dict = {}
+        self.latest: dict[str, MeshTile] = {}  # key -> the newest version of each tile, for late joiners
 
-        # Start-up fill from the processor's whole map (after subscribing, so nothing falls in
-        # between; a point in both is removed as a duplicate at rebuild). A processor that is not up
-        # yet answers nothing: ask again each rebuild round until one does.
-        filled[0] = fill(node, recon, cfg.fleet, cfg.fill_timeout_s)
-        # A lost router (or link) that comes back: points published meanwhile never arrive, so the next round
-        # fills again from map/cloud (a point filed twice is removed as a duplicate at rebuild).
-        node.on_reconnect(lambda: filled.__setitem__(0, False))
+    def run(self, session=None, install_signals: bool = True) -> int:
+        cfg = self.cfg
+        if cfg.export_dir:  # beside the exported tiles: how they were made
+            cfg.write_resolved(cfg.export_dir)
+        with Node(ReconConfig.SERVICE, cfg, session=session, install_signals=install_signals) as node:
+            self.node = node
+            # FIFO, not LATEST: each MapPoints holds only the points new since the last one, so keeping
+            # the latest would lose the rest for good. The handler only files points into tiles (no
+            # geometry), so the queue stays short and never pushes back on the processor's Block
+            # publisher; the slow work runs on the rebuild timer, which always takes each tile's latest
+            # points and coalesces any number of updates into one rebuild ("keep the latest" per tile).
+            node.subscribe(keys.map_points(cfg.fleet), MapPoints, self.on_points, policy=FIFO, maxsize=1024,
+                           name="map_points")
+            # Start-up fill from the processor's whole map (after subscribing, so nothing falls in
+            # between; a point in both is removed as a duplicate at rebuild). A processor that is not up
+            # yet answers nothing: ask again each rebuild round until one does.
+            self.filled = fill(node, self.recon, cfg.fleet, cfg.fill_timeout_s)
+            # A lost router (or link) that comes back: points published meanwhile never arrive, so the next round
+            # fills again from map/cloud (a point filed twice is removed as a duplicate at rebuild).
+            node.on_reconnect(self.refill)
+            node.queryable(keys.map_mesh(cfg.fleet, "*"), self.meshes)
+            node.every(cfg.rebuild_period_s, self.rebuild, name="rebuild")
+            node.spin()
+        return 0
 
-        pubs = {}
-        latest: dict[str, MeshTile] = {}  # key -> the newest version of each tile, for late joiners
+    def on_points(self, msg: MapPoints, key: str) -> None:
+        if msg.replace:  # a trajectory correction moved a drone's points: file the corrected map again, whole
+            if msg.chunk == 0:
+                self.recon.clear()
+                self.filled = False  # the next round fills from map/cloud (the processor's map is corrected)
+            return
+        try:
+            self.recon.add(msg.points, msg.sensor_origins, msg.geo_zero)
+        except BadPoints as e:
+            raise SchemaError(str(e)) from None
+        self.filed += 1
 
-        def meshes(query_key: str, _params: dict):
-            """Every tile's newest mesh, for a viewer that starts after the tiles were built."""
-            asked = zenoh.KeyExpr(query_key)
-            return [(k, m) for k, m in list(latest.items()) if asked.intersects(zenoh.KeyExpr(k))]
+    def refill(self) -> None:
+        self.filled = False
 
-        node.queryable(keys.map_mesh(cfg.fleet, "*"), meshes)
+    def meshes(self, query_key: str, _params: dict):
+        """Every tile's newest mesh, for a viewer that starts after the tiles were built."""
+        asked = zenoh.KeyExpr(query_key)
+        return [(k, m) for k, m in list(self.latest.items()) if asked.intersects(zenoh.KeyExpr(k))]
 
-        def rebuild() -> None:
-            if not filled[0]:
-                filled[0] = fill(node, recon, cfg.fleet, min(2.0, cfg.fill_timeout_s))
-            built = recon.rebuild_round()
-            n, filed[0] = filed[0], 0
-            coalesced[0] += max(0, n - len(built))  # messages whose points went into one rebuild with others'
-            for b in built:
-                key = keys.map_mesh(cfg.fleet, b.tile)
-                if key not in pubs:  # a mesh tile is replaced by the next one: dropping one is harmless
-                    pubs[key] = node.publisher(key, block=False)
-                latest[key] = MeshTile(
-                    t=time.time(), seq=b.version - 1, tile=b.tile, vertices=b.vertices, triangles=b.triangles,
-                    normals=b.normals, geo_zero=recon.geo_zero, bounds=b.bounds, source_points=b.source_points,
-                    version=b.version)
-                pubs[key].put(latest[key])
-                if cfg.export_dir:
-                    recon.export(b, cfg.export_dir, cfg.fleet)
-            node.values.update(recon.figures(), coalesced=coalesced[0])
-
-        node.every(cfg.rebuild_period_s, rebuild, name="rebuild")
-        node.spin()
-    return 0
+    def rebuild(self) -> None:
+        cfg, recon = self.cfg, self.recon
+        if not self.filled:
+            self.filled = fill(self.node, recon, cfg.fleet, min(2.0, cfg.fill_timeout_s))
+        built = recon.rebuild_round()
+        n, self.filed = self.filed, 0
+        self.coalesced += max(0, n - len(built))  # messages whose points went into one rebuild with others'
+        for b in built:
+            key = keys.map_mesh(cfg.fleet, b.tile)
+            if key not in self.pubs:  # a mesh tile is replaced by the next one: dropping one is harmless
+                self.pubs[key] = self.node.publisher(key, block=False)
+            self.latest[key] = MeshTile(
+                t=time.time(), seq=b.version - 1, tile=b.tile, vertices=b.vertices, triangles=b.triangles,
+                normals=b.normals, geo_zero=recon.geo_zero, bounds=b.bounds, source_points=b.source_points,
+                version=b.version)
+            self.pubs[key].put(self.latest[key])
+            if cfg.export_dir:
+                recon.export(b, cfg.export_dir, cfg.fleet)
+        self.node.values.update(recon.figures(), coalesced=self.coalesced)
