@@ -110,6 +110,18 @@ class Recording:
     _iter: object  # (topic names) -> iterator of (topic, log_ns, raw bytes)
     _stores: dict
     errors: Counter = field(default_factory=Counter)
+    _close: object = None  # releases the reader (a rosbags reader holds its files open)
+
+    def close(self) -> None:
+        if self._close is not None:
+            self._close()
+            self._close = None
+
+    def __enter__(self) -> "Recording":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def messages(self, names) -> Iterator[tuple[str, int, object]]:
         """(topic, log time ns, message) of the readable topics among ``names``, in log-time order."""
@@ -231,8 +243,6 @@ def _open_mcap(path: Path) -> Recording:
 
 
 def _open_rosbags(path: Path) -> Recording:
-    from rosbags.interfaces import MessageDefinitionFormat
-
     if path.is_file() and path.suffix == ".bag":
         from rosbags.rosbag1 import Reader
 
@@ -243,6 +253,16 @@ def _open_rosbags(path: Path) -> Recording:
         kind, enc = "rosbag2", "cdr"
     reader = Reader(path)
     reader.open()
+    try:
+        return _rosbags_recording(path, reader, kind, enc)
+    except BaseException:
+        reader.close()
+        raise
+
+
+def _rosbags_recording(path: Path, reader, kind: str, enc: str) -> Recording:
+    from rosbags.interfaces import MessageDefinitionFormat
+
     if kind == "rosbag2":
         files = [path] if path.is_file() else list(path.iterdir())
         storage = "MCAP" if any(f.suffix == ".mcap" for f in files) else "sqlite3"
@@ -267,13 +287,17 @@ def _open_rosbags(path: Path) -> Recording:
         for c, ns, raw in reader.messages(connections=conns):
             yield c.topic, ns, raw
 
-    return Recording(path, kind, topics, iterate, stores)
+    return Recording(path, kind, topics, iterate, stores, _close=reader.close)
 
 
 def list_recording(path: str | Path) -> list[str]:
     """The lines ``--list`` prints: the recording's kind and span, then topic, type, count (and why a topic
     cannot be read)."""
-    rec = open_recording(path)
+    with open_recording(path) as rec:
+        return _listing(path, rec)
+
+
+def _listing(path, rec: Recording) -> list[str]:
     lines = [f"{path}: {rec.kind}, {len(rec.topics)} topics, {sum(t.count for t in rec.topics.values())} messages"]
     width = max((len(n) for n in rec.topics), default=0)
     twidth = max((len(t.msgtype or "?") for t in rec.topics.values()), default=0)
@@ -403,10 +427,16 @@ def read_rosbag(path: str | Path, points: str, imu: str | None = None, gnss: str
     """The recording as a :class:`~aerotwin.field.importers.Track` (telemetry + deskewed scans) and a report of
     what was read and what was wrong. Raises ``ValueError`` only when the file cannot be opened or yields no
     scan at all."""
+    with open_recording(path) as rec:
+        return _read(rec, path, points, imu, gnss, odom, geo_zero, calibration, metadata, body_frame, deskew_scans)
+
+
+def _read(rec: Recording, path, points, imu, gnss, odom, geo_zero, calibration, metadata, body_frame,
+          deskew_scans) -> tuple[Track, ImportReport]:
     from .sweeps import deskew
 
-    rec = open_recording(path)
     rep = ImportReport()
+    scans: list[tuple[float, np.ndarray]] = []
     roles = {"points": points, "imu": imu, "gnss": gnss, "odom": odom}
     expected = {"points": (POINTCLOUD2, VELODYNE_SCAN, *OUSTER_PACKETS), "imu": (IMU, *OUSTER_PACKETS),
                 "gnss": (NAVSATFIX,),
@@ -585,47 +615,55 @@ def read_rosbag(path: str | Path, points: str, imu: str | None = None, gnss: str
         pos_t, pos, fix_q = None, None, None
         truth = f"no position source (standing at the zero), attitude: {truth}"
 
-    # pass 2: the points, one sweep per cloud / rotation
-    sweeps = list(_sweeps(rec, use["points"], ptype, calibration, ouster, rep, path))
-    p_shift = shift.get(use["points"], 0.0)
-    for sw in sweeps:
-        sw.t = sw.t + p_shift
-    sweeps = [sw for sw in sweeps if len(sw.t)]
-    if not sweeps:
-        raise ValueError(f"{path}: {use['points']}: no scan with returns")
+    # the poses on one time base (every source's samples): deskew interpolates between them
+    sample_t = [x for x in (pos_t, att_t) if x is not None]
+    base_t = np.unique(np.concatenate(sample_t)) if sample_t else np.zeros(0)
 
-    # the telemetry's sample times: every source's samples, and each scan's first and last point time
-    sample_t = [s for s in (pos_t, att_t) if s is not None]
-    span = np.concatenate(sample_t) if sample_t else np.zeros(0)
-    if len(span):
-        lo, hi = span.min() - EXTRAPOLATE_S, span.max() + EXTRAPOLATE_S
-        kept = [sw for sw in sweeps if lo <= sw.t.min() and sw.t_ref() <= hi]
-        if len(kept) < len(sweeps):
-            rep.problem(f"{path}: {len(sweeps) - len(kept)} scans of {use['points']} lie more than "
-                        f"{EXTRAPOLATE_S} s outside the telemetry ({span.min():.3f}..{span.max():.3f} s): dropped")
-        sweeps = kept
-        if not sweeps:
-            raise ValueError(f"{path}: {use['points']}: no scan within the telemetry's time span")
-    t_all = np.unique(np.concatenate(sample_t + [np.array([sw.t.min(), sw.t_ref()]) for sw in sweeps]))
-    position = np.zeros((len(t_all), 3)) if pos_t is None else \
-        np.stack([np.interp(t_all, pos_t, pos[:, k]) for k in range(3)], 1)
-    if att_t is None:
-        attitude = np.zeros((len(t_all), 3))
-    else:
+    def poses_at(t):
+        position = np.zeros((len(t), 3)) if pos_t is None else \
+            np.stack([np.interp(t, pos_t, pos[:, k]) for k in range(3)], 1)
+        if att_t is None:
+            return position, np.zeros((len(t), 3))
         a = np.unwrap(att, axis=0)
-        attitude = np.stack([np.interp(t_all, att_t, a[:, k]) for k in range(3)], 1)
+        return position, np.stack([np.interp(t, att_t, a[:, k]) for k in range(3)], 1)
+
+    base_pos, base_att = poses_at(base_t)
+
+    # pass 2: the points, one sweep per cloud / rotation, each deskewed as it comes (only its points are kept)
+    p_shift = shift.get(use["points"], 0.0)
+    scan_span: list[float] = []
+    n_outside = 0
+    for sw in _sweeps(rec, use["points"], ptype, calibration, ouster, rep, path):
+        if not len(sw.t):
+            continue
+        sw.t = sw.t + p_shift
+        if len(base_t) and not (base_t[0] - EXTRAPOLATE_S <= sw.t.min() and sw.t_ref() <= base_t[-1] + EXTRAPOLATE_S):
+            n_outside += 1
+            continue
+        pts = deskew(sw, base_t, base_pos, base_att, mount_offset, mount_rpy) if deskew_scans and len(base_t) >= 2 \
+            else sw.xyz
+        scans.append((sw.t_ref(), np.ascontiguousarray(pts, np.float32)))
+        scan_span += [float(sw.t.min()), sw.t_ref()]
+        rep.points += len(pts)
+    if n_outside:
+        rep.problem(f"{path}: {n_outside} scans of {use['points']} lie more than {EXTRAPOLATE_S} s outside the "
+                    f"telemetry ({base_t[0]:.3f}..{base_t[-1]:.3f} s): dropped")
+    for topic, n in rec.errors.items():
+        rep.problem(f"{path}: {topic}: {n} messages did not deserialise (skipped)")
+    if not scans:
+        raise ValueError(f"{path}: {use['points']}: no scan with returns" + (" within the telemetry's time span"
+                                                                             if n_outside else ""))
+
+    # the telemetry: every source's samples, and each scan's first and last point time
+    t_all = np.unique(np.concatenate([base_t, np.asarray(scan_span)]))
+    position, attitude = poses_at(t_all)
     fix = np.zeros(len(t_all), int) if fix_q is None else \
         fix_q[np.clip(np.searchsorted(pos_t, t_all, side="right") - 1, 0, len(pos_t) - 1)]
     track = Track(geo_zero, t_all, position, attitude, finite_difference_velocity(t_all, position), fix,
-                  mount_offset=np.asarray(mount_offset, float), mount_rpy=np.asarray(mount_rpy, float), truth=truth)
-    for sw in sweeps:
-        pts = deskew(sw, t_all, position, attitude, mount_offset, mount_rpy) if deskew_scans else sw.xyz
-        track.scans.append((sw.t_ref(), np.ascontiguousarray(pts, np.float32)))
-        rep.points += len(pts)
+                  scans=sorted(scans, key=lambda s: s[0]), mount_offset=np.asarray(mount_offset, float),
+                  mount_rpy=np.asarray(mount_rpy, float), truth=truth)
     rep.scans = len(track.scans)
     rep.telemetry_samples = len(t_all)
-    for topic, n in rec.errors.items():
-        rep.problem(f"{path}: {topic}: {n} messages did not deserialise (skipped)")
     return track, rep
 
 
