@@ -389,3 +389,172 @@ def test_ouster_frames_are_rotations():
     for sw in s.sweeps:
         assert 0.099 <= sw.t.max() - sw.t.min() <= 0.1
         assert set(np.unique(sw.ring)) == set(range(128))
+
+
+# ---------------------------------------------------------------- deskew
+
+def test_deskew_against_per_point_placement():
+    """A sensor turning and moving during its rotation: each point, placed in the world with the pose at its own
+    time and seen back from the pose at the sweep's end (aerotwin.core.frames, one point at a time), is where
+    deskew puts it."""
+    from aerotwin.core.frames import interpolate_pose, rotation_zyx, scan_to_world
+    from aerotwin.field.sweeps import Sweep, deskew
+
+    rng = np.random.default_rng(5)
+    n = 400
+    t = np.sort(rng.uniform(10.0, 10.1, n))
+    xyz = rng.uniform(-20, 20, (n, 3)).astype(np.float32)
+    sw = Sweep(t, xyz, np.zeros(n, np.float32), np.zeros(n, np.uint16))
+    kt = np.array([9.9, 10.0, 10.05, 10.2])
+    kp = np.array([[0, 0, 10], [1.0, 0.2, 10.1], [1.6, 0.5, 10.1], [3.0, 1.0, 10.3]])
+    ka = np.array([[0, 0, 0], [0.02, -0.01, 0.1], [0.03, 0.0, 0.25], [0.05, 0.02, 0.6]])
+    mo, mr = (0.1, 0.0, -0.2), (0.0, 0.3, 0.1)
+    got = deskew(sw, kt, kp, ka, mo, mr)
+    pe, ae = interpolate_pose(kt, kp, ka, [t.max()])
+    Rm, Re = rotation_zyx(mr), rotation_zyx(ae[0])
+    for i in range(0, n, 7):
+        p, a = interpolate_pose(kt, kp, ka, [t[i]])
+        w = scan_to_world(xyz[i:i + 1], p[0], a[0], mo, mr)[0].astype(float)
+        back = Rm.T @ (Re.T @ (w - pe[0]) - np.asarray(mo))
+        np.testing.assert_allclose(got[i], back, atol=2e-5)
+    assert np.abs(got - xyz).max() > 0.5  # the motion was not nothing
+    # standing still: the points as they are
+    still = deskew(sw, kt, np.zeros((4, 3)), np.zeros((4, 3)), mo, mr)
+    np.testing.assert_array_equal(still, xyz)
+
+
+# ---------------------------------------------------------------- import pcap: the GNSS zero
+
+def nmea_fixes_in(path: Path) -> list[tuple[float, float]]:
+    """The $GPRMC positions in the raw bytes of a capture (the test's own reading of the sentence)."""
+    out = []
+    for m in re.finditer(rb"\$GPRMC,([^*]*)\*", path.read_bytes()):
+        f = m.group(1).decode().split(",")
+        if f[1] == "A":
+            lat = int(f[2][:2]) + float(f[2][2:]) / 60.0
+            lon = int(f[4][:3]) + float(f[4][3:]) / 60.0
+            out.append((-lat if f[3] == "S" else lat, -lon if f[5] == "W" else lon))
+    return out
+
+
+def read_mcap(path):
+    from aerotwin.bus_schema import Scan, Telemetry
+    from aerotwin.field.mcap_io import read_recording
+
+    tel, scans = [], []
+    for k, _, p in read_recording(path):
+        (scans.append(Scan.decode(p)) if k.endswith("/scan") else tel.append(Telemetry.decode(p)))
+    return tel, scans
+
+
+def test_vlp16_capture_geographic_zero_is_its_gprmc_fix(tmp_path):
+    from aerotwin.field.pcap_import import main
+
+    pcap = rec("vlp16_gps_almeria.pcap")
+    out = tmp_path / "almeria.mcap"
+    assert main([str(pcap), str(out)]) == 0
+    tel, scans = read_mcap(out)
+    fixes = nmea_fixes_in(pcap)
+    assert len(fixes) == 57
+    lat, lon = fixes[0]
+    zero = tel[0].geo_zero
+    assert all(t.geo_zero == zero for t in tel)
+    # haversine distance of the zero from the fix
+    R = 6371008.8
+    p1, p2 = math.radians(lat), math.radians(zero[0])
+    dl = math.radians(zero[1] - lon)
+    d = 2 * R * math.asin(math.sqrt(math.sin((p2 - p1) / 2) ** 2 + math.cos(p1) * math.cos(p2) * math.sin(dl / 2) ** 2))
+    assert d < 10.0, d
+    # every scan is placed: a telemetry sample at (or before) its time, at the fix
+    times = np.concatenate([t.times for t in tel])
+    assert len(scans) == 5 and all(times.min() <= s.t <= times.max() for s in scans)
+    assert np.abs(np.concatenate([t.position for t in tel])).max() < 1e-6
+
+
+# ---------------------------------------------------------------- into the twin: every capture through the processor
+
+PCAP_FLEETS = {  # fleet: (capture, metadata)
+    "pcapalmeria": ("vlp16_gps_almeria.pcap", None),
+    "pcapexample": ("vlp16_example.pcap", None),
+    "pcapos1": ("OS-1-128_v2.3.0_1024x10_lb_n3.pcap", "OS-1-128_v2.3.0_1024x10.json"),
+    "pcapos0": ("OS-0-32-U1_v2.2.0_1024x10.pcap", "OS-0-32-U1_v2.2.0_1024x10.json"),
+}
+DELTA_OB, C_RANGE = 0.2, 120.0
+
+
+def test_every_capture_replayed_through_the_processor_is_on_the_map(zenoh_router, tmp_path, proc_guard):
+    """Each shared capture imported, replayed onto a real bus into the processor (a subprocess): every map point is
+    a recorded return placed where its telemetry puts it, every return is on the map or within δ_ob of it (the
+    novelty filter, Algorithm 1). The GPS capture's 3D Tiles export stands on the globe at its $GPRMC fix."""
+    from scipy.spatial import cKDTree
+
+    from aerotwin.bus_schema import keys
+    from aerotwin.core.frames import scan_to_world
+    from aerotwin.field.pcap_import import main
+    from test_field_replay import _cloud, _replay, _try_cloud, _viewer_points
+
+    if not (REPO / "services" / "processor" / "__main__.py").exists():
+        pytest.skip("the processor service is not in this tree")
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    cmd = [sys.executable, "-m", "aerotwin.processor", "--fleet", ",".join(PCAP_FLEETS), "--store", "",
+           "--delta-ob", str(DELTA_OB), "--c-range", str(C_RANGE), *bus_argv_of(zenoh_router), "--log-level", "WARNING"]
+    proc_guard.append(subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+    recs = {}
+    for fleet, (name, meta) in PCAP_FLEETS.items():
+        out = tmp_path / f"{fleet}.mcap"
+        argv = [str(rec(name)), str(out), "--fleet", fleet, "--drone", "d0"]
+        assert main(argv + (["--metadata", str(rec(meta))] if meta else [])) == 0
+        recs[fleet] = read_mcap(out) + (out,)
+    from conftest import client_session, wait_for
+
+    steps = {f: 0 for f in PCAP_FLEETS}
+    with client_session(zenoh_router) as s:
+        subs = [s.declare_subscriber(keys.step(f, "d0"), lambda x, f=f: steps.__setitem__(f, steps[f] + 1))
+                for f in PCAP_FLEETS]
+        wait_for(lambda: all(_try_cloud(s, f) for f in PCAP_FLEETS), timeout=120,
+                 what="the processor's map/cloud queryables")
+        for fleet, (_, _, out) in recs.items():
+            _replay(zenoh_router, out)
+        wait_for(lambda: all(steps[f] >= len(recs[f][1]) for f in PCAP_FLEETS), timeout=60,
+                 progress=lambda: sum(steps.values()), what=lambda: f"a step for every scan: {steps}")
+        clouds = {f: _cloud(s, f)[0] for f in PCAP_FLEETS}
+        for sub in subs:
+            sub.undeclare()
+        # the viewer shows one: it fetches every map point of the OS-1-128's fleet (its heartbeat counts them)
+        _viewer_points(zenoh_router, s, "pcapos1", len(clouds["pcapos1"]))
+        # the GPS capture's map as 3D Tiles, from the running processor
+        tiles = tmp_path / "almeria_tiles"
+        p = subprocess.run([sys.executable, "-m", "aerotwin.cli", "export", "--fleet", "pcapalmeria", str(tiles),
+                            "--format", "3dtiles", "--store", "", "--mesh-timeout-s", "1", *bus_argv_of(zenoh_router)],
+                           cwd=REPO, env=env, capture_output=True, text=True, timeout=180)
+        assert p.returncode == 0, p.stdout + p.stderr
+    for fleet, (tel, scans, _) in recs.items():
+        times = np.concatenate([t.times for t in tel])
+        pos = np.concatenate([t.position for t in tel])
+        att = np.concatenate([t.attitude for t in tel])
+        direct = []
+        for sc in scans:
+            k = int(np.argmin(np.abs(times - sc.t)))
+            w = scan_to_world(sc.points, pos[k], att[k], sc.mount_offset, sc.mount_rpy)
+            direct.append(w[np.linalg.norm(sc.points, axis=1) <= C_RANGE])
+        direct = np.concatenate(direct)
+        pts = clouds[fleet]
+        assert len(pts) > 100, fleet  # δ_ob thins: the almeria returns all lie within 3 m
+        d_map, _ = cKDTree(direct).query(pts)
+        assert np.percentile(d_map, 99) < 0.05, (fleet, np.percentile(d_map, 99))
+        d_cover, _ = cKDTree(pts).query(direct)
+        assert np.percentile(d_cover, 99.9) < DELTA_OB + 0.05, (fleet, d_cover.max())
+    # the tileset's root transform: the ENU frame of the zero, in ECEF — at the capture's $GPRMC fix (h 0)
+    import pymap3d
+
+    ts = json.loads((tiles / "tileset.json").read_text())
+    m = np.asarray(ts["root"]["transform"], float).reshape(4, 4).T  # glTF / 3D Tiles: column-major
+    lat, lon = nmea_fixes_in(rec("vlp16_gps_almeria.pcap"))[0]
+    fix_ecef = np.asarray(pymap3d.geodetic2ecef(lat, lon, 0.0))
+    assert np.linalg.norm(m[:3, 3] - fix_ecef) < 10.0
+
+
+def bus_argv_of(endpoint):
+    from conftest import bus_argv
+
+    return bus_argv(endpoint)
