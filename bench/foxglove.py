@@ -11,10 +11,11 @@
    A publication's latency is from its put until the client holds every point published up to and including it
    (bench/viewer.py's ``latencies``: cumulative counts, order-preserving). A tile's message is all of its points,
    so the client's count is the sum over tiles of each tile's newest message.
-3. Throughput: every message published back to back (congestion control Block) to a fresh bridge and a fresh
-   viewer; points/s = points / (the client holding all of them − the first put).
+3. Throughput: run 1's messages again, as copies shifted 300 m east each until they hold ``--burst-points``
+   (new ground: new tiles, as a growing map makes them), published back to back (congestion control Block) to a
+   fresh bridge and a fresh viewer; points/s = points / (the client holding all of them − the first put).
 
-    nice -n 10 .venv/bin/python bench/foxglove.py [--seconds 20]
+    nice -n 10 .venv/bin/python bench/foxglove.py [--seconds 20] [--burst-points 300000]
 
 Last line of stdout: one JSON object of figures.
 """
@@ -194,6 +195,20 @@ def viewer_burst(session, endpoint: str, browser: Browser, points: list) -> tupl
         viewer.wait(15)
 
 
+def shifted_copies(points: list, at_least: int, step_m: float = 300.0) -> list:
+    """``points`` again and again, each copy moved ``step_m`` further east, until ``at_least`` points."""
+    out, k = [], 0
+    while sum(n for _, _, n, _ in out) < at_least:
+        for t_arr, t, n, payload in points:
+            m = MapPoints.decode(payload)
+            off = np.array([k * step_m, 0.0, 0.0], np.float32)
+            out.append((t_arr, t, n, MapPoints(t=m.t, seq=len(out), drone=m.drone, points=m.points + off,
+                                               sensor_origins=m.sensor_origins + off, geo_zero=m.geo_zero,
+                                               episode=m.episode).encode()))
+        k += 1
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     import tempfile
 
@@ -201,6 +216,7 @@ def main(argv: list[str] | None = None) -> int:
 
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=20.0, help="seconds of flight whose map points are replayed")
+    ap.add_argument("--burst-points", type=int, default=300_000, help="points of the throughput burst")
     a = ap.parse_args(argv)
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     router = zenoh.open(zenoh_config("router", listen=[endpoint], no_multicast_scouting=True))
@@ -210,12 +226,13 @@ def main(argv: list[str] | None = None) -> int:
             points = record_points(session, endpoint, a.seconds, store)
         assert points, "the processor published no map points"
         total = sum(n for _, _, n, _ in points)
+        burst = shifted_copies(points, a.burst_points)
         fox_lat, _, fox_summary = foxglove_arm(session, endpoint, points, "benchfxlat", burst=False)
-        _, fox_burst_s, fox_burst = foxglove_arm(session, endpoint, points, "benchfxburst", burst=True)
+        _, fox_burst_s, fox_burst = foxglove_arm(session, endpoint, burst, "benchfxburst", burst=True)
         browser = Browser()
         try:
             view_lat = bench_points_path(session, endpoint, browser, points)
-            view_burst_s, view_burst_points = viewer_burst(session, endpoint, browser, points)
+            view_burst_s, view_burst_points = viewer_burst(session, endpoint, browser, burst)
         finally:
             browser.close()
     finally:
@@ -234,7 +251,8 @@ def main(argv: list[str] | None = None) -> int:
         "foxglove_burst_client_points": fox_burst.get("points", 0),
         "viewer_burst_points_per_s": (round(view_burst_points / view_burst_s) if view_burst_s == view_burst_s
                                       and view_burst_s > 0 else None),
-        "viewer_burst_page_points": view_burst_points, "vlp16_hz": VLP16_HZ,
+        "viewer_burst_page_points": view_burst_points, "burst_points": sum(n for _, _, n, _ in burst),
+        "vlp16_hz": VLP16_HZ,
     }
     print(f"map points → bridge → Foxglove client: p50 {figures['foxglove_p50_ms']} ms, p95 "
           f"{figures['foxglove_p95_ms']} ms; → viewer → browser: p50 {figures['viewer_p50_ms']} ms, p95 "

@@ -141,6 +141,30 @@ def test_tiles_hold_each_point_once_in_its_square_against_brute_force():
     assert cloud.points == len(sent)
 
 
+def test_tile_messages_packed_as_they_grow_are_the_whole_tiles():
+    """Each tile's message is packed incrementally (only new points coloured and packed); after several flushes
+    and a trajectory correction, every tile's newest message decodes to exactly its points with their colours."""
+    rng = np.random.default_rng(5)
+
+    def colorize(p, d):  # any function of the point and its drone: the decoded colours must be it
+        return np.column_stack([(p[:, 2] * 4) % 256, d * 60, np.abs(p[:, 0]) % 256]).astype(np.uint8)
+
+    tw = fx.FoxgloveTwin(tile_size=20.0, colorize=colorize)
+    newest: dict[str, bytes] = {}
+    for i in range(12):
+        p = rng.uniform(-30, 30, (800, 3)).astype(np.float32)
+        tw.on_message(keys.map_points("f"), MapPoints(t=float(i), seq=i, drone=f"d{i % 2}", points=p,
+                                                      sensor_origins=p, geo_zero=GEO, replace=(i == 9)))
+        if i % 3 == 0:  # a flush now and then: the tiles grow between their messages
+            newest.update({o.topic: o.data for o in tw.tile_messages()})
+    newest.update({o.topic: o.data for o in tw.tile_messages()})
+    for (fleet, tile), t in tw.cloud.tiles.items():
+        pts, dr = t.arrays()
+        a = cloud_arrays(PointCloud.FromString(newest[fx.topic_tile(fleet, tile)]))
+        assert np.array_equal(xyz(a), pts) and np.array_equal(a["drone"], dr)
+        assert np.array_equal(np.column_stack([a["red"], a["green"], a["blue"]]), colorize(pts, dr))
+
+
 def test_meshes_poses_and_logs_decode_with_foxglove_schemas():
     rng = np.random.default_rng(4)
     v = rng.uniform(0, 20, (300, 3)).astype(np.float32)
@@ -179,6 +203,43 @@ def test_meshes_poses_and_logs_decode_with_foxglove_schemas():
     assert [m.level for m in first] == [Log.INFO] and not same
     assert [m.level for m in worse] == [Log.WARNING] and "bad scan" in worse[0].message
     assert worse[0].name == "processor/0"
+
+
+def test_trainer_metrics_are_json_their_schema_accepts():
+    import jsonschema
+
+    from aerotwin.bus_schema import TrainerMetrics
+
+    m = TrainerMetrics(t=3.5, seq=0, global_step=1200, episodes=4, epsilon=0.3, steps_per_s=110.0, loss=0.02,
+                       values={"charts/episodic_length": 150, "note": "text", "bad": float("nan")})
+    (out,) = fx.FoxgloveTwin().on_message(keys.trainer_metrics("f"), m)
+    doc = json.loads(out.data)
+    enc, msg_enc, schema = fx.schema(out.schema)
+    assert (out.topic, enc, msg_enc) == ("/f/trainer/metrics", "jsonschema", "json")
+    jsonschema.validate(doc, json.loads(schema))
+    assert doc["global_step"] == 1200 and doc["loss"] == 0.02 and "episode_reward" not in doc
+    assert doc["values"] == {"charts_episodic_length": 150}  # plottable numbers only; '/' would split a path
+
+
+def test_a_bag_latches_the_map_and_every_static_transform(tmp_path):
+    """Read back by rosbags: /tf_static's newest message carries every static transform so far (a late subscriber
+    of `ros2 bag play` gets them all), offered transient local like the whole map's topic."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.interfaces import QosDurability
+
+    from aerotwin.formats.rosbag2 import Rosbag2Twin
+
+    with Rosbag2Twin(tmp_path / "bag") as bag:
+        for d, z in (("d0", 0.1), ("d1", 0.2), ("d0", 0.3)):  # d0's second mount is no news: one static per pair
+            bag.transform(1.0, frames.drone_frame(d), frames.lidar_frame(d), (0, 0, z), (0, 0, 0), static=True)
+        bag.map_cloud(2.0, "f", np.ones((7, 3), np.float32))
+    with AnyReader([tmp_path / "bag"]) as r:
+        by = {c.topic: c for c in r.connections}
+        msgs = [r.deserialize(raw, c.msgtype) for c, _, raw in r.messages(connections=[by["/tf_static"]])]
+        qos = {t: c.ext.offered_qos_profiles[0].durability for t, c in by.items()}
+    assert [[(x.child_frame_id, x.transform.translation.z) for x in m.transforms] for m in msgs] == [
+        [("drone/d0/lidar", 0.1)], [("drone/d0/lidar", 0.1), ("drone/d1/lidar", 0.2)]]
+    assert qos == {"/tf_static": QosDurability.TRANSIENT_LOCAL, "/f/map": QosDurability.TRANSIENT_LOCAL}
 
 
 # ---------------------------------------------------------------- recordings and bags from a real processor

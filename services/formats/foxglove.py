@@ -141,24 +141,35 @@ def point_layout(colored: bool) -> tuple[np.dtype, list[tuple[str, int, str]]]:
     return dt, [(n, dt.fields[n][1], kinds[t]) for n, t in zip(names, types)]
 
 
-def point_cloud(points: np.ndarray, frame_id: str, t: float, drone: np.ndarray | None = None,
-                colors: np.ndarray | None = None) -> bytes:
-    """A foxglove.PointCloud of (N, 3) points in ``frame_id`` (identity pose), with rgba where ``colors``
-    (N, 3) uint8 is given and a ``drone`` index field."""
-    fm = _fm()
+def pack_points(points: np.ndarray, drone: np.ndarray | None = None, colors: np.ndarray | None = None) -> bytes:
+    """The packed records of :func:`point_layout` (rgba where ``colors`` (N, 3) uint8 is given)."""
     pts = np.asarray(points, np.float32).reshape(-1, 3)
-    dt, layout = point_layout(colors is not None)
+    dt, _ = point_layout(colors is not None)
     rec = np.empty(len(pts), dt)
     rec["x"], rec["y"], rec["z"] = pts[:, 0], pts[:, 1], pts[:, 2]
     if colors is not None:
         c = np.asarray(colors, np.uint8).reshape(-1, 3)
         rec["red"], rec["green"], rec["blue"], rec["alpha"] = c[:, 0], c[:, 1], c[:, 2], 255
     rec["drone"] = 0 if drone is None else drone
+    return rec.tobytes()
+
+
+def point_cloud_packed(data: bytes, colored: bool, frame_id: str, t: float) -> bytes:
+    """A foxglove.PointCloud (identity pose in ``frame_id``) of records packed by :func:`pack_points`."""
+    fm = _fm()
+    dt, layout = point_layout(colored)
     fields = [fm.PackedElementField(name=n, offset=int(o), type=getattr(fm.PackedElementFieldNumericType, k))
               for n, o, k in layout]
     msg = fm.PointCloud(timestamp=_ts(t), frame_id=frame_id, pose=_pose((0, 0, 0), (0, 0, 0, 1)),
-                        point_stride=dt.itemsize, fields=fields, data=rec.tobytes())
+                        point_stride=dt.itemsize, fields=fields, data=bytes(data))
     return msg.encode()
+
+
+def point_cloud(points: np.ndarray, frame_id: str, t: float, drone: np.ndarray | None = None,
+                colors: np.ndarray | None = None) -> bytes:
+    """A foxglove.PointCloud of (N, 3) points in ``frame_id`` (identity pose), with rgba where ``colors``
+    (N, 3) uint8 is given and a ``drone`` index field."""
+    return point_cloud_packed(pack_points(points, drone, colors), colors is not None, frame_id, t)
 
 
 def scene_update(mesh: MeshTile, t: float | None = None) -> bytes:
@@ -230,12 +241,27 @@ def tile_key(ix: int, iy: int) -> str:
 
 
 class _Tile:
-    __slots__ = ("points", "drones", "n", "t")
+    __slots__ = ("points", "drones", "n", "t", "packed", "packed_n")
 
     def __init__(self) -> None:
         self.points: list[np.ndarray] = []
         self.drones: list[np.ndarray] = []
         self.n, self.t = 0, 0.0
+        self.packed: bytearray | None = None  # the first packed_n points as PointCloud records (the caller's)
+        self.packed_n = 0
+
+    def tail(self, start: int) -> tuple[np.ndarray, np.ndarray]:
+        """Points ``start:`` (and their drones) without compacting the chunks before them."""
+        ps, ds, at = [], [], 0
+        for p, d in zip(self.points, self.drones):
+            if at + len(p) > start:
+                lo = max(0, start - at)
+                ps.append(p[lo:])
+                ds.append(d[lo:])
+            at += len(p)
+        if not ps:
+            return np.zeros((0, 3), np.float32), np.zeros(0, np.uint16)
+        return (ps[0], ds[0]) if len(ps) == 1 else (np.concatenate(ps), np.concatenate(ds))
 
     def arrays(self) -> tuple[np.ndarray, np.ndarray]:
         if len(self.points) != 1:  # compacted on read: appends stay cheap, a read costs one copy
@@ -320,6 +346,7 @@ class TiledCloud:
             keep = d != idx
             if not keep.all():
                 tile.points, tile.drones = [p[keep]], [d[keep]]
+                tile.packed, tile.packed_n = None, 0  # records of points that left: packed again from scratch
                 self.points -= tile.n - int(keep.sum())
                 tile.n = int(keep.sum())
                 self.dirty.add(key)
@@ -423,12 +450,18 @@ class FoxgloveTwin:
 
     # -- the map
     def tile_message(self, fleet: str, tile: str) -> Out | None:
+        """The tile's whole cloud; only the points added since its last message are packed (coloured) now."""
         t = self.cloud.tiles.get((fleet, tile))
         if t is None:
             return None
-        pts, dr = t.arrays()
-        colors = self.colorize(pts, dr) if self.colorize is not None else None
-        return Out(topic_tile(fleet, tile), POINT_CLOUD, point_cloud(pts, frames.MAP, t.t, dr, colors), t.t)
+        if t.packed is None:
+            t.packed, t.packed_n = bytearray(), 0
+        if t.packed_n < t.n:
+            pts, dr = t.tail(t.packed_n)
+            t.packed += pack_points(pts, dr, self.colorize(pts, dr) if self.colorize is not None else None)
+            t.packed_n = t.n
+        data = point_cloud_packed(t.packed, self.colorize is not None, frames.MAP, t.t)
+        return Out(topic_tile(fleet, tile), POINT_CLOUD, data, t.t)
 
     def tile_messages(self) -> list[Out]:
         """The tiles that changed since the last call, each as its whole cloud."""

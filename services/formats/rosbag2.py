@@ -44,13 +44,15 @@ class Rosbag2Twin:
         self._w.open()
         self._conns: dict[str, object] = {}
         self.count = 0
-        self._static_sent: set[tuple[str, str]] = set()
+        self._static: dict[tuple[str, str], object] = {}  # every static transform so far, as tf2's broadcaster keeps
 
     # -- plumbing
-    def _write(self, topic: str, msgtype: str, msg, t: float) -> None:
+    def _write(self, topic: str, msgtype: str, msg, t: float, latched: bool = False) -> None:
         conn = self._conns.get(topic)
         if conn is None:
-            conn = self._conns[topic] = self._w.add_connection(topic, msgtype, typestore=self.ts)
+            qos = [_latched_qos()] if latched else []
+            conn = self._conns[topic] = self._w.add_connection(topic, msgtype, typestore=self.ts,
+                                                               offered_qos_profiles=qos)
         self._w.write(conn, int(round(float(t) * 1e9)), self.ts.serialize_cdr(msg, msgtype))
         self.count += 1
 
@@ -88,19 +90,19 @@ class Rosbag2Twin:
                   increment: bool = False) -> None:
         """The map (``increment`` False: all of it, on /{fleet}/map) or one map/points increment."""
         topic = f"/{fleet}/map" + ("/points" if increment else "")
-        self._write(topic, "sensor_msgs/msg/PointCloud2", self.point_cloud2(t, frames.MAP, points, drone), t)
+        self._write(topic, "sensor_msgs/msg/PointCloud2", self.point_cloud2(t, frames.MAP, points, drone), t,
+                    latched=not increment)
 
     def scan(self, t: float, fleet: str, drone: str, points: np.ndarray) -> None:
         self._write(f"/{fleet}/drone/{drone}/scan", "sensor_msgs/msg/PointCloud2",
                     self.point_cloud2(t, frames.lidar_frame(drone), points), t)
 
     def transform(self, t: float, parent: str, child: str, xyz, rpy, static: bool = False) -> None:
-        """One geometry_msgs/TransformStamped on /tf (or, once per parent/child pair, /tf_static)."""
+        """One geometry_msgs/TransformStamped on /tf; or, ``static``, a parent/child pair's first on /tf_static,
+        which (as tf2_ros' StaticTransformBroadcaster does) carries every static transform so far (latched)."""
         T = self.T
-        if static:
-            if (parent, child) in self._static_sent:
-                return
-            self._static_sent.add((parent, child))
+        if static and (parent, child) in self._static:
+            return
         q = frames.quaternion_zyx(rpy)
         tf = T["geometry_msgs/msg/TransformStamped"](
             header=self._header(t, parent), child_frame_id=child,
@@ -108,8 +110,11 @@ class Rosbag2Twin:
                 translation=T["geometry_msgs/msg/Vector3"](x=float(xyz[0]), y=float(xyz[1]), z=float(xyz[2])),
                 rotation=T["geometry_msgs/msg/Quaternion"](x=float(q[0]), y=float(q[1]), z=float(q[2]),
                                                            w=float(q[3]))))
+        if static:
+            self._static[(parent, child)] = tf
         self._write("/tf_static" if static else "/tf", "tf2_msgs/msg/TFMessage",
-                    T["tf2_msgs/msg/TFMessage"](transforms=[tf]), t)
+                    T["tf2_msgs/msg/TFMessage"](transforms=list(self._static.values()) if static else [tf]), t,
+                    latched=static)
 
     def path(self, t: float, fleet: str, drone: str, positions: np.ndarray, attitudes: np.ndarray,
              times: np.ndarray | None = None) -> None:
@@ -131,6 +136,16 @@ class Rosbag2Twin:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _latched_qos():
+    """Reliable, transient local, keep last 1: what tf2's static broadcaster and a map server offer, so `ros2 bag
+    play` serves /tf_static and the whole map to a node that subscribes after they were played."""
+    from rosbags.interfaces import Qos, QosDurability, QosHistory, QosLiveliness, QosReliability, QosTime
+
+    never = QosTime(0, 0)  # 0, 0: the default (no deadline, no lifespan, no lease)
+    return Qos(QosHistory.KEEP_LAST, 1, QosReliability.RELIABLE, QosDurability.TRANSIENT_LOCAL, never, never,
+               QosLiveliness.AUTOMATIC, never, False)
 
 
 def write_map(path: str | Path, fleet: str, t: float, points: np.ndarray, drone: np.ndarray | None = None) -> int:

@@ -78,6 +78,7 @@ class _Listener:
         self.bridge = bridge
 
     def on_subscribe(self, client, channel) -> None:
+        log.debug("client %s subscribed to %s", client.id, channel.topic)
         self.bridge.resend(channel.topic)
 
     def on_unsubscribe(self, client, channel) -> None:

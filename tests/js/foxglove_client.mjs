@@ -37,7 +37,15 @@ const frames = new Map(); // child frame -> parent frame
 let triangles = 0, sceneUpdates = 0, pointMessages = 0, decodeErrors = 0, firstError = '';
 const counts = {};
 
+const decoders = new Map(); // schema name + schema -> decode: one protobuf Root per schema, not per channel
+
 function decoderFor(ch) {
+  const key = `${ch.encoding} ${ch.schemaName} ${ch.schema}`;
+  if (!decoders.has(key)) decoders.set(key, makeDecoder(ch));
+  return decoders.get(key);
+}
+
+function makeDecoder(ch) {
   if (ch.encoding === 'protobuf') {
     const set = protobuf.descriptor.FileDescriptorSet.decode(Buffer.from(ch.schema, 'base64'));
     const type = protobuf.Root.fromDescriptor(set).lookupType(ch.schemaName);
@@ -101,6 +109,7 @@ client.on('error', (e) => { console.error(`client error: ${e?.message ?? e}`); }
 client.on('close', () => { clearTimeout(timer); finish(client, 'closed'); });
 client.on('advertise', (chs) => {
   for (const ch of chs) {
+    if (channels.has(ch.id)) continue; // advertised again: already subscribed
     let decode = null;
     try {
       decode = decoderFor(ch);
