@@ -572,8 +572,9 @@ def processor(zenoh_router):
 
 
 def test_imported_scans_through_the_processor(zenoh_router, processor, ouster_mcap, tmp_path):
-    """``aerotwin import rosbag`` (the CLI, a subprocess) → replay onto a real router → the processor's map/cloud
-    holds points, each where the recorded pose puts a return of the scans (oracle: the scans placed directly)."""
+    """``aerotwin import rosbag`` (the CLI, a subprocess) of both shared ROS recordings, as two drones of one fleet
+    → replayed onto a real router → the processor's map/cloud holds points of both, each where the recorded pose
+    puts a return of the scans (oracle: the scans placed directly with the recorded telemetry)."""
     from scipy.spatial import cKDTree
 
     from aerotwin.bus_schema import MapPoints, Scan, Telemetry, keys
@@ -582,31 +583,48 @@ def test_imported_scans_through_the_processor(zenoh_router, processor, ouster_mc
     from aerotwin.field.mcap_io import read_recording
     from test_field_replay import _replay, _try_cloud
 
-    out = tmp_path / "ouster.mcap"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    r = subprocess.run([sys.executable, "-m", "aerotwin.cli", "import", "rosbag", str(ouster_mcap), str(out),
-                        "--points", POINTS, "--imu", IMU_TOPIC, "--fleet", "bags"], cwd=REPO, env=env,
-                       capture_output=True, text=True, timeout=120)
-    assert r.returncode == 0, r.stderr
-    assert "2 scans" in r.stdout
-    tel, scans = [], []
-    for k, _ns, p in read_recording(out):
-        (scans if k.endswith("/scan") else tel).append(Scan.decode(p) if k.endswith("/scan") else Telemetry.decode(p))
-    t = np.concatenate([b.times for b in tel])
-    pos, att = np.concatenate([b.position for b in tel]), np.concatenate([b.attitude for b in tel])
-    direct = np.concatenate([scan_to_world(s.points, pos[np.searchsorted(t, s.t)], att[np.searchsorted(t, s.t)],
-                                           s.mount_offset, s.mount_rpy) for s in scans])
-    steps = []
+    runs = {"os1": [str(ouster_mcap), "--points", POINTS, "--imu", IMU_TOPIC],
+            "vlp32": [str(need_data(*VLP32)), "--points", VSCAN, "--calibration", str(need_data(*VLP32_CAL))]}
+    outs, direct, n_scans = {}, [], {}
+    for drone, args in runs.items():
+        out = outs[drone] = tmp_path / f"{drone}.mcap"
+        r = subprocess.run([sys.executable, "-m", "aerotwin.cli", "import", "rosbag", args[0], str(out), *args[1:],
+                            "--fleet", "bags", "--drone", drone], cwd=REPO, env=env, capture_output=True, text=True,
+                           timeout=120)
+        assert r.returncode == 0, r.stderr
+        tel, scans = [], []
+        for k, _ns, p in read_recording(out):
+            if k.endswith("/scan"):
+                scans.append(Scan.decode(p))
+            else:
+                tel.append(Telemetry.decode(p))
+        t = np.concatenate([b.times for b in tel])
+        pos, att = np.concatenate([b.position for b in tel]), np.concatenate([b.attitude for b in tel])
+        for sc in scans:
+            i = np.searchsorted(t, sc.t)
+            assert t[i] == sc.t  # the telemetry holds a sample at every scan's time
+            direct.append(scan_to_world(sc.points, pos[i], att[i], sc.mount_offset, sc.mount_rpy))
+        n_scans[drone] = len(scans)
+    assert n_scans["os1"] == 2 and n_scans["vlp32"] >= 4
+    direct = np.concatenate(direct)
+    steps = {d: 0 for d in runs}
     with client_session(zenoh_router) as s:
-        sub = s.declare_subscriber(keys.step("bags", "d0"), lambda x: steps.append(1))
+        subs = [s.declare_subscriber(keys.step("bags", d), lambda x, d=d: steps.__setitem__(d, steps[d] + 1))
+                for d in runs]
         wait_for(lambda: _try_cloud(s, "bags"), timeout=90, what="the processor's map/cloud queryable of bags")
-        _replay(zenoh_router, out)
-        wait_for(lambda: len(steps) >= len(scans), timeout=60, progress=lambda: len(steps),
-                 what=lambda: f"a step for each of the {len(scans)} scans (got {len(steps)})")
+        for out in outs.values():
+            _replay(zenoh_router, out)
+        wait_for(lambda: all(steps[d] >= n_scans[d] for d in runs), timeout=60, progress=lambda: sum(steps.values()),
+                 what=lambda: f"a step for each scan: {n_scans}, got {steps}")
         chunks = [MapPoints.decode(p) for p in query_all(s, keys.map_cloud("bags"), timeout=10)]
-        sub.undeclare()
+        for sub in subs:
+            sub.undeclare()
     pts = np.concatenate([np.asarray(c.points) for c in chunks])
-    assert len(pts) > 1000
+    ids = np.concatenate([np.asarray(c.drone_ids) for c in chunks])
+    names = chunks[0].drone_names or {}
+    who = np.array([names[str(i)] for i in ids])
+    assert (who == "os1").sum() > 1000 and (who == "vlp32").sum() > 1000
     d, _ = cKDTree(direct).query(pts)
     assert np.percentile(d, 99) < 0.05
 
@@ -783,3 +801,29 @@ def test_a_moving_sensor_deskewed_by_the_recorded_poses(ros2_messages, ouster_or
         np.testing.assert_allclose(track.position[k], x_want, atol=1e-3)
     R_track = Rotation.from_euler("ZYX", track.attitude[k][::-1])
     assert (R_track.inv() * R_end).magnitude() < 1e-6
+
+
+def test_a_recording_cut_short_lists_and_imports_what_it_holds(ouster_mcap, ouster_oracle, tmp_path, capsys):
+    """The MCAP cut at 60 % of its bytes (no summary, no footer, a record cut in half): ``--list`` counts the
+    messages before the cut and says where the file ends; the import keeps the first cloud, point for point."""
+    from mcap.reader import make_reader
+
+    from aerotwin.field.rosbag_import import main, read_rosbag
+
+    cut = tmp_path / "cut.mcap"
+    data = ouster_mcap.read_bytes()
+    cut.write_bytes(data[:int(len(data) * 0.6)])
+    # the oracle: the messages that lie wholly before the cut, by the intact file's own chunk index
+    with open(ouster_mcap, "rb") as f:
+        s = make_reader(f).get_summary()
+    whole = [c for c in s.chunk_indexes if c.chunk_start_offset + c.chunk_length <= int(len(data) * 0.6)]
+    assert main([str(cut), "--list"]) == 0
+    out = capsys.readouterr().out
+    assert "ends early" in out and str(cut) in out
+    t_kept = max(c.message_end_time for c in whole)
+    want = sum(1 for ns, _raw in raw_ros1_messages(ouster_mcap, POINTS) if ns <= t_kept)
+    n_points = int(next(ln for ln in out.splitlines() if ln.split()[:1] == [POINTS]).split()[2])
+    assert n_points == want == 1
+    track, rep = read_rosbag(cut, POINTS, imu=IMU_TOPIC, deskew_scans=False)
+    assert len(track.scans) == 1 and any("ends early" in p for p in rep.problems)
+    np.testing.assert_array_equal(track.scans[0][1], ouster_oracle[0][1]["xyz"])

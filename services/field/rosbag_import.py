@@ -111,6 +111,7 @@ class Recording:
     _stores: dict
     errors: Counter = field(default_factory=Counter)
     _close: object = None  # releases the reader (a rosbags reader holds its files open)
+    notes: list[str] = field(default_factory=list)  # what is wrong with the file itself (cut short)
 
     def close(self) -> None:
         if self._close is not None:
@@ -194,26 +195,52 @@ def open_recording(path: str | Path) -> Recording:
         raise ValueError(f"{path}: cannot be read as a ROS recording ({type(e).__name__}: {e})") from e
 
 
+def _mcap_stream(path: Path, notes: list[str] | None = None) -> Iterator[tuple[object, object, object]]:
+    """(schema, channel, message) records in file order, without the summary: a recording cut short (no footer,
+    a truncated record) is read up to where it ends; that end is one line in ``notes``."""
+    from mcap.records import Channel, Message, Schema
+    from mcap.stream_reader import StreamReader
+
+    schemas, chans, n = {}, {}, 0
+    with open(path, "rb") as f:
+        try:
+            for rec in StreamReader(f).records:
+                if isinstance(rec, Schema):
+                    schemas[rec.id] = rec
+                elif isinstance(rec, Channel):
+                    chans[rec.id] = rec
+                elif isinstance(rec, Message) and rec.channel_id in chans:
+                    n += 1
+                    ch = chans[rec.channel_id]
+                    yield schemas.get(ch.schema_id), ch, rec
+        except Exception as e:  # the truncation: what came before it is kept
+            if notes is not None:
+                notes.append(f"{path}: the file ends early ({type(e).__name__}: {e}); {n} messages before it are read")
+
+
 def _open_mcap(path: Path) -> Recording:
     from mcap.reader import make_reader
 
+    notes: list[str] = []
+    summary = None
     with open(path, "rb") as f:
-        reader = make_reader(f)
-        summary = reader.get_summary()
-        if summary is None:  # not indexed (a recording cut short): one pass over the records
-            f.seek(0)
-            chans, counts, schemas = {}, Counter(), {}
-            for schema, channel, _msg in make_reader(f).iter_messages():
-                chans[channel.id] = channel
-                counts[channel.id] += 1
-                if schema is not None:
-                    schemas[schema.id] = schema
-        else:
-            chans, schemas = summary.channels, summary.schemas
-            counts = Counter(summary.statistics.channel_message_counts if summary.statistics else {})
-            if summary.statistics is None:
-                for _s, channel, _m in reader.iter_messages():
-                    counts[channel.id] += 1
+        try:
+            summary = make_reader(f).get_summary()
+        except Exception:  # no footer / summary: a recording cut short
+            summary = None
+    indexed = summary is not None and summary.statistics is not None
+    if indexed:
+        chans, schemas = summary.channels, summary.schemas
+        counts = Counter(summary.statistics.channel_message_counts)
+    else:  # one pass over the records
+        chans, counts, schemas = {}, Counter(), {}
+        for schema, channel, _msg in _mcap_stream(path, notes):
+            chans[channel.id] = channel
+            counts[channel.id] += 1
+            if schema is not None:
+                schemas[schema.id] = schema
+        for line in notes:
+            log.warning("%s", line)
     topics: dict[str, Topic] = {}
     defs = {}
     for cid, ch in chans.items():
@@ -235,11 +262,18 @@ def _open_mcap(path: Path) -> Recording:
     ros1 = any(t.encoding == "ros1" for t in topics.values())
 
     def iterate(names):
+        if not indexed:
+            wanted = set(names)
+            for _s, ch, msg in _mcap_stream(path):
+                if ch.topic in wanted:
+                    yield ch.topic, msg.log_time, msg.data
+            return
         with open(path, "rb") as f:
             for _s, ch, msg in make_reader(f).iter_messages(topics=list(names), log_time_order=True):
                 yield ch.topic, msg.log_time, msg.data
 
-    return Recording(path, "MCAP (ROS 1 encoding)" if ros1 else "MCAP (ROS 2 encoding)", topics, iterate, stores)
+    return Recording(path, "MCAP (ROS 1 encoding)" if ros1 else "MCAP (ROS 2 encoding)", topics, iterate, stores,
+                     notes=notes)
 
 
 def _open_rosbags(path: Path) -> Recording:
@@ -299,6 +333,7 @@ def list_recording(path: str | Path) -> list[str]:
 
 def _listing(path, rec: Recording) -> list[str]:
     lines = [f"{path}: {rec.kind}, {len(rec.topics)} topics, {sum(t.count for t in rec.topics.values())} messages"]
+    lines += [f"  problem: {n}" for n in rec.notes]
     width = max((len(n) for n in rec.topics), default=0)
     twidth = max((len(t.msgtype or "?") for t in rec.topics.values()), default=0)
     for name in sorted(rec.topics):
@@ -436,6 +471,7 @@ def _read(rec: Recording, path, points, imu, gnss, odom, geo_zero, calibration, 
     from .sweeps import deskew
 
     rep = ImportReport()
+    rep.problems += rec.notes
     scans: list[tuple[float, np.ndarray]] = []
     roles = {"points": points, "imu": imu, "gnss": gnss, "odom": odom}
     expected = {"points": (POINTCLOUD2, VELODYNE_SCAN, *OUSTER_PACKETS), "imu": (IMU, *OUSTER_PACKETS),
