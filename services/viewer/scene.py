@@ -351,7 +351,8 @@ class Page:
         # restarts: the launcher's heartbeat counts them per child, as values restarts/{service}/{instance}
         restarts = {k[len("restarts/"):]: v for (svc, _), (h, _) in twin.health.items() if svc == "launcher"
                     for k, v in h.values.items() if k.startswith("restarts/")}
-        lines = ["| service | rx | tx | rejected | queue | dropped | restarts | age |", "|---|---|---|---|---|---|---|---|"]
+        lines = ["| service | rx | tx | rejected | queue (oldest) | dropped | restarts | age |",
+                 "|---|---|---|---|---|---|---|---|"]
         behind = []  # issue 32: a service that is behind is marked in its row and says why below the table
         for (svc, inst), (h, seen) in sorted(twin.health.items()):
             age = now - seen
@@ -360,8 +361,9 @@ class Page:
             why = twin.behind(h)
             if why:
                 behind.append(f"- **{svc}/{inst} is behind**: {why}")
-            lines.append(f"| {svc}/{inst}{' ⏳ behind' if why else ''} | {h.received} | {h.published} | {h.rejected} | "
-                         f"{h.queue_depth} ({h.oldest_wait_s:.1f} s) | {h.dropped} | {n} | {age:.0f} s{flag} |")
+            lines.append(f"| {svc}/{inst}{' ⏳ behind' if why else ''} | {h.received} | {h.published} | "
+                         f"{h.rejected} | {h.queue_depth} ({h.oldest_wait_s:.1f} s) | {h.dropped} | {n} | "
+                         f"{age:.0f} s{flag} |")
         lines += [""] + behind if behind else []
         self._set(self.health_md, "\n".join(lines) if twin.health else "no heartbeats yet")
 
