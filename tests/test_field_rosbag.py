@@ -362,8 +362,9 @@ def _pc2(ts2, like, xyz, extra_fields=(), dtype="<f4", point_step=None, row_pad=
 
 def test_pointcloud2_layouts_the_drivers_use(ros2_messages, ouster_oracle):
     """The real returns, with NaN rows for no-returns, in other layouts: float64, big-endian, padded points and
-    rows, organised 4 × N/4, unorganised, a float32 seconds ``time`` (Velodyne) or float64 absolute ``timestamp``
-    (Hesai): the same returns and times back."""
+    rows, organised 4 × N/4, unorganised; a float32 seconds ``time`` (Velodyne), a float64 absolute ``timestamp``
+    in s (Hesai) or ns (Livox), a uint32 ns ``offset_time``; ring as ``ring``/``line``/``channel``: the same returns,
+    times and rings back."""
     from aerotwin.field.pointcloud2 import decode_pointcloud2
 
     ts2, msgs, _ = ros2_messages
@@ -381,8 +382,11 @@ def test_pointcloud2_layouts_the_drivers_use(ros2_messages, ouster_oracle):
         dict(dtype="<f4", height=4, row_pad=7),
     ]
     for kw in layouts:
-        for tfield in [("time", "f4", 7, t_rel), ("timestamp", "f8", 8, stamp + t_rel)]:
-            msg = _pc2(ts2, like, all_xyz, [tfield, ("ring", "u2", 4, ring)], **kw)
+        for tfield, rname in [(("time", "f4", 7, t_rel), "ring"),  # Velodyne: float32 s after the stamp
+                              (("timestamp", "f8", 8, stamp + t_rel), "ring"),  # Hesai: float64 s, absolute
+                              (("timestamp", "f8", 8, (stamp + t_rel) * 1e9), "line"),  # Livox: float64 ns
+                              (("offset_time", "u4", 6, np.round(t_rel * 1e9)), "channel")]:  # uint32 ns after
+            msg = _pc2(ts2, like, all_xyz, [tfield, (rname, "u2", 4, ring)], **kw)
             c = decode_pointcloud2(msg)
             assert c.n_nan == n // 4 and c.time_field == tfield[0], kw
             np.testing.assert_allclose(c.xyz, xyz.astype(np.float32), err_msg=str(kw))
