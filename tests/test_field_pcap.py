@@ -558,3 +558,162 @@ def bus_argv_of(endpoint):
     from conftest import bus_argv
 
     return bus_argv(endpoint)
+
+
+# ---------------------------------------------------------------- the pcap reader against the test's own writer
+
+def _frame(dport: int, payload: bytes, ident: int = 1, offset: int = 0, more: bool = False, udp: bool = True):
+    body = (struct.pack(">HHHH", 40000, dport, 8 + len(payload), 0) + payload) if udp else payload
+    ip = struct.pack(">BBHHHBBH4s4s", 0x45, 0, 20 + len(body), ident, (0x2000 if more else 0) | (offset // 8), 64,
+                     17, 0, bytes([192, 168, 1, 201]), bytes([192, 168, 1, 77]))
+    return b"\xff" * 6 + b"\x02" * 6 + b"\x08\x00" + ip + body
+
+
+def write_pcap(path: Path, frames, nano: bool = False) -> Path:
+    """Classic libpcap, Ethernet: frames = [(t, ethernet bytes)]."""
+    with open(path, "wb") as f:
+        f.write(struct.pack("<IHHiIII", 0xA1B23C4D if nano else 0xA1B2C3D4, 2, 4, 0, 0, 262144, 1))
+        for t, fr in frames:
+            sec = int(t)
+            sub = int(round((t - sec) * (1e9 if nano else 1e6)))
+            f.write(struct.pack("<IIII", sec, sub, len(fr), len(fr)) + fr)
+    return path
+
+
+def write_pcapng(path: Path, frames) -> Path:
+    """pcapng: a section header, one interface (Ethernet, if_tsresol 9: ns), enhanced packet blocks."""
+    def block(btype, body):
+        body += b"\x00" * (-len(body) % 4)
+        return struct.pack("<II", btype, len(body) + 12) + body + struct.pack("<I", len(body) + 12)
+
+    with open(path, "wb") as f:
+        f.write(block(0x0A0D0D0A, struct.pack("<IHHq", 0x1A2B3C4D, 1, 0, -1)))
+        f.write(block(1, struct.pack("<HHI", 1, 0, 262144) + struct.pack("<HHB3x", 9, 1, 9) + struct.pack("<HH", 0, 0)))
+        for t, fr in frames:
+            ns = int(round(t * 1e9))
+            f.write(block(6, struct.pack("<IIIII", 0, ns >> 32, ns & 0xFFFFFFFF, len(fr), len(fr)) + fr))
+    return path
+
+
+def test_pcap_reader_against_its_own_writer(tmp_path):
+    """pcap (µs and ns) and pcapng give back the datagrams written, an IPv4 datagram sent as fragments (out of
+    order) comes back whole, other protocols are counted."""
+    from aerotwin.field.pcap import PcapStats, read_datagrams
+
+    rng = np.random.default_rng(2)
+    grams = [(1.6e9 + 0.001 * k + 1e-7 * k, 2368 + k % 2, rng.bytes(int(rng.integers(1, 1400)))) for k in range(40)]
+    frames = [(t, _frame(p, pl, ident=k)) for k, (t, p, pl) in enumerate(grams)]
+    big = rng.bytes(12608)  # an Ouster legacy packet: eight fragments
+    udp = struct.pack(">HHHH", 40000, 7502, 8 + len(big), 0) + big
+    frags = [(2e9, _frame(7502, udp[o:o + 1480], ident=999, offset=o, more=o + 1480 < len(udp), udp=False))
+             for o in range(0, len(udp), 1480)]
+    frames += [frags[0]] + frags[:0:-1]  # the last fragments first
+    frames.append((2e9, b"\xff" * 12 + b"\x08\x06" + b"\x00" * 28))  # ARP
+    for kind, path in (("pcap", write_pcap(tmp_path / "a.pcap", frames)),
+                       ("pcap-ns", write_pcap(tmp_path / "b.pcap", frames, nano=True)),
+                       ("pcapng", write_pcapng(tmp_path / "c.pcapng", frames))):
+        st = PcapStats()
+        got = list(read_datagrams(path, st))
+        assert [(g.dport, g.payload) for g in got] == [(p, pl) for _, p, pl in grams] + [(7502, big)], kind
+        tol = 1e-6 if kind == "pcap" else 5e-7  # float64 epoch seconds: a 0.24 µs ulp
+        np.testing.assert_allclose([g.t for g in got[:40]], [t for t, _, _ in grams], atol=tol, rtol=0)
+        assert st.not_udp == 1 + len(frags) - 1 and not st.errors, (kind, st)
+
+
+# ---------------------------------------------------------------- bad input: one line, the rest imported
+
+def run_import(*args):
+    r = subprocess.run([sys.executable, "-m", "aerotwin.cli", "import", "pcap", *map(str, args)], cwd=REPO,
+                       capture_output=True, text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(REPO)})
+    return r.returncode, [ln for ln in (r.stdout + r.stderr).splitlines() if ln.strip()]
+
+
+def rewrite(src: Path, dst: Path, change) -> Path:
+    """The capture's datagrams, each through ``change(k, dport, payload)`` (None drops it), re-written."""
+    from aerotwin.field.pcap import read_datagrams
+
+    frames = []
+    for k, g in enumerate(read_datagrams(src)):
+        p = change(k, g.dport, g.payload)
+        if p is not None:
+            frames.append((g.t, _frame(g.dport, p, ident=k & 0xFFFF)))
+    return write_pcap(dst, frames)
+
+
+def test_truncated_capture_imports_what_it_holds(tmp_path):
+    src = rec("vlp16_gps_almeria.pcap")
+    cut = tmp_path / "cut.pcap"
+    cut.write_bytes(src.read_bytes()[:250_000])  # mid-record
+    rc, lines = run_import(cut, tmp_path / "cut.mcap")
+    assert rc == 0
+    bad = [ln for ln in lines if "truncated record" in ln]
+    assert len(bad) == 1 and str(cut) in bad[0], lines
+    _, scans = read_mcap(tmp_path / "cut.mcap")
+    # the oracle: the complete records before the cut, decoded on their own
+    from aerotwin.field.velodyne import VelodyneDecoder
+
+    whole = pcap_packets("vlp16_gps_almeria.pcap", 2368)
+    k = int(re.search(r"\((\d+) VLP-16 packets decoded", [ln for ln in lines if "decoded" in ln][0]).group(1))
+    assert 100 < k < len(whole)
+    ref = VelodyneDecoder().decode_batch([p for _, p in whole[:k]], [t for t, _ in whole[:k]])
+    assert sum(len(s.points) for s in scans) == len(ref)
+
+
+def test_unknown_product_and_foreign_packets_are_one_line_each(tmp_path):
+    src = rec("vlp16_gps_almeria.pcap")
+
+    def change(k, dport, p):
+        if dport == 2368 and k % 10 == 3:
+            return p[:1205] + b"\x99"  # an unknown product id
+        if dport == 2368 and k % 10 == 7:
+            return p[:1000]  # cut short: the block flag is there, the rest is not
+        return p
+
+    bad = rewrite(src, tmp_path / "bad.pcap", change)
+    rc, lines = run_import(bad, tmp_path / "bad.mcap")
+    assert rc == 0, lines
+    unknown = [ln for ln in lines if "unknown Velodyne product id 0x99" in ln]
+    short = [ln for ln in lines if "1000 bytes" in ln]
+    assert len(unknown) == 1 and len(short) == 1 and all(str(bad) in ln for ln in unknown + short), lines
+    # the rest imported: every good packet's returns (the oracle: the good packets decoded alone)
+    from aerotwin.field.pcap import read_datagrams
+    from aerotwin.field.velodyne import VelodyneDecoder
+
+    good = [(g.t, g.payload) for k, g in enumerate(read_datagrams(src)) if g.dport == 2368 and k % 10 not in (3, 7)]
+    n_bad = sum(1 for k, g in enumerate(read_datagrams(src)) if g.dport == 2368 and k % 10 == 3)
+    assert f"({n_bad} packets)" in unknown[0]
+    ref = VelodyneDecoder().decode_batch([p for _, p in good], [t for t, _ in good])
+    _, scans = read_mcap(tmp_path / "bad.mcap")
+    assert sum(len(s.points) for s in scans) == len(ref)
+
+
+def test_metadata_not_matching_the_packets(tmp_path):
+    pcap = rec("OS-1-128_v2.3.0_1024x10_lb_n3.pcap")
+    other = rec("OS-0-32-U1_v2.2.0_1024x10.json")  # another sensor: same packet size, another init id
+    rc, lines = run_import(pcap, tmp_path / "x.mcap", "--metadata", other)
+    assert rc == 2
+    err = [ln for ln in lines if "initialization id" in ln]
+    assert len(err) == 1 and str(pcap) in err[0] and str(other) in err[0], lines
+    rc, lines = run_import(pcap, tmp_path / "y.mcap")  # Ouster packets, no metadata at all
+    assert rc == 2 and len([ln for ln in lines if "--metadata" in ln]) == 1, lines
+    # some packets of the right sensor cut short: one line, the others imported
+    meta = rec("OS-1-128_v2.3.0_1024x10.json")
+    cut = rewrite(pcap, tmp_path / "cut.pcap", lambda k, d, p: p[:8000] if d == 7502 and k % 9 == 4 else p)
+    rc, lines = run_import(cut, tmp_path / "z.mcap", "--metadata", meta)
+    assert rc == 0
+    err = [ln for ln in lines if "8000 bytes" in ln]
+    assert len(err) == 1 and "does not match" in err[0], lines
+    _, scans = read_mcap(tmp_path / "z.mcap")
+    assert len(scans) == 3
+    from aerotwin.field.ouster import OusterDecoder
+    from aerotwin.field.pcap import read_datagrams
+
+    good = [g.payload for k, g in enumerate(read_datagrams(pcap)) if g.dport == 7502 and k % 9 != 4]
+    assert sum(len(s.points) for s in scans) == len(OusterDecoder(meta).decode_lidar_batch(good))
+
+
+def test_not_a_capture_is_one_line(tmp_path):
+    junk = tmp_path / "junk.pcap"
+    junk.write_bytes(b"hello, this is not a capture" * 10)
+    rc, lines = run_import(junk, tmp_path / "j.mcap")
+    assert rc == 2 and len(lines) == 1 and str(junk) in lines[0] and "neither pcap nor pcapng" in lines[0]

@@ -227,7 +227,7 @@ def _pcapng_records(f, path, stats: PcapStats, head: bytes) -> Iterator[tuple[in
             yield ifaces[0][0], 0.0, body[4:]
 
 
-def read_datagrams(path: str | Path, stats: PcapStats | None = None) -> Iterator[Datagram]:
+def read_datagrams(path: str | Path, stats: PcapStats | None = None, log_errors: bool = True) -> Iterator[Datagram]:
     """The UDP datagrams of a pcap or pcapng file, in file order (IPv4 fragments reassembled).
 
     Raises :class:`PcapError` for a file that is no capture; a truncated one yields what it holds and records
@@ -258,7 +258,7 @@ def read_datagrams(path: str | Path, stats: PcapStats | None = None) -> Iterator
             stats.datagrams += 1
             yield Datagram(t, *u)
     stats.fragments_dropped = reasm.dropped + len(reasm.pending)
-    for e in stats.errors:
+    for e in stats.errors if log_errors else ():
         log.error("%s", e)
 
 

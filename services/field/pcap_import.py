@@ -42,11 +42,12 @@ class PacketStream:
     ``kind``: "auto" (Velodyne by its packets; Ouster when ``metadata`` is given), "velodyne" or "ouster".
     Bad packets are dropped and counted; each distinct reason is kept once in ``errors`` with its count."""
 
-    def __init__(self, kind: str = "auto", metadata=None, calibration=None, source: str = "", batch: int = BATCH):
+    def __init__(self, kind: str = "auto", metadata=None, calibration=None, source: str = "", batch: int = BATCH,
+                 log_errors: bool = True):
         from .ouster import OusterDecoder
         from .velodyne import VelodyneDecoder
 
-        self.kind, self.source, self.batch = kind, source, batch
+        self.kind, self.source, self.batch, self.log_errors = kind, source, batch, log_errors
         self.velodyne = VelodyneDecoder(calibration) if kind in ("auto", "velodyne") else None
         self.ouster = OusterDecoder(metadata) if metadata is not None and kind in ("auto", "ouster") else None
         self.assembler: SweepAssembler | None = None
@@ -60,7 +61,7 @@ class PacketStream:
         self.errors: Counter = Counter()
 
     def _error(self, msg: str) -> None:
-        if msg not in self.errors:
+        if msg not in self.errors and self.log_errors:
             log.error("%s: %s", self.source or "packets", msg)
         self.errors[msg] += 1
         self.counters["bad_packets"] += 1
@@ -111,9 +112,7 @@ class PacketStream:
             except ValueError as e:
                 self._error(str(e))
         elif kind == "ouster_no_metadata":
-            if self.counters[kind] == 1:
-                log.error("%s: packets on Ouster's ports 7502/7503 but no --metadata SENSOR.json: not decoded",
-                          self.source or "packets")
+            self._error("packets on Ouster's ports 7502/7503 but no --metadata SENSOR.json: not decoded")
         return out
 
     def decode_pending(self) -> list[Sweep]:
@@ -203,14 +202,14 @@ def sweeps_to_track(sweeps: list[Sweep], fixes: list, geo_zero=None, mount_offse
                  truth)
 
 
-def read_pcap(path, metadata=None, calibration=None, kind: str = "auto") -> PacketStream:
+def read_pcap(path, metadata=None, calibration=None, kind: str = "auto", log_errors: bool = True) -> PacketStream:
     """Every datagram of a capture through a :class:`PacketStream`; the stream's ``sweeps`` hold the result."""
     from .pcap import PcapStats, read_datagrams
 
     stats = PcapStats()
-    stream = PacketStream(kind, metadata, calibration, source=str(path))
+    stream = PacketStream(kind, metadata, calibration, source=str(path), log_errors=log_errors)
     sweeps: list[Sweep] = []
-    for g in read_datagrams(path, stats):
+    for g in read_datagrams(path, stats, log_errors):
         sweeps += stream.add(g.t, g.dport, g.payload)
     sweeps += stream.flush()
     stream.sweeps = sweeps
@@ -239,22 +238,24 @@ def main(argv: list[str] | None = None) -> int:
     from .pcap import PcapError
 
     try:
-        stream = read_pcap(args.input, args.metadata, args.calibration)
+        stream = read_pcap(args.input, args.metadata, args.calibration, log_errors=False)  # summed up below
     except (PcapError, OusterError, OSError) as e:
         print(f"error: {e}")
         return 2
     zero = [float(v) for v in args.geo_zero.split(",")] if args.geo_zero else None
+    problems = [f"{msg} ({n} packets)" for msg, n in stream.errors.items()] + list(stream.pcap_stats.errors)
     try:
         track = sweeps_to_track(stream.sweeps, stream.fixes, zero, [float(v) for v in args.mount_offset.split(",")],
                                 [float(v) for v in args.mount_rpy.split(",")])
     except ValueError as e:
-        print(f"error: {args.input}: {e} ({stream.report()})")
+        why = problems[0] if problems else str(e)
+        print(f"error: {args.input}: nothing imported: {why.replace(str(args.input) + ': ', '')} ({stream.report()})")
+        for p_ in problems[1:]:
+            print(f"{args.input}: {p_}" if not p_.startswith(str(args.input)) else p_)
         return 2
     n_tel, n_scan = write_track(track, args.output, args.fleet, args.drone, f"pcap:{Path(args.input).name}")
-    for msg, n in stream.errors.items():
-        print(f"{args.input}: {msg} ({n} packets)")
-    for e in stream.pcap_stats.errors:
-        print(e)
+    for p_ in problems:  # one line per kind of bad input, naming the file; the rest is imported
+        print(f"{args.input}: {p_}" if not p_.startswith(str(args.input)) else p_)
     print(f"{args.output}: {n_tel} telemetry + {n_scan} scans from the {stream.sensor} ({stream.report()}), "
           f"{track.t[-1] - track.t[0]:.2f} s, geo zero {track.geo_zero}")
     return 0
