@@ -11,7 +11,7 @@ DEBS_RUN := libusb-1.0-0 libgomp1 libgl1
 DEBS_TEST := chromium nodejs
 JS := tests/js
 
-.PHONY: up test test-fast debs-run debs-test bench clean-state
+.PHONY: up test test-fast compose-check debs-run debs-test bench clean-state
 
 up: debs-run $(STAMP)
 	$(VENV)/bin/aerotwin up $(ARGS)
@@ -46,3 +46,9 @@ bench: debs-run $(STAMP)
 
 clean-state:
 	rm -rf var artifacts
+
+# The whole stack in containers from compose.yaml, as root on a Debian machine without Docker: installs podman and
+# the docker compose v2 CLI, builds the base image from Debian's archive and every service's image, runs
+# `docker compose up` and checks it from outside (docs/deploy.md); the last line is one JSON object.
+compose-check: debs-test $(STAMP)
+	nice -n 5 $(PY) .ci/compose/check.py $(ARGS)

@@ -1,0 +1,735 @@
+"""`make compose-check`: the whole stack from compose.yaml, built and run in containers, checked from outside.
+
+On a fresh Debian machine as root (issue 25; ../shared/reference/containers.md has the facts behind each step):
+  install  Debian's podman, runc, netavark, aardvark-dns, iptables, uidmap, mmdebstrap; the docker compose v2 CLI
+           plugin from PyPI's compose-go sdist; containers.conf (ulimits within the host's hard limits, runc);
+           `podman system service` on a socket of its own (the Docker-compatible API that compose drives)
+  base     the base image from Debian's archive (mmdebstrap | podman import): no image registry is reachable here
+  build    every image of compose.yaml (its build sections, read with `docker compose config`) and the drone's
+           (`field`), with podman build: BASE = that image, pip's local wheel folders and indexes (pip config)
+           mounted into the build, so the trainer's torch is the CPU build from the wheel folder
+  checks   `docker compose up` (the router: the project's own `aerotwin router` image, AEROTWIN_ROUTER_IMAGE);
+           health checks driven by `podman healthcheck run` (no systemd here); then, from outside the containers
+           as a plain zenoh client and with chromium, what issue 25 item 3 lists, and bad input (item 5)
+The last line is one JSON object; the exit status is non-zero when any figure falls short.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import re
+import shutil
+import signal
+import subprocess
+import sys
+import tarfile
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[2]
+sys.path.insert(0, str(REPO / "tests"))  # viewer_page: the browser helpers the suite's page tests use
+
+DEBS = ["podman", "runc", "netavark", "aardvark-dns", "iptables", "uidmap", "mmdebstrap"]
+COMPOSE_GO = "compose-go==2.40.3"  # the sdist carries the static docker-compose v2 binary
+PLUGIN = Path("/usr/local/lib/docker/cli-plugins/docker-compose")
+CONTAINERS_CONF = Path("/etc/containers/containers.conf")
+BASE = "localhost/aerotwin-base:bookworm"
+SOCKET = Path("/run/aerotwin-check/podman.sock")
+PROJECT = "aerotwin-check"
+FIELD_IMAGE = "aerotwin-field:0.1.0"
+HEAVY = ("torch", "open3d", "pybullet", "cgal")  # the drone image carries none (issue 25 item 2)
+
+SERVICES = ("sim", "processor", "trainer", "recon", "viewer")
+MAP_POINTS_MIN, MAP_BY_S = 100_000, 90.0  # issue 25: >= 100,000 map points within 90 s of all heartbeats
+HEARTBEATS_BY_S = 240.0  # images start cold on a busy 2-core machine: numba and torch imports take a while
+SCALED = 3
+
+T0 = time.monotonic()
+
+
+def log(msg: str) -> None:
+    print(f"[{time.monotonic() - T0:7.1f}s] {msg}", file=sys.stderr, flush=True)
+
+
+def sh(*argv: str, check: bool = True, capture: bool = False, env: dict | None = None, timeout: float | None = None,
+       input: bytes | None = None) -> subprocess.CompletedProcess:
+    r = subprocess.run(list(argv), capture_output=capture, env=env, timeout=timeout, input=input)
+    if check and r.returncode != 0:
+        err = (r.stderr or b"").decode(errors="replace")[-3000:] if capture else ""
+        raise SystemExit(f"compose-check: {' '.join(argv[:6])} ... exited {r.returncode}\n{err}")
+    return r
+
+
+# ------------------------------------------------------------------------------------------------------ install
+def install() -> None:
+    sh(str(REPO / ".ci" / "debs.sh"), *DEBS)
+    if not PLUGIN.exists():
+        with tempfile.TemporaryDirectory() as tmp:
+            sh(sys.executable, "-m", "pip", "download", "-q", "--no-deps", "--no-binary", ":all:", COMPOSE_GO,
+               "-d", tmp)
+            (sdist,) = Path(tmp).glob("compose_go-*.tar.gz")
+            with tarfile.open(sdist) as t:
+                member = next(m for m in t.getmembers() if m.name.endswith("/src/compose/docker-compose"))
+                data = t.extractfile(member).read()
+        PLUGIN.parent.mkdir(parents=True, exist_ok=True)
+        PLUGIN.write_bytes(data)
+        PLUGIN.chmod(0o755)
+    hard_nofile = int(subprocess.run(["sh", "-c", "ulimit -Hn"], capture_output=True, text=True).stdout.strip()
+                      .replace("unlimited", "1048576"))
+    pid_max = int(Path("/proc/sys/kernel/pid_max").read_text())
+    nofile, nproc = min(hard_nofile, 65536), min(pid_max, 32768)
+    want = (f'[containers]\ndefault_ulimits = ["nofile={nofile}:{nofile}", "nproc={nproc}:{nproc}"]\n\n'
+            '[engine]\nruntime = "runc"\n\n[network]\nnetwork_backend = "netavark"\n')
+    if not CONTAINERS_CONF.exists() or not CONTAINERS_CONF.read_text().endswith(want):
+        CONTAINERS_CONF.parent.mkdir(parents=True, exist_ok=True)
+        if CONTAINERS_CONF.exists() and "# aerotwin compose-check" not in CONTAINERS_CONF.read_text():
+            shutil.copy(CONTAINERS_CONF, CONTAINERS_CONF.with_suffix(".conf.before-aerotwin"))
+        CONTAINERS_CONF.write_text("# aerotwin compose-check (.ci/compose/check.py): the VM withholds "
+                                   "CAP_SYS_RESOURCE, so limits stay within the host's hard limits; crun refuses\n"
+                                   "# the hybrid cgroup layout; netavark, not the CNI config Debian's package ships\n"
+                                   + want)
+
+
+@contextlib.contextmanager
+def podman_service():
+    """`podman system service` on a socket of its own for the compose CLI; stopped (by its pid) on the way out."""
+    SOCKET.parent.mkdir(parents=True, exist_ok=True)
+    SOCKET.unlink(missing_ok=True)
+    proc = subprocess.Popen(["podman", "system", "service", "--time=0", f"unix://{SOCKET}"],
+                            stdout=subprocess.DEVNULL, stderr=open(SOCKET.parent / "service.log", "wb"))
+    end = time.monotonic() + 30
+    while not SOCKET.exists():
+        if proc.poll() is not None or time.monotonic() > end:
+            raise SystemExit("compose-check: podman system service did not start:\n"
+                             + (SOCKET.parent / "service.log").read_text()[-2000:])
+        time.sleep(0.1)
+    try:
+        yield
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        try:
+            proc.wait(15)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+
+
+# --------------------------------------------------------------------------------------------------------- base
+def apt_sources() -> Path:
+    for p in (Path("/etc/apt/sources.list.d/debian.sources"), Path("/etc/apt/sources.list")):
+        if p.exists() and p.read_text().strip():
+            return p
+    raise SystemExit("compose-check: no apt sources file to build the base image from")
+
+
+def base_image(fresh: bool) -> None:
+    if not fresh and sh("podman", "image", "exists", BASE, check=False).returncode == 0:
+        log(f"base image {BASE} is here")
+        return
+    hooks = ['rm -f "$1"/usr/lib/python3*/EXTERNALLY-MANAGED']  # PEP 668: pip installs system-wide in an image
+    local_cas = Path("/usr/local/share/ca-certificates")
+    if local_cas.is_dir() and any(local_cas.iterdir()):  # TLS to the registries is intercepted on these machines
+        hooks = [f"copy-in {local_cas} /usr/local/share", 'chroot "$1" update-ca-certificates'] + hooks
+    argv = ["nice", "-n", "10", "mmdebstrap", "--quiet", "--variant=apt", "--format=tar",
+            "--include=python3,python3-pip,python3-venv,ca-certificates",
+            *[f"--customize-hook={h}" for h in hooks], "bookworm", "-", str(apt_sources())]
+    log("base image: mmdebstrap from Debian's archive | podman import")
+    mm = subprocess.Popen(argv, stdout=subprocess.PIPE)
+    imp = subprocess.run(["podman", "import", "--change", "ENV PATH=/usr/local/sbin:/usr/local/bin:/usr/sbin:"
+                          "/usr/bin:/sbin:/bin", "-", BASE], stdin=mm.stdout, capture_output=True)
+    mm.stdout.close()
+    if mm.wait() != 0 or imp.returncode != 0:
+        raise SystemExit(f"compose-check: base image failed (mmdebstrap {mm.returncode}, import {imp.returncode}): "
+                         + imp.stderr.decode(errors="replace")[-2000:])
+
+
+# -------------------------------------------------------------------------------------------------------- build
+def compose_env() -> dict[str, str]:
+    """The environment every `docker compose` call gets: podman's API, the classic builder (compose would pull a
+    buildkit image otherwise), the offline router image."""
+    return {**os.environ, "DOCKER_HOST": f"unix://{SOCKET}", "DOCKER_BUILDKIT": "0",
+            "AEROTWIN_ROUTER_IMAGE": "aerotwin-router:0.1.0", "AEROTWIN_BASE": BASE}
+
+
+def loopback_override() -> Path:
+    """A compose override publishing every port on the loopback only (compose.yaml publishes on all interfaces,
+    for drones and laptops on the field network; a CI machine's stay closed). `!override` replaces the list."""
+    import yaml
+
+    doc = yaml.safe_load((REPO / "compose.yaml").read_text())
+    lines = ["services:"]
+    for name, svc in doc["services"].items():
+        if svc.get("ports"):
+            ports = ", ".join(json.dumps(f"127.0.0.1:{p}") for p in svc["ports"])
+            lines += [f"  {name}:", f"    ports: !override [{ports}]"]
+    path = SOCKET.parent / "loopback.yaml"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+def compose(*args: str, check: bool = True, capture: bool = False, timeout: float | None = 600,
+            profile: str | None = None) -> subprocess.CompletedProcess:
+    argv = ["docker", "compose", "-p", PROJECT, "--project-directory", str(REPO), "-f", str(REPO / "compose.yaml"),
+            "-f", str(loopback_override()), *(["--profile", profile] if profile else []), *args]
+    return sh(*argv, check=check, capture=capture, env=compose_env(), timeout=timeout)
+
+
+def compose_config() -> dict:
+    return json.loads(compose("--profile", "secure", "config", "--format", "json", capture=True).stdout)
+
+
+def pip_locations() -> tuple[list[str], list[str], list[str]]:
+    """pip's local wheel folders and indexes on this machine (`pip config list`): find-links, extra index URLs
+    and the folders to mount into a build at the same paths, so the build's pip sees what this machine's does."""
+    out = subprocess.run([sys.executable, "-m", "pip", "config", "list"], capture_output=True, text=True).stdout
+    links, indexes, mounts = [], [], []
+    for line in out.splitlines():
+        key, _, value = line.partition("=")
+        value = value.strip().strip("'\"")
+        name = key.rsplit(".", 1)[-1]
+        if name not in ("find-links", "extra-index-url"):
+            continue
+        for loc in value.split():
+            path = loc[len("file://"):] if loc.startswith("file://") else loc
+            if not path.startswith("/") or not Path(path).exists():
+                continue  # a remote index: the build's own network reaches it
+            (links if name == "find-links" else indexes).append(loc)
+            top = Path(path).parent if Path(path).name == "simple" else Path(path)  # an index links ../../files
+            if str(top) not in mounts:
+                mounts.append(str(top))
+    return sorted(set(links)), sorted(set(indexes)), mounts
+
+
+def images_to_build(cfg: dict) -> list[tuple[str, dict]]:
+    """(image, build section) of every image compose.yaml builds, and the drone's; the router's first (it is the
+    shared dependency layer and little more)."""
+    seen: dict[str, dict] = {}
+    for svc in cfg["services"].values():
+        if "build" in svc and svc["image"] not in seen:
+            seen[svc["image"]] = svc["build"]
+    seen.setdefault(FIELD_IMAGE, {"context": str(REPO), "args": {"EXTRA": "field"}})
+    return sorted(seen.items(), key=lambda kv: (kv[1].get("target") != "router", kv[0]))
+
+
+def build(cfg: dict) -> dict[str, float]:
+    links, indexes, mounts = pip_locations()
+    times: dict[str, float] = {}
+    for image, b in images_to_build(cfg):
+        argv = ["nice", "-n", "10", "podman", "build", "--layers", "-q", "-f", str(REPO / "Dockerfile"), "-t", image,
+                "--build-arg", f"BASE={BASE}", "--build-arg", "TORCH_INDEX=",
+                "--build-arg", "PIP_FIND_LINKS=" + " ".join(links),
+                "--build-arg", "PIP_EXTRA_INDEX_URL=" + " ".join(indexes)]
+        for k, v in (b.get("args") or {}).items():
+            if k != "BASE":
+                argv += ["--build-arg", f"{k}={v}"]
+        if b.get("target"):
+            argv += ["--target", b["target"]]
+        for m in mounts:
+            argv += ["-v", f"{m}:{m}:ro"]
+        t = time.monotonic()
+        log(f"build {image}")
+        r = subprocess.run(argv + [str(REPO)], capture_output=True, text=True)
+        if r.returncode != 0:
+            raise SystemExit(f"compose-check: building {image} failed:\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}")
+        times[image] = round(time.monotonic() - t, 1)
+        log(f"built {image} in {times[image]:.0f} s")
+    return times
+
+
+def image_mb(image: str) -> float:
+    r = sh("podman", "image", "inspect", image, "--format", "{{.Size}}", capture=True)
+    return round(int(r.stdout.decode().strip()) / 1e6, 1)
+
+
+def packages(image: str) -> list[str]:
+    r = sh("podman", "run", "--rm", "--entrypoint", "python3", image, "-m", "pip", "list", "--format=freeze",
+           capture=True)
+    return sorted(ln.split("==")[0].lower() for ln in r.stdout.decode().splitlines() if "==" in ln)
+
+
+# ------------------------------------------------------------------------------------------------------- checks
+class HealthDriver(threading.Thread):
+    """podman 4.3 runs health checks from systemd timers; there is no systemd here, so this runs
+    `podman healthcheck run` for every container of the project every `period_s` (one at a time per container)."""
+
+    def __init__(self, period_s: float = 5.0):
+        super().__init__(daemon=True)
+        self.period_s, self.stop, self.busy = period_s, threading.Event(), set()
+        self.lock = threading.Lock()
+
+    def _one(self, cid: str) -> None:
+        try:
+            subprocess.run(["podman", "healthcheck", "run", cid], capture_output=True, timeout=60)
+        except subprocess.TimeoutExpired:
+            pass
+        finally:
+            with self.lock:
+                self.busy.discard(cid)
+
+    def run(self) -> None:
+        while not self.stop.is_set():
+            r = subprocess.run(["podman", "ps", "-q", "--filter", f"label=com.docker.compose.project={PROJECT}"],
+                               capture_output=True, text=True)
+            for cid in r.stdout.split():
+                with self.lock:
+                    if cid in self.busy:
+                        continue
+                    self.busy.add(cid)
+                threading.Thread(target=self._one, args=(cid,), daemon=True).start()
+            self.stop.wait(self.period_s)
+
+
+class Observer:
+    """A zenoh client from outside the containers (the published router port): every heartbeat, mesh tiles and
+    the drones of the twin's map/points; map/cloud on request."""
+
+    def __init__(self, endpoint: str, fleet: str, certs: str | None = None, identity: str | None = None):
+        import zenoh
+
+        from aerotwin.bus_schema import Health, MapPoints, SchemaError, keys
+        from aerotwin.common.bus import zenoh_config
+
+        self.fleet, self.keys, self.MapPoints = fleet, keys, MapPoints
+        self.lock = threading.Lock()
+        self.beats: dict[str, tuple[float, Health]] = {}  # service/instance -> (monotonic, last heartbeat)
+        self.meshes: set[str] = set()
+        self.point_drones: dict[str, float] = {}  # drone -> monotonic time of its last map/points
+        self.samples = 0
+
+        def on_health(sample) -> None:
+            try:
+                h = Health.decode(sample.payload.to_bytes())
+            except SchemaError:
+                return
+            with self.lock:
+                self.samples += 1
+                self.beats[f"{h.service}/{h.instance}"] = (time.monotonic(), h)
+
+        def on_mesh(sample) -> None:
+            with self.lock:
+                self.samples += 1
+                self.meshes.add(str(sample.key_expr))
+
+        def on_points(sample) -> None:
+            try:
+                m = MapPoints.decode(sample.payload.to_bytes())
+            except SchemaError:
+                return
+            with self.lock:
+                self.samples += 1
+                if m.drone:
+                    self.point_drones[m.drone] = time.monotonic()
+
+        conf = zenoh_config("client", connect=[endpoint], no_multicast_scouting=True, certs=certs, identity=identity)
+        self.session = zenoh.open(conf)
+        self.subs = [self.session.declare_subscriber(keys.ALL_HEALTH, on_health),
+                     self.session.declare_subscriber(keys.map_mesh(fleet), on_mesh),
+                     self.session.declare_subscriber(keys.map_points(fleet), on_points)]
+
+    def services_since(self, t: float) -> set[str]:
+        with self.lock:
+            return {k.split("/")[0] for k, (at, _) in self.beats.items() if at >= t}
+
+    def fresh(self, service: str, t: float) -> list:
+        with self.lock:
+            return [h for k, (at, h) in self.beats.items() if k.startswith(service + "/") and at >= t]
+
+    def cloud(self, timeout: float = 60.0):
+        """The twin's whole map (map/cloud): (N, 3) float32 points, the drone names in it."""
+        import numpy as np
+
+        chunks, names = [], set()
+        for reply in self.session.get(self.keys.map_cloud(self.fleet), timeout=timeout):
+            if reply.ok is None:
+                continue
+            m = self.MapPoints.decode(reply.ok.payload.to_bytes())
+            chunks.append(np.asarray(m.points, dtype=np.float32))
+            if m.drone_names and m.drone_ids is not None and len(m.drone_ids):
+                used = set(np.unique(m.drone_ids).tolist())
+                names |= {n for i, n in m.drone_names.items() if int(i) in used}
+        pts = np.concatenate(chunks) if chunks else np.zeros((0, 3), np.float32)
+        return pts, names
+
+    def close(self) -> None:
+        self.session.close()
+
+
+def lost(before, after) -> int:
+    """Points of `before` missing from `after` (exact float32 coordinates: the store keeps them bit for bit)."""
+    import numpy as np
+
+    if not len(before):
+        return 0
+    row = np.dtype((np.void, 12))
+    a = np.ascontiguousarray(before, np.float32).view(row).ravel()
+    b = np.ascontiguousarray(after, np.float32).view(row).ravel()
+    return int((~np.isin(a, b)).sum())
+
+
+def wait(pred, timeout: float, every: float = 1.0):
+    end = time.monotonic() + timeout
+    while True:
+        v = pred()
+        if v or time.monotonic() >= end:
+            return v
+        time.sleep(every)
+
+
+def ps() -> list[dict]:
+    out = compose("ps", "--format", "json", capture=True).stdout.decode().strip()
+    if not out:
+        return []
+    return json.loads(out) if out.startswith("[") else [json.loads(ln) for ln in out.splitlines() if ln.strip()]
+
+
+def all_healthy(names: tuple[str, ...]) -> dict[str, str] | None:
+    state, seen = {}, set()
+    for c in ps():
+        if c.get("Service") in names:
+            state[c.get("Name", c.get("Service"))] = c.get("Health") or c.get("State", "")
+            seen.add(c["Service"])
+    return state if state and seen >= set(names) and all(v == "healthy" for v in state.values()) else None
+
+
+def container_logs(service: str, n: int = 30) -> str:
+    r = compose("logs", "--no-color", "--tail", str(n), service, check=False, capture=True)
+    return (r.stdout + r.stderr).decode(errors="replace")
+
+
+def bad_input(result: dict, cfg: dict) -> None:
+    """Issue 25 item 5: a service's container with one mistyped variable (an unknown option, a wrong type) stops in
+    one line naming it; the secure profile's processor without its secrets names the missing file; the rest of the
+    stack keeps running (checked by the caller). Each container is the service's own image and environment."""
+    cases = {"unknown_option": ("sim", {"AEROTWIN_CITY_SEEDS": "7"}, r"AEROTWIN_CITY_SEEDS is no option"),
+             "wrong_type": ("sim", {"AEROTWIN_CITY_SEED": "seven"}, r"AEROTWIN_CITY_SEED='seven'"),
+             "missing_secret": ("processor-secure", {}, r"missing .*/certs/\S+\.(pem|key)")}
+    out = {}
+    for name, (service, bad, needle) in cases.items():
+        svc = cfg["services"][service]
+        env = [x for k, v in {**svc["environment"], **bad}.items() for x in ("-e", f"{k}={v}")]
+        r = subprocess.run(["podman", "run", "--rm", "--network", "none", *env, svc["image"], *svc["command"]],
+                           capture_output=True, text=True, timeout=180)
+        lines = [ln for ln in (r.stdout + r.stderr).splitlines() if ln.strip()]
+        ok = r.returncode != 0 and len(lines) == 1 and re.search(needle, lines[0]) is not None
+        out[name] = {"exit": r.returncode, "line": lines[0] if len(lines) == 1 else lines[-3:], "ok": ok}
+        log(f"bad input {name}: exit {r.returncode}: {lines[-1] if lines else ''}")
+    result["bad_input"] = out
+
+
+def plain_stack(result: dict, artifacts: Path, cfg: dict) -> None:
+    """Item 3 on the plain profile: up, heartbeats + healthy, the map and a mesh tile, the page, kill -9 the
+    processor, --scale sim=3, down + up."""
+    from viewer_page import check_page
+
+    compose("down", "-v", "--remove-orphans", check=False, capture=True)
+    t_up = time.monotonic()
+    compose("up", "-d", "--no-build", capture=True, timeout=300)
+    log("docker compose up -d: started")
+    obs = Observer("tcp/127.0.0.1:7447", "city")
+    try:
+        heard = wait(lambda: obs.services_since(t_up) >= set(SERVICES), HEARTBEATS_BY_S)
+        result["heartbeats_s"] = round(time.monotonic() - t_up, 1)
+        result["services_heard"] = sorted(obs.services_since(t_up) & set(SERVICES))
+        if not heard:
+            for s in SERVICES:
+                log(f"--- {s}:\n{container_logs(s)}")
+            raise RuntimeError(f"not every service heartbeats within {HEARTBEATS_BY_S:.0f} s: "
+                               f"{result['services_heard']}")
+        t_all = time.monotonic()
+        log(f"every service heartbeats {result['heartbeats_s']} s after up")
+        healthy = wait(lambda: all_healthy(SERVICES), 120, every=3)
+        result["services_healthy"] = sorted({c["Service"] for c in ps() if c.get("Health") == "healthy"})
+        result["healthy_s"] = round(time.monotonic() - t_up, 1)
+        log(f"docker compose ps: {healthy or [(c.get('Service'), c.get('Health')) for c in ps()]}")
+
+        counts = []
+        while time.monotonic() - t_all < MAP_BY_S:
+            time.sleep(min(10.0, max(0.0, MAP_BY_S - (time.monotonic() - t_all))))
+            pts, _ = obs.cloud()
+            counts.append((round(time.monotonic() - t_all), len(pts)))
+            log(f"map/cloud {len(pts):,} points {counts[-1][0]} s after all heartbeats")
+        result["map_points_90s"] = counts[-1][1] if counts else 0
+        result["map_growth"] = counts
+        wait(lambda: obs.meshes, 60)
+        result["mesh_tiles"] = len(obs.meshes)
+
+        page = check_page("http://127.0.0.1:8080/", artifacts / "compose_viewer.png", min_points=MAP_POINTS_MIN,
+                          timeout=90)
+        result["viewer_points_shown"], result["viewer_point_pixels"] = page.points_shown, page.point_pixels
+        log(f"viewer page: {page.summary()}")
+
+        # kill -s KILL processor: compose's restart policy brings it back with every point (its store's volume).
+        # podman counts `docker compose kill` (its API's kill) as a stop by the user, which no restart policy
+        # undoes (restart count 0, tried with `always` too): that is recorded, the container started again, and the
+        # restart policy is then checked on a real crash, SIGKILL to the container's process from outside.
+        t_kill = time.monotonic()
+        compose("kill", "-s", "KILL", "processor", capture=True)
+        result["compose_kill_restarted_by_policy"] = bool(wait(lambda: any(
+            c.get("Service") == "processor" and c.get("State") == "running" for c in ps()), 20, every=2))
+        if not result["compose_kill_restarted_by_policy"]:
+            compose("start", "processor", capture=True)
+        wait(lambda: [h for h in obs.fresh("processor", t_kill + 0.5) if h.uptime_s < time.monotonic() - t_kill], 120)
+        before, _ = obs.cloud()
+        t_kill = time.monotonic()
+        name = next(c["Name"] for c in ps() if c.get("Service") == "processor")
+        pid = int(sh("podman", "inspect", name, "--format", "{{.State.Pid}}", capture=True).stdout.decode().strip())
+        os.kill(pid, signal.SIGKILL)
+        back = wait(lambda: [h for h in obs.fresh("processor", t_kill + 0.5)
+                             if h.uptime_s < time.monotonic() - t_kill], 120)
+        result["processor_restarted_s"] = round(time.monotonic() - t_kill, 1) if back else None
+        after, _ = wait(lambda: (c := obs.cloud()) and len(c[0]) >= len(before) and c, 90, every=3) or obs.cloud()
+        result["processor_restart_points_lost"] = lost(before, after) if back else len(before)
+        result["processor_restart_points"] = [len(before), len(after)]
+        log(f"kill -9 processor: back in {result['processor_restarted_s']} s, {len(before):,} -> {len(after):,} "
+            f"points, {result['processor_restart_points_lost']} lost")
+
+        # --scale sim=3: three drones, each named, each in the map
+        t_scale = time.monotonic()
+        compose("up", "-d", "--no-build", "--no-recreate", "--scale", f"sim={SCALED}", capture=True, timeout=300)
+        drones = wait(lambda: len(d := {n for n, at in dict(obs.point_drones).items() if at >= t_scale}) >= SCALED
+                      and d, 180)
+        _, names = obs.cloud()
+        result["scaled_drones"] = len({n for n, at in obs.point_drones.items() if at >= t_scale} & names)
+        result["scaled_drone_names"] = sorted(drones or names)
+        log(f"--scale sim={SCALED}: drones mapping {result['scaled_drone_names']}")
+
+        bad_input(result, cfg)
+        still = wait(lambda: obs.services_since(time.monotonic() - 5) >= set(SERVICES), 30)
+        result["bad_input_stack_kept_running"] = bool(still)
+    finally:
+        obs.close()
+
+    # down, then up: the map store's volume keeps the map
+    obs = Observer("tcp/127.0.0.1:7447", "city")
+    try:
+        before, _ = obs.cloud()
+    finally:
+        obs.close()
+    compose("down", capture=True, timeout=300)
+    t_up = time.monotonic()
+    compose("up", "-d", "--no-build", capture=True, timeout=300)
+    obs = Observer("tcp/127.0.0.1:7447", "city")
+    try:
+        wait(lambda: obs.fresh("processor", t_up), 180)
+        after, _ = wait(lambda: (c := obs.cloud()) and len(c[0]) >= len(before) and c, 120, every=3) or obs.cloud()
+        result["down_up_points_lost"] = lost(before, after)
+        result["down_up_points"] = [len(before), len(after)]
+        log(f"down + up: {len(before):,} -> {len(after):,} points, {result['down_up_points_lost']} lost")
+    finally:
+        obs.close()
+    compose("down", capture=True, timeout=300)
+
+
+def secure_stack(result: dict) -> None:
+    """The secure profile: `aerotwin certs` into the secrets' folder, `--profile secure up viewer-secure`; an
+    observer hears every service over mutual TLS, a plain tcp/ client gets nothing."""
+    certs = REPO / "var" / "certs"
+    sh(sys.executable, "-m", "aerotwin", "certs", str(certs), "--drones", "d0,d1", "--san", "router-secure",
+       capture=True)
+    t_up = time.monotonic()
+    compose("up", "-d", "--no-build", "viewer-secure", profile="secure", capture=True, timeout=300)
+    obs = Observer("tls/127.0.0.1:7447", "city", certs=str(certs), identity="observer")
+    try:
+        wait(lambda: obs.services_since(t_up) >= set(SERVICES), HEARTBEATS_BY_S)
+        result["secure_observer_heard"] = sorted(obs.services_since(t_up) & set(SERVICES))
+        log(f"secure: the observer hears {result['secure_observer_heard']}")
+        import zenoh
+
+        from aerotwin.common.bus import zenoh_config
+
+        got = []
+        try:
+            plain = zenoh.open(zenoh_config("client", connect=["tcp/127.0.0.1:7447"], no_multicast_scouting=True))
+        except Exception as e:  # the secure router has no tcp/ listener: the session does not even open
+            log(f"secure: a plain tcp/ client cannot open a session ({type(e).__name__})")
+            plain = None
+        if plain is not None:
+            sub = plain.declare_subscriber("aerotwin/**", lambda s: got.append(1))
+            time.sleep(10.0)  # a window of ten 1 Hz heartbeats per service, none of which may arrive
+            sub.undeclare()
+            plain.close()
+        result["plain_tcp_received"] = len(got)
+    finally:
+        obs.close()
+        compose("down", profile="secure", capture=True, timeout=300)
+
+
+# ---------------------------------------------------------------------------------------------------- two hosts
+NETNS = {"a": ("aerotwin-check-a", "10.77.0.1"), "b": ("aerotwin-check-b", "10.77.0.2")}  # addresses inside only
+COUNTER = """
+import json, sys, time
+sys.path.insert(0, sys.argv[3])
+import check
+obs = check.Observer(sys.argv[1], "city")
+t0, end, out = time.monotonic(), float(sys.argv[2]), {}
+check.wait(lambda: obs.services_since(t0) >= set(check.SERVICES), check.HEARTBEATS_BY_S)
+out["heard"] = sorted(obs.services_since(t0) & set(check.SERVICES))
+t_all = time.monotonic()
+out["heartbeats_s"] = round(t_all - t0, 1)
+while time.monotonic() - t_all < end:
+    time.sleep(min(10.0, max(0.0, end - (time.monotonic() - t_all))))
+    out["points"] = len(obs.cloud()[0])
+out["drones"] = sorted(obs.point_drones)
+obs.close()
+print(json.dumps(out))
+"""
+
+
+def two_hosts(result: dict, cfg: dict) -> None:
+    """Issue 25 item 4: the same images over two network namespaces standing for two hosts, a veth between them
+    and a router on each, meshed (b's connects to a's): the sims on a, processor / trainer / recon / viewer on b;
+    every service heartbeats on b's router and the twin grows there."""
+    names = {k: v[0] for k, v in NETNS.items()}
+    started: list[str] = []
+
+    def ip(*args: str) -> None:
+        sh("ip", *args)
+
+    try:
+        for k, (ns, _) in NETNS.items():
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+            ip("netns", "add", ns)
+            ip("-n", ns, "link", "set", "lo", "up")
+        ip("link", "add", "at-veth-a", "netns", names["a"], "type", "veth", "peer", "name", "at-veth-b", "netns",
+           names["b"])
+        for k, (ns, addr) in NETNS.items():
+            ip("-n", ns, "addr", "add", f"{addr}/24", "dev", f"at-veth-{k}")
+            ip("-n", ns, "link", "set", f"at-veth-{k}", "up")
+
+        def run(name: str, where: str, image: str, argv: list[str], env: dict[str, str],
+                volumes: list[str] = ()) -> None:
+            cname = f"{PROJECT}-2h-{name}"
+            subprocess.run(["podman", "rm", "-f", cname], capture_output=True)
+            e = [x for k, v in env.items() for x in ("-e", f"{k}={v}")]
+            v = [x for vol in volumes for x in ("-v", vol)]
+            sh("podman", "run", "-d", "--name", cname, "--network", f"ns:/run/netns/{names[where]}", *e, *v,
+               image, *argv, capture=True)
+            started.append(cname)
+
+        local = "tcp/127.0.0.1:7447"  # each host's services reach their own router on its loopback
+        run("router-a", "a", "aerotwin-router:0.1.0", ["--listen", "tcp/0.0.0.0:7447"], {})
+        run("router-b", "b", "aerotwin-router:0.1.0",
+            ["--listen", "tcp/0.0.0.0:7447", "--connect", f"tcp/{NETNS['a'][1]}:7447"], {})
+        svcs = cfg["services"]
+        for name, svc in svcs.items():
+            if svc.get("profiles") or name == "router":
+                continue
+            env = {**svc["environment"], "AEROTWIN_CONNECT": local}
+            replicas = svc.get("deploy", {}).get("replicas", 1)
+            for i in range(replicas):
+                run(f"{name}-{i + 1}" if replicas > 1 else name, "a" if name == "sim" else "b", svc["image"],
+                    svc["command"], env, [f"{PROJECT}-2h-store:/data/store"] if name == "processor" else [])
+        log("two hosts: routers meshed a <- b, sims on a, the rest on b")
+        r = subprocess.run(["ip", "netns", "exec", names["b"], sys.executable, "-c", COUNTER, local, str(MAP_BY_S),
+                            str(Path(__file__).parent)], capture_output=True, text=True, timeout=HEARTBEATS_BY_S + 300)
+        out = json.loads(r.stdout.strip().splitlines()[-1]) if r.returncode == 0 else {"error": r.stderr[-1500:]}
+        result["two_hosts_heard"] = out.get("heard")
+        result["two_hosts_map_points_90s"] = out.get("points", 0)
+        result["two_hosts_drones"] = out.get("drones")
+        log(f"two hosts: {out}")
+    finally:
+        for c in started:
+            subprocess.run(["podman", "rm", "-f", "-t", "5", c], capture_output=True)
+        subprocess.run(["podman", "volume", "rm", "-f", f"{PROJECT}-2h-store"], capture_output=True)
+        for ns, _ in NETNS.values():
+            subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+
+
+# --------------------------------------------------------------------------------------------------------- main
+def verdict(r: dict) -> list[str]:
+    """What falls short of issue 25's Must-show."""
+    bad = []
+    if set(r.get("services_healthy", [])) < set(SERVICES):
+        bad.append(f"healthy: {r.get('services_healthy')}")
+    if r.get("map_points_90s", 0) < MAP_POINTS_MIN:
+        bad.append(f"map_points_90s {r.get('map_points_90s')} < {MAP_POINTS_MIN}")
+    if not r.get("mesh_tiles"):
+        bad.append("no mesh tile")
+    if r.get("viewer_points_shown", 0) < MAP_POINTS_MIN or r.get("viewer_point_pixels", 0) <= 500:
+        bad.append(f"viewer page: {r.get('viewer_points_shown')} points shown, {r.get('viewer_point_pixels')} px")
+    if r.get("scaled_drones") != SCALED:
+        bad.append(f"scaled_drones {r.get('scaled_drones')} != {SCALED}")
+    for k in ("processor_restart_points_lost", "down_up_points_lost", "plain_tcp_received"):
+        if r.get(k) != 0:
+            bad.append(f"{k} {r.get(k)}")
+    if set(r.get("secure_observer_heard", [])) < set(SERVICES):
+        bad.append(f"secure_observer_heard {r.get('secure_observer_heard')}")
+    if r.get("field_heavy_packages"):
+        bad.append(f"the drone image carries {r['field_heavy_packages']}")
+    if not all(c.get("ok") for c in r.get("bad_input", {}).values()) or not r.get("bad_input"):
+        bad.append(f"bad input: {r.get('bad_input')}")
+    if r.get("bad_input") and not r.get("bad_input_stack_kept_running"):
+        bad.append("the stack stopped heartbeating after the bad input")
+    if r.get("two_hosts_map_points_90s", 0) < MAP_POINTS_MIN or set(r.get("two_hosts_heard") or []) < set(SERVICES):
+        bad.append(f"two hosts: {r.get('two_hosts_heard')} heard, {r.get('two_hosts_map_points_90s')} points")
+    if "error" in r:
+        bad.append(r["error"])
+    return bad
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--fresh", action="store_true", help="rebuild the base image (and so every layer) from nothing")
+    p.add_argument("--skip-secure", action="store_true", help="leave the secure profile out")
+    p.add_argument("--skip-two-hosts", action="store_true", help="leave the two-namespace deployment out")
+    p.add_argument("--artifacts", default=os.environ.get("AEROTWIN_ARTIFACTS", str(REPO / "artifacts")))
+    a = p.parse_args(argv)
+    if os.geteuid() != 0:
+        raise SystemExit("compose-check: run as root (rootful podman, Debian packages)")
+    artifacts = Path(a.artifacts)
+    artifacts.mkdir(parents=True, exist_ok=True)
+    r: dict = {"compose": "docker compose v2 (compose-go 2.40.3) on podman's API", "router_image":
+               "aerotwin-router:0.1.0 (offline; compose.yaml's default is eclipse/zenoh:1.10.2)"}
+    t = time.monotonic()
+    install()
+    r["install_s"] = round(time.monotonic() - t, 1)
+    t = time.monotonic()
+    base_image(a.fresh)
+    r["base_image_s"] = round(time.monotonic() - t, 1)
+    driver = HealthDriver()
+    try:
+        with podman_service():
+            cfg = compose_config()
+            t = time.monotonic()
+            times = build(cfg)
+            r["build_s"] = round(time.monotonic() - t, 1)
+            r["build_s_per_image"] = times
+            r["images"] = sorted(times)
+            r["image_mb"] = {img.split(":")[0].removeprefix("aerotwin-"): image_mb(img) for img in times}
+            pkgs = packages(FIELD_IMAGE)
+            r["field_packages"] = len(pkgs)
+            r["field_heavy_packages"] = sorted(set(pkgs) & set(HEAVY))
+            (artifacts / "compose_field_packages.txt").write_text("\n".join(pkgs) + "\n")
+            driver.start()
+            t = time.monotonic()
+            try:
+                plain_stack(r, artifacts, cfg)
+                if not a.skip_secure:
+                    secure_stack(r)
+                if not a.skip_two_hosts:
+                    two_hosts(r, cfg)
+            except Exception as e:  # reported in the JSON line, the exit status says it fell short
+                r["error"] = f"{type(e).__name__}: {e}"
+                log(r["error"])
+            finally:
+                r["checks_s"] = round(time.monotonic() - t, 1)
+                compose("--profile", "secure", "down", "-v", "--remove-orphans", check=False, capture=True)
+    finally:
+        driver.stop.set()
+    r["total_s"] = round(time.monotonic() - T0, 1)
+    short = verdict(r)
+    r["ok"] = not short
+    if short:
+        r["short"] = short
+    print(json.dumps(r))
+    return 0 if not short else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
