@@ -226,8 +226,9 @@ class OusterDecoder:
         first packet that does not match the metadata; :meth:`decode_each` keeps the good ones."""
         if not len(payloads):
             return empty_points()
-        for p in payloads:
-            self.check(p)
+        if any(len(p) != self.info.packet_bytes for p in payloads):
+            for p in payloads:
+                self.check(p)
         info = self.info
         C, H, W = info.columns_per_packet, info.pixels_per_column, info.columns_per_frame
         pbytes, fields = PROFILES[info.profile]
@@ -247,6 +248,12 @@ class OusterDecoder:
             c0, px0 = PACKET_HEADER, PACKET_HEADER + COLUMN_HEADER
             fid = np.broadcast_to(view("<u2", 2, (P, 1), (B, 0)).astype(np.int64), (P, C))
             valid = (view("u1", c0 + 10, (P, C), (B, cb)) & 1).astype(bool)
+        if info.profile != "LEGACY" and (info.init_id or info.serial):  # every packet of this sensor and session
+            init = view("<u4", 4, (P,), (B,)) & 0xFFFFFF
+            serial = view("<u8", 4, (P,), (B,)) >> np.uint64(24)  # bytes 7..11 (40 bits), within the 8 read
+            if (info.init_id and (init != info.init_id).any()) or (info.serial and (serial != info.serial).any()):
+                for p in payloads:
+                    self.check(p)
         ts = view("<u8", c0, (P, C), (B, cb))
         mid = view("<u2", c0 + 8, (P, C), (B, cb))
         if (mid[valid] >= W).any():

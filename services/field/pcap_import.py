@@ -57,6 +57,7 @@ class PacketStream:
         self._pending_kind = ""
         self.fixes: list = []
         self.imu: list = []
+        self._kinds: dict[tuple, str] = {}  # (port, size, first bytes) → what the datagram is
         self.counters = Counter()
         self.errors: Counter = Counter()
 
@@ -86,7 +87,10 @@ class PacketStream:
         return "other"
 
     def add(self, t_host: float, dport: int, payload: bytes) -> list[Sweep]:
-        kind = self._classify(dport, payload)
+        key = (dport, len(payload), payload[:2])
+        kind = self._kinds.get(key)
+        if kind is None:
+            kind = self._kinds[key] = self._classify(dport, payload)
         self.counters[kind] += 1
         out: list[Sweep] = []
         if kind in ("velodyne", "ouster"):

@@ -263,12 +263,14 @@ class VelodyneDecoder:
             raise VelodyneError(f"packet {j}: block flag {int(flags[j, k]):#06x} is not 0xEEFF (an upper-block "
                                 f"HDL-64 or not a Velodyne packet)")
         product = view("u1", 1205, (P,), (PACKET_BYTES,))
-        codes = np.unique(product) if self.forced is None else np.array([self.forced])
+        same = product.min() == product.max()  # cheaper than unique for the usual one-product batch
+        codes = (product[:1] if same else np.unique(product)) if self.forced is None else np.array([self.forced])
         if len(codes) != 1 or int(codes[0]) not in PRODUCTS:
             bad = [int(c) for c in codes if int(c) not in PRODUCTS] or [int(c) for c in codes]
             raise VelodyneError(f"unknown Velodyne product id {bad[0]:#04x} (known: "
                                 + ", ".join(f"{c:#04x} {p.name}" for c, p in PRODUCTS.items()) + ")")
-        modes = np.unique(view("u1", 1204, (P,), (PACKET_BYTES,)))
+        modes = view("u1", 1204, (P,), (PACKET_BYTES,))
+        modes = modes[:1] if modes.min() == modes.max() else np.unique(modes)
         if len(modes) != 1 or int(modes[0]) not in RETURN_MODES:
             raise VelodyneError(f"unknown return mode {int(modes[0]):#04x} (known: 0x37 strongest, 0x38 last, "
                                 f"0x39 dual)")
@@ -287,8 +289,10 @@ class VelodyneDecoder:
         gap[:, -1] = gap[:, -2]
         # a step larger than a firing can turn (a stale or spliced block: seen in recorded VLP-32C packets) is not
         # the rotation: such a firing takes its packet's median step
-        med = np.median(gap, axis=1, keepdims=True)
-        gap = np.where(gap > MAX_STEP_RATIO * med + np.float32(1e-4), med, gap)
+        suspect = np.flatnonzero((gap > MAX_STEP_RATIO * gap.min(axis=1, keepdims=True) + np.float32(1e-4)).any(axis=1))
+        if len(suspect):  # rare: only these packets pay for their median
+            med = np.median(gap[suspect], axis=1, keepdims=True)
+            gap[suspect] = np.where(gap[suspect] > MAX_STEP_RATIO * med + np.float32(1e-4), med, gap[suspect])
         if dual:
             gap = np.repeat(gap, 2, axis=1)
         keep = d > 0
