@@ -7,7 +7,8 @@ Per run: ``map_points_per_min`` (points on ``map/points`` in each whole minute: 
 ``processor_queue_max`` and ``oldest_wait_s_p95`` of the twin's processor (``processor/local``), ``dropped`` (its
 count; > 0 where it had to drop, 0 for the baseline), ``dropped_by`` (the policy's reasons), ``behind_lines``
 (``aerotwin up``'s "starts dropping" / "still behind" lines), ``rss_growth_pct`` of every service from the end of
-the first minute to the end, ``sim_steps_per_s`` (all sims: what the drones sent, one mapping scan a step) and
+the first minute to the end (and ``rss_mb_per_100k_map_points``: what grows with the map's content, which recon
+and the processor keep by design), ``sim_steps_per_s`` (all sims: what the drones sent, one mapping scan a step) and
 ``scans_placed_per_s`` (the processor), and ``oldest_wait_s_p95_all`` (the p95 of every service).
 
     nice -n 10 .venv/bin/python bench/overload.py                    # the issue's runs: 5 minutes each, ~17 min
@@ -115,6 +116,11 @@ def figures(drones: int, minutes: float, watch: Watch, rss: list, t0: float, t1:
         "capacity_lines": [ln.split("capacity: ", 1)[1] for ln in up_log.splitlines() if "capacity: " in ln],
         "rss_growth_pct": growth,
         "rss_growth_pct_max": max(growth.values(), default=0.0),
+        # what grows with the map itself (recon files every point, the viewer draws up to its budget, the processor
+        # keeps the map): MB per 100,000 map points published after the first minute, against the queues' share
+        "map_points_after_1min": sum(per_min[1:]),
+        "rss_mb_per_100k_map_points": {k: round(1e5 * (after[-1][1][k] - after[0][1][k]) / max(1, sum(per_min[1:])), 1)
+                                       for k in after[0][1] if k in after[-1][1]},
         "rss_mb_end": {k: round(v, 1) for k, v in after[-1][1].items()},
         "sim_steps_per_s": round(sum(grew(k, "scans") for k in beats if k.startswith("sim/")) / span, 2),
         "scans_placed_per_s": round(grew(TWIN, "scans_placed") / span, 2),

@@ -249,3 +249,56 @@ def test_the_viewers_health_panel_marks_a_service_that_is_behind():
     assert "viewer/local ⏳ behind" in rows and "recon/local" in rows
     assert "**processor/local is behind**: city: keep the map current: dropped 40 by age" in md
     assert f"oldest waiting message {BEHIND_WAIT_S + 2.0:.0f} s old" in md
+
+
+def test_up_says_when_a_service_starts_dropping_and_when_it_is_current_again(zenoh_router, caplog):
+    """The launcher's watch (capacity.OverloadWatch) on a real bus: heartbeats published by another session. A line
+    when the processor starts dropping, none for the next beats within the minute, one when it is current again; and
+    the measured rates line from the sims' and the processor's counters (the oracle: the counts the beats carry)."""
+    import logging
+
+    from aerotwin.common.capacity import OverloadWatch
+
+    s, pub_s = client_session(zenoh_router), client_session(zenoh_router)
+    watch = OverloadWatch(s, every_s=60.0, measure_s=1.0)
+    time.sleep(0.5)  # the subscription routed
+    beat = dict(t=0.0, received=0, published=0, rejected=0, queue_depth=0, uptime_s=1.0)
+
+    def put(service, instance, seq, **kw):
+        pub_s.put(keys.health(service, instance), Health(service=service, instance=instance, seq=seq,
+                                                         **beat, **kw).encode())
+
+    with caplog.at_level(logging.INFO, logger="aerotwin.up"):
+        for seq in range(3):
+            put("sim", "d0", seq, values={"scans": 10 * seq})
+            put("processor", "local", seq, values={"scans_placed": 8 * seq}, dropped=5 * seq,
+                behind="city: keep the map current: dropped 5 by count", oldest_wait_s=1.2)
+            time.sleep(0.6)
+        put("processor", "local", 3, values={"scans_placed": 30}, dropped=15)
+        wait_for(lambda: any("current again" in r.message for r in caplog.records), 10, what="the 'current again' line")
+    lines = [r.message for r in caplog.records]
+    assert sum("processor/local starts dropping" in ln for ln in lines) == 1, lines
+    assert not any("still behind" in ln for ln in lines)
+    assert any("keep the map current: dropped 5 by count" in ln for ln in lines)
+    measured = [ln for ln in lines if ln.startswith("capacity (measured")]
+    assert len(measured) == 1 and "1 drones sent" in measured[0] and "it drops the oldest scans" in measured[0]
+    s.close()
+    pub_s.close()
+
+
+def test_the_capacity_advice_adds_up():
+    """The start-up estimate's arithmetic: M processors are the fewest whose capacity covers the demand, the drones
+    at full rate the most whose demand one processor covers, and a LiDAR it names fits by points a scan."""
+    from aerotwin.common.capacity import DEPLOY_STEPS_PER_S, PRESETS, Estimate, advice
+
+    for ms, drones in ((5.0, 2), (20.0, 4), (20.0, 8), (60.0, 8)):
+        cap = 0.7 * 1000.0 / ms
+        e = Estimate("vlp16", ms, 25_000, cap, drones * DEPLOY_STEPS_PER_S)
+        assert e.processors * cap >= e.demand > (e.processors - 1) * cap or (e.fits and e.processors == 1)
+        assert e.drones_at_full_rate * DEPLOY_STEPS_PER_S <= cap < (e.drones_at_full_rate + 1) * DEPLOY_STEPS_PER_S
+        text = " ".join(advice(e, drones))
+        assert ("fits at full rate" in text) == e.fits
+        if not e.fits:
+            assert f"{e.processors} processors" in text and f"at most {e.drones_at_full_rate} drones" in text
+            named = text.split("--map-lidar ")[1].rstrip(")") if "--map-lidar" in text else None
+            assert named is None or PRESETS[named].points_per_scan <= 25_000 * cap / e.demand

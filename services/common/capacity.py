@@ -130,11 +130,16 @@ def advice(e: Estimate, drones: int) -> list[str]:
 
 class OverloadWatch:
     """Every heartbeat on the bus: one line when a service starts dropping (its ``behind``), at most one a
-    minute while it goes on, one when it is current again."""
+    minute while it goes on, one when it is current again; and, ``measure_s`` after the twin's processor is first
+    heard, the measured counterpart of :func:`estimate`: the mapping scans the sims sent a second and those the
+    twin's processor placed (the sims' ``scans`` and its ``scans_placed`` over that time)."""
 
-    def __init__(self, session, every_s: float = 60.0):
-        self.every_s, self.lock = every_s, threading.Lock()
+    def __init__(self, session, every_s: float = 60.0, measure_s: float = 60.0, twin: str = "processor/local"):
+        self.every_s, self.measure_s, self.twin, self.lock = every_s, measure_s, twin, threading.Lock()
         self.said: dict[tuple[str, str], float] = {}  # (service, instance) -> when its last line went out
+        self.first: dict[str, tuple[float, float]] = {}  # "sim/d0" or the twin -> (when, its count) first heard
+        self.last: dict[str, tuple[float, float]] = {}  # ... and last heard
+        self.measured: str | None = None
         self.sub = session.declare_subscriber(keys.ALL_HEALTH, self._on)
 
     def _on(self, sample) -> None:
@@ -142,7 +147,32 @@ class OverloadWatch:
             h = Health.decode(sample.payload.to_bytes())
         except SchemaError:
             return
-        self.seen(h, time.monotonic())
+        now = time.monotonic()
+        self.seen(h, now)
+        self.rates(h, now)
+
+    def rates(self, h: Health, now: float) -> str | None:
+        """The measured line, once, ``measure_s`` after the twin's processor was first heard (logged too)."""
+        who = f"{h.service}/{h.instance}"
+        count = h.values.get("scans_placed") if who == self.twin else h.values.get("scans") if h.service == "sim" \
+            else None
+        if not isinstance(count, (int, float)):
+            return None
+        with self.lock:
+            t0, c0 = self.first.setdefault(who, (now, float(count)))
+            self.last[who] = (now, float(count))
+            if self.measured is not None or who != self.twin or now - t0 < self.measure_s:
+                return None
+            sims = [k for k in self.first if k.startswith("sim/")]
+            sent = sum((self.last[k][1] - self.first[k][1]) / max(1e-9, self.last[k][0] - self.first[k][0])
+                       for k in sims)
+            placed = (count - c0) / (now - t0)
+            self.measured = (f"capacity (measured over {now - t0:.0f} s): {len(sims)} drones sent {sent:.1f} mapping "
+                             f"scans/s ({sent / max(1, len(sims)):.1f} each), the twin's processor placed "
+                             f"{placed:.1f}/s, {h.dropped} dropped, oldest waiting {h.oldest_wait_s:.1f} s: "
+                             + ("it keeps up" if h.dropped == 0 and not h.behind else "it drops the oldest scans"))
+        log.info("%s", self.measured)
+        return self.measured
 
     def seen(self, h: Health, now: float) -> str | None:
         """The line to say about this heartbeat, if any (logged too)."""
