@@ -141,9 +141,7 @@ def load_calibration(path: str | Path) -> Calibration:
                            np.asarray([r.get("vertOffsetCorrection", 0.0) * cm for r in g]),
                            np.asarray([r.get("horizOffsetCorrection", 0.0) * cm for r in g]),
                            float(lsb.text) * cm if lsb is not None and lsb.text else None)
-    import yaml  # PyYAML: a dependency of the field extra's rosbags
-
-    doc = yaml.safe_load(text)
+    doc = _load_yaml(text, path)
     lasers = sorted(doc["lasers"], key=lambda r: int(r["laser_id"]))
     return Calibration(np.asarray([float(r["vert_correction"]) for r in lasers]),
                        np.asarray([float(r.get("rot_correction", 0.0)) for r in lasers]),
@@ -151,6 +149,22 @@ def load_calibration(path: str | Path) -> Calibration:
                        np.asarray([float(r.get("vert_offset_correction", 0.0)) for r in lasers]),
                        np.asarray([float(r.get("horiz_offset_correction", 0.0)) for r in lasers]),
                        float(doc["distance_resolution"]) if "distance_resolution" in doc else None)
+
+
+def _load_yaml(text: str, path) -> dict:
+    """PyYAML where installed, else ruamel.yaml (the field extra's rosbags brings it)."""
+    try:
+        import yaml
+
+        return yaml.safe_load(text)
+    except ImportError:
+        pass
+    try:
+        from ruamel.yaml import YAML
+
+        return YAML(typ="safe", pure=True).load(text)
+    except ImportError:
+        raise RuntimeError(f"{path}: a YAML calibration needs PyYAML or ruamel.yaml (pip install 'aerotwin[field]')")
 
 
 _BLOCK = np.dtype([("flag", "<u2"), ("azimuth", "<u2"), ("ch", [("d", "<u2"), ("i", "u1")], (32,))])
