@@ -249,8 +249,10 @@ def main(argv: list[str] | None = None) -> int:
         "viewer_p50_ms": pct(view_lat, 50), "viewer_p95_ms": pct(view_lat, 95), "viewer_samples": len(view_lat),
         "foxglove_burst_points_per_s": round(fox_burst.get("points", 0) / fox_burst_s) if fox_burst_s > 0 else None,
         "foxglove_burst_client_points": fox_burst.get("points", 0),
-        "viewer_burst_points_per_s": (round(view_burst_points / view_burst_s) if view_burst_s == view_burst_s
-                                      and view_burst_s > 0 else None),
+        # the page's hook counts the viewer's fresh nodes only: a burst the viewer files straight into its tiles
+        # reaches the page in tile chunks it does not count, and then there is no honest rate to give
+        "viewer_burst_points_per_s": (round(view_burst_points / view_burst_s) if view_burst_s > 0
+                                      and view_burst_points >= sum(n for _, _, n, _ in burst) else None),
         "viewer_burst_page_points": view_burst_points, "burst_points": sum(n for _, _, n, _ in burst),
         "vlp16_hz": VLP16_HZ,
     }

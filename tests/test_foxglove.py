@@ -481,3 +481,16 @@ def test_foxglove_client_sees_the_twin_of_aerotwin_up(tmp_path):
 def _tail(state: Path) -> str:
     log = state / "logs" / "foxglove.log"
     return log.read_text()[-2000:] if log.exists() else "(no foxglove.log)"
+
+
+def test_a_busy_port_is_one_clear_line_and_exit_2():
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        s.listen()
+        port = s.getsockname()[1]
+        r = subprocess.run([sys.executable, "-m", "aerotwin", "foxglove", "--no-multicast-scouting", "--host",
+                            "127.0.0.1", "--port", str(port)], cwd=REPO, capture_output=True, text=True, timeout=60)
+    errors = [ln for ln in (r.stdout + r.stderr).splitlines() if " ERROR " in ln]
+    assert r.returncode == 2 and len(errors) == 1 and f"127.0.0.1:{port}" in errors[0], r.stderr[-1500:]

@@ -102,7 +102,6 @@ class FoxgloveBridge:
         self.channels: dict[str, object] = {}
         self._tile_topics: dict[str, tuple[str, str]] = {}
         self.latched: dict[str, dict[str, fx.Out]] = {}  # topic -> bus key -> the newest state message from it
-        self._resend: set[str] = set()  # topics a client subscribed to since the last flush
         self._rr = 0
         self.overlap_until = 0.0  # live points are deduplicated against the map/cloud answer until then
         self._seen: dict[tuple[str, str], set] = {}  # during the overlap: each tile's rows held, as bytes
@@ -213,14 +212,17 @@ class FoxgloveBridge:
             self.sent += 1
 
     def resend(self, topic: str) -> None:
-        """A client subscribed to ``topic`` (on the SDK's thread): at the next flush a map tile goes out whole, a
-        latched topic's newest messages again (each mesh tile's, the trajectory), so a late joiner has the state."""
+        """A client subscribed to ``topic`` (on the SDK's thread, after the subscription is in place): a map tile
+        goes out whole at once, a latched topic's newest messages again (each mesh tile's, the trajectory), so a
+        late joiner has the state without waiting for the next flush."""
         with self.lock:
             key = self._tile_topics.get(topic)
             if key is not None:
-                self.twin.cloud.dirty.add(key)
-            elif topic in self.latched:
-                self._resend.add(topic)
+                out = self.twin.tile_message(*key)
+                outs = [out] if out is not None else []
+            else:
+                outs = list(self.latched.get(topic, {}).values())
+        self.publish(outs)
 
     def flush(self) -> None:
         with self.lock:
@@ -233,9 +235,6 @@ class FoxgloveBridge:
                     outs.append(extra)
             for fleet, tile in tiles:
                 self._tile_topics.setdefault(fx.topic_tile(fleet, tile), (fleet, tile))
-            for topic in self._resend:
-                outs += self.latched[topic].values()
-            self._resend.clear()
         self.publish(outs)
 
     def figures(self) -> None:
