@@ -196,6 +196,10 @@ def spec_decode(packets, elevation, az_offset, unit_m, product, vertical_m=None)
                     seq, laser = divmod(c, 16)
                     t_off = 55.296 * (2 * fb + seq) + 2.304 * laser
                     in_block = (55.296 * seq + 2.304 * laser) / 110.592
+                elif product == 0x21:  # HDL-32E: one 46.08 µs sequence of 32 lasers 1.152 µs apart
+                    laser = c
+                    t_off = 46.08 * fb + 1.152 * c
+                    in_block = 1.152 * c / 46.08
                 else:  # VLP-32C: one 55.296 µs sequence of 32 lasers firing in pairs 2.304 µs apart
                     laser = c
                     t_off = 55.296 * fb + 2.304 * (c // 2)
@@ -717,3 +721,112 @@ def test_not_a_capture_is_one_line(tmp_path):
     junk.write_bytes(b"hello, this is not a capture" * 10)
     rc, lines = run_import(junk, tmp_path / "j.mcap")
     assert rc == 2 and len(lines) == 1 and str(junk) in lines[0] and "neither pcap nor pcapng" in lines[0]
+
+
+# ---------------------------------------------------------------- products and modes no shared file has
+
+HDL32E_ELEVATION = [-30.67, -9.33, -29.33, -8.00, -28.00, -6.67, -26.67, -5.33, -25.33, -4.00, -24.00, -2.67, -22.67,
+                    -1.33, -21.33, 0.00, -20.00, 1.33, -18.67, 2.67, -17.33, 4.00, -16.00, 5.33, -14.67, 6.67, -13.33,
+                    8.00, -12.00, 9.33, -10.67, 10.67]  # the HDL-32E manual's laser table
+
+
+def synthetic_packets(product: int, mode: int, n: int, rng, step_cdeg: int):
+    """Packets as the manuals lay them out: random distances (some 0: no return), intensities, azimuths turning
+    ``step_cdeg`` hundredths of a degree per firing; in dual mode the pair's second block repeats some returns."""
+    out, az = [], 35000  # crossing 360° within the run
+    t_us = 1_000_000
+    for _ in range(n):
+        body = bytearray()
+        firings = 6 if mode == 0x39 else 12
+        for f in range(firings):
+            d = rng.integers(0, 40000, 32) * (rng.random(32) > 0.2)
+            i = rng.integers(0, 256, 32)
+            blocks = [d]
+            if mode == 0x39:
+                d2 = np.where(rng.random(32) < 0.5, d, rng.integers(0, 40000, 32))
+                blocks.append(d2)
+            for dd in blocks:
+                body += b"\xff\xee" + struct.pack("<H", az % 36000)
+                for c in range(32):
+                    body += struct.pack("<HB", int(dd[c]), int(i[c]))
+            az += step_cdeg
+        body += struct.pack("<IBB", t_us, mode, product)
+        t_us += 1331
+        out.append((t_us * 1e-6, bytes(body)))
+    return out
+
+
+@pytest.mark.parametrize("product,mode", [(0x21, 0x37), (0x22, 0x39), (0x22, 0x38), (0x28, 0x39)])
+def test_velodyne_products_and_return_modes_against_the_per_spec_decode(product, mode):
+    """HDL-32E, and dual / last return: packets laid out by the test, decoded by ours and by the loop oracle."""
+    from aerotwin.field.velodyne import VelodyneDecoder
+
+    rng = np.random.default_rng(product * 7 + mode)
+    packets = synthetic_packets(product, mode, 60, rng, 20 if product != 0x21 else 16)
+    if product == 0x21:
+        elev, az_off, unit, vert = HDL32E_ELEVATION, [0.0] * 32, 0.002, None
+        dec = VelodyneDecoder()
+    elif product == 0x22:
+        elev, az_off, unit, vert = VLP16_ELEVATION, [0.0] * 16, 0.002, [v * 1e-3 for v in VLP16_VERTICAL_MM]
+        dec = VelodyneDecoder()
+    else:
+        elev, az_off, unit = vlp32_calibration()
+        vert, dec = None, VelodyneDecoder(rec("vlp32_nebula_calibration.yaml"))
+    oracle = spec_decode(packets, elev, az_off, unit, product, vert)
+    ours = dec.decode_batch([p for _, p in packets], [t for t, _ in packets])
+    assert dec.return_mode == {0x37: "strongest", 0x38: "last", 0x39: "dual"}[mode]
+    assert len(ours) == len(oracle) > 1000
+    np.testing.assert_array_equal(ours.ring, oracle[:, 1].astype(int))
+    np.testing.assert_allclose(ours.xyz, oracle[:, 4:7], atol=1e-3)
+    stamps = np.asarray([struct.unpack_from("<I", p, 1200)[0] for _, p in packets], float)
+    t_spec = stamps[oracle[:, 0].astype(int)] * 1e-6 + oracle[:, 2] * 1e-6
+    np.testing.assert_allclose(ours.t - ours.t[0], t_spec - t_spec[0], atol=1e-6)
+
+
+def test_ouster_legacy_packets_against_ouster_sdk(tmp_path):
+    """The LEGACY lidar format (FW < 2.2, or a sensor set to it): the OS-1-128's real returns re-laid out as legacy
+    columns by the test (16-byte column header, 12-byte pixels, the status word), a metadata JSON saying LEGACY;
+    ouster-sdk's XYZLut on that capture is the oracle."""
+    from aerotwin.field.ouster import OusterDecoder
+    from aerotwin.field.pcap import read_datagrams
+
+    name = "OS-1-128_v2.3.0_1024x10_lb_n3.pcap"
+    meta = json.loads(rec(OUSTER_CASES[name]).read_text())
+    H, C = meta["data_format"]["pixels_per_column"], meta["data_format"]["columns_per_packet"]
+    frames = []
+    for k, g in enumerate(read_datagrams(rec(name))):
+        p = g.payload
+        if g.dport != 7502:
+            frames.append((g.t, _frame(g.dport, p, ident=k)))
+            continue
+        fid = struct.unpack_from("<H", p, 2)[0]
+        out = bytearray()
+        for c in range(C):
+            o = 32 + c * (12 + 4 * H)
+            ts, mid, status = struct.unpack_from("<QHH", p, o)
+            out += struct.pack("<QHHI", ts, mid, fid, mid * 88)  # 90112 encoder ticks a turn
+            for b in range(H):
+                word = struct.unpack_from("<I", p, o + 12 + 4 * b)[0]
+                rng_mm, refl, nir = (word & 0x7FFF) * 8, (word >> 16) & 0xFF, (word >> 24) * 16
+                out += struct.pack("<IHHHH", rng_mm, refl, 0, nir, 0)
+            out += struct.pack("<I", 0xFFFFFFFF if status & 1 else 0)
+        frames.append((g.t, _frame(7502, bytes(out), ident=k)))
+    pcap = write_pcap(tmp_path / "legacy.pcap", frames)
+    meta["data_format"]["udp_profile_lidar"] = "LEGACY"
+    (tmp_path / "legacy.json").write_text(json.dumps(meta))
+    ref = run_oracle(OUSTER_ORACLE, tmp_path / "legacy.npz", pcap, tmp_path / "legacy.json")
+    dec = OusterDecoder(tmp_path / "legacy.json")
+    assert dec.info.packet_bytes == C * (16 + 12 * H + 4)
+    packets = [g.payload for g in read_datagrams(pcap) if g.dport == 7502]
+    ours = dec.decode_lidar_batch(packets)
+    W = dec.info.columns_per_frame
+    col = np.rint(ours.azimuth * W / (2 * np.pi)).astype(int) % W
+    n = 0
+    for k in sorted({int(key.split("_")[0][1:]) for key in ref if key.startswith("f")}):
+        sel = ours.frame_id == int(ref[f"f{k}_0_frame"][0])
+        rx, rb, rc = ref[f"f{k}_0_xyz"], ref[f"f{k}_0_beam"], ref[f"f{k}_0_col"]
+        assert sel.sum() == len(rx)
+        a, b = np.lexsort((rc, rb)), np.lexsort((col[sel], ours.ring[sel]))
+        np.testing.assert_allclose(ours.xyz[sel][b], rx[a], atol=5e-4)
+        n += len(rx)
+    assert n > 300000
