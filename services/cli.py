@@ -26,7 +26,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "eval": ("aerotwin.trainer.evaluate:main", "evaluate policies (DQN, random, frontier, SB3) on unseen cities"),
     "record": ("aerotwin.field.mcap_io:record_main", "record bus topics to MCAP"),
     "replay": ("aerotwin.field.mcap_io:replay_main", "replay an MCAP recording onto the bus"),
-    "import": ("aerotwin.field.importers:main", "import recorded data (clf, av2, kitti-oxts, boreas, pcap, rosbag) to MCAP"),
+    "import": ("aerotwin.field.import_cli:main", "import recorded data (clf, av2, kitti-oxts, boreas, pcap, rosbag) to MCAP"),
     "accuracy": ("aerotwin.recon.accuracy:main", "accuracy analysis: Table 4 metric, Chamfer/Hausdorff, --model"),
     "compose": ("aerotwin.stack:compose_main", "print the compose file generated from the stack's one wiring declaration"),
     "foxglove": ("aerotwin.viewer.foxglove:main", "a Foxglove WebSocket bridge: the twin in Foxglove's well-known schemas"),

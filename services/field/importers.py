@@ -1,6 +1,6 @@
 """Importers of real recorded data into our telemetry + scan stream, written as MCAP recordings.
 
-    aerotwin import clf INTEL.clf.bz2 OUT.mcap          # CARMEN log: FLASER scans + ODOM (Intel Research Lab)
+    aerotwin import clf INTEL.clf.bz2 OUT.mcap          # CARMEN log: FLASER/RLASER/ROBOTLASER/RAWLASER + ODOM
     aerotwin import kitti-oxts DRIVE_DIR OUT.mcap       # KITTI raw OXTS packets (GNSS/INS), telemetry only
     aerotwin import boreas SEQUENCE_DIR OUT.mcap        # Boreas applanix/lidar_poses.csv, telemetry only
     aerotwin import av2 LOG_DIR OUT.mcap                # Argoverse 2 sweeps + city_SE3_egovehicle poses
@@ -103,51 +103,13 @@ def write_tracks(tracks: list[Track], out: str | Path, fleet: str, drone: str, s
 
 def read_clf(path: str | Path, max_range: float = 40.0, height: float = 0.0, first: int = 0,
              count: int | None = None, geo_zero=(35.0456, -85.3097, 210.0)) -> Track:
-    """CARMEN log: ``FLASER n r_1..r_n x y θ odom_x odom_y odom_θ ipc_t host logger_t`` and
-    ``ODOM x y θ tv rv accel ipc_t host logger_t``. The n beams span 180° from −90° (right) to
-    +90° − 180°/n in steps of 180°/n (the front laser of the Radish logs); ranges ≥ ``max_range``
-    are the sensor's no-return value (81.83 in the Intel log). The laser pose (x, y, θ) of each
-    FLASER line is the robot pose at the scan; the world z is ``height``. ``first``/``count``
-    select scans (by index) and the poses within their time span."""
-    opener = bz2.open if str(path).endswith(".bz2") else open
-    poses: list[tuple[float, float, float, float]] = []
-    scans: list[tuple[float, np.ndarray]] = []
-    k = 0
-    with opener(path, "rt") as f:
-        for line in f:
-            if line.startswith("FLASER"):
-                tok = line.split()
-                n = int(tok[1])
-                if k < first or (count is not None and k >= first + count):
-                    k += 1
-                    continue
-                k += 1
-                r = np.asarray(tok[2:2 + n], float)
-                x, y, th = (float(v) for v in tok[2 + n:5 + n])
-                t = float(tok[8 + n])
-                ang = -math.pi / 2 + np.arange(n) * (math.pi / n)
-                ok = (r > 0.05) & (r < max_range)
-                pts = np.stack([r[ok] * np.cos(ang[ok]), r[ok] * np.sin(ang[ok]), np.zeros(ok.sum())], 1)
-                scans.append((t, pts.astype(np.float32)))
-                poses.append((t, x, y, th))
-            elif line.startswith("ODOM"):
-                tok = line.split()
-                poses.append((float(tok[7]), float(tok[1]), float(tok[2]), float(tok[3])))
-    if not scans:
-        raise ValueError(f"{path}: no FLASER scans selected")
-    lo, hi = min(s[0] for s in scans), max(s[0] for s in scans)
-    P = np.asarray([p for p in poses if lo - 0.5 <= p[0] <= hi + 0.5], float)
-    idx = strictly_increasing(P[:, 0])
-    P = P[idx]
-    t = P[:, 0]
-    pos = np.stack([P[:, 1], P[:, 2], np.full(len(P), height)], 1)
-    yaw = np.unwrap(P[:, 3])
-    att = np.stack([np.zeros(len(P)), np.zeros(len(P)), yaw], 1)
-    # keep only scans whose time is one of the kept pose times (a duplicate time keeps the first pose)
-    kept_t = set(t.tolist())
-    scans = sorted(((ts, p) for ts, p in scans if ts in kept_t), key=lambda s: s[0])
-    return Track(tuple(geo_zero), t, pos, att, finite_difference_velocity(t, pos), np.ones(len(t), int), scans,
-                 truth="wheel odometry (raw, not SLAM-corrected)")
+    """CARMEN log (every laser message: ``FLASER``/``RLASER``, ``ROBOTLASER1/2``, ``RAWLASER1-4`` with ``ODOM``,
+    the ``PARAM`` laser offsets; :mod:`aerotwin.field.carmen`). Ranges ≥ ``max_range`` are the sensor's
+    no-return value (81.83 in the Intel log); the world z is ``height``; ``first``/``count`` select scans (by
+    index) and the poses within their time span."""
+    from .carmen import read_carmen
+
+    return read_carmen(path, max_range, height, first, count, geo_zero)
 
 
 # ---------------------------------------------------------------- KITTI OXTS
@@ -330,19 +292,16 @@ def write_track(track: Track, out: str | Path, fleet: str, drone: str, source: s
     return n_tel, n_scan
 
 
+def fallback_summary(counters: dict) -> str:
+    """The SLAM's fallbacks of a run, in words ('none' if it needed none): what ``--align`` reports."""
+    from .slam import FALLBACKS
+
+    parts = [f"{counters[k]} {words}" for k, words in FALLBACKS.items() if counters.get(k)]
+    return ", ".join(parts) if parts else "none"
+
+
 def main(argv: list[str] | None = None) -> int:
-    import sys
-
-    argv = sys.argv[1:] if argv is None else list(argv)
-    # 3D LiDAR captures and ROS bags have importers of their own (their options differ)
-    if argv and argv[0] == "pcap":
-        from .pcap_import import main as pcap_main
-
-        return pcap_main(argv[1:])
-    if argv and argv[0] == "rosbag":
-        from .rosbag_import import main as rosbag_main
-
-        return rosbag_main(argv[1:])
+    """``aerotwin import clf|av2|kitti-oxts|boreas`` (``aerotwin.field.import_cli`` routes pcap and rosbag)."""
     from aerotwin.core.scenario import SCENARIO
 
     p = argparse.ArgumentParser(prog="aerotwin import", description=__doc__,
@@ -382,6 +341,7 @@ def main(argv: list[str] | None = None) -> int:
         c = report["counters"]
         print(f"alignment: {c['scans']} scans, {c['keyframes']} keyframes, {c['loops_closed']} loops closed, "
               f"{c['icp_refused']} ICP updates refused, {c['no_returns']} scans without returns")
+        print(f"alignment fell back on: {fallback_summary(c)}")
     n_tel, n_scan = write_track(track, args.output, args.fleet, args.drone, f"{args.kind}:{Path(args.input).name}")
     print(f"{args.output}: {n_tel} telemetry + {n_scan} scans, {track.t[-1] - track.t[0]:.1f} s, "
           f"geo zero {track.geo_zero}")
