@@ -63,9 +63,9 @@ def p95(xs: list[float]) -> float:
     return float(np.percentile(xs, 95)) if xs else 0.0
 
 
-def watch_run(drones: int, minutes: float, sample_s: float) -> tuple[Watch, list, float, float, str]:
+def watch_run(drones: int, minutes: float, sample_s: float, extra: list[str]) -> tuple[Watch, list, float, float, str]:
     """Run the stack for ``minutes`` after every service heartbeats: (watch, RSS samples, t0, t1, up's log)."""
-    stack = Stack([], drones=drones)
+    stack = Stack(extra, drones=drones)
     try:
         watch = Watch(stack)
         stack.wait_services({"sim", "processor", "trainer", "recon", "viewer"}, 300)
@@ -113,7 +113,8 @@ def figures(drones: int, minutes: float, watch: Watch, rss: list, t0: float, t1:
         "dropped_by": {k: v for k, v in last.get("values", {}).items() if k.startswith("dropped/")},
         "dropped_all": {k: int(v[-1][1].get("dropped", 0)) for k, v in sorted(beats.items()) if v},
         "behind_lines": sum(1 for ln in up_log.splitlines() if "starts dropping" in ln or "still behind" in ln),
-        "capacity_lines": [ln.split("capacity: ", 1)[1] for ln in up_log.splitlines() if "capacity: " in ln],
+        "capacity_lines": [ln.split("aerotwin.up: ", 1)[-1] for ln in up_log.splitlines() if "capacity" in ln
+                           and "aerotwin.up" in ln],
         "rss_growth_pct": growth,
         "rss_growth_pct_max": max(growth.values(), default=0.0),
         # what grows with the map itself (recon files every point, the viewer draws up to its budget, the processor
@@ -133,17 +134,19 @@ def main() -> None:
     p.add_argument("--minutes", type=float, default=5.0, help="per run, after every service heartbeats")
     p.add_argument("--drones", default="2,4,8", help="the runs, comma-separated (2: the baseline)")
     p.add_argument("--sample-s", type=float, default=5.0, help="RSS sampling period")
+    p.add_argument("--up-args", default="", help="more flags for aerotwin up (e.g. '--map-lidar os1-64': a mapping "
+                   "LiDAR of 65,536 beams, ~2.3x a VLP-16's cost a scan, to overload with fewer drones)")
     a = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     runs, error = {}, None
     try:
         for n in (int(x) for x in a.drones.split(",")):
             log.info("aerotwin up --drones %d for %.1f min", n, a.minutes)
-            runs[str(n)] = figures(n, a.minutes, *watch_run(n, a.minutes, a.sample_s))
+            runs[str(n)] = figures(n, a.minutes, *watch_run(n, a.minutes, a.sample_s, a.up_args.split()))
             log.info("%s", json.dumps(runs[str(n)]))
     except (Exception, SystemExit) as e:  # the figures measured so far still make the last line
         error = f"{type(e).__name__}: {e}"[:2000]
-    print(json.dumps({"runs": runs, "minutes": a.minutes, "cpu_count": os.cpu_count(),
+    print(json.dumps({"runs": runs, "minutes": a.minutes, "up_args": a.up_args, "cpu_count": os.cpu_count(),
                       "load_avg_1m_at_end": round(os.getloadavg()[0], 2), "error": error}))
 
 
