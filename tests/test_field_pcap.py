@@ -830,3 +830,34 @@ def test_ouster_legacy_packets_against_ouster_sdk(tmp_path):
         np.testing.assert_allclose(ours.xyz[sel][b], rx[a], atol=5e-4)
         n += len(rx)
     assert n > 300000
+
+
+def test_nmea_sentences():
+    """$GPGGA / $GPRMC as the NMEA 0183 examples give them (checksums computed here), in a position packet."""
+    from datetime import datetime, timezone
+
+    from aerotwin.field.velodyne import parse_nmea, parse_position_packet
+
+    def sentence(body: str) -> str:
+        c = 0
+        for ch in body.encode():
+            c ^= ch
+        return f"${body}*{c:02X}"
+
+    gga = sentence("GPGGA,123519,4807.038,N,01131.000,E,1,08,0.9,545.4,M,46.9,M,,")
+    assert gga.endswith("*47")  # the NMEA reference's own example checksum
+    f = parse_nmea(gga, datetime(1994, 3, 23, tzinfo=timezone.utc))
+    assert f.lat == pytest.approx(48 + 7.038 / 60) and f.lon == pytest.approx(11 + 31.0 / 60)
+    assert f.height == pytest.approx(545.4 + 46.9) and f.quality == 1 and f.valid
+    assert f.t == datetime(1994, 3, 23, 12, 35, 19, tzinfo=timezone.utc).timestamp()
+    rmc = sentence("GPRMC,225446,A,4916.45,N,12311.12,W,000.5,054.7,191194,020.3,E")
+    r = parse_nmea(rmc)
+    assert r.lat == pytest.approx(49 + 16.45 / 60) and r.lon == pytest.approx(-(123 + 11.12 / 60))
+    assert r.t == datetime(1994, 11, 19, 22, 54, 46, tzinfo=timezone.utc).timestamp() and r.valid
+    assert r.speed == pytest.approx(0.5 * 1852 / 3600, rel=1e-4)
+    assert parse_nmea(rmc[:-2] + "00") is None  # a bad checksum
+    void = sentence("GPRMC,225446,V,4916.45,N,12311.12,W,000.5,054.7,191194,020.3,E")
+    assert parse_nmea(void).valid is False
+    packet = bytes(206) + rmc.encode() + b"\r\n"
+    assert parse_position_packet(packet + bytes(512 - len(packet))).lat == r.lat
+    assert parse_position_packet(bytes(512)) is None  # no GPS connected

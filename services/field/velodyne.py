@@ -366,7 +366,7 @@ class NmeaFix:
     t: float  # s, epoch UTC (RMC: date + time; GGA: time of day only, on the date given to the parser)
     lat: float  # deg
     lon: float  # deg
-    height: float | None  # m above the geoid (GGA), None for RMC
+    height: float | None  # m, WGS84 ellipsoidal (GGA: altitude + geoid separation), None for RMC
     valid: bool  # RMC status A / GGA quality > 0
     quality: int  # GGA fix quality (RMC: 1 when valid)
     speed: float | None = None  # m/s (RMC)
@@ -403,7 +403,8 @@ def parse_nmea(sentence: str, date: datetime | None = None) -> NmeaFix | None:
         hh, mm, ss = int(f[1][0:2]), int(f[1][2:4]), float(f[1][4:])
         if kind == "RMC":
             d = f[9]
-            day = datetime(2000 + int(d[4:6]), int(d[2:4]), int(d[0:2]), tzinfo=timezone.utc)
+            yy = int(d[4:6])  # two digits: 80..99 are 1980..1999 (GPS time began in 1980)
+            day = datetime((1900 if yy >= 80 else 2000) + yy, int(d[2:4]), int(d[0:2]), tzinfo=timezone.utc)
             t = day.timestamp() + hh * 3600 + mm * 60 + ss
             return NmeaFix(t, _deg(f[3], f[4]), _deg(f[5], f[6]), None, f[2] == "A", int(f[2] == "A"),
                            float(f[7]) * 0.514444 if f[7] else None, float(f[8]) if f[8] else None, sentence)
@@ -412,7 +413,8 @@ def parse_nmea(sentence: str, date: datetime | None = None) -> NmeaFix | None:
                                                                               microsecond=0)
             t = day.timestamp() + hh * 3600 + mm * 60 + ss
             q = int(f[6] or 0)
-            h = float(f[9]) if f[9] else None
+            # altitude above mean sea level + the geoid's separation = the WGS84 ellipsoidal height we use
+            h = float(f[9]) + (float(f[11]) if len(f) > 11 and f[11] else 0.0) if f[9] else None
             return NmeaFix(t, _deg(f[2], f[3]), _deg(f[4], f[5]), h, q > 0, q, sentence=sentence)
     except (ValueError, IndexError):
         return None
