@@ -31,9 +31,9 @@ class FieldConfig(ServiceConfig):
     lidar_pwm: int = option(660, "motor PWM duty (Slamtec's default for ~10 Hz)")
     lidar_max_range: float = option(16.0, "A2M8's rated range, m; farther returns are noise")
     lidar_min_range: float = option(0.15, "A2's blind zone, m")
-    lidar: str = option("", "3D LiDAR over UDP: velodyne://HOST:PORT (HOST to bind, e.g. velodyne://0.0.0.0:2368; "
+    lidar: str | None = option(None, "3D LiDAR over UDP: velodyne://HOST:PORT (HOST to bind, e.g. velodyne://0.0.0.0:2368; "
                             "?position=PORT for its GPS packets, default 8308) or ouster://SENSOR[:PORT] (with "
-                            "--metadata); one Scan per rotation, deskewed with the MAVLink poses; empty: none")
+                            "--metadata); one Scan per rotation, deskewed with the MAVLink poses; default: none")
     metadata: str = option("", "the Ouster's metadata JSON (beam angles, packet format), as ouster-cli / the "
                                "sensor's web page save it")
     calibration: str = option("", "Velodyne calibration, ROS/nebula YAML or db.xml; default: the product's angles "
