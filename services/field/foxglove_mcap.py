@@ -1,6 +1,6 @@
 """Recordings other tools open as they are: Foxglove channels beside the msgpack ones, and ROS 2 bags.
 
-    aerotwin record OUT.mcap --foxglove [--keys ...]   (aerotwin.field.mcap_io: this module's FoxgloveTap)
+    aerotwin record OUT.mcap --foxglove [--keys ...]   (aerotwin.field.mcap_io, with formats.foxglove.FoxgloveTap)
     aerotwin convert IN.mcap OUT.mcap --foxglove       the recording again, with the Foxglove channels added
     aerotwin convert IN.mcap OUT_BAG --rosbag2         a rosbag2 (MCAP storage, CDR) of the same messages
 
@@ -17,7 +17,6 @@ from __future__ import annotations
 import argparse
 import logging
 import sys
-import threading
 from pathlib import Path
 
 import numpy as np
@@ -25,72 +24,11 @@ import numpy as np
 from aerotwin.bus_schema import MapPoints, Scan, SchemaError, Telemetry, Trajectory, decode_any, keys
 from aerotwin.formats import foxglove as fx
 from aerotwin.formats import frames
+from aerotwin.formats.foxglove import FoxgloveTap
 
 from .mcap_io import McapRecorder, read_recording
 
 log = logging.getLogger(__name__)
-
-TILE_PERIOD_S = 1.0
-"""A changed map tile is written again at most once per second of recording time (each time whole): the file
-grows by the map once per second of mapping, not once per scan; the last version of each is written at the end."""
-
-
-class FoxgloveTap:
-    """Beside a :class:`McapRecorder`: each bus payload goes to its msgpack channel as before and, decoded, to the
-    Foxglove channels. Thread-safe (the recorder's subscriptions call it from several threads)."""
-
-    def __init__(self, rec: McapRecorder, tile_period_s: float = TILE_PERIOD_S):
-        self.rec, self.tile_period_ns = rec, int(tile_period_s * 1e9)
-        self.twin = fx.FoxgloveTwin()
-        self._written: dict[tuple[str, str], int] = {}
-        self._schemas: dict[str, tuple[str, str, str, bytes]] = {}
-        self._lock = threading.Lock()
-        self._last_ns = 0
-        self.rejected = 0
-
-    def _schema(self, name: str) -> tuple[str, str, str, bytes]:
-        s = self._schemas.get(name)
-        if s is None:
-            enc, msg_enc, data = fx.schema(name)
-            s = self._schemas[name] = (name, enc, msg_enc, data)
-        return s
-
-    def add(self, key: str, payload: bytes, log_time_ns: int) -> None:
-        self.rec.add(key, payload, log_time_ns)
-        try:
-            msg = decode_any(payload)
-        except SchemaError as e:
-            self.rejected += 1
-            log.warning("recorded %s as it came, no Foxglove message: %s", key, e)
-            return
-        with self._lock:
-            self._last_ns = max(self._last_ns, int(log_time_ns))
-            try:
-                outs = self.twin.on_message(key, msg)
-            except (SchemaError, keys.KeyError_) as e:
-                self.rejected += 1
-                log.warning("recorded %s as it came, no Foxglove message: %s", key, e)
-                return
-            for o in outs:
-                self.rec.add_typed(o.topic, self._schema(o.schema), o.data, log_time_ns)
-            self._write_tiles(int(log_time_ns), due_only=True)
-
-    def _write_tiles(self, now_ns: int, due_only: bool) -> None:
-        cloud = self.twin.cloud
-        for key in sorted(cloud.dirty):
-            if due_only and now_ns - self._written.get(key, -self.tile_period_ns) < self.tile_period_ns:
-                continue
-            cloud.dirty.discard(key)
-            o = self.twin.tile_message(*key)
-            if o is not None:
-                self.rec.add_typed(o.topic, self._schema(o.schema), o.data, now_ns)
-                self._written[key] = now_ns
-
-    def close(self) -> None:
-        """Every tile changed since it was last written, at the last message's time."""
-        with self._lock:
-            self._write_tiles(self._last_ns, due_only=False)
-
 
 class RosbagTap:
     """A recording's messages as a rosbag2 (``aerotwin.formats.rosbag2``): map increments and, at the end, the

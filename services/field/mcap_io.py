@@ -185,7 +185,7 @@ def record_main(argv: list[str] | None = None) -> int:
     rec = McapRecorder(cfg.out)
     tap = rec
     if cfg.foxglove:
-        from .foxglove_mcap import FoxgloveTap
+        from aerotwin.formats.foxglove import FoxgloveTap
 
         tap = FoxgloveTap(rec)
     with Node("record", cfg) as node:

@@ -7,6 +7,7 @@ libraries are imported where a function needs them (a base install without them 
 
 - :mod:`.frames`: the one TF tree (names from ``bus_schema.doc.TF_FRAMES``), poses as quaternions.
 - :mod:`.foxglove`: Foxglove's well-known schemas (protobuf, from ``foxglove-sdk``) built from bus messages,
-  and :class:`~.foxglove.TiledCloud`, the map held per tile so each tile is one self-contained PointCloud.
+  :class:`~.foxglove.TiledCloud`, the map held per tile so each tile is one self-contained PointCloud, and
+  :class:`~.foxglove.FoxgloveTap`, the Foxglove channels of a recording beside its msgpack ones.
 - :mod:`.rosbag2`: a rosbag2 (MCAP storage, CDR) of PointCloud2, TFMessage and Path, written with ``rosbags``.
 """

@@ -26,17 +26,22 @@ only when a message is built, so this module imports on a base install.
 from __future__ import annotations
 
 import json
+import logging
 import math
+import threading
 from dataclasses import dataclass, field
 from typing import Callable
 
 import numpy as np
 
-from aerotwin.bus_schema import Health, MapPoints, MeshTile, Scan, SchemaError, Telemetry, TrainerMetrics, Trajectory
+from aerotwin.bus_schema import (Health, MapPoints, MeshTile, Scan, SchemaError, Telemetry, TrainerMetrics, Trajectory,
+                                 decode_any)
 from aerotwin.bus_schema import keys
 from aerotwin.core.tiles3d import TilesetParams
 
 from . import frames
+
+log = logging.getLogger(__name__)
 
 POINT_CLOUD = "foxglove.PointCloud"
 SCENE_UPDATE = "foxglove.SceneUpdate"
@@ -466,3 +471,70 @@ class FoxgloveTwin:
     def tile_messages(self) -> list[Out]:
         """The tiles that changed since the last call, each as its whole cloud."""
         return [m for key in self.cloud.take_dirty() if (m := self.tile_message(*key)) is not None]
+
+
+# ---------------------------------------------------------------- recordings
+
+TILE_PERIOD_S = 1.0
+"""A changed map tile is written again at most once per second of recording time (each time whole): the file
+grows by the map once per second of mapping, not once per scan; the last version of each is written at the end."""
+
+
+class FoxgloveTap:
+    """Beside a recording writer (``aerotwin.field.mcap_io.McapRecorder``: ``add(key, payload, t_ns)`` for the bus's
+    msgpack channels, ``add_typed(topic, schema, payload, t_ns)`` for others): each bus payload goes to its msgpack
+    channel as before and, decoded, to the Foxglove channels. Thread-safe (the recorder's subscriptions call it
+    from several threads). A payload that does not decode is recorded as it came, counted, and named in one log
+    line; it gets no Foxglove message."""
+
+    def __init__(self, rec, tile_period_s: float = TILE_PERIOD_S):
+        self.rec, self.tile_period_ns = rec, int(tile_period_s * 1e9)
+        self.twin = FoxgloveTwin()
+        self._written: dict[tuple[str, str], int] = {}
+        self._schemas: dict[str, tuple[str, str, str, bytes]] = {}
+        self._lock = threading.Lock()
+        self._last_ns = 0
+        self.rejected = 0
+
+    def _schema(self, name: str) -> tuple[str, str, str, bytes]:
+        s = self._schemas.get(name)
+        if s is None:
+            enc, msg_enc, data = schema(name)
+            s = self._schemas[name] = (name, enc, msg_enc, data)
+        return s
+
+    def add(self, key: str, payload: bytes, log_time_ns: int) -> None:
+        self.rec.add(key, payload, log_time_ns)
+        try:
+            msg = decode_any(payload)
+        except SchemaError as e:
+            self.rejected += 1
+            log.warning("recorded %s as it came, no Foxglove message: %s", key, e)
+            return
+        with self._lock:
+            self._last_ns = max(self._last_ns, int(log_time_ns))
+            try:
+                outs = self.twin.on_message(key, msg)
+            except (SchemaError, keys.KeyError_) as e:
+                self.rejected += 1
+                log.warning("recorded %s as it came, no Foxglove message: %s", key, e)
+                return
+            for o in outs:
+                self.rec.add_typed(o.topic, self._schema(o.schema), o.data, log_time_ns)
+            self._write_tiles(int(log_time_ns), due_only=True)
+
+    def _write_tiles(self, now_ns: int, due_only: bool) -> None:
+        cloud = self.twin.cloud
+        for key in sorted(cloud.dirty):
+            if due_only and now_ns - self._written.get(key, -self.tile_period_ns) < self.tile_period_ns:
+                continue
+            cloud.dirty.discard(key)
+            o = self.twin.tile_message(*key)
+            if o is not None:
+                self.rec.add_typed(o.topic, self._schema(o.schema), o.data, now_ns)
+                self._written[key] = now_ns
+
+    def close(self) -> None:
+        """Every tile changed since it was last written, at the last message's time."""
+        with self._lock:
+            self._write_tiles(self._last_ns, due_only=False)
