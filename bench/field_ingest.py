@@ -274,7 +274,8 @@ def main() -> int:
                     decode_vs_peer=(round(dec["packets_per_s"] / peer["packets_per_s"], 2)
                                     if "packets_per_s" in peer else None))
                 print(f"{name}: decode {dec['packets_per_s']:,} packets/s = {results[name]['decode_x_real_time']}x "
-                      f"real time ({real_pps:.0f}/s; per CPU-second {results[name]['decode_x_real_time_cpu']}x); onto the bus {bus['points_per_s']:,} points/s = "
+                      f"real time ({real_pps:.0f}/s; per CPU-second {results[name]['decode_x_real_time_cpu']}x); "
+                      f"onto the bus {bus['points_per_s']:,} points/s = "
                       f"{results[name]['bus_x_real_time']}x the capture's {real_pts:,.0f} returns/s; peer "
                       f"{peer.get('peer')}: {peer.get('packets_per_s', '-')} packets/s", flush=True)
     finally:

@@ -46,7 +46,8 @@ def test_emulated_capture_through_the_live_path_gives_the_imported_scans(kind, z
     fleet, drone = "live3d", kind
     with client_session(zenoh_router) as s:
         sub = s.declare_subscriber(keys.scan(fleet, drone), lambda x: got.append(Scan.decode(x.payload.to_bytes())))
-        hsub = s.declare_subscriber(keys.health("field", "*"), lambda x: beats.append(Health.decode(x.payload.to_bytes())))
+        hsub = s.declare_subscriber(keys.health("field", "*"),
+                                    lambda x: beats.append(Health.decode(x.payload.to_bytes())))
         argv = [sys.executable, "-m", "aerotwin.field", "--lidar", url.format(p=free_port(), q=free_port()),
                 "--emulate-pcap", str(pcap), "--fleet", fleet, "--drone", drone, "--mount-offset", "0,0,0",
                 "--mount-rpy", "0,0,0", *bus_argv(zenoh_router), "--log-level", "INFO"]

@@ -139,7 +139,8 @@ def vlp32_packets():
     from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 
     ts = get_typestore(Stores.ROS2_HUMBLE)
-    ts.register(get_types_from_msg("builtin_interfaces/Time stamp\nuint8[1206] data", "velodyne_msgs/msg/VelodynePacket"))
+    ts.register(get_types_from_msg("builtin_interfaces/Time stamp\nuint8[1206] data",
+                                   "velodyne_msgs/msg/VelodynePacket"))
     ts.register(get_types_from_msg("std_msgs/Header header\nvelodyne_msgs/VelodynePacket[] packets",
                                    "velodyne_msgs/msg/VelodyneScan"))
     out = []

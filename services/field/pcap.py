@@ -309,7 +309,7 @@ class PcapReplayer:
             self._th.join(timeout=2.0)
 
 
-# ---------------------------------------------------------------- live: the sensor's UDP stream (aerotwin field --lidar)
+# ---------------------------------------------------------------- live: the sensor's UDP stream (field --lidar)
 
 @dataclass
 class LidarAddress:
