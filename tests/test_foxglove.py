@@ -203,6 +203,11 @@ def test_meshes_poses_and_logs_decode_with_foxglove_schemas():
     assert [m.level for m in first] == [Log.INFO] and not same
     assert [m.level for m in worse] == [Log.WARNING] and "bad scan" in worse[0].message
     assert worse[0].name == "processor/0"
+    assert not tw.silent(now=102.0 + fx.SILENT_S)  # its newest beat (t = 102) is not yet too old
+    (quiet,) = [Log.FromString(o.data) for o in tw.silent(now=102.5 + fx.SILENT_S)]
+    assert quiet.level == Log.WARNING and "no heartbeat" in quiet.message and not tw.silent(now=200.0)  # once
+    back = [Log.FromString(o.data) for o in tw.on_message(keys.health("processor", "0"), beat(3, 2))]
+    assert [m.level for m in back] == [Log.INFO] and "again" in back[0].message
 
 
 def test_trainer_metrics_are_json_their_schema_accepts():

@@ -67,6 +67,8 @@ TRAJECTORY_PERIOD_S = 1.0
 """A drone's trajectory goes out at most once per second of its telemetry time: it changes by a pose or two."""
 HEALTH_SUMMARY_S = 30.0
 """Besides rejections and errors, a service's counters are logged once every this many seconds of its time."""
+SILENT_S = 3.0
+"""No heartbeat for this long (three missed 1 Hz beats, the viewer's stale_s) and a service is logged as silent."""
 UINT16 = 65535
 
 
@@ -384,6 +386,8 @@ class FoxgloveTwin:
         self.trajectory_step, self.trajectory_len = float(trajectory_step), int(trajectory_len)
         self._drones: dict[tuple[str, str], _Drone] = {}
         self._health: dict[tuple[str, str], tuple[int, int, float]] = {}
+        self._beat: dict[tuple[str, str], float] = {}  # each instance's newest heartbeat time
+        self._silent: set[tuple[str, str]] = set()  # instances logged as silent and not heard since
 
     # -- dispatch
     def on_message(self, key: str, msg) -> list[Out]:
@@ -440,6 +444,10 @@ class FoxgloveTwin:
         summary = (f"received {msg.received}, published {msg.published}, rejected {msg.rejected}, "
                    f"queue {msg.queue_depth}, up {msg.uptime_s:.0f} s")
         out = []
+        self._beat[who] = max(self._beat.get(who, msg.t), msg.t)
+        if who in self._silent:
+            self._silent.discard(who)
+            out.append(("Info", f"{name} heartbeats again: {summary}"))
         if prev is None:
             out.append(("Info", f"{name} up: {summary}"))
         else:
@@ -452,6 +460,18 @@ class FoxgloveTwin:
         last = msg.t if (prev is None or out) else prev[2]
         self._health[who] = (msg.rejected, errors, last)
         return [Out(TOPIC_HEALTH, LOG, log_message(msg.t, lv, name, text), msg.t) for lv, text in out]
+
+    def silent(self, now: float, after_s: float = SILENT_S) -> list[Out]:
+        """A Warning for each instance whose newest heartbeat (its own clock, UNIX time) is over ``after_s`` old at
+        ``now``, once until it beats again."""
+        out = []
+        for who, t in sorted(self._beat.items()):
+            if who not in self._silent and now - t > after_s:
+                self._silent.add(who)
+                name = f"{who[0]}/{who[1]}"
+                out.append(Out(TOPIC_HEALTH, LOG, log_message(now, "Warning", name, f"{name}: no heartbeat for "
+                                                                                       f"{now - t:.1f} s"), now))
+        return out
 
     # -- the map
     def tile_message(self, fleet: str, tile: str) -> Out | None:

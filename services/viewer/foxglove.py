@@ -239,6 +239,9 @@ class FoxgloveBridge:
 
     def figures(self) -> None:
         with self.lock:
+            silent = self.twin.silent(time.time())
+        self.publish(silent)
+        with self.lock:
             self.node.values.update(points=self.twin.cloud.points, tiles=len(self.twin.cloud.tiles),
                                     channels=len(self.channels), sent=self.sent)
 
