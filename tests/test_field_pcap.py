@@ -343,13 +343,25 @@ OUSTER_CASES = {
 }
 
 
+_ouster_refs: dict = {}
+
+
+@pytest.mark.parametrize("backend", ["numba", "numpy"])
 @pytest.mark.parametrize("name", sorted(OUSTER_CASES))
-def test_ouster_against_ouster_sdk_xyzlut(name, tmp_path):
+def test_ouster_against_ouster_sdk_xyzlut(name, backend, tmp_path, monkeypatch):
+    """Both pixel passes (numba where the field extra installed it, the numpy one of a bare install)."""
+    import aerotwin.field.ouster as ouster_mod
     from aerotwin.field.ouster import OusterDecoder
     from aerotwin.field.sweeps import PacketPoints
 
+    if backend == "numpy":
+        monkeypatch.setattr(ouster_mod, "_KERNEL", [None])
+    elif ouster_mod._pixels_kernel() is None:
+        pytest.skip("numba is not installed (the field extra)")
     meta = rec(OUSTER_CASES[name])
-    ref = run_oracle(OUSTER_ORACLE, tmp_path / "ouster.npz", rec(name), meta)
+    if name not in _ouster_refs:
+        _ouster_refs[name] = run_oracle(OUSTER_ORACLE, tmp_path / "ouster.npz", rec(name), meta)
+    ref = _ouster_refs[name]
     dec = OusterDecoder(meta)
     W = dec.info.columns_per_frame
     packets = pcap_packets(name, 7502)

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -63,6 +64,62 @@ PROFILES = {
 }
 PACKET_HEADER, PACKET_FOOTER, COLUMN_HEADER = 32, 32, 12
 LEGACY_COLUMN_HEADER, LEGACY_COLUMN_FOOTER = 16, 4
+
+
+_KERNEL: list = []
+
+
+def _pixels_kernel():
+    """The pixel pass compiled with numba where the field extra installed it (cached on disk); None: numpy.
+    Both give the same points in the same order (tests/test_field_pcap.py runs the oracle on both)."""
+    if _KERNEL:
+        return _KERNEL[0]
+    kernel = None
+    if os.environ.get("AEROTWIN_NO_NUMBA", "") != "1":
+        try:
+            import numba as nb
+
+            kernel = nb.njit(cache=True, nogil=True)(_pixels)
+        except ImportError:
+            kernel = None
+    _KERNEL.append(kernel)
+    return kernel
+
+
+def _pixels(buf, P, B, cb, px0, C, H, pbytes, o1, n1, m1, s1, fo1, fn1, o2, n2, m2, s2, fo2, fn2, valid, col_mid,
+            t_col, fid, dirs, offs, az_tab, xyz, refl, ring, t, az, fids):
+    """Every return of the packets, column by column (first returns, then second ones), as the numpy path."""
+    n = 0
+    for p in range(P):
+        for c in range(C):
+            j = p * C + c
+            if not valid[j]:
+                continue
+            m = col_mid[j]
+            base = p * B + px0 + c * cb
+            for ret in range(2):
+                ro, rn, rm, rs, fo, fn = (o1, n1, m1, s1, fo1, fn1) if ret == 0 else (o2, n2, m2, s2, fo2, fn2)
+                if ro < 0:
+                    break
+                for b in range(H):
+                    at = base + b * pbytes
+                    q = at + ro  # little-endian u16 / u32
+                    r = np.int64(buf[q]) | (np.int64(buf[q + 1]) << 8)
+                    if rn == 4:
+                        r |= (np.int64(buf[q + 2]) << 16) | (np.int64(buf[q + 3]) << 24)
+                    r &= rm
+                    if r == 0:
+                        continue
+                    rr = np.float32(r) * rs
+                    for k in range(3):
+                        xyz[n, k] = dirs[m, b, k] * rr + offs[m, b, k]
+                    refl[n] = buf[at + fo] if fn == 1 else buf[at + fo] | (np.int64(buf[at + fo + 1]) << 8)
+                    ring[n] = b
+                    t[n] = t_col[j]
+                    az[n] = az_tab[m]
+                    fids[n] = fid[j]
+                    n += 1
+    return n
 
 
 class OusterError(ValueError):
@@ -182,6 +239,8 @@ class OusterDecoder:
         self._dir = [np.ascontiguousarray(v, np.float32) for v in np.moveaxis((dirs @ R.T) * 1e-3, -1, 0)]  # 3×(W, H)
         self._off = [np.ascontiguousarray(v, np.float32) for v in np.moveaxis((offs @ R.T + tr) * 1e-3, -1, 0)]
         self._beams = np.broadcast_to(np.arange(H, dtype=np.uint16), (1 << 16, H))
+        self._dir3 = np.ascontiguousarray(np.stack(self._dir, -1))  # (W, H, 3) for the numba pass
+        self._off3 = np.ascontiguousarray(np.stack(self._off, -1))
         self._az = 2 * np.pi - enc  # (W,) rad: the column's turn, increasing through the frame
         self._R_imu = info.imu_to_sensor[:3, :3]
         self._offset: float | None = None
@@ -269,6 +328,20 @@ class OusterDecoder:
             return v if mask in (0xFF, 0xFFFF) and dt in ("u1", "<u2") and scale == 1 else (v & mask), scale
 
         rets = [("range", "reflectivity")] + ([("range2", "reflectivity2")] if "range2" in fields else [])
+        kernel = _pixels_kernel()
+        if kernel is not None:  # numba (the field extra): one pass over the pixels
+            n_max = P * C * H * len(rets)
+            xyz, refl = np.empty((n_max, 3), np.float32), np.empty(n_max, np.float32)
+            ring, t, az, fids = (np.empty(n_max, np.uint16), np.empty(n_max), np.empty(n_max),
+                                 np.empty(n_max, np.int64))
+            spec = [fields[rets[r][k]] for r in range(len(rets)) for k in (0, 1)] + [(-1, "u1", 0, 1)] * 2
+            (o1, d1, m1, s1), (fo1, fd1, _, _), (o2, d2, m2, s2), (fo2, fd2, _, _) = spec[:4]
+            n = kernel(buf, P, B, cb, px0, C, H, pbytes, o1, np.dtype(d1).itemsize, m1, np.float32(s1), fo1,
+                       np.dtype(fd1).itemsize, o2, np.dtype(d2).itemsize, m2, np.float32(s2), fo2,
+                       np.dtype(fd2).itemsize, np.ascontiguousarray(valid.reshape(-1)), col_mid,
+                       np.ascontiguousarray(t_col), np.ascontiguousarray(fid), self._dir3, self._off3,
+                       self._az, xyz, refl, ring, t, az, fids)
+            return PacketPoints(t[:n], xyz[:n], refl[:n], ring[:n], az[:n], fids[:n], P)
         # dense over every pixel of the packets (contiguous, vectorised), then the returns are compacted
         ok = valid.reshape(-1, 1)
         parts = []
