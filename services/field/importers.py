@@ -109,7 +109,10 @@ def read_clf(path: str | Path, max_range: float = 40.0, height: float = 0.0, fir
     index) and the poses within their time span."""
     from .carmen import read_carmen
 
-    return read_carmen(path, max_range, height, first, count, geo_zero)
+    c = read_carmen(path, max_range, height, first, count)
+    return Track(tuple(geo_zero), c.t, c.position, c.attitude, finite_difference_velocity(c.t, c.position),
+                 np.ones(len(c.t), int), c.scans, mount_offset=c.mount_offset, mount_rpy=c.mount_rpy,
+                 truth=f"wheel odometry (raw, not SLAM-corrected; CARMEN {c.kinds})")
 
 
 # ---------------------------------------------------------------- KITTI OXTS

@@ -55,7 +55,8 @@ class LiveAlignment:
         self._scan_pose: np.ndarray | None = None
         self._since_scan: list[np.ndarray] = []  # velocities since the last scan
         self.seq = {"telemetry": 0, "trajectory": 0}
-        self.counters = {"scans_aligned": 0, "scans_without_telemetry": 0, "bad_messages": 0, "trajectories": 0}
+        self.counters = {"scans_aligned": 0, "scans_without_telemetry": 0, "scans_not_aligned": 0, "bad_messages": 0,
+                         "trajectories": 0}
         self.telemetry_port = _Port(self.on_telemetry)
         self.scan_port = _Port(self.on_scan)
 
@@ -102,7 +103,11 @@ class LiveAlignment:
                 att_[:2] = np.mean(tilts, axis=0)
                 T_prior = pose_matrix(pos_, att_)
             mount = pose_matrix(msg.mount_offset, msg.mount_rpy)
-            res = self.slam.add_scan(msg.t, msg.points, T_prior, vel, fix, mount)
+            res = self.slam.add_scan(msg.t, msg.points, T_prior, vel, fix, mount, prior_age=self._age_at(msg.t))
+            if res.status == "stale":  # not after the last scan (the SLAM counted it): passed on as it came
+                self.counters["scans_not_aligned"] += 1
+                self.put_scan(msg)
+                return
             self._since_scan = []
             self._release(msg.t, scan_pose=res.pose)
             self.counters["scans_aligned"] += 1
@@ -117,6 +122,11 @@ class LiveAlignment:
                 self._release(self._raw[-1][0])
 
     # ------------------------------------------------------------ the corrected stream
+    def _age_at(self, t: float) -> float:
+        """How far (s) ``t`` is from the nearest telemetry sample held or last released (a telemetry gap)."""
+        ts = [s[0] for s in (([self._last_raw] if self._last_raw is not None else []) + self._raw)]
+        return float(min(abs(x - t) for x in ts)) if ts else float("inf")
+
     def _prior_at(self, t: float):
         """The raw telemetry pose at ``t`` (interpolated between the samples around it) and its fix."""
         samples = ([self._last_raw] if self._last_raw is not None else []) + self._raw

@@ -137,6 +137,22 @@ class SlamParams:
     gravity- and magnetometer-referenced; None: with GNSS positions (odometry's heading drifts)."""
     positions_are_gnss: bool = True
     """the telemetry positions are GNSS fixes (False: wheel/visual odometry, as the CARMEN logs)."""
+    max_prior_age: float = 0.5
+    """a telemetry pose more than this far (s) from the scan's time is stale (odometry or telemetry gap): the
+    scan is guessed by constant velocity and its keyframe gets no telemetry-motion factor."""
+    loop_check_chi2: float = 100.0
+    """a loop whose closure raises the error of the rest of the graph (½ Σ whitened², the factors that were
+    there before it) by more than this is taken out again (``loops_reverted``): the graph could only obey it by
+    bending odometry far past its σ, as a false match that passed the inlier test makes it. True loops on the
+    Intel / MIT logs and the sim's flights raise it by a few units (see ``tests/test_field_slam_faults.py``)."""
+    degenerate_ratio: float = 0.02
+    """a scan whose surface normals span one direction only (smallest / largest eigenvalue of Σ n nᵀ over the
+    scan plane below this: a straight corridor, one wall) is degenerate: ICP's slide along it is replaced by
+    the telemetry's guess (``degenerate_scans``)."""
+    gauge_sigma_t: float = 1.0
+    """σ of the prior put on a keyframe the solver found under-constrained (``gauge_priors``), at its estimate, m
+    (and ``gauge_sigma_r_deg``): it holds the gauge without pulling a constrained graph."""
+    gauge_sigma_r_deg: float = 10.0
 
 
 def pose_matrix(position, attitude) -> np.ndarray:
@@ -228,6 +244,65 @@ def _planar(T: np.ndarray, z: float) -> np.ndarray:
     return out
 
 
+FALLBACKS = {
+    "no_returns": "scans without returns placed by the prior",
+    "icp_refused": "ICP updates refused",
+    "degenerate_scans": "degenerate scans (corridor / one wall) held along their free direction",
+    "odometry_jumps": "odometry jumps (constant velocity instead)",
+    "telemetry_gaps": "telemetry gaps (constant velocity)",
+    "odometry_restarts": "local-map restarts",
+    "scans_duplicated": "duplicated scan stamps dropped",
+    "scans_out_of_order": "out-of-order scans dropped",
+    "loops_rejected": "loop candidates rejected",
+    "loops_reverted": "loops taken out by the consistency check",
+    "factors_rejected": "factors refused (not finite, or what made the graph indeterminate)",
+    "graph_rebuilds": "iSAM2 failures re-solved in batch",
+    "graph_failures": "batch solves that failed",
+    "gauge_priors": "priors on under-constrained keyframes",
+    "graph_resets": "graph resets",
+    "scans_failed": "scans that failed inside (placed by the prior)",
+    "fix_lost": "GNSS fix losses",
+}
+"""The counters of :class:`FieldSlam` that say it fell back on something, and what (the import's report)."""
+
+
+def _finite_factor(f) -> bool:
+    """Whether a factor's measurement is finite (a NaN pose from a degenerate match makes the system
+    indeterminate)."""
+    for name in ("measured", "measurementIn"):
+        m = getattr(f, name, None)
+        if m is not None:
+            v = m()
+            return bool(np.isfinite(v.matrix() if hasattr(v, "matrix") else np.asarray(v, float)).all())
+    return True
+
+
+def _weak_direction(pts: np.ndarray, ratio: float, gap: float = 0.3) -> np.ndarray | None:
+    """The direction (unit, scan plane) a planar scan cannot fix, or None: the scan's surface normals — from
+    each point's neighbours along the sweep within ``gap`` m — span it less than ``ratio`` of the other (smallest
+    / largest eigenvalue of Σ n nᵀ): the points of a straight corridor or a single wall."""
+    xy = np.asarray(pts, float)[:, :2]
+    if len(xy) < 5:
+        return None
+    tang = xy[2:] - xy[:-2]
+    ln = np.linalg.norm(tang, axis=1)
+    ok = (ln > 1e-6) & (ln < 2 * gap)
+    if ok.sum() < 5:
+        return None
+    tang = tang[ok] / ln[ok, None]
+    n = np.stack([-tang[:, 1], tang[:, 0]], 1)
+    w, v = np.linalg.eigh(n.T @ n)
+    return v[:, 0].copy() if w[0] < ratio * max(w[1], 1e-12) else None
+
+
+def _named_keyframe(err) -> int | None:
+    """The keyframe GTSAM's IndeterminateLinearSystemException names ("... near variable N (Symbol: x12)")."""
+    import re
+
+    m = re.search(r"Symbol: x(\d+)", str(err or ""))
+    return int(m.group(1)) if m else None
+
+
 @dataclass
 class ScanResult:
     """What the SLAM made of one scan: its world pose now, how it was placed and whether a loop closed."""
@@ -252,9 +327,14 @@ class FieldSlam:
         isam_params.relinearizeSkip = 1
         self._isam_params = isam_params
         self.isam = gtsam.ISAM2(isam_params)
-        self._factors = gtsam.NonlinearFactorGraph()  # every factor so far: a failed iSAM2 step is redone in batch
+        # every factor so far, [factor, kind, its iSAM2 index, active]: a failed iSAM2 step is redone in batch
+        self._fl: list[list] = []
+        self._last_error: Exception | None = None
         self.counters = dict(scans=0, keyframes=0, no_returns=0, odometry_jumps=0, icp_refused=0, fix_lost=0,
-                             gnss_factors=0, odometry_restarts=0, graph_rebuilds=0, loops_closed=0, loops_rejected=0, prior_map_matches=0)
+                             gnss_factors=0, odometry_restarts=0, graph_rebuilds=0, loops_closed=0, loops_rejected=0,
+                             prior_map_matches=0, loops_reverted=0, factors_rejected=0, graph_failures=0,
+                             gauge_priors=0, graph_resets=0, scans_out_of_order=0, scans_duplicated=0,
+                             telemetry_gaps=0, degenerate_scans=0, scans_failed=0)
         self._prior_map_points = None if prior_map is None or len(prior_map) == 0 else np.asarray(prior_map, float)
         self._prior_map = None
         self._prior_tree = None
@@ -284,6 +364,8 @@ class FieldSlam:
         self._motion, self._motion_ok, self._motion_dist = np.eye(4), True, 0.0  # telemetry motion since the keyframe
         self._travel = 0.0
         self._blind = 0.0  # motion since the last registered scan, m
+        self._prior_stale = False
+        self._last_world: np.ndarray | None = None
 
     # ------------------------------------------------------------ set-up on the first scan
     def _setup(self, body_points: np.ndarray) -> None:
@@ -361,12 +443,42 @@ class FieldSlam:
 
     # ------------------------------------------------------------ one scan
     def add_scan(self, t: float, points, prior: np.ndarray, velocity=None, fix: int = 0,
-                 mount: np.ndarray | None = None) -> ScanResult:
+                 mount: np.ndarray | None = None, prior_age: float = 0.0) -> ScanResult:
         """Register one scan. ``points`` (N, 3) sensor frame; ``prior`` the telemetry pose (4, 4) at
         the scan's time; ``velocity`` the mean telemetry velocity since the previous scan (world, m/s: its integral is
         the dead-reckoned motion); ``fix`` its GGA quality;
-        ``mount`` the sensor → body transform."""
+        ``mount`` the sensor → body transform; ``prior_age`` how far (s) the telemetry pose is from the scan's
+        time (past ``max_prior_age`` it is stale: a gap in the telemetry).
+
+        Never raises: a scan not newer than the last (``scans_duplicated``, ``scans_out_of_order``) is not aligned
+        (status 'stale', the last pose); a failure inside is logged in one line and counted (``scans_failed``)."""
+        t = float(t)
+        if self._last_t is not None and not t > self._last_t:
+            which = "scans_duplicated" if t == self._last_t else "scans_out_of_order"
+            self.counters[which] += 1
+            log.warning("scan at t=%.6f not after the last (t=%.6f): %s, not aligned", t, self._last_t,
+                        which.split("_")[1].replace("of", "of ").replace("outof", "out of"))
+            return ScanResult(self._last_world @ self.tilt[-1] if self.tilt else np.asarray(prior, float),
+                              "stale", False, False)
+        try:
+            return self._add_scan(t, points, prior, velocity, fix, mount, prior_age)
+        except Exception as e:  # noqa: BLE001 — the mapping goes on: one line, a counter, the scan placed by the prior
+            self.counters["scans_failed"] += 1
+            log.error("scan at t=%.3f not aligned (%s: %s)", t, type(e).__name__, str(e).strip().splitlines()[0]
+                      if str(e).strip() else "")
+            pose = self._last_world @ self.tilt[-1] if self.tilt and self._last_world is not None else prior
+            return ScanResult(np.asarray(pose, float), "failed", False, False)
+
+    def _add_scan(self, t, points, prior, velocity, fix, mount, prior_age) -> ScanResult:
         p = self.p
+        prior = np.asarray(prior, float)
+        stale = not (prior_age <= p.max_prior_age) or not np.isfinite(prior).all()
+        if not np.isfinite(prior).all():
+            prior = self.prior[-1] if self.prior else np.eye(4)
+        if stale and not self._prior_stale:
+            self.counters["telemetry_gaps"] += 1
+            log.warning("telemetry at t=%.3f is %.1f s from the scan: guessing by constant velocity until it is back",
+                        t, prior_age)
         pts = np.asarray(points, float).reshape(-1, 3)
         if mount is not None:
             pts = _transform(pts, mount)
@@ -394,7 +506,11 @@ class FieldSlam:
             status = "first"
             step = 0.0
         else:
-            delta, jump = self._prior_delta(t, prior, velocity)
+            if stale or self._prior_stale:  # no telemetry motion (or none to difference from): constant velocity
+                delta, jump = self._last_delta, False
+                self._motion_ok = False
+            else:
+                delta, jump = self._prior_delta(t, prior, velocity)
             if jump:
                 self.counters["odometry_jumps"] += 1
                 log.warning("odometry jump at t=%.3f (%.2f m): guessing by constant velocity", t,
@@ -413,6 +529,15 @@ class FieldSlam:
                 if self._planar:
                     odom = _planar(odom, guess[2, 3])
                 dev = inv(guess) @ odom
+                weak = _weak_direction(pts, p.degenerate_ratio) if self._planar else None
+                if weak is not None and np.isfinite(dev).all():
+                    # a corridor or one wall: the scan fixes nothing along ``weak``: keep the guess's position there
+                    dev[:2, 3] -= float(dev[:2, 3] @ weak) * weak
+                    odom = guess @ dev
+                    self.counters["degenerate_scans"] += 1
+                    self._edge_sigma_extra += 0.5
+                if not np.isfinite(dev).all():
+                    dev = np.full((4, 4), np.inf)  # a match that is not finite is refused below
                 if (np.linalg.norm(dev[:3, 3]) > p.max_icp_correction
                         or self._turn_error(odom, guess, prior) > p.max_icp_rotation_deg):
                     self.counters["icp_refused"] += 1
@@ -436,6 +561,7 @@ class FieldSlam:
             self._map.update(pts if len(pts) > 2000 else self._downsample(pts, 0.5), _ortho(odom))
         self._travel += step
         self._last_odom, self._last_prior, self._last_t = odom, prior, t
+        self._prior_stale = stale
         self._last_fix = int(fix)
 
         # keyframe?
@@ -521,7 +647,10 @@ class FieldSlam:
         self._motion, self._motion_ok, self._motion_dist = np.eye(4), True, 0.0
         if self._planar and k > 0:  # a planar scan's poses stay level at the telemetry's height (nothing else sees it)
             sig = np.array([np.radians(0.1), np.radians(0.1), 1e3, 1e4, 1e4, p.planar_height_sigma])
-            graph.add(g.PriorFactorPose3(X, g.Pose3(prior), g.noiseModel.Diagonal.Sigmas(sig)))
+            # level at the telemetry's height; x, y and yaw (σ 10^4 m, 10^3 rad: not held) are the guess's, so the
+            # prior's rotation error stays near zero (wheel odometry's heading can drift half a turn from the
+            # estimate over a long log, where the rotation's logarithm is singular)
+            graph.add(g.PriorFactorPose3(X, g.Pose3(_planar(guess, prior[2, 3])), g.noiseModel.Diagonal.Sigmas(sig)))
         if self._use_attitude and k > 0:
             sig = np.array([np.radians(p.ahrs_sigma_deg)] * 3 + [1e4] * 3)
             graph.add(g.PriorFactorPose3(X, g.Pose3(prior), g.noiseModel.Diagonal.Sigmas(sig)))
@@ -552,43 +681,139 @@ class FieldSlam:
             self._refresh()
         return loop
 
-    def _update(self, graph, values) -> None:
-        """iSAM2's incremental step; should it throw (a nearly indeterminate system after a bad
-        relinearisation), the whole graph is solved in batch and iSAM2 restarts from that solution."""
-        self._factors.push_back(graph)
-        try:
-            self.isam.update(graph, values)
-        except RuntimeError as e:
-            self._rebuild(e, values)
-
-    def _rebuild(self, err: Exception, new_values=None) -> None:
+    # ------------------------------------------------------------ the solver, and what it falls back on
+    def _update(self, graph, values, kind: str = "base") -> list[int]:
+        """Add ``graph``'s factors (``kind``: 'base' for a keyframe's own factors, 'loop' / 'map' for a closure,
+        which the graph can do without) and step iSAM2. A factor whose measurement is not finite is refused
+        (``factors_rejected``); should the step throw (an indeterminate or ill-conditioned system:
+        ``IndeterminateLinearSystemException``), :meth:`_recover` solves again by batch Levenberg–Marquardt with
+        its fallbacks. Never raises. Returns the indices (into ``self._fl``) of the factors added."""
         g = self._gtsam
+        add = g.NonlinearFactorGraph()
+        ids = []
+        for i in range(graph.size()):
+            f = graph.at(i)
+            if not _finite_factor(f):
+                self.counters["factors_rejected"] += 1
+                log.error("a %s factor with a non-finite measurement refused (keys %s)", kind,
+                          [g.Symbol(k).string() for k in f.keys()])
+                continue
+            add.add(f)
+            ids.append(len(self._fl))
+            self._fl.append([f, kind, None, True])
+        values = values if values is not None else g.Values()
+        try:
+            res = self.isam.update(add, values)
+            for i, j in zip(ids, res.getNewFactorsIndices()):
+                self._fl[i][2] = int(j)
+        except RuntimeError as e:
+            self._recover(e, ids, values)
+        return ids
+
+    def _estimate(self):
+        try:
+            return self.isam.calculateEstimate()
+        except RuntimeError as e:
+            self._recover(e, [], None)
+            return self.isam.calculateEstimate()
+
+    def _recover(self, err: Exception, new_ids: list[int], new_values) -> None:
+        """iSAM2 threw. In order, until one solves: (1) the whole graph in batch (Levenberg–Marquardt, which damps
+        what iSAM2's Gauss–Newton step cannot) and iSAM2 restarted from its solution; (2) without the closures
+        just added (``factors_rejected``): a loop or map match is what a graph can do without; (3) a prior
+        (σ ``gauge_sigma_t``) at its estimate on the keyframe the solver named, then on every keyframe
+        (``gauge_priors``): under-constrained variables are held, a constrained graph barely feels it;
+        (4) a fresh graph of those priors alone (``graph_resets``): the map keeps its current shape and mapping
+        goes on. Each fallback logs one line."""
         self.counters["graph_rebuilds"] += 1
-        log.warning("iSAM2 step failed (%s): solving the graph in batch", str(err).strip().splitlines()[0])
+        first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
+        near = _named_keyframe(err)
+        log.warning("iSAM2 step failed (%s%s): solving the graph in batch", first,
+                    f", near keyframe {near}" if near is not None else "")
+        if self._solve_batch(new_values):
+            return
+        optional = [i for i in new_ids if self._fl[i][1] in ("loop", "map") and self._fl[i][3]]
+        if optional:
+            for i in optional:
+                self._fl[i][3] = False
+            self.counters["factors_rejected"] += len(optional)
+            log.warning("the graph is solvable without the %d closure factor(s) just added: refused", len(optional))
+            if self._solve_batch(new_values):
+                return
+        near = _named_keyframe(self._last_error) if near is None else near
+        tried = set()
+        for _ in range(3):
+            if near is None or near in tried or near >= len(self.kf_est):
+                break
+            tried.add(near)
+            self._gauge_prior(near)
+            log.warning("keyframe %d is under-constrained: held by a prior at its estimate", near)
+            if self._solve_batch(new_values):
+                return
+            near = _named_keyframe(self._last_error)
+        for k in range(len(self.kf_est)):
+            if k not in tried:
+                self._gauge_prior(k)
+        log.warning("every keyframe held by a prior at its estimate (σ %.1f m)", self.p.gauge_sigma_t)
+        if self._solve_batch(new_values):
+            return
+        self.counters["graph_resets"] += 1
+        log.error("the graph does not solve (%s): a fresh graph holds every keyframe where it is",
+                  str(self._last_error).strip().splitlines()[0] if self._last_error else "?")
+        for item in self._fl:
+            item[3] = item[3] and item[1] == "gauge"
+        if not self._solve_batch(new_values, batch=False):  # diagonal priors alone: full rank, cannot fail
+            raise RuntimeError("field SLAM: a graph of priors alone failed") from self._last_error
+
+    def _gauge_prior(self, k: int) -> None:
+        g, p = self._gtsam, self.p
+        f = g.PriorFactorPose3(g.symbol("x", k), g.Pose3(_ortho(self.kf_est[k])),
+                               self._noise(p.gauge_sigma_t, p.gauge_sigma_r_deg))
+        self._fl.append([f, "gauge", None, True])
+        self.counters["gauge_priors"] += 1
+
+    def _solve_batch(self, new_values, batch: bool = True) -> bool:
+        """The active factors solved in batch from the current estimates, then a fresh iSAM2 on the solution.
+        False (and ``_last_error``) if either throws."""
+        g = self._gtsam
+        graph = g.NonlinearFactorGraph()
+        active = [i for i, item in enumerate(self._fl) if item[3]]
+        for i in active:
+            graph.add(self._fl[i][0])
         init = g.Values()
         for i, X in enumerate(self.kf_est):
-            init.insert(g.symbol("x", i), g.Pose3(_ortho(X)))
+            if np.isfinite(X).all():
+                init.insert(g.symbol("x", i), g.Pose3(_ortho(X)))
         if new_values is not None:
             for key in new_values.keys():
                 if not init.exists(key):
                     init.insert(key, new_values.atPose3(key))
         try:
-            result = g.LevenbergMarquardtOptimizer(self._factors, init).optimize()
-        except RuntimeError as e2:  # keep the initial estimate: the graph is still consistent with it
-            log.error("batch solve failed too (%s): keeping the current estimate", str(e2).strip().splitlines()[0])
-            result = init
-        self.isam = g.ISAM2(self._isam_params)
+            result = g.LevenbergMarquardtOptimizer(graph, init).optimize() if batch else init
+            isam = g.ISAM2(self._isam_params)
+            res = isam.update(graph, result)
+        except RuntimeError as e:
+            self._last_error = e
+            self.counters["graph_failures"] += 1
+            return False
+        self.isam = isam
+        for i, j in zip(active, res.getNewFactorsIndices()):
+            self._fl[i][2] = int(j)
+        for i, item in enumerate(self._fl):
+            if not item[3]:
+                item[2] = None
+        return True
+
+    def _remove_factors(self, ids: list[int]) -> None:
+        idx = [self._fl[i][2] for i in ids if self._fl[i][3] and self._fl[i][2] is not None]
+        for i in ids:
+            self._fl[i][3] = False
+        if not idx:
+            return
         try:
-            self.isam.update(self._factors, result)
-        except RuntimeError as e3:
-            # still indeterminate (a session held only loosely, by a prior map): hold the first node
-            # where the batch put it (the gauge), so the graph solves again; the map keeps its shape
-            log.error("iSAM2 restart failed (%s): the first keyframe is held where it is",
-                      str(e3).strip().splitlines()[0])
-            self._factors.add(g.PriorFactorPose3(g.symbol("x", 0), result.atPose3(g.symbol("x", 0)),
-                                                 g.noiseModel.Diagonal.Sigmas(np.array([1e-4] * 3 + [1e-3] * 3))))
-            self.isam = g.ISAM2(self._isam_params)
-            self.isam.update(self._factors, result)
+            self.isam.update(self._gtsam.NonlinearFactorGraph(), self._gtsam.Values(), idx)
+        except RuntimeError as e:
+            self._recover(e, [], None)
 
     def _gnss_sigma(self, fix: int) -> float | None:
         return self.p.gnss_sigma.get(int(fix))
@@ -598,11 +823,12 @@ class FieldSlam:
             for _ in range(3):
                 self.isam.update()
         except RuntimeError as e:
-            self._rebuild(e)
-        est = self.isam.calculateEstimate()
+            self._recover(e, [], None)
+        est = self._estimate()
         g = self._gtsam
         for i in range(len(self.kf_est)):
-            self.kf_est[i] = est.atPose3(g.symbol("x", i)).matrix()
+            if est.exists(g.symbol("x", i)):
+                self.kf_est[i] = est.atPose3(g.symbol("x", i)).matrix()
 
     def _flush_points(self) -> None:
         for kf, parts in self._kf_pending.items():
@@ -684,15 +910,49 @@ class FieldSlam:
                           "moved %.2f m", k, i, 100 * frac, 100 * np.isfinite(d0).mean(), len(source), len(target),
                           float(np.linalg.norm(guess[:3, 3])), moved)
             return False
-        g = self._gtsam
-        graph = g.NonlinearFactorGraph()
-        graph.add(g.BetweenFactorPose3(g.symbol("x", i), g.symbol("x", k), g.Pose3(T),
-                                       self._noise(p.loop_sigma_t, p.loop_sigma_r_deg, robust=True,
-                                                                   scan_plane_only=True)))
-        self._update(graph, g.Values())
-        self.counters["loops_closed"] += 1
+        if not self.add_loop(i, k, T):
+            return False
         log.info("loop closed: keyframe %d onto %d (%.0f%% inliers, moved %.2f m)", k, i, 100 * frac, moved)
         return True
+
+    def add_loop(self, i: int, k: int, T: np.ndarray) -> bool:
+        """Close a loop: keyframe k seen from keyframe i at ``T`` (X_i⁻¹ X_k), behind a Cauchy kernel. Then the
+        consistency check (``loop_check_chi2``): if obeying it raised the error of the rest of the graph by more
+        than that, the graph had to bend odometry far past its σ — a false match — and the loop is taken out again
+        (``loops_reverted``). True if it stays."""
+        g, p = self._gtsam, self.p
+        graph = g.NonlinearFactorGraph()
+        graph.add(g.BetweenFactorPose3(g.symbol("x", i), g.symbol("x", k), g.Pose3(_ortho(T)),
+                                       self._noise(p.loop_sigma_t, p.loop_sigma_r_deg, robust=True,
+                                                   scan_plane_only=True)))
+        return self._closure(graph, "loop", f"loop {k} → {i}")
+
+    def _closure(self, graph, kind: str, what: str) -> bool:
+        before = self._rest_error(self._estimate(), [])
+        ids = self._update(graph, self._gtsam.Values(), kind)
+        if not ids or not all(self._fl[j][3] for j in ids):
+            return False
+        try:
+            for _ in range(2):
+                self.isam.update()
+        except RuntimeError as e:
+            self._recover(e, [], None)
+        rise = self._rest_error(self._estimate(), ids) - before
+        self.last_closure_rise = rise
+        if rise > self.p.loop_check_chi2:
+            self.counters["loops_reverted"] += 1
+            log.warning("%s taken out again: the rest of the graph's error rose by %.1f (> %.1f)", what, rise,
+                        self.p.loop_check_chi2)
+            self._remove_factors(ids)
+            return False
+        self.counters["loops_closed" if kind == "loop" else "prior_map_matches"] += 1
+        return True
+
+    def _rest_error(self, est, exclude: list[int]) -> float:
+        """½ Σ whitened² of the graph's factors other than ``exclude`` at ``est`` (iSAM2's own copy of the active
+        factors, in C++: a Python loop over them cost seconds a minute of log)."""
+        total = float(self.isam.getFactorsUnsafe().error(est))
+        return total - sum(float(self._fl[j][0].error(est)) for j in exclude if self._fl[j][3])
 
     def _try_prior_map(self, k: int) -> bool:
         p = self.p
@@ -709,12 +969,10 @@ class FieldSlam:
         log.debug("keyframe %d on the prior map: %.0f%% inliers, moved %.2f m", k, 100 * frac, moved)
         g = self._gtsam
         graph = g.NonlinearFactorGraph()
-        graph.add(g.PriorFactorPose3(g.symbol("x", k), g.Pose3(T),
+        graph.add(g.PriorFactorPose3(g.symbol("x", k), g.Pose3(_ortho(T)),
                                      self._noise(p.prior_map_sigma_t, p.loop_sigma_r_deg, robust=True,
                                                  scan_plane_only=True)))
-        self._update(graph, g.Values())
-        self.counters["prior_map_matches"] += 1
-        return True
+        return self._closure(graph, "map", f"keyframe {k} on the prior map")
 
     # ------------------------------------------------------------ results
     def trajectory(self) -> tuple[np.ndarray, np.ndarray]:
@@ -764,17 +1022,22 @@ def slam_track(track, params: SlamParams | None = None, prior_map: np.ndarray | 
     mount = pose_matrix(track.mount_offset, track.mount_rpy)
     tp = track.t
     prev = None
-    for ts, pts in track.scans:
+    kept = []  # indices into track.scans of the scans the SLAM placed (a stale or duplicated one is not)
+    for j, (ts, pts) in enumerate(track.scans):
         k = int(np.clip(np.searchsorted(tp, ts), 0, len(tp) - 1))
         if k > 0 and abs(tp[k - 1] - ts) < abs(tp[k] - ts):
             k -= 1
         lo = k if prev is None else min(prev + 1, k)
-        slam.add_scan(ts, pts, pose_matrix(track.position[k], track.attitude[k]),
-                      track.velocity[lo:k + 1].mean(axis=0), int(track.fix[k]), mount)
+        res = slam.add_scan(ts, pts, pose_matrix(track.position[k], track.attitude[k]),
+                            track.velocity[lo:k + 1].mean(axis=0), int(track.fix[k]), mount,
+                            prior_age=abs(float(tp[k]) - float(ts)))
+        if res.status not in ("stale", "failed"):
+            kept.append(j)
         prev = k
     st, poses = slam.trajectory()
     if len(st) == 0:
-        return track, {"counters": slam.counters, "poses": poses, "t": st, "map": np.empty((0, 3))}
+        return track, {"counters": slam.counters, "poses": poses, "t": st, "map": np.empty((0, 3)),
+                       "scan_index": np.asarray(kept, int)}
     C = np.stack([X @ inv(P) for X, P in zip(poses, slam.prior)])
     nearest = np.clip(np.searchsorted(st, tp), 0, len(st) - 1)
     lower = np.clip(nearest - 1, 0, len(st) - 1)
@@ -790,7 +1053,8 @@ def slam_track(track, params: SlamParams | None = None, prior_map: np.ndarray | 
     if inside.any():
         pos[inside], att[inside] = interpolate_poses(st, poses, tp[inside])
     att[:, 2] = np.unwrap(att[:, 2])
-    report = {"counters": dict(slam.counters), "poses": poses, "t": st, "map": slam.map_points(), "slam": slam}
+    report = {"counters": dict(slam.counters), "poses": poses, "t": st, "map": slam.map_points(), "slam": slam,
+              "scan_index": np.asarray(kept, int)}
     log.info("field SLAM: %d scans, %d keyframes, %d loops closed, %d refused, %d without returns, %d jumps",
              slam.counters["scans"], slam.counters["keyframes"], slam.counters["loops_closed"],
              slam.counters["icp_refused"], slam.counters["no_returns"], slam.counters["odometry_jumps"])
