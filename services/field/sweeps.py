@@ -102,11 +102,12 @@ class SweepAssembler:
     def _emit(self, complete: bool) -> list[Sweep]:
         if not self._parts:
             return []
-        p = PacketPoints.concat(self._parts)
-        self._parts = []
-        if len(p) < self.min_points:
+        parts, self._parts = self._parts, []
+        if sum(len(q) for q in parts) < self.min_points:
             return []
-        return [Sweep(p.t, p.xyz, p.intensity, p.ring, self.sensor, complete)]
+        cat = (lambda f: np.concatenate([getattr(q, f) for q in parts])) if len(parts) > 1 else (
+            lambda f: getattr(parts[0], f))  # only what a Sweep keeps
+        return [Sweep(cat("t"), cat("xyz"), cat("intensity"), cat("ring"), self.sensor, complete)]
 
     def add(self, pts: PacketPoints) -> list[Sweep]:
         out: list[Sweep] = []
