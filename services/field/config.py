@@ -38,8 +38,9 @@ class FieldConfig(ServiceConfig):
                                "sensor's web page save it")
     calibration: str = option("", "Velodyne calibration, ROS/nebula YAML or db.xml; default: the product's angles "
                                   "from its manual (the product is read from the packets)")
-    emulate_pcap: str = option("", "replay this capture's packets over UDP to --lidar at the recorded rate (the "
-                                   "live path without a sensor)")
+    emulate_pcap: str = option("", "replay this capture's packets over UDP at the recorded rate: into --lidar (the "
+                                   "live path without a sensor), or without it to the capture's own ports on "
+                                   "127.0.0.1 (the sensor for another aerotwin field)")
     mavlink: str = option("", "MAVLink connection: serial device or e.g. udpin:0.0.0.0:14550; empty: no telemetry")
     telemetry_block_s: float = option(0.05, "telemetry goes out in blocks of this many seconds of samples (~20 "
                                             "messages/s at any sensor rate; each scan flushes the block before it)")
