@@ -112,17 +112,18 @@ def advice(e: Estimate, drones: int) -> list[str]:
     """What to say about an estimate: one line when it fits, the ways out when it does not."""
     head = (f"capacity: the twin's processor places a {e.lidar} scan ({e.points_per_scan:,} points) in "
             f"{e.ms_per_scan:.1f} ms here: ~{e.capacity:.0f} scans/s at {BUSY_MAX:.0%} of the "
-            f"{processor_share():.2g} core it gets; {drones} drones send ~{e.demand:.0f} scans/s "
-            f"({DEPLOY_STEPS_PER_S:g} steps/s each)")
+            f"{processor_share():.2g} core it gets; {drones} drones send up to ~{e.demand:.0f} scans/s "
+            f"({DEPLOY_STEPS_PER_S:g} steps/s each on an idle machine; a minute in, the measured rates follow)")
     if e.fits:
         return [f"{head}: fits at full rate (up to {e.drones_at_full_rate} drones)"]
     per_point = e.ms_per_scan / max(1, e.points_per_scan)
     fitting = [name for name, p in sorted(PRESETS.items(), key=lambda kv: -kv[1].points_per_scan)
                if p.points_per_scan * per_point <= e.ms_per_scan * e.capacity / e.demand]
-    return [f"{head}: more than one processor places at full rate",
-            f"capacity: the processor keeps the map current by dropping each drone's oldest waiting scans "
-            f"(~{1 - e.capacity / e.demand:.0%} of them); at full rate it needs {e.processors} processors (split the "
-            f"drones over {e.processors} mapping fleets, one processor each, --shard I/{e.processors}), or at most "
+    return [f"{head}: more than one processor places at that rate",
+            f"capacity: if the sims reach it, the processor keeps the map current by dropping each drone's oldest "
+            f"waiting scans (~{1 - e.capacity / e.demand:.0%} of them); at full rate it needs {e.processors} "
+            f"processors (split the drones over {e.processors} mapping fleets, one processor each, --shard "
+            f"I/{e.processors}), or at most "
             f"{e.drones_at_full_rate} drones, or a mapping LiDAR of at most "
             f"{int(e.points_per_scan * e.capacity / e.demand):,} points a scan"
             + (f" (--map-lidar {fitting[0]})" if fitting else "")]
@@ -140,7 +141,11 @@ class OverloadWatch:
         self.first: dict[str, tuple[float, float]] = {}  # "sim/d0" or the twin -> (when, its count) first heard
         self.last: dict[str, tuple[float, float]] = {}  # ... and last heard
         self.measured: str | None = None
-        self.sub = session.declare_subscriber(keys.ALL_HEALTH, self._on)
+        import zenoh
+
+        # a direct callback (on zenoh's own thread): zenoh-python's default runs a Python callback on a thread of its
+        # own that outlives the launcher's main() and keeps the interpreter from exiting before atexit closes us
+        self.sub = session.declare_subscriber(keys.ALL_HEALTH, zenoh.handlers.Callback(self._on, indirect=False))
 
     def _on(self, sample) -> None:
         try:
