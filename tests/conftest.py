@@ -161,7 +161,7 @@ def sweep_collides(sim, x, d, c_step: float, radius: float) -> bool:
 # router, and in the `browser` lane when it drives chromium. Read from the source, so a new test needs no marker;
 # an explicit `pytest.mark.process` / `pytest.mark.browser` adds one where the source does not show it.
 _PROCESS_WORDS = ("subprocess", "Popen", "proc_guard", "sys.executable", "zenoh_router", "client_session",
-                  "zenoh.open", "run_cli", "spawn")
+                  "zenoh.open", "run_cli", "spawn", "start_service")
 _BROWSER_WORDS = ("playwright", "chromium", "viewer_page", "tiles_page")
 
 

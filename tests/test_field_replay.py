@@ -16,30 +16,23 @@ import numpy as np
 import pytest
 
 from conftest import REPO, bus_argv, client_session, need_data, wait_for
+from support.services import start_service, stop_service
 
 N_SCANS = 240
 DELTA_OB = 0.25
 PROC_FLAGS = ["--store", "", "--delta-ob", str(DELTA_OB), "--c-range", "40",
+              # a replay at --speed 0 outruns the processor, and these tests want a step for every scan: keep every
+              # waiting scan (the mapping fleets' overload policy would place each drone's newest and count the rest)
+              "--max-scans-per-drone", "100000", "--max-scan-age-s", "1e9",
               # wheel odometry is centimetre-precise locally: let the Kalman filter follow it
               "--sigma-xy", "0.005", "--sigma-z", "0.005", "--sigma-v", "5.0", "--accel-q", "100"]
 
 
 @pytest.fixture
 def processor(zenoh_router):
-    if not (REPO / "services" / "processor" / "__main__.py").exists():
-        pytest.skip("the processor service is not in this tree")
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    cmd = [sys.executable, "-m", "aerotwin.processor", "--fleet", "intel", "--fleet", "intelb", *PROC_FLAGS,
-           *bus_argv(zenoh_router), "--log-level", "WARNING"]
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    try:
-        yield proc
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+    proc = start_service("processor", zenoh_router, "--fleet", "intel", "--fleet", "intelb", *PROC_FLAGS)
+    yield proc
+    stop_service(proc)
 
 
 def _replay(endpoint, path, **kw):

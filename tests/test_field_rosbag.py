@@ -31,7 +31,8 @@ import sys
 import numpy as np
 import pytest
 
-from conftest import REPO, bus_argv, client_session, need_data, wait_for
+from conftest import REPO, client_session, need_data, wait_for
+from support.services import start_service, stop_service
 
 OUSTER = ("f_3d_lidar_recordings", "ouster_os1_64_ros1.mcap")
 VLP32 = ("f_3d_lidar_recordings", "vlp32_velodynescan_rosbag2")
@@ -559,20 +560,10 @@ def test_pointcloud2_of_an_unreadable_layout_is_skipped_alone(ros2_messages, ous
 
 @pytest.fixture
 def processor(zenoh_router):
-    if not (REPO / "services" / "processor" / "__main__.py").exists():
-        pytest.skip("the processor service is not in this tree")
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    cmd = [sys.executable, "-m", "aerotwin.processor", "--fleet", "bags", "--store", "", "--delta-ob", "0.1",
-           "--c-range", "40", *bus_argv(zenoh_router), "--log-level", "WARNING"]
-    proc = subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
-    try:
-        yield proc
-    finally:
-        proc.terminate()
-        try:
-            proc.wait(timeout=10)
-        except subprocess.TimeoutExpired:
-            proc.kill()
+    proc = start_service("processor", zenoh_router, "--fleet", "bags", "--store", "", "--delta-ob", "0.1",
+                         "--c-range", "40")
+    yield proc
+    stop_service(proc)
 
 
 def test_imported_scans_through_the_processor(zenoh_router, processor, ouster_mcap, tmp_path):
