@@ -21,9 +21,13 @@ real-time factor is that over the LiDAR's 10 Hz.
 
 The 2D flights run first and alone (their speed is the claim); the two 3D flights then run side by
 side in ``--jobs`` processes (each flight's ours and KISS-ICP in one process, so their speeds compare).
-The Intel sharpness uses the log's first ``--intel-scans`` scans (13631: the whole log). The last line
-is one JSON object; ``rel_trans_err_m`` / ``rel_rot_err_deg`` are the worst of the four flights,
-``scans_per_s`` / ``realtime_factor`` those of the 2D preset, ``wall_s`` the whole run.
+The Intel sharpness uses the log's first ``--intel-scans`` scans (13631: the whole log); the whole MIT CSAIL log
+is imported as ``aerotwin import clf --align`` does (its real-time factor and what the SLAM fell back on). The last
+line is one JSON object; ``rel_trans_err_m`` / ``rel_rot_err_deg`` are the worst of the four flights,
+``scans_per_s`` / ``realtime_factor`` those of the 2D preset (``realtime_factor_3d`` the VLP-16's),
+``intel_merge_sharpness_cm`` / ``intel_raw_sharpness_cm`` the two-session merge against the raw odometry (B's
+points' mean distance to A's surface where they overlap), ``fell_back_on`` each flight's fallback counters,
+``wall_s`` the whole run.
 """
 
 from __future__ import annotations
@@ -41,7 +45,7 @@ sys.path.insert(0, str(REPO))
 import numpy as np  # noqa: E402
 
 from aerotwin.core.noise import OdometryDrift, profile  # noqa: E402
-from aerotwin.field.slam import (FieldSlam, SlamParams, _transform, pose_matrix,  # noqa: E402
+from aerotwin.field.slam import (FALLBACKS, FieldSlam, SlamParams, _transform, pose_matrix,  # noqa: E402
                                  relative_pose_error)
 
 DATA = REPO.parent / "shared" / "data" / "b_2d_laser_scans" / "intel.clf.bz2"
@@ -165,7 +169,7 @@ def intel(n_scans: int) -> dict:
     t0 = time.perf_counter()
     _, rep = slam_track(tr, SlamParams(positions_are_gnss=False))
     t_ours = time.perf_counter() - t0
-    ours = [_transform(p, T @ mount) for (_, p), T in zip(tr.scans, rep["poses"])]
+    ours = [_transform(tr.scans[j][1], T @ mount) for j, T in zip(rep["scan_index"], rep["poses"])]
     run = {"points": [p for _, p in tr.scans]}
     kposes, t_kiss = run_kiss(run, mount, 0.1, 40.0)
     kiss = [_transform(p, T) for (_, p), T in zip(tr.scans, kposes)]
@@ -174,6 +178,21 @@ def intel(n_scans: int) -> dict:
             "sharpness_m": {k: v["mean_m"] for k, v in s.items()}, "counters": rep["counters"],
             "scans_per_s": len(tr.scans) / t_ours, "kiss_icp_scans_per_s": len(tr.scans) / t_kiss,
             "realtime_factor": (len(tr.scans) / t_ours) / (len(tr.scans) / float(tr.t[-1] - tr.t[0]))}
+
+
+def mit() -> dict:
+    """The whole MIT CSAIL log through ``slam_track`` (as ``aerotwin import clf --align``): speed and fallbacks."""
+    from aerotwin.field.importers import fallback_summary, read_clf
+    from aerotwin.field.slam import slam_track
+
+    tr = read_clf(DATA.parent / "mit-csail.clf.bz2")
+    t0 = time.perf_counter()
+    _, rep = slam_track(tr, SlamParams(positions_are_gnss=False))
+    dt = time.perf_counter() - t0
+    span = float(tr.t[-1] - tr.t[0])
+    return {"scans": len(tr.scans), "seconds_of_log": span, "scans_per_s": len(tr.scans) / dt,
+            "realtime_factor": span / dt, "loops": rep["counters"]["loops_closed"],
+            "fell_back_on": fallback_summary(rep["counters"])}
 
 
 def sessions(n_scans: int, with_today: bool) -> dict:
@@ -241,6 +260,7 @@ def main() -> int:
     ap.add_argument("--session-scans", type=int, default=3000, help="Intel scans split into two sessions; 0: skip")
     ap.add_argument("--sessions-peer", action="store_true",
                     help="also merge the two Intel sessions with today's Open3D aligner (~4 min for 3000 scans)")
+    ap.add_argument("--no-mit", dest="mit", action="store_false", help="skip the whole MIT CSAIL log's import")
     ap.add_argument("--jobs", type=int, default=2,
                     help="3D flights run side by side in this many processes (the 2D flights, whose speed is "
                          "the claim, run alone first)")
@@ -269,6 +289,10 @@ def main() -> int:
         print(f"Intel log, first {out['intel']['scans']} scans: sharpness raw {s['raw'] * 100:.2f} cm, ours "
               f"{s['ours'] * 100:.2f} cm, KISS-ICP {s['kiss_icp'] * 100:.2f} cm; ours "
               f"{out['intel']['scans_per_s']:.0f} scans/s", flush=True)
+    if args.mit:
+        out["mit"] = mit()
+        print(f"MIT CSAIL log, {out['mit']['scans']} scans: {out['mit']['realtime_factor']:.1f}x real time, "
+              f"{out['mit']['loops']} loops; fell back on: {out['mit']['fell_back_on']}", flush=True)
     if args.session_scans:
         out["sessions"] = sessions(args.session_scans, args.sessions_peer)
         print("Intel log as two sessions, B onto A, overlap disagreement: " +
@@ -291,12 +315,24 @@ def main() -> int:
                         "scans_per_s": r["scans_per_s"], "loops": r["counters"]["loops_closed"]}
                     for k, r in runs.items()},
     }
+    three_d = [r for k, r in runs.items() if not k.startswith("rplidar")]
+    if three_d:
+        summary["realtime_factor_3d"] = min(r["scans_per_s"] for r in three_d) / LIDAR_HZ
+    summary["fell_back_on"] = {k: {c: v for c, v in r["counters"].items() if c in FALLBACKS and v}
+                               for k, r in runs.items()}
+    if "mit" in out:
+        summary["mit_realtime_factor"] = out["mit"]["realtime_factor"]
+        summary["mit_fell_back_on"] = out["mit"]["fell_back_on"]
     if "sessions" in out:
         summary["sessions_overlap_m"] = out["sessions"]
+        # the Fig. 14 merge on the Intel halves: B's points' mean distance to A's surface where they overlap
+        summary["intel_raw_sharpness_cm"] = out["sessions"]["raw"] * 100
+        summary["intel_merge_sharpness_cm"] = out["sessions"]["ours"] * 100
     if "intel" in out:
         summary["intel_scans"] = out["intel"]["scans"]
         summary["intel_sharpness_m"] = out["intel"]["sharpness_m"]
         summary["intel_scans_per_s"] = out["intel"]["scans_per_s"]
+        summary["intel_realtime_factor"] = out["intel"]["realtime_factor"]
     summary["jobs_3d"] = args.jobs
     summary["wall_s"] = time.perf_counter() - wall0
     print(json.dumps(summary))

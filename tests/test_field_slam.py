@@ -7,7 +7,8 @@ corridor with known walls, driven along a known path.
 * bad input (no returns, NaN points, an odometry jump, a lost fix) is counted and placed by the
   telemetry prior, never by a false match;
 * the relative-pose metric (Kümmerle et al. 2009) against a hand-computed case;
-* ``aerotwin import clf --align`` writes the corrected poses, decodable with plain msgpack.
+* ``aerotwin import clf --align`` writes the corrected poses, decodable with plain msgpack;
+* on the real MIT CSAIL log, a revisited place maps where it was mapped the first time (an independent ICP).
 """
 
 from __future__ import annotations
@@ -467,3 +468,46 @@ def test_field_node_align_live_on_a_real_bus(zenoh_router):
     scan_t = {round(sc.t, 6) for sc in got["scan"]}
     assert len(scan_t & {round(float(t), 6) for t in times}) >= 10, "no telemetry sample at the scans' times"
     assert np.isfinite(np.concatenate([m.position for m in got["tel"]])).all()
+
+
+def _place_residuals(track, poses, scan_kf, loops, half: int = 3) -> np.ndarray:
+    """For each loop (keyframes i, k): the scans of keyframes i ± ``half`` and of k ± ``half``, placed by ``poses``,
+    registered onto each other by Open3D's point-to-point ICP (aerotwin.field.align: another library than the
+    SLAM's KISS-ICP) from where they lie; (L, 2): how far that moves the source's centroid (m) and turns it (deg)."""
+    from aerotwin.field.align import AlignParams, _icp, _voxel
+    from aerotwin.field.slam import _transform, rotation_angle
+
+    kf = np.asarray(scan_kf)
+    out = []
+    for i, k in loops:
+        def part(c):
+            sel = np.nonzero(np.abs(kf - c) <= half)[0]
+            return _voxel(np.concatenate([_transform(track[s], poses[s]) for s in sel]), 0.05)
+        src, dst = part(k), part(i)
+        T, _ = _icp(src, dst, np.eye(4), AlignParams(max_correspondence=0.5, iterations=50))
+        c = src.mean(axis=0)
+        out.append((np.linalg.norm(_transform(c[None], T)[0] - c), np.degrees(rotation_angle(T))))
+    return np.asarray(out)
+
+
+def test_a_revisited_place_maps_to_the_same_place_on_the_mit_log():
+    """Self-consistency of a real log (issue 28 item 3): the MIT CSAIL log's loop closures after optimisation —
+    each revisited place, mapped twice, lies where it lay the first time: an independent registration of the two
+    visits (Open3D ICP from where the map puts them) finds next to nothing to correct. Placed by the raw wheel
+    odometry, the same places need corrections of decimetres (the oracle that the check can fail)."""
+    from aerotwin.field.importers import read_clf
+    from aerotwin.field.slam import slam_track
+
+    tr = read_clf(need_data("b_2d_laser_scans", "mit-csail.clf.bz2"))
+    _, rep = slam_track(tr, SlamParams(positions_are_gnss=False))
+    slam = rep["slam"]
+    assert len(slam.loops) >= 5, slam.counters
+    pts = [tr.scans[j][1].astype(float) for j in rep["scan_index"]]
+    ours = _place_residuals(pts, rep["poses"], slam.scan_kf, slam.loops)
+    raw_poses = np.stack(slam.prior)
+    raw = _place_residuals(pts, raw_poses, slam.scan_kf, slam.loops)
+    # (measured: median 0.15 m / 1.1° after optimisation, 0.65 m / 7° by the raw odometry: better than the
+    # odometry by 4×, not yet the few centimetres of graph SLAM on the benchmark logs)
+    assert np.median(ours[:, 0]) < 0.5 * np.median(raw[:, 0]), (ours, raw)
+    assert np.median(ours[:, 1]) < 0.5 * np.median(raw[:, 1]), (ours, raw)
+    assert np.median(ours[:, 0]) < 0.3, ours

@@ -329,6 +329,7 @@ class FieldSlam:
         self.isam = gtsam.ISAM2(isam_params)
         # every factor so far, [factor, kind, its iSAM2 index, active]: a failed iSAM2 step is redone in batch
         self._fl: list[list] = []
+        self.loops: list[tuple[int, int]] = []  # (i, k) of every loop closure that stayed in the graph
         self._last_error: Exception | None = None
         self.counters = dict(scans=0, keyframes=0, no_returns=0, odometry_jumps=0, icp_refused=0, fix_lost=0,
                              gnss_factors=0, odometry_restarts=0, graph_rebuilds=0, loops_closed=0, loops_rejected=0,
@@ -925,7 +926,10 @@ class FieldSlam:
         graph.add(g.BetweenFactorPose3(g.symbol("x", i), g.symbol("x", k), g.Pose3(_ortho(T)),
                                        self._noise(p.loop_sigma_t, p.loop_sigma_r_deg, robust=True,
                                                    scan_plane_only=True)))
-        return self._closure(graph, "loop", f"loop {k} → {i}")
+        if not self._closure(graph, "loop", f"loop {k} → {i}"):
+            return False
+        self.loops.append((int(i), int(k)))
+        return True
 
     def _closure(self, graph, kind: str, what: str) -> bool:
         before = self._rest_error(self._estimate(), [])
