@@ -3,7 +3,9 @@
 #   --target router                                                     the base install, ENTRYPOINT `aerotwin router`
 #                                                                        (the offline stand-in for eclipse/zenoh)
 # Layers, most shared first: the base install's dependencies (the same layer in every image), the extra's system
-# libraries and dependencies, then the source (a code change rebuilds only that last layer).
+# libraries and dependencies, then the source (a code change rebuilds only that last layer). The dependency
+# layers are keyed on the requirement lists drawn from pyproject.toml, not on the file: an edit that leaves a
+# list as it was (another extra's pins, the version, tool settings) rebuilds none of them.
 #
 # BASE: the official image by default; a machine without a registry builds one from Debian's archive
 # (.ci/compose/check.py: mmdebstrap, Debian's python3 3.11). PIP_FIND_LINKS / PIP_EXTRA_INDEX_URL: hand pip local
@@ -11,6 +13,12 @@
 # PyTorch's CPU wheels, not PyPI's default build with several GB of CUDA libraries; '' = only the indexes above
 # (a wheel folder holding torch's CPU build).
 ARG BASE=python:3.11-slim-bookworm
+
+FROM ${BASE} AS requirements
+COPY pyproject.toml .ci/compose/requirements.py /src/
+RUN python3 /src/requirements.py /src/pyproject.toml > /src/base.txt \
+    && for e in sim processor trainer recon viewer field all; do \
+         python3 /src/requirements.py /src/pyproject.toml "$e" > "/src/$e.txt"; done
 
 FROM ${BASE} AS deps
 ARG PIP_FIND_LINKS=""
@@ -21,15 +29,12 @@ ENV PIP_NO_CACHE_DIR=1 \
     PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1
 WORKDIR /app
-COPY pyproject.toml ./
-COPY .ci/compose/requirements.py /usr/local/share/aerotwin/requirements.py
-RUN python3 /usr/local/share/aerotwin/requirements.py pyproject.toml > /tmp/base.txt \
-    && python3 -m pip install -r /tmp/base.txt "setuptools>=68" \
-    && rm /tmp/base.txt
+COPY --from=requirements /src/base.txt /tmp/requirements/base.txt
+RUN python3 -m pip install -r /tmp/requirements/base.txt "setuptools>=68"
 
 # The base install as `aerotwin router`: what the offline compose stack runs in place of eclipse/zenoh.
 FROM deps AS router
-COPY README.md ./
+COPY pyproject.toml README.md ./
 COPY bus_schema ./bus_schema
 COPY services ./services
 RUN python3 -m pip install --no-deps --no-build-isolation . && rm -rf build *.egg-info
@@ -41,18 +46,20 @@ CMD ["--listen", "tcp/0.0.0.0:7447"]
 
 FROM deps AS service
 ARG EXTRA=all
-ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
 # open3d (processor, recon) needs libusb-1.0-0, libgomp1 and libgl1 at import time; the others need no system package.
 RUN case ",${EXTRA}," in *,processor,*|*,recon,*|*,all,*) \
       apt-get update \
       && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends libusb-1.0-0 libgomp1 libgl1 \
       && rm -rf /var/lib/apt/lists/* ;; esac
-RUN python3 /usr/local/share/aerotwin/requirements.py pyproject.toml "${EXTRA}" > /tmp/extra.txt \
-    && if grep -q '^torch==' /tmp/extra.txt && [ -n "${TORCH_INDEX}" ]; then \
-         set -- --extra-index-url "${TORCH_INDEX}"; fi \
-    && python3 -m pip install -r /tmp/extra.txt "$@" \
-    && rm /tmp/extra.txt
-COPY README.md ./
+# a build argument is scoped to its stage: pip's local wheels and indexes again, for the extra's dependencies
+ARG PIP_FIND_LINKS=""
+ARG PIP_EXTRA_INDEX_URL=""
+ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
+COPY --from=requirements /src/${EXTRA}.txt /tmp/requirements/extra.txt
+RUN if grep -q '^torch==' /tmp/requirements/extra.txt && [ -n "${TORCH_INDEX}" ]; then \
+      set -- --extra-index-url "${TORCH_INDEX}"; fi \
+    && python3 -m pip install -r /tmp/requirements/extra.txt "$@"
+COPY pyproject.toml README.md ./
 COPY bus_schema ./bus_schema
 COPY services ./services
 RUN python3 -m pip install --no-deps --no-build-isolation . && rm -rf build *.egg-info

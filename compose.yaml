@@ -10,7 +10,7 @@
 # AEROTWIN_ROUTER_IMAGE=aerotwin-router:0.1.0. Every service is a client of the router, reached by explicit
 # endpoint: multicast scouting does not cross container networks, so it is off everywhere (in the image).
 # Health: `aerotwin healthcheck` in each container (one heartbeat through the router from this container's
-# instance, named hostname-pid, within 5 s); the router image has no Python to check it.
+# instance, named hostname-pid, within 10 s); the router image has no Python to check it.
 #
 # The secure profile (README, "Secure bus"): the same stack over mutual TLS with access control by certificate,
 # default deny. Certificates first, valid for the router's name on this network:
@@ -52,11 +52,11 @@ services:
       router:
         condition: service_started
     healthcheck:
-      test: [CMD, aerotwin, healthcheck, "--max-age-s", "5"]
-      interval: "15s"
-      timeout: "10s"
+      test: [CMD, aerotwin, healthcheck, "--max-age-s", "10"]
+      interval: "30s"
+      timeout: "60s"
       retries: 3
-      start_period: "60s"
+      start_period: "120s"
     deploy:
       replicas: 2
   # the twin's map: novelty filter and the map store (on its volume: kept across restarts)
@@ -78,11 +78,11 @@ services:
       router:
         condition: service_started
     healthcheck:
-      test: [CMD, aerotwin, healthcheck, "--max-age-s", "5"]
-      interval: "15s"
-      timeout: "10s"
+      test: [CMD, aerotwin, healthcheck, "--max-age-s", "10"]
+      interval: "30s"
+      timeout: "60s"
       retries: 3
-      start_period: "60s"
+      start_period: "120s"
     volumes: ["map-store:/data/store"]
   # the policy's maps (one per drone and episode, as it was trained): nothing stored
   processor-policy:
@@ -99,11 +99,11 @@ services:
       router:
         condition: service_started
     healthcheck:
-      test: [CMD, aerotwin, healthcheck, "--max-age-s", "5"]
-      interval: "15s"
-      timeout: "10s"
+      test: [CMD, aerotwin, healthcheck, "--max-age-s", "10"]
+      interval: "30s"
+      timeout: "60s"
       retries: 3
-      start_period: "60s"
+      start_period: "120s"
   # the deployed policy: actions for every drone of the policy's fleet (compose: however many sims are scaled up)
   trainer:
     image: "aerotwin-trainer:0.1.0"
@@ -123,11 +123,11 @@ services:
       router:
         condition: service_started
     healthcheck:
-      test: [CMD, aerotwin, healthcheck, "--max-age-s", "5"]
-      interval: "15s"
-      timeout: "10s"
+      test: [CMD, aerotwin, healthcheck, "--max-age-s", "10"]
+      interval: "30s"
+      timeout: "60s"
       retries: 3
-      start_period: "60s"
+      start_period: "120s"
   # mesh tiles; one per rebuild round every 2 s: the first is out seconds after its points, not after four
   recon:
     image: "aerotwin-recon:0.1.0"
@@ -147,11 +147,11 @@ services:
       router:
         condition: service_started
     healthcheck:
-      test: [CMD, aerotwin, healthcheck, "--max-age-s", "5"]
-      interval: "15s"
-      timeout: "10s"
+      test: [CMD, aerotwin, healthcheck, "--max-age-s", "10"]
+      interval: "30s"
+      timeout: "60s"
       retries: 3
-      start_period: "60s"
+      start_period: "120s"
   # the live twin in a browser
   viewer:
     image: "aerotwin-viewer:0.1.0"
@@ -170,11 +170,11 @@ services:
       router:
         condition: service_started
     healthcheck:
-      test: [CMD, aerotwin, healthcheck, "--max-age-s", "5"]
-      interval: "15s"
-      timeout: "10s"
+      test: [CMD, aerotwin, healthcheck, "--max-age-s", "10"]
+      interval: "30s"
+      timeout: "60s"
       retries: 3
-      start_period: "60s"
+      start_period: "120s"
     ports: ["8080:8080"]
   # --- the secure profile: the project's router with the access control from acl.py
   router-secure:

@@ -219,8 +219,10 @@ def train_plan(o: StackOptions) -> Stack:
 
 
 # ---------------------------------------------------------------------------------------------------- compose
-HEALTHCHECK = {"test": ["CMD", "aerotwin", "healthcheck", "--max-age-s", "5"], "interval": "15s", "timeout": "10s",
-               "retries": 3, "start_period": "60s"}
+# healthy: a heartbeat of this container's instance within 10 s (ten 1 Hz heartbeats); the check is a fresh Python
+# process with a zenoh session, which on a busy 2-core machine takes 10-20 s to start, hence the 60 s timeout
+HEALTHCHECK = {"test": ["CMD", "aerotwin", "healthcheck", "--max-age-s", "10"], "interval": "30s", "timeout": "60s",
+               "retries": 3, "start_period": "120s"}
 RESTART = "unless-stopped"  # a container that dies is started again; `docker compose stop` stops it for good
 ROUTER_IMAGE = f"${{AEROTWIN_ROUTER_IMAGE:-eclipse/zenoh:{ZENOH}}}"
 SECRETS_DIR = "./var/certs"
@@ -239,7 +241,7 @@ HEADER = f"""\
 # AEROTWIN_ROUTER_IMAGE=aerotwin-router:{VERSION}. Every service is a client of the router, reached by explicit
 # endpoint: multicast scouting does not cross container networks, so it is off everywhere (in the image).
 # Health: `aerotwin healthcheck` in each container (one heartbeat through the router from this container's
-# instance, named hostname-pid, within 5 s); the router image has no Python to check it.
+# instance, named hostname-pid, within 10 s); the router image has no Python to check it.
 #
 # The secure profile (README, "Secure bus"): the same stack over mutual TLS with access control by certificate,
 # default deny. Certificates first, valid for the router's name on this network:
@@ -268,7 +270,8 @@ def _env(s: Service, connect: str) -> dict[str, str]:
 
 
 def _secrets(ident: str) -> list[dict]:
-    return [{"source": "ca", "target": f"{CERTS}/ca.pem"}, {"source": f"{ident}-cert", "target": f"{CERTS}/{ident}.pem"},
+    return [{"source": "ca", "target": f"{CERTS}/ca.pem"},
+            {"source": f"{ident}-cert", "target": f"{CERTS}/{ident}.pem"},
             {"source": f"{ident}-key", "target": f"{CERTS}/{ident}.key"}]
 
 
@@ -409,7 +412,8 @@ def compose_yaml(stack: Stack | None = None) -> str:
 
 def compose_main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="aerotwin compose", description="Print the compose file generated from the "
-                                "stack's one wiring declaration (services/stack.py); `aerotwin compose > compose.yaml`.")
+                                "stack's one wiring declaration (services/stack.py): "
+                                "`aerotwin compose > compose.yaml`.")
     p.add_argument("--drones", type=int, default=StackOptions.drones, help="sim replicas and secure-profile drones")
     a = p.parse_args(argv)
     sys.stdout.write(compose_yaml(plan(replace(StackOptions(), drones=a.drones))))

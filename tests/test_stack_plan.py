@@ -268,3 +268,34 @@ def test_a_missing_secret_names_the_file(capsys, tmp_path):
     line = _fails(capsys, ProcessorConfig, {"AEROTWIN_CERTS": str(tmp_path), "AEROTWIN_IDENTITY": "processor",
                                             "AEROTWIN_CONNECT": "tls/router-secure:7447"})
     assert str(tmp_path / "processor.pem") in line or str(tmp_path / "ca.pem") in line, line
+
+
+def test_health_checks_survive_the_compatibility_api():
+    """podman's Docker-compatible API joins a CMD health check and splits it on spaces again
+    (../shared/reference/containers.md): no argument may hold a space. Every service's container checks its own
+    heartbeat, and the deployed checkpoint's path is where the Dockerfile copies the source."""
+    doc = yaml.safe_load((REPO / "compose.yaml").read_text())
+    for name, svc in doc["services"].items():
+        if "healthcheck" in svc:
+            test = svc["healthcheck"]["test"]
+            assert test[:3] == ["CMD", "aerotwin", "healthcheck"] and not any(" " in t for t in test), name
+    plain = {n for n, s in doc["services"].items() if not s.get("profiles") and n != "router"}
+    assert plain == {n for n, s in doc["services"].items() if "healthcheck" in s}
+    deploy = doc["services"]["trainer"]["environment"]["AEROTWIN_DEPLOY"]
+    assert "COPY services ./services" in (REPO / "Dockerfile").read_text()
+    assert deploy.startswith(stack.APP + "/") and (REPO / deploy[len(stack.APP) + 1:]).is_file()
+
+
+def test_every_dockerfile_stage_that_installs_requirements_sees_pips_local_wheels():
+    """A build argument is scoped to its stage: a stage whose pip installs requirements without declaring
+    PIP_FIND_LINKS / PIP_EXTRA_INDEX_URL gets PyPI's default torch, several GB of CUDA (it happened)."""
+    stage, declared, checked = None, set(), 0
+    for line in (REPO / "Dockerfile").read_text().splitlines():
+        if line.startswith("FROM "):
+            stage, declared = line.split()[-1], set()
+        elif line.startswith("ARG "):
+            declared.add(line.split()[1].split("=")[0])
+        elif "pip install -r" in line:
+            assert {"PIP_FIND_LINKS", "PIP_EXTRA_INDEX_URL"} <= declared, stage
+            checked += 1
+    assert checked == 2

@@ -156,20 +156,44 @@ def compose_env() -> dict[str, str]:
             "AEROTWIN_ROUTER_IMAGE": "aerotwin-router:0.1.0", "AEROTWIN_BASE": BASE}
 
 
+_WRITTEN: set[Path] = set()  # the override, written once a run
+HOST_PORTS: dict[int, int] = {}  # a container port -> the free loopback port it is published on, for this run
+
+
+def host_port(target: int) -> int:
+    """A free loopback port for `target` (7447: the router, 8080: the viewer): whatever else runs on this machine
+    (an `aerotwin up` on the defaults) keeps its ports."""
+    import socket
+
+    if target not in HOST_PORTS:
+        with socket.socket() as s:
+            s.bind(("127.0.0.1", 0))
+            HOST_PORTS[target] = s.getsockname()[1]
+    return HOST_PORTS[target]
+
+
+def router_endpoint(scheme: str = "tcp") -> str:
+    return f"{scheme}/127.0.0.1:{host_port(7447)}"
+
+
 def loopback_override() -> Path:
     """A compose override publishing every port on the loopback only (compose.yaml publishes on all interfaces,
     for drones and laptops on the field network; a CI machine's stay closed). `!override` replaces the list."""
     import yaml
 
+    path = SOCKET.parent / "loopback.yaml"
+    if path in _WRITTEN:
+        return path
     doc = yaml.safe_load((REPO / "compose.yaml").read_text())
     lines = ["services:"]
     for name, svc in doc["services"].items():
         if svc.get("ports"):
-            ports = ", ".join(json.dumps(f"127.0.0.1:{p}") for p in svc["ports"])
+            targets = [int(str(p).rsplit(":", 1)[-1]) for p in svc["ports"]]
+            ports = ", ".join(json.dumps(f"127.0.0.1:{host_port(t)}:{t}") for t in targets)
             lines += [f"  {name}:", f"    ports: !override [{ports}]"]
-    path = SOCKET.parent / "loopback.yaml"
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text("\n".join(lines) + "\n")
+    _WRITTEN.add(path)
     return path
 
 
@@ -247,10 +271,15 @@ def image_mb(image: str) -> float:
     return round(int(r.stdout.decode().strip()) / 1e6, 1)
 
 
+def versions(image: str) -> list[str]:
+    """`name==version` of every Python package in an image (pip's own list)."""
+    r = sh("podman", "run", "--rm", "--network", "none", "--entrypoint", "python3", image, "-m", "pip", "list",
+           "--format=freeze", capture=True)
+    return sorted(ln.lower() for ln in r.stdout.decode().splitlines() if "==" in ln)
+
+
 def packages(image: str) -> list[str]:
-    r = sh("podman", "run", "--rm", "--entrypoint", "python3", image, "-m", "pip", "list", "--format=freeze",
-           capture=True)
-    return sorted(ln.split("==")[0].lower() for ln in r.stdout.decode().splitlines() if "==" in ln)
+    return [v.split("==")[0] for v in versions(image)]
 
 
 # ------------------------------------------------------------------------------------------------------- checks
@@ -258,7 +287,7 @@ class HealthDriver(threading.Thread):
     """podman 4.3 runs health checks from systemd timers; there is no systemd here, so this runs
     `podman healthcheck run` for every container of the project every `period_s` (one at a time per container)."""
 
-    def __init__(self, period_s: float = 5.0):
+    def __init__(self, period_s: float = 15.0):
         super().__init__(daemon=True)
         self.period_s, self.stop, self.busy = period_s, threading.Event(), set()
         self.lock = threading.Lock()
@@ -327,7 +356,15 @@ class Observer:
                     self.point_drones[m.drone] = time.monotonic()
 
         conf = zenoh_config("client", connect=[endpoint], no_multicast_scouting=True, certs=certs, identity=identity)
-        self.session = zenoh.open(conf)
+        end = time.monotonic() + 90  # the router's container is still starting (Python, zenoh)
+        while True:
+            try:
+                self.session = zenoh.open(conf)
+                break
+            except zenoh.ZError:
+                if time.monotonic() > end:
+                    raise
+                time.sleep(1.0)
         self.subs = [self.session.declare_subscriber(keys.ALL_HEALTH, on_health),
                      self.session.declare_subscriber(keys.map_mesh(fleet), on_mesh),
                      self.session.declare_subscriber(keys.map_points(fleet), on_points)]
@@ -431,7 +468,7 @@ def plain_stack(result: dict, artifacts: Path, cfg: dict) -> None:
     t_up = time.monotonic()
     compose("up", "-d", "--no-build", capture=True, timeout=300)
     log("docker compose up -d: started")
-    obs = Observer("tcp/127.0.0.1:7447", "city")
+    obs = Observer(router_endpoint(), "city")
     try:
         heard = wait(lambda: obs.services_since(t_up) >= set(SERVICES), HEARTBEATS_BY_S)
         result["heartbeats_s"] = round(time.monotonic() - t_up, 1)
@@ -459,8 +496,8 @@ def plain_stack(result: dict, artifacts: Path, cfg: dict) -> None:
         wait(lambda: obs.meshes, 60)
         result["mesh_tiles"] = len(obs.meshes)
 
-        page = check_page("http://127.0.0.1:8080/", artifacts / "compose_viewer.png", min_points=MAP_POINTS_MIN,
-                          timeout=90)
+        page = check_page(f"http://127.0.0.1:{host_port(8080)}/", artifacts / "compose_viewer.png",
+                          min_points=MAP_POINTS_MIN, timeout=90)
         result["viewer_points_shown"], result["viewer_point_pixels"] = page.points_shown, page.point_pixels
         log(f"viewer page: {page.summary()}")
 
@@ -506,7 +543,7 @@ def plain_stack(result: dict, artifacts: Path, cfg: dict) -> None:
         obs.close()
 
     # down, then up: the map store's volume keeps the map
-    obs = Observer("tcp/127.0.0.1:7447", "city")
+    obs = Observer(router_endpoint(), "city")
     try:
         before, _ = obs.cloud()
     finally:
@@ -514,7 +551,7 @@ def plain_stack(result: dict, artifacts: Path, cfg: dict) -> None:
     compose("down", capture=True, timeout=300)
     t_up = time.monotonic()
     compose("up", "-d", "--no-build", capture=True, timeout=300)
-    obs = Observer("tcp/127.0.0.1:7447", "city")
+    obs = Observer(router_endpoint(), "city")
     try:
         wait(lambda: obs.fresh("processor", t_up), 180)
         after, _ = wait(lambda: (c := obs.cloud()) and len(c[0]) >= len(before) and c, 120, every=3) or obs.cloud()
@@ -534,7 +571,7 @@ def secure_stack(result: dict) -> None:
        capture=True)
     t_up = time.monotonic()
     compose("up", "-d", "--no-build", "viewer-secure", profile="secure", capture=True, timeout=300)
-    obs = Observer("tls/127.0.0.1:7447", "city", certs=str(certs), identity="observer")
+    obs = Observer(router_endpoint("tls"), "city", certs=str(certs), identity="observer")
     try:
         wait(lambda: obs.services_since(t_up) >= set(SERVICES), HEARTBEATS_BY_S)
         result["secure_observer_heard"] = sorted(obs.services_since(t_up) & set(SERVICES))
@@ -545,7 +582,7 @@ def secure_stack(result: dict) -> None:
 
         got = []
         try:
-            plain = zenoh.open(zenoh_config("client", connect=["tcp/127.0.0.1:7447"], no_multicast_scouting=True))
+            plain = zenoh.open(zenoh_config("client", connect=[router_endpoint()], no_multicast_scouting=True))
         except Exception as e:  # the secure router has no tcp/ listener: the session does not even open
             log(f"secure: a plain tcp/ client cannot open a session ({type(e).__name__})")
             plain = None
@@ -660,6 +697,8 @@ def verdict(r: dict) -> list[str]:
             bad.append(f"{k} {r.get(k)}")
     if set(r.get("secure_observer_heard", [])) < set(SERVICES):
         bad.append(f"secure_observer_heard {r.get('secure_observer_heard')}")
+    if "+cpu" not in str(r.get("trainer_torch")):
+        bad.append(f"the trainer's torch is {r.get('trainer_torch')}, not the CPU build")
     if r.get("field_heavy_packages"):
         bad.append(f"the drone image carries {r['field_heavy_packages']}")
     if not all(c.get("ok") for c in r.get("bad_input", {}).values()) or not r.get("bad_input"):
@@ -678,8 +717,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fresh", action="store_true", help="rebuild the base image (and so every layer) from nothing")
     p.add_argument("--skip-secure", action="store_true", help="leave the secure profile out")
     p.add_argument("--skip-two-hosts", action="store_true", help="leave the two-namespace deployment out")
+    p.add_argument("--no-build", action="store_true", help="check the images already built (a rerun of the checks)")
     p.add_argument("--artifacts", default=os.environ.get("AEROTWIN_ARTIFACTS", str(REPO / "artifacts")))
     a = p.parse_args(argv)
+    signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # a stopped check still takes its containers down
     if os.geteuid() != 0:
         raise SystemExit("compose-check: run as root (rootful podman, Debian packages)")
     artifacts = Path(a.artifacts)
@@ -697,11 +738,13 @@ def main(argv: list[str] | None = None) -> int:
         with podman_service():
             cfg = compose_config()
             t = time.monotonic()
-            times = build(cfg)
+            times = build(cfg) if not a.no_build else {img: 0.0 for img, _ in images_to_build(cfg)}
             r["build_s"] = round(time.monotonic() - t, 1)
             r["build_s_per_image"] = times
             r["images"] = sorted(times)
             r["image_mb"] = {img.split(":")[0].removeprefix("aerotwin-"): image_mb(img) for img in times}
+            torch = [v for v in versions("aerotwin-trainer:0.1.0") if v.startswith("torch==")]
+            r["trainer_torch"] = torch[0].split("==")[1] if torch else None
             pkgs = packages(FIELD_IMAGE)
             r["field_packages"] = len(pkgs)
             r["field_heavy_packages"] = sorted(set(pkgs) & set(HEAVY))
