@@ -328,7 +328,7 @@ class Observer:
         self.lock = threading.Lock()
         self.beats: dict[str, tuple[float, Health]] = {}  # service/instance -> (monotonic, last heartbeat)
         self.meshes: set[str] = set()
-        self.point_drones: dict[str, float] = {}  # drone -> monotonic time of its last map/points
+        self.complete = True  # the last map/cloud reply had every chunk
         self.samples = 0
 
         def on_health(sample) -> None:
@@ -345,16 +345,6 @@ class Observer:
                 self.samples += 1
                 self.meshes.add(str(sample.key_expr))
 
-        def on_points(sample) -> None:
-            try:
-                m = MapPoints.decode(sample.payload.to_bytes())
-            except SchemaError:
-                return
-            with self.lock:
-                self.samples += 1
-                if m.drone:
-                    self.point_drones[m.drone] = time.monotonic()
-
         conf = zenoh_config("client", connect=[endpoint], no_multicast_scouting=True, certs=certs, identity=identity)
         end = time.monotonic() + 90  # the router's container is still starting (Python, zenoh)
         while True:
@@ -365,9 +355,10 @@ class Observer:
                 if time.monotonic() > end:
                     raise
                 time.sleep(1.0)
+        # No map/points subscription: that stream fills the router's queue to this client, and a map/cloud reply
+        # (sent with congestion control Drop) then never arrives; the drones of the map come from map/cloud.
         self.subs = [self.session.declare_subscriber(keys.ALL_HEALTH, on_health),
-                     self.session.declare_subscriber(keys.map_mesh(fleet), on_mesh),
-                     self.session.declare_subscriber(keys.map_points(fleet), on_points)]
+                     self.session.declare_subscriber(keys.map_mesh(fleet), on_mesh)]
 
     def services_since(self, t: float) -> set[str]:
         with self.lock:
@@ -377,21 +368,34 @@ class Observer:
         with self.lock:
             return [h for k, (at, h) in self.beats.items() if k.startswith(service + "/") and at >= t]
 
-    def cloud(self, timeout: float = 60.0):
-        """The twin's whole map (map/cloud): (N, 3) float32 points, the drone names in it."""
+    def cloud(self, timeout: float = 60.0, tries: int = 5):
+        """The twin's whole map (map/cloud): (N, 3) float32 points, the drone names in it. A reply is chunked
+        (`chunk` of `chunks`); on a busy machine a 4.8 MB chunk may not arrive (seen: 11,620 of 211,620 points),
+        so an incomplete reply is asked again."""
         import numpy as np
 
-        chunks, names = [], set()
-        for reply in self.session.get(self.keys.map_cloud(self.fleet), timeout=timeout):
-            if reply.ok is None:
-                continue
-            m = self.MapPoints.decode(reply.ok.payload.to_bytes())
-            chunks.append(np.asarray(m.points, dtype=np.float32))
-            if m.drone_names and m.drone_ids is not None and len(m.drone_ids):
-                used = set(np.unique(m.drone_ids).tolist())
-                names |= {n for i, n in m.drone_names.items() if int(i) in used}
-        pts = np.concatenate(chunks) if chunks else np.zeros((0, 3), np.float32)
+        for _ in range(tries):
+            chunks, names, want = {}, set(), None
+            for reply in self.session.get(self.keys.map_cloud(self.fleet), timeout=timeout):
+                if reply.ok is None:
+                    continue
+                m = self.MapPoints.decode(reply.ok.payload.to_bytes())
+                chunks[m.chunk], want = np.asarray(m.points, dtype=np.float32), m.chunks
+                if m.drone_names and m.drone_ids is not None and len(m.drone_ids):
+                    used = set(np.unique(m.drone_ids).tolist())
+                    names |= {n for i, n in m.drone_names.items() if int(i) in used}
+            self.complete = want is None or len(chunks) == want
+            if self.complete:
+                break
+            log(f"map/cloud: {len(chunks)} of {want} chunks arrived; asking again")
+        pts = np.concatenate([chunks[k] for k in sorted(chunks)]) if chunks else np.zeros((0, 3), np.float32)
         return pts, names
+
+    def map_points(self) -> int:
+        """The twin processor's own count (its heartbeat's `map_points`), beside map/cloud's."""
+        with self.lock:
+            beats = [h for k, (at, h) in self.beats.items() if k.startswith("processor/")]
+        return max([int((h.values or {}).get("map_points", 0)) for h in beats] or [0])
 
     def close(self) -> None:
         self.session.close()
@@ -489,9 +493,12 @@ def plain_stack(result: dict, artifacts: Path, cfg: dict) -> None:
         while time.monotonic() - t_all < MAP_BY_S:
             time.sleep(min(10.0, max(0.0, MAP_BY_S - (time.monotonic() - t_all))))
             pts, _ = obs.cloud()
-            counts.append((round(time.monotonic() - t_all), len(pts)))
-            log(f"map/cloud {len(pts):,} points {counts[-1][0]} s after all heartbeats")
-        result["map_points_90s"] = counts[-1][1] if counts else 0
+            counts.append((round(time.monotonic() - t_all), len(pts), obs.complete, obs.map_points()))
+            log(f"map/cloud {len(pts):,} points ({'complete' if obs.complete else 'INCOMPLETE'}), the processor "
+                f"counts {counts[-1][3]:,}, {counts[-1][0]} s after all heartbeats")
+        result["map_points_90s"] = counts[-1][1] if counts and counts[-1][2] else 0
+        result["map_points_90s_processor"] = counts[-1][3] if counts else 0
+        result["map_cloud_complete"] = all(c[2] for c in counts)
         result["map_growth"] = counts
         wait(lambda: obs.meshes, 60)
         result["mesh_tiles"] = len(obs.meshes)
@@ -513,6 +520,7 @@ def plain_stack(result: dict, artifacts: Path, cfg: dict) -> None:
             compose("start", "processor", capture=True)
         wait(lambda: [h for h in obs.fresh("processor", t_kill + 0.5) if h.uptime_s < time.monotonic() - t_kill], 120)
         before, _ = obs.cloud()
+        whole = obs.complete
         t_kill = time.monotonic()
         name = next(c["Name"] for c in ps() if c.get("Service") == "processor")
         pid = int(sh("podman", "inspect", name, "--format", "{{.State.Pid}}", capture=True).stdout.decode().strip())
@@ -521,19 +529,22 @@ def plain_stack(result: dict, artifacts: Path, cfg: dict) -> None:
                              if h.uptime_s < time.monotonic() - t_kill], 120)
         result["processor_restarted_s"] = round(time.monotonic() - t_kill, 1) if back else None
         after, _ = wait(lambda: (c := obs.cloud()) and len(c[0]) >= len(before) and c, 90, every=3) or obs.cloud()
-        result["processor_restart_points_lost"] = lost(before, after) if back else len(before)
+        whole = whole and obs.complete
+        result["processor_restart_points_lost"] = (lost(before, after) if whole else None) if back else len(before)
         result["processor_restart_points"] = [len(before), len(after)]
         log(f"kill -9 processor: back in {result['processor_restarted_s']} s, {len(before):,} -> {len(after):,} "
             f"points, {result['processor_restart_points_lost']} lost")
 
-        # --scale sim=3: three drones, each named, each in the map
-        t_scale = time.monotonic()
+        # --scale sim=3: three drones, each named (its container's hostname), each with points in the map
+        _, names_before = obs.cloud()
         compose("up", "-d", "--no-build", "--no-recreate", "--scale", f"sim={SCALED}", capture=True, timeout=300)
-        drones = wait(lambda: len(d := {n for n, at in dict(obs.point_drones).items() if at >= t_scale}) >= SCALED
-                      and d, 180)
-        _, names = obs.cloud()
-        result["scaled_drones"] = len({n for n, at in obs.point_drones.items() if at >= t_scale} & names)
-        result["scaled_drone_names"] = sorted(drones or names)
+        hosts = {c["Name"]: c for c in ps() if c.get("Service") == "sim"}
+        sims = {sh("podman", "inspect", n, "--format", "{{.Config.Hostname}}", capture=True).stdout.decode().strip()
+                for n in hosts}
+        names = wait(lambda: (n := obs.cloud()[1]) >= sims and n, 180, every=5) or obs.cloud()[1]
+        result["scaled_drones"] = len(sims & names)
+        result["scaled_drone_names"] = sorted(sims & names)
+        result["scaled_new_drones"] = sorted(sims - names_before)
         log(f"--scale sim={SCALED}: drones mapping {result['scaled_drone_names']}")
 
         bad_input(result, cfg)
@@ -546,6 +557,7 @@ def plain_stack(result: dict, artifacts: Path, cfg: dict) -> None:
     obs = Observer(router_endpoint(), "city")
     try:
         before, _ = obs.cloud()
+        whole = obs.complete
     finally:
         obs.close()
     compose("down", capture=True, timeout=300)
@@ -555,7 +567,7 @@ def plain_stack(result: dict, artifacts: Path, cfg: dict) -> None:
     try:
         wait(lambda: obs.fresh("processor", t_up), 180)
         after, _ = wait(lambda: (c := obs.cloud()) and len(c[0]) >= len(before) and c, 120, every=3) or obs.cloud()
-        result["down_up_points_lost"] = lost(before, after)
+        result["down_up_points_lost"] = lost(before, after) if whole and obs.complete else None
         result["down_up_points"] = [len(before), len(after)]
         log(f"down + up: {len(before):,} -> {len(after):,} points, {result['down_up_points_lost']} lost")
     finally:
@@ -612,7 +624,7 @@ out["heartbeats_s"] = round(t_all - t0, 1)
 while time.monotonic() - t_all < end:
     time.sleep(min(10.0, max(0.0, end - (time.monotonic() - t_all))))
     out["points"] = len(obs.cloud()[0])
-out["drones"] = sorted(obs.point_drones)
+out["drones"] = sorted(obs.cloud()[1])
 obs.close()
 print(json.dumps(out))
 """
