@@ -46,10 +46,11 @@ CMD ["--listen", "tcp/0.0.0.0:7447"]
 
 FROM deps AS service
 ARG EXTRA=all
-# open3d (processor, recon) needs libusb-1.0-0, libgomp1 and libgl1 at import time; the others need no system package.
+# open3d (processor, recon) needs libusb-1.0-0, libgomp1, libgl1 and libegl1 at import time (without libegl1 recon
+# died on its first tile: libEGL.so.1); the others need no system package.
 RUN case ",${EXTRA}," in *,processor,*|*,recon,*|*,all,*) \
       apt-get update \
-      && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends libusb-1.0-0 libgomp1 libgl1 \
+      && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends libusb-1.0-0 libgomp1 libgl1 libegl1 \
       && rm -rf /var/lib/apt/lists/* ;; esac
 # a build argument is scoped to its stage: pip's local wheels and indexes again, for the extra's dependencies
 ARG PIP_FIND_LINKS=""
