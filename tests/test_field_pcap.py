@@ -510,12 +510,12 @@ def test_every_capture_replayed_through_the_processor_is_on_the_map(zenoh_router
     from aerotwin.field.pcap_import import main
     from test_field_replay import _cloud, _replay, _try_cloud, _viewer_points
 
-    if not (REPO / "services" / "processor" / "__main__.py").exists():
-        pytest.skip("the processor service is not in this tree")
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    cmd = [sys.executable, "-m", "aerotwin.processor", "--fleet", ",".join(PCAP_FLEETS), "--store", "",
-           "--delta-ob", str(DELTA_OB), "--c-range", str(C_RANGE), *bus_argv_of(zenoh_router), "--log-level", "WARNING"]
-    proc_guard.append(subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL))
+    from support.services import start_service
+
+    # a replay at --speed 0 outruns the processor, and this test wants a step per scan: keep every waiting scan
+    proc_guard.append(start_service("processor", zenoh_router, "--fleet", ",".join(PCAP_FLEETS), "--store", "",
+                                    "--delta-ob", str(DELTA_OB), "--c-range", str(C_RANGE),
+                                    "--max-scans-per-drone", "100000", "--max-scan-age-s", "1e9"))
     recs = {}
     for fleet, (name, meta) in PCAP_FLEETS.items():
         out = tmp_path / f"{fleet}.mcap"
@@ -543,7 +543,8 @@ def test_every_capture_replayed_through_the_processor_is_on_the_map(zenoh_router
         tiles = tmp_path / "almeria_tiles"
         p = subprocess.run([sys.executable, "-m", "aerotwin.cli", "export", "--fleet", "pcapalmeria", str(tiles),
                             "--format", "3dtiles", "--store", "", "--mesh-timeout-s", "1", *bus_argv_of(zenoh_router)],
-                           cwd=REPO, env=env, capture_output=True, text=True, timeout=180)
+                           cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True,
+                           timeout=180)
         assert p.returncode == 0, p.stdout + p.stderr
     for fleet, (tel, scans, _) in recs.items():
         times = np.concatenate([t.times for t in tel])
