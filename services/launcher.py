@@ -108,11 +108,12 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     # The demo's twin (issue 13): the policy keeps the paper LiDAR and the per-episode maps it was trained on, in a
     # fleet of its own; each sim also casts a mapping LiDAR at the same poses into the twin's fleet (README, "The
     # live twin").
-    p.add_argument("--map-lidar", default=d.map_lidar, help="the twin's mapping LiDAR, cast at every step beside --lidar "
-                   "('' = the twin maps the policy's own scans)")
-    p.add_argument("--map-range", type=float, default=d.map_range, help="C_range of the twin's map, m: a third of a VLP-16's "
-                   "range, across a third of the 120 m city, while the ground far outside it stays out (the "
-                   "policy's maps keep the paper's 10 m)")
+    p.add_argument("--map-lidar", default=d.map_lidar,
+                   help="the twin's mapping LiDAR, cast at every step beside --lidar ('' = the twin maps the policy's "
+                        "own scans)")
+    p.add_argument("--map-range", type=float, default=d.map_range,
+                   help="C_range of the twin's map, m: a third of a VLP-16's range, across a third of the 120 m city, "
+                        "while the ground far outside it stays out (the policy's maps keep the paper's 10 m)")
     p.add_argument("--altitude", default=",".join(f"{x:g}" for x in d.altitude), metavar="LO,HI",
                    help="start altitudes of the drones, m (held with --altitude-lock); within the policy's 4-25 m")
     p.add_argument("--episode-steps", type=int, default=d.episode_steps,
@@ -127,9 +128,10 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
                    "(checkpoints and TensorBoard in STATE_DIR/train, its curve in the viewer's trainer panel)")
     p.add_argument("--train-steps", type=int, default=None, help="with --train: environment steps of the run, all "
                    "sims together (default: the trainer's --total-steps); when the trainer is done the stack stops")
-    p.add_argument("--buffer-size", type=int, default=d.buffer_size, help="with --train: replay transitions (the committed "
-                   "checkpoint's recipe, ~2 GiB with the explorer's observation, committed at start; the trainer's "
-                   "own default is the paper's 10^6, ~12.5 GiB)")
+    p.add_argument("--buffer-size", type=int, default=d.buffer_size,
+                   help="with --train: replay transitions (the committed checkpoint's recipe, ~2 GiB with the "
+                        "explorer's observation, committed at start; the trainer's own default is the paper's 10^6, "
+                        "~12.5 GiB)")
     p.add_argument("--foxglove", nargs="?", type=int, const=0, default=None, metavar="PORT", help="also run the "
                    "Foxglove bridge (aerotwin foxglove: the mapping fleet in Foxglove's well-known schemas) on PORT, "
                    "default the bridge's own (8765)")
