@@ -137,7 +137,7 @@ def bench_bus(case, times, payloads, endpoint, tmp: Path) -> dict:
 
     from aerotwin.bus_schema import keys
     from aerotwin.common.bus import zenoh_config
-    from aerotwin.field.pcap_import import PacketStream
+    from aerotwin.field.packets import PacketStream
     from aerotwin.field.sweeps import deskew_samples, sweep_scan
 
     # the points the subscriber must see: one pass of the same path without the bus (counted, not timed)

@@ -118,7 +118,7 @@ def run(cfg: FieldConfig, session=None, ready: threading.Event | None = None, st
 
         def udp_lidar_loop() -> None:
             from .pcap import UdpReceiver, replayer_for
-            from .pcap_import import PacketStream
+            from .packets import PacketStream
 
             stream = devices["udp"] = PacketStream(lidar_addr.kind, cfg.metadata or None, cfg.calibration or None,
                                                    source=cfg.lidar)

@@ -423,7 +423,7 @@ class UdpReceiver:
         return out
 
     def sweeps(self, stream, stop: threading.Event, idle_s: float = 0.2, end_s: float = 1.0):
-        """Datagrams through a :class:`aerotwin.field.pcap_import.PacketStream`, its sweeps yielded as they
+        """Datagrams through a :class:`aerotwin.field.packets.PacketStream`, its sweeps yielded as they
         complete. Waiting packets are decoded after ``idle_s`` without new ones; after ``end_s`` (the sensor
         stopped) the rotation in progress is given out as it is."""
         ports = {v: k for k, v in self.addr.ports.items()}

@@ -19,7 +19,7 @@ The decoders (all return PacketPoints; the batch forms are the same points, fast
 ``OusterDecoder(metadata).decode_lidar(payload, t_host=None)`` / ``.decode_lidar_batch`` / ``.decode_each`` /
 ``.decode_imu(payload, t_host=None)``. ``t_host`` (s, epoch: the packet's arrival or its ROS stamp) fixes the
 clock: a sensor clock that agrees with it within 2 s is kept (GPS / PTP synced), otherwise one offset fixed at
-the first packet maps the sensor's time onto it. ``pcap_import.PacketStream`` (datagrams → sweeps, fixes, IMU)
+the first packet maps the sensor's time onto it. ``packets.PacketStream`` (datagrams → sweeps, fixes, IMU)
 and ``pcap_import.sweeps_to_track`` (sweeps + fixes → ``importers.Track``, deskewed) serve the importers and the
 live node alike.
 """

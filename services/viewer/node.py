@@ -226,16 +226,17 @@ class ViewerNode:
         and drawn once."""
         with self.lock:
             self.twin.expect_overlap(time.monotonic() + 3600.0)
-        self._fetch([keys.map_cloud(f) for f in self.fleets], MapPoints, self.on_points)
+        for f in self.fleets:
+            self._file(self.node.query(keys.map_cloud(f), MapPoints, timeout=10.0, with_keys=True), self.on_points)
         self.batcher.drained(timeout=60.0)
         with self.lock:
             self.twin.dedupe_until = 0.0
             self.twin.expect_overlap(time.monotonic() + OVERLAP_S)
-        self._fetch([keys.map_mesh(f, "*") for f in self.fleets], MeshTile, self.on_mesh)
+        for f in self.fleets:
+            self._file(self.node.query(keys.map_mesh(f, "*"), MeshTile, timeout=10.0, with_keys=True), self.on_mesh)
 
-    def _fetch(self, selectors: list[str], msg_type, handler) -> None:
-        for selector in selectors:
-            replies = self.node.query(selector, msg_type, timeout=10.0, with_keys=True)
-            for key, msg in replies:
-                handler(msg, key)
-            log.info("%s: %d replies", selector, len(replies))
+    @staticmethod
+    def _file(replies: list, handler) -> None:
+        for key, msg in replies:
+            handler(msg, key)
+        log.info("late join: %d %s replies", len(replies), type(replies[0][1]).__name__ if replies else "")
