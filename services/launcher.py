@@ -302,6 +302,21 @@ def supervise(children: list[Child], sup: Supervision, env: dict[str, str], now:
     return restarted, None
 
 
+def ensure_certs(a: argparse.Namespace) -> None:
+    """``--secure``: the certificates of every identity this stack runs, made (or completed) in ``a.certs``, then
+    checked as each child will check its own (a bad one stops ``up`` here, in one line)."""
+    from aerotwin.common.certs import CertError, check_identity, ensure, identities
+
+    drones = [f"d{i}" for i in range(a.drones)]
+    try:
+        issued = ensure(a.certs, drones)
+        for ident in identities(drones):
+            check_identity(a.certs, ident)
+    except CertError as e:
+        raise SystemExit(f"aerotwin up: {e}") from None
+    log.info("secure bus: certificates in %s%s", a.certs, f" (issued {', '.join(issued)})" if issued else "")
+
+
 def main(argv: list[str] | None = None) -> int:
     a = parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")

@@ -123,7 +123,8 @@ def test_a_processor_fed_faster_than_it_places_stays_bounded_current_and_counts_
         sent += 1
         time.sleep(max(0.0, start_t + sent * period - time.monotonic()))
     injected = sent / (time.monotonic() - start_t)
-    assert injected >= 3 * rate, f"the sender reached only {injected:.1f} scans/s against the processor's {rate:.1f}"
+    # at least twice what it places (the sender shares the 2 cores: on a busy machine it reached 2.98x of a 4x aim)
+    assert injected >= 2 * rate, f"the sender reached only {injected:.1f} scans/s against the processor's {rate:.1f}"
     overload_end = time.monotonic()
 
     # Each drone's newest scan is placed (its newest always is), and the queue drains.
