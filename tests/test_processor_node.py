@@ -114,6 +114,8 @@ def test_steps_map_points_and_cloud_for_two_drones_of_a_mapping_fleet(zenoh_rout
         a.telemetry()
         b.telemetry()
         a.send_scan(k, ranges=ranges[k])  # d0 has obstacle rangers: each step carries its scan's reading
+        # d1's scan after d0's is placed: the processor serves its drones' queues in turns, not in arrival order
+        wait_for(lambda: len(lis.steps) >= 2 * k + 1, 20, what=f"d0's step {k}")
         b.send_scan(k)  # the same ground as d0's: a shared map, so nothing new; no rangers
     wait_for(lambda: len(lis.steps) == 6, 20, what="six steps")
     # map/points and step are separate publications: the points of d0's three scans may land after the steps
