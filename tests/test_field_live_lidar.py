@@ -75,6 +75,7 @@ def test_emulated_capture_through_the_live_path_gives_the_imported_scans(kind, z
         np.testing.assert_array_equal(g.points, w.points)
         assert g.t - t0_got == pytest.approx(w.t - t0_want, abs=1e-6)
         assert g.intensity is not None and len(g.intensity) == len(g.points)
+        np.testing.assert_array_equal(g.intensity, w.intensity)  # the import keeps each point's intensity too
 
 
 def test_a_bad_lidar_address_is_one_line(tmp_path):

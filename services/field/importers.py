@@ -19,9 +19,7 @@ every scan.
 from __future__ import annotations
 
 import argparse
-import bz2
 import logging
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Iterator
@@ -52,6 +50,7 @@ class Track:
     mount_offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
     mount_rpy: np.ndarray = field(default_factory=lambda: np.zeros(3))
     truth: str = ""  # what the poses are (for the metadata)
+    intensity: dict = field(default_factory=dict)  # scan time -> (N,) float32 0..1, where the sensor gives one
 
 
 def finite_difference_velocity(t: np.ndarray, p: np.ndarray, half_window: float = 0.25) -> np.ndarray:
@@ -273,8 +272,10 @@ def track_messages(track: Track, fleet: str, drone: str, block_s: float = 0.05) 
         else:
             yield from blocks([blocker.flush()])  # the pose at its capture is on the bus before the scan
             ts, pts = track.scans[i]
+            inten = track.intensity.get(ts)
             msg = Scan(t=ts, seq=seq["scan"], points=pts, step=seq["scan"], mount_offset=track.mount_offset,
-                       mount_rpy=track.mount_rpy)
+                       mount_rpy=track.mount_rpy,
+                       intensity=inten if inten is not None and len(inten) == len(pts) else None)
             seq["scan"] += 1
             yield scan_key, int(round(t * 1e9)) + 1000, msg.encode()  # 1 µs after its pose
     yield from blocks([blocker.flush()])

@@ -29,7 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from .packets import PacketStream
-from .sweeps import Sweep, deskew
+from .sweeps import Sweep, deskew, scan_intensity
 
 log = logging.getLogger(__name__)
 
@@ -77,7 +77,7 @@ def sweeps_to_track(sweeps: list[Sweep], fixes: list, geo_zero=None, mount_offse
     t, pos, att, vel, fix, zero, truth = telemetry_for(sweeps, fixes, geo_zero)
     scans = [(s.t_ref(), deskew(s, t, pos, att, mount_offset, mount_rpy)) for s in sweeps]
     return Track(zero, t, pos, att, vel, fix, scans, np.asarray(mount_offset, float), np.asarray(mount_rpy, float),
-                 truth)
+                 truth, intensity={s.t_ref(): scan_intensity(s) for s in sweeps})
 
 
 def read_pcap(path, metadata=None, calibration=None, kind: str = "auto", log_errors: bool = True) -> PacketStream:

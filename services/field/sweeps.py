@@ -170,10 +170,16 @@ def deskew_samples(sweep: Sweep, samples, mount_offset=(0.0, 0.0, 0.0), mount_rp
                   np.asarray([s.attitude for s in samples]), mount_offset, mount_rpy)
 
 
+def scan_intensity(sweep: Sweep, scale: float = 1.0 / 255.0) -> np.ndarray:
+    """The Scan's intensity (0..1) of a sweep's raw 8-bit intensity / reflectivity: the live path and the importers
+    scale it the same way."""
+    return np.clip(sweep.intensity * scale, 0.0, 1.0).astype(np.float32)
+
+
 def sweep_scan(sweep: Sweep, seq: int, points: np.ndarray | None = None, mount_offset=(0.0, 0.0, 0.0),
                mount_rpy=(0.0, 0.0, 0.0), intensity_scale: float = 1.0 / 255.0) -> Scan:
     """The bus Scan of one sweep (``points``: its deskewed points, default the raw ones), stamped t_ref."""
     pts = sweep.xyz if points is None else points
-    inten = np.clip(sweep.intensity * intensity_scale, 0.0, 1.0).astype(np.float32)
+    inten = scan_intensity(sweep, intensity_scale)
     return Scan(t=sweep.t_ref(), seq=seq, points=np.ascontiguousarray(pts, np.float32), intensity=inten, step=seq,
                 mount_offset=np.asarray(mount_offset, float), mount_rpy=np.asarray(mount_rpy, float))
