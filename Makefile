@@ -19,8 +19,8 @@ up: debs-run $(STAMP)
 test: debs-test $(STAMP) $(JS)/node_modules/.installed
 	$(PY) -m pytest $(PYTEST_ARGS)
 
-test-fast: debs-run $(STAMP)  # the inner loop: the tests that start no process, router or browser (tests/conftest.py)
-	$(PY) -m pytest -m "not process and not browser" -n auto $(PYTEST_ARGS)
+test-fast: debs-run $(STAMP)  # the inner loop: the pure-code tests of a second or less (markers: tests/conftest.py)
+	$(PY) -m pytest -m "not process and not browser and not slow" -n auto $(PYTEST_ARGS)
 
 $(JS)/node_modules/.installed: $(JS)/package-lock.json  # pinned; --ignore-scripts: no package fetches anything
 	@command -v npm >/dev/null || ./.ci/debs.sh npm  # Debian splits npm out; nodesource's nodejs bundles it

@@ -98,6 +98,7 @@ def test_projected_las_vertices_round_trip_through_glb_within_a_millimetre(tmp_p
     assert naive > 0.01, "the test must be sensitive: raw float32 coordinates would lose centimetres here"
 
 
+@pytest.mark.slow  # a real run of seconds: the whole suite, not make test-fast
 def test_las_crs_from_its_vlrs_appears_in_the_extras_of_file_mode_glb(tmp_path):
     """The CRS each PROVENANCE.md names: fullwave.laz EPSG:32723 (WKT VLR); the GLB of `aerotwin recon IN
     OUT.glb` carries it with the offset and the WGS84 zero, validates 0/0, and its vertices, moved by the
@@ -154,6 +155,7 @@ def autzen_tileset(tmp_path_factory) -> Path:
     return out / "tileset.json"
 
 
+@pytest.mark.slow  # a real run of seconds: the whole suite, not make test-fast
 def test_autzen_tileset_loads_in_loaders_gl_with_every_tile_inside_its_box(autzen_tileset):
     import pymap3d
 
@@ -381,6 +383,7 @@ def _las_with(path: Path, pts: np.ndarray, wkt: str | None) -> Path:
     return path
 
 
+@pytest.mark.slow  # a real run of seconds: the whole suite, not make test-fast
 def test_unreadable_crs_and_a_degenerate_tile_give_one_line_each_and_the_rest_is_written(tmp_path):
     rng = np.random.default_rng(3)
     base = np.array([500_000.0, 4_100_000.0, 0.0])

@@ -93,6 +93,7 @@ def _plane_patches(scan, size=6.0, slab=1.5, min_points=40, purity=0.95):
     return out
 
 
+@pytest.mark.slow  # a real run of seconds: the whole suite, not make test-fast
 def test_table4_metric_falls_by_at_least_40_percent_on_consumer_gps_scan():
     from support.scenes import city_scan
 
@@ -126,6 +127,7 @@ def test_chamfer_of_a_surface_to_itself_is_near_zero_and_grows_with_offset():
 
 # ---------------------------------------------------------------- the bunny
 
+@pytest.mark.slow  # a real run of seconds: the whole suite, not make test-fast
 def test_bunny_mesh_chamfer_below_raw_scans():
     folder = need_data("e_scan_and_reference_surface", "bun.conf").parent
     from aerotwin.recon.fileio import read_mesh

@@ -155,6 +155,7 @@ def test_bounds_are_collisions_and_never_crossed():
     sim.close()
 
 
+@pytest.mark.slow  # a real run of seconds: the whole suite, not make test-fast
 def test_random_walk_never_enters_a_building():
     """Around an analytic box, thousands of random moves: the drone's sphere never overlaps it, and
     every step that ended short of its C_step move reported a collision."""

@@ -22,6 +22,7 @@ def wall_sim(noise, seed=0) -> Simulator:
     return sim
 
 
+@pytest.mark.slow  # a real run of seconds: the whole suite, not make test-fast
 @pytest.mark.parametrize("name", sorted(set(PROFILES) - {"ideal"}))
 def test_telemetry_errors_have_the_profiles_sigmas(name):
     prof = profile(name)

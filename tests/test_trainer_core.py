@@ -43,6 +43,7 @@ def test_td_target_double_dqn_hand_computed():
     assert torch.allclose(y, torch.tensor([1.9, 2.0, -2.8]))
 
 
+@pytest.mark.slow  # a real run of seconds: the whole suite, not make test-fast
 def test_update_fits_terminal_rewards_and_clips_gradients():
     """On terminal transitions the TD target is the (scaled) reward itself: repeated updates on one
     batch must drive Q(s, a) there; a huge reward must not blow the weights up (gradient clipping)."""
@@ -258,6 +259,7 @@ def test_policy_file_round_trip(tmp_path):
     assert torch.equal(net(*x), dqn.q(*x))
 
 
+@pytest.mark.slow  # a real run of seconds: the whole suite, not make test-fast
 def test_learner_beats_random_walk_on_toy_env():
     """A tiny real run through the vector-env path; oracle: the random walk on the same env."""
     import gymnasium as gym
@@ -336,6 +338,7 @@ class _Corridor(gym.Env):
                 {"action_mask": self._mask()})
 
 
+@pytest.mark.slow  # a real run of seconds: the whole suite, not make test-fast
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_short_training_run_finds_the_known_optimum(seed):
     """The kept Rainbow parts together (3-step returns, dueling, double DQN, masked acting and targets) on a problem
