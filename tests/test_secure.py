@@ -597,6 +597,9 @@ def test_up_secure_end_to_end(tmp_path):
                "drone-d0's probe at the second observer")
         with lock:
             before = {k: v["rejected"] for k, v in beats.items()}
+            # a busy processor's per-drone queue may drop a waiting payload unread (counted in `dropped`, the
+            # mapping fleets' overload policy): delivered all the same
+            dropped_before = {k: v.get("dropped", 0) for k, v in beats.items()}
         tag = uuid.uuid4().hex.encode()
         for k in (keys.scan("city", "d1"), keys.cmd("city", "d1")):
             for i in range(5):
@@ -615,7 +618,9 @@ def test_up_secure_end_to_end(tmp_path):
             with lock:
                 p = beats[("processor", "local")]
                 s1 = beats.get(("sim", "d1"))
-            return p["_at"] > sent and p["rejected"] - before[("processor", "local")] >= len(controls) and \
+            handled = p["rejected"] + p.get("dropped", 0) - before[("processor", "local")] - \
+                dropped_before[("processor", "local")]
+            return p["_at"] > sent and handled >= len(controls) and \
                 s1 is not None and s1["_at"] > sent + 1.0 and (p, s1)
 
         p, s1 = wait_for(counted, timeout=30, what="the processor counting drone-d0's own 5 payloads, sim d1 beating")
