@@ -43,10 +43,10 @@ def main() -> int:
 
     from aerotwin.recon import normals as nrm
     from aerotwin.recon.accuracy import point_to_surface
-    from aerotwin.recon.pipeline import reconstruct
+    from aerotwin.recon.tile_pipeline import reconstruct
     from aerotwin.recon.poisson import screened_poisson
     from support.scenes import city_scan
-    from aerotwin.recon.tiles import TileStore
+    from aerotwin.recon.tile_grid import TileStore
     from aerotwin.recon.wlop import cgal_wlop, wlop
 
     fig: dict = {}

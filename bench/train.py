@@ -34,7 +34,7 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 from support import register_toy_env  # noqa: E402
 
-from aerotwin.core.envs import ENV_ID  # noqa: E402
+from aerotwin.core.env_id import ENV_ID  # noqa: E402
 
 TOY = register_toy_env()
 
@@ -45,13 +45,13 @@ WARM = 700  # steps before the timed window (learning starts at 500: the window 
 
 
 def _params(total: int):
-    from aerotwin.trainer.params import DQNParams
+    from aerotwin.trainer.dqn_params import DQNParams
 
     return DQNParams(buffer_size=50_000, learning_starts=500, total_steps=total, target_update_interval=1000)
 
 
 def _env(env_id: str, city: int):
-    from aerotwin.trainer.envs import make_env
+    from aerotwin.trainer.env_factory import make_env
 
     # the paper's state with the contract's (n, m) maps (the env's default is the explorer observation)
     return make_env(env_id, city) if env_id == TOY else make_env(env_id, city, lidar="paper", max_steps=150,
@@ -150,7 +150,7 @@ def sb3_updates(env_id: str, n: int = 200) -> float | None:
         env = gym.wrappers.FlattenObservation(_env(env_id, 0))
         policy = "MlpPolicy"
     else:
-        from aerotwin.trainer.envs import make_env
+        from aerotwin.trainer.env_factory import make_env
 
         env, policy = make_env(env_id, 0, lidar="paper", max_steps=150, observation="paper"), "MultiInputPolicy"
     model = DQN(policy, env, learning_starts=300, batch_size=64, buffer_size=5000, train_freq=10_000, seed=0,

@@ -86,10 +86,10 @@ def _fields(cls) -> dict[str, object]:
 
 def _core_params():
     """The parameter dataclasses that own defaults: the core's (shared) and the two service-internal ones."""
-    from aerotwin.core.params import ExplorationParams
+    from aerotwin.core.exploration_params import ExplorationParams
     from aerotwin.core.scenario import ScenarioParams
     from aerotwin.processor.kalman import KalmanParams
-    from aerotwin.trainer.params import DQNParams
+    from aerotwin.trainer.dqn_params import DQNParams
 
     return {"ExplorationParams": ExplorationParams, "ScenarioParams": ScenarioParams, "DQNParams": DQNParams,
             "KalmanParams": KalmanParams}

@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from conftest import need_data
-from aerotwin.core.params import ExplorationParams
+from aerotwin.core.exploration_params import ExplorationParams
 from aerotwin.field.slam import FieldSlam, SlamParams, inv, pose_matrix, relative_pose_error
 
 DELTA_OB = ExplorationParams().delta_ob

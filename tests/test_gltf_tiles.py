@@ -71,7 +71,7 @@ def test_projected_las_vertices_round_trip_through_glb_within_a_millimetre(tmp_p
     import trimesh
     from scipy.spatial import Delaunay, cKDTree
 
-    from aerotwin.core.gltf import ENU_TO_GLTF
+    from aerotwin.formats.gltf import ENU_TO_GLTF
     from aerotwin.recon.fileio import SceneFrame, read_crs, write_mesh
 
     src = need_data("d_airborne_lidar", "fullwave.laz")
@@ -103,7 +103,7 @@ def test_las_crs_from_its_vlrs_appears_in_the_extras_of_file_mode_glb(tmp_path):
     """The CRS each PROVENANCE.md names: fullwave.laz EPSG:32723 (WKT VLR); the GLB of `aerotwin recon IN
     OUT.glb` carries it with the offset and the WGS84 zero, validates 0/0, and its vertices, moved by the
     offset, lie over the scan."""
-    from aerotwin.recon.gltf import read_glb
+    from aerotwin.formats.gltf import read_glb
 
     src = need_data("d_airborne_lidar", "fullwave.laz")
     out = tmp_path / "fullwave.glb"
@@ -212,7 +212,7 @@ def _fullwave_enu():
 @pytest.fixture(scope="module")
 def fullwave_built():
     """The live reconstructor (the service's core) fed fullwave's points in ENU, after one rebuild round."""
-    from aerotwin.recon.pipeline import PipelineParams
+    from aerotwin.recon.tile_pipeline import PipelineParams
     from aerotwin.recon.reconstructor import Reconstructor
 
     pts, origin, geo = _fullwave_enu()
@@ -359,7 +359,7 @@ def test_export_tool_writes_the_twin_as_3d_tiles_from_the_bus(zenoh_router, tmp_
     # The root transform is the ENU frame of the map's geo zero (pymap3d as the oracle, vertex by vertex).
     import pymap3d
 
-    from aerotwin.core.gltf import read_glb
+    from aerotwin.formats.gltf import read_glb
 
     v, _, _ = read_glb(out / "tiles" / f"{served[0].tile}.glb")
     want = np.column_stack(pymap3d.enu2ecef(v[:, 0], v[:, 1], v[:, 2], *geo))
@@ -405,7 +405,7 @@ def test_unreadable_crs_and_a_degenerate_tile_give_one_line_each_and_the_rest_is
     meshes = [rec for rec in records if rec["mode"] == 4]
     points = [rec for rec in records if rec["mode"] == 0]
     assert len(points) == 1 and len(meshes) >= 2 and not summary["errors"] and summary["worst_outside_m"] == 0.0
-    from aerotwin.core.gltf import read_glb
+    from aerotwin.formats.gltf import read_glb
 
     v, _, _ = read_glb(out / "tiles" / f"{points[0]['extras']['tile']}.glb")   # the collinear tile, as points
     assert len(v) > 100 and np.ptp(v[:, 1]) < 1e-3 and np.ptp(v[:, 2]) < 1e-3
@@ -416,14 +416,14 @@ def test_unreadable_crs_and_a_degenerate_tile_give_one_line_each_and_the_rest_is
 
 
 def test_a_mesh_that_degenerates_in_the_tileset_writer_is_one_line_and_its_points(tmp_path, caplog):
-    from aerotwin.core.tiles3d import TileInput, write_tileset
+    from aerotwin.formats.tiles3d import TileInput, write_tileset
 
     rng = np.random.default_rng(4)
     p = rng.random((50, 3)) * 10
     flat = np.zeros((3, 3))
     tiles = [TileInput("good", p, None), TileInput("flat", flat, np.array([[0, 1, 2]]), points=p + [20, 0, 0]),
              TileInput("empty", np.full((4, 3), np.nan), None), TileInput("bare", flat, np.array([[0, 1, 2]]))]
-    with caplog.at_level(logging.WARNING, logger="aerotwin.core.tiles3d"):
+    with caplog.at_level(logging.WARNING, logger="aerotwin.formats.tiles3d"):
         ts = write_tileset(tmp_path, tiles, geo_zero=(35.0, -85.0, 200.0))
     lines = [rec.getMessage() for rec in caplog.records]
     assert all(len([ln for ln in lines if name in ln]) == 1 for name in ("flat", "empty", "bare")), lines

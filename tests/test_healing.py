@@ -163,7 +163,7 @@ def test_a_restarted_lock_step_sim_starts_a_clean_episode_and_no_transition_span
     The trainer's own code (StreamTracker → Learner.observe, as node.py runs them) opens a new history on it:
     every stored transition joins two observations of the same process, k steps apart (the oracle: the marks)."""
     from aerotwin.trainer.learner import make_learner
-    from aerotwin.trainer.params import DQNParams
+    from aerotwin.trainer.dqn_params import DQNParams
     from aerotwin.trainer.streams import StreamTracker
 
     bounds = (0, 0, 0, 1000, 1, 1)

@@ -11,9 +11,9 @@ from conftest import need_data
 
 from aerotwin.recon import normals as nrm
 from aerotwin.recon.accuracy import box_patch, load_bunny, plane_distances, surface_distances, table4
-from aerotwin.recon.gltf import ENU_TO_GLTF, read_glb, write_glb
-from aerotwin.recon.pipeline import DegenerateTile, PipelineParams, degeneracy, process_points, reconstruct
-from aerotwin.recon.tiles import TileStore
+from aerotwin.formats.gltf import ENU_TO_GLTF, read_glb, write_glb
+from aerotwin.recon.tile_pipeline import DegenerateTile, PipelineParams, degeneracy, process_points, reconstruct
+from aerotwin.recon.tile_grid import TileStore
 from aerotwin.recon.wlop import cgal_wlop, wlop, wlop_numpy
 
 

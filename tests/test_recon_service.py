@@ -26,7 +26,7 @@ def _roof(rng, n, x0, y0, size=16.0, z=5.0):
 
 def test_file_mode_ply_to_glb_and_ply(tmp_path):
     from aerotwin.recon.__main__ import main
-    from aerotwin.recon.gltf import read_glb
+    from aerotwin.formats.gltf import read_glb
 
     rng = np.random.default_rng(0)
     pts = np.r_[_roof(rng, 3000, 2, 2), _roof(rng, 3000, 22, 2, z=8.0)]

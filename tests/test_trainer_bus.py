@@ -103,7 +103,7 @@ def test_short_training_run_over_the_bus_survives_bad_input_and_a_dead_sim(zenoh
 def test_deploy_flies_a_drone_from_a_checkpoint(zenoh_router, tmp_path):
     from aerotwin.trainer.checkpoint import save_policy
     from aerotwin.trainer.dqn import DQN
-    from aerotwin.trainer.params import DQNParams
+    from aerotwin.trainer.dqn_params import DQNParams
 
     torch.manual_seed(0)
     save_policy(DQN((16, 8), 4, 7, DQNParams()), tmp_path / "p.pt", {"area_bounds": [0, 0, 0, 19, 19, 2],
@@ -229,7 +229,7 @@ def test_deferred_learning_leaves_the_learner_as_inline_learning_does():
     the same actions, weights, optimiser state, and one gradient step per train_freq env steps past
     learning_starts (counted here by brute force over the steps)."""
     from aerotwin.trainer.learner import make_learner
-    from aerotwin.trainer.params import DQNParams
+    from aerotwin.trainer.dqn_params import DQNParams
 
     p = DQNParams(buffer_size=2000, learning_starts=30, batch_size=8, train_freq=3, target_update_interval=25,
                   total_steps=400, learning_rate=1e-3, n_step=2)
@@ -255,7 +255,7 @@ def test_a_learner_thread_makes_inline_learnings_gradient_steps():
     import threading
 
     from aerotwin.trainer.learner import make_learner
-    from aerotwin.trainer.params import DQNParams
+    from aerotwin.trainer.dqn_params import DQNParams
 
     p = DQNParams(buffer_size=2000, learning_starts=30, batch_size=8, train_freq=3, target_update_interval=25,
                   total_steps=400, learning_rate=1e-3, n_step=2, eps_start=1.0, eps_end=1.0)

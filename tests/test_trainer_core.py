@@ -16,7 +16,7 @@ from conftest import assert_same_weights
 from aerotwin.trainer.checkpoint import atomic_torch_save, load_policy, load_state, save_policy, save_state
 from aerotwin.trainer.dqn import DQN, td_target
 from aerotwin.trainer.learner import StepInput, make_learner
-from aerotwin.trainer.params import DQNParams
+from aerotwin.trainer.dqn_params import DQNParams
 from aerotwin.trainer.replay import ReplayBuffer, dequantise, quantise
 from support.doubles import ToyExploreEnv
 

@@ -114,7 +114,7 @@ def test_eval_cli_prints_json_last(tmp_path, capsys):
 
     from aerotwin.trainer.checkpoint import save_policy
     from aerotwin.trainer.dqn import DQN
-    from aerotwin.trainer.params import DQNParams
+    from aerotwin.trainer.dqn_params import DQNParams
 
     torch.manual_seed(0)
     save_policy(DQN((16, 8), 4, 7, DQNParams()), tmp_path / "p.pt", {})
@@ -132,7 +132,7 @@ def test_eval_logs_each_collision_with_the_sims_truth():
     """One record per episode that ended in a collision, with where the sim stopped the drone."""
     pytest.importorskip("pybullet")
     import aerotwin.sim  # noqa: F401
-    from aerotwin.core.envs import ENV_ID
+    from aerotwin.core.env_id import ENV_ID
     from aerotwin.trainer.evaluate import evaluate
 
     rows: list = []

@@ -16,7 +16,7 @@ from conftest import REPO, bus_argv, client_session, free_port, need_data, wait_
 from aerotwin.bus_schema import Health, MapPoints, MeshTile, SchemaError, Telemetry, TrainerMetrics, keys
 from aerotwin.viewer.colors import PALETTE, _RAMP, height_colors
 from aerotwin.viewer.geo import reframe
-from aerotwin.viewer.tiles import INBOX, DropChunk, PutChunk, TileCloud, tile_index
+from aerotwin.viewer.point_budget import INBOX, DropChunk, PutChunk, TileCloud, tile_index
 from aerotwin.viewer.twin import PutMesh, TileVisibility, Twin
 
 GEO = (35.0456, -85.3097, 210.0)

@@ -31,7 +31,7 @@ from aerotwin.bus_schema import Health, Scan, SchemaError, keys
 from aerotwin.core.exploration import ExplorationCore
 from aerotwin.core.frames import scan_to_world
 from aerotwin.core.lidar import PRESETS
-from aerotwin.core.params import ExplorationParams
+from aerotwin.core.exploration_params import ExplorationParams
 
 log = logging.getLogger("aerotwin.up")
 

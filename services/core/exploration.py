@@ -16,7 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .novelty import NoveltyMap
-from .params import ExplorationParams
+from .exploration_params import ExplorationParams
 from .observation import c_max, information_gain, maps_from_projection, project
 
 

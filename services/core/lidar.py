@@ -22,7 +22,7 @@ Presets:
 * ``rplidar-a2``: Slamtec RPLIDAR A2 (the paper's field sensor): 2D, 360°, 0.45°, 12 m, 10 Hz.
 * ``os1-64``: Ouster OS1-64 datasheet: 64 channels, 45° vertical (±22.5°), 1024 × 10 Hz, 120 m.
 
-The patterns are pure data (numpy in, numpy out); the sim's ray casts live in ``aerotwin.sim.lidar``.
+The patterns are pure data (numpy in, numpy out); the sim's ray casts live in ``aerotwin.sim.raycast``.
 """
 
 from __future__ import annotations

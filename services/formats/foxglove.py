@@ -37,7 +37,7 @@ import numpy as np
 from aerotwin.bus_schema import (Health, MapPoints, MeshTile, Scan, SchemaError, Telemetry, TrainerMetrics, Trajectory,
                                  decode_any)
 from aerotwin.bus_schema import keys
-from aerotwin.core.tiles3d import TilesetParams
+from aerotwin.formats.tiles3d import TilesetParams
 
 from . import frames
 

@@ -6,7 +6,7 @@ from dataclasses import dataclass
 
 from aerotwin.bus_schema.keys import ANY_FLEET, DEFAULT_FLEET
 from aerotwin.common.config import ServiceConfig, option
-from aerotwin.core.params import ExplorationParams
+from aerotwin.core.exploration_params import ExplorationParams
 
 from .kalman import KalmanParams  # noqa: E402
 

@@ -228,7 +228,7 @@ def export_tiles(cfg, points: np.ndarray, geo_zero: tuple | None) -> int:
     points no mesh covers, as a 3D Tiles 1.1 tileset placed on the globe by the geographic zero."""
     from aerotwin.bus_schema import MeshTile, SchemaError, keys
     from aerotwin.common.bus import open_session, query_all
-    from aerotwin.core.tiles3d import DegenerateMesh, map_tiles, write_tileset
+    from aerotwin.formats.tiles3d import DegenerateMesh, map_tiles, write_tileset
 
     meshes, bad = {}, 0
     with open_session(cfg) as s:

@@ -16,12 +16,12 @@ def convert(cfg: ReconConfig) -> int:
     Tiles folder: one GLB per tile, a degenerate tile as its points)."""
     import numpy as np
 
-    from aerotwin.core.tiles3d import TileInput, write_tileset
+    from aerotwin.formats.tiles3d import TileInput, write_tileset
 
     from .fileio import CrsError, SceneFrame, read_cloud, read_crs, sensor_origins, write_mesh
-    from .pipeline import DegenerateTile, reconstruct
+    from .tile_pipeline import DegenerateTile, reconstruct
     from .poisson import Mesh
-    from .tiles import TileStore
+    from .tile_grid import TileStore
 
     tiles3d = cfg.format == "3dtiles"
     if not tiles3d and cfg.output.lower().endswith("/"):

@@ -250,7 +250,7 @@ def main(argv: list[str] | None = None) -> int:
         return model_main([a for a in argv if a != "--model"])
     a = _parser().parse_args(argv)
     from .fileio import read_cloud, read_mesh, sensor_origins
-    from .pipeline import DegenerateTile, PipelineParams, reconstruct
+    from .tile_pipeline import DegenerateTile, PipelineParams, reconstruct
 
     rng = np.random.default_rng(a.seed)
     params = PipelineParams(wlop_fraction=a.wlop_fraction, wlop_radius=a.wlop_radius, poisson_depth=a.poisson_depth)

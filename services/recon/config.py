@@ -7,7 +7,7 @@ from dataclasses import dataclass
 from aerotwin.bus_schema.keys import DEFAULT_FLEET
 from aerotwin.common.config import ServiceConfig, option
 
-from .pipeline import PipelineParams
+from .tile_pipeline import PipelineParams
 
 
 @dataclass

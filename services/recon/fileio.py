@@ -281,7 +281,7 @@ def write_cloud(path: str | Path, points: np.ndarray, origins: np.ndarray | None
 def read_mesh(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     path = Path(path)
     if path.suffix.lower() == ".glb":
-        from .gltf import read_glb
+        from aerotwin.formats.gltf import read_glb
 
         v, t, _ = read_glb(path)
         return v, t
@@ -297,7 +297,7 @@ def write_mesh(path: str | Path, vertices: np.ndarray, triangles: np.ndarray, no
     as given)."""
     path = Path(path)
     if path.suffix.lower() == ".glb":
-        from .gltf import write_glb
+        from aerotwin.formats.gltf import write_glb
 
         return write_glb(path, vertices, triangles, normals, geo_zero, name=path.stem, extras=extras)
     if path.suffix.lower() != ".ply":

@@ -10,8 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .pipeline import DegenerateTile, PipelineParams, reconstruct
-from .tiles import TileStore
+from .tile_pipeline import DegenerateTile, PipelineParams, reconstruct
+from .tile_grid import TileStore
 
 log = logging.getLogger(__name__)
 
@@ -96,7 +96,7 @@ class Reconstructor:
     def export(self, built: BuiltTile, folder: str | Path, fleet: str) -> Path:
         """Write the tile as ``folder/<fleet>_<tile>.glb`` (for game engines) and keep ``folder/tileset.json``
         (3D Tiles 1.1, those same GLBs as content) current. A mesh that degenerates is one log line."""
-        from aerotwin.core.tiles3d import TileInput, Tileset
+        from aerotwin.formats.tiles3d import TileInput, Tileset
 
         if self._tileset is None or self._tileset.folder != Path(folder):
             self._tileset = Tileset(folder, self.geo_zero, extras={"fleet": fleet}, content=f"{fleet}_{{tile}}.glb")

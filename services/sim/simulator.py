@@ -21,7 +21,7 @@ from aerotwin.core.rangers import RANGERS, RangerParams
 
 from .city import BulletScene, CityMesh
 from .drone import Drone, DroneParams
-from .lidar import RayCaster
+from .raycast import RayCaster
 
 
 @dataclass

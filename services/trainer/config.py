@@ -13,9 +13,9 @@ from pathlib import Path
 from aerotwin.bus_schema.keys import DEFAULT_FLEET
 from aerotwin.common.config import ServiceConfig, option
 from aerotwin.core.scenario import SCENARIO
-from aerotwin.core.envs import ENV_ID
+from aerotwin.core.env_id import ENV_ID
 
-from .params import DQNParams
+from .dqn_params import DQNParams
 
 DEFAULT_CHECKPOINT = str(Path(__file__).resolve().parent / "checkpoints" / "dqn.pt")
 

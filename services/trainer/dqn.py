@@ -19,7 +19,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .params import DQNParams
+from .dqn_params import DQNParams
 
 _NEG = -1e9  # the Q-value of a masked action (finite: a fully masked row still has an argmax)
 

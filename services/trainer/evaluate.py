@@ -20,7 +20,7 @@ import time
 
 import numpy as np
 
-from aerotwin.core.envs import ENV_ID
+from aerotwin.core.env_id import ENV_ID
 
 log = logging.getLogger(__name__)
 
@@ -155,7 +155,7 @@ def make_policy(spec: str, n_actions: int, seed: int):
 
 def evaluate(policy_specs: list[str], city_seeds: list[int], episodes: int, env_id: str, env_kw: dict,
              seed: int = 0, radius: float = 0.5, progress: bool = False, collisions: list | None = None) -> dict:
-    from .envs import make_env
+    from .env_factory import make_env
 
     results = {}
     sample_cache: dict[int, np.ndarray] = {}

@@ -35,7 +35,7 @@ import numpy as np
 import torch
 
 from .dqn import DQN
-from .params import DQNParams
+from .dqn_params import DQNParams
 from .replay import ReplayBuffer
 
 log = logging.getLogger(__name__)

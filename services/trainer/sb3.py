@@ -15,7 +15,7 @@ from pathlib import Path
 
 from .baselines import SB3_CHECKPOINT, SB3_PPO_CHECKPOINT
 from .config import parse_seed_range
-from .envs import CityCycler, env_kwargs, make_env
+from .env_factory import CityCycler, env_kwargs, make_env
 
 log = logging.getLogger(__name__)
 

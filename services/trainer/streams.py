@@ -14,7 +14,7 @@ import numpy as np
 
 from aerotwin.bus_schema import SchemaError, Step
 from aerotwin.core.coverage import CoverageMap, CoverageParams, state_tail
-from aerotwin.core.params import ExplorationParams
+from aerotwin.core.exploration_params import ExplorationParams
 from aerotwin.core.safety import ActionShield, SafetyParams
 from aerotwin.core.scenario import SCENARIO
 

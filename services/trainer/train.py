@@ -10,7 +10,7 @@ import numpy as np
 
 from .checkpoint import policy_meta
 from .config import parse_seed_range
-from .envs import obs_layout, vector_env
+from .env_factory import obs_layout, vector_env
 from .learner import run_vector_env
 from .run import TrainingRun
 

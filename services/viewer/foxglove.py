@@ -30,7 +30,7 @@ from aerotwin.bus_schema import (Health, MapPoints, MeshTile, Scan, SchemaError,
 from aerotwin.bus_schema.keys import DEFAULT_FLEET
 from aerotwin.common.config import ServiceConfig, option
 from aerotwin.common.runtime import FIFO, LATEST
-from aerotwin.core.tiles3d import TilesetParams
+from aerotwin.formats.tiles3d import TilesetParams
 from aerotwin.formats import foxglove as fx
 
 from .colors import drone_colors, height_colors

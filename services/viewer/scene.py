@@ -29,7 +29,7 @@ from typing import Any
 
 import numpy as np
 
-from .tiles import INBOX, DropChunk, PutChunk
+from .point_budget import INBOX, DropChunk, PutChunk
 from .twin import PutMesh, TileVisibility, Twin
 
 log = logging.getLogger(__name__)

@@ -16,7 +16,7 @@ from aerotwin.bus_schema import Health, MapPoints, MeshTile, SchemaError, Teleme
 
 from .colors import drone_color, drone_colors, height_colors
 from .geo import reframe
-from .tiles import DropChunk, PutChunk, TileCloud, tile_key
+from .point_budget import DropChunk, PutChunk, TileCloud, tile_key
 
 
 BEHIND_WAIT_S = 5.0

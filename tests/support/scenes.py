@@ -1,7 +1,7 @@
 """Multi-viewpoint scans of the sim's procedural city with ground-truth normals, for tests and benches.
 
 The city and the LiDAR pattern are the sim's (``aerotwin.sim.city.generate_city``,
-``aerotwin.sim.lidar.preset``), the noise its named profiles (``aerotwin.core.noise``). The rays are cast
+``aerotwin.sim.raycast.preset``), the noise its named profiles (``aerotwin.core.noise``). The rays are cast
 with Open3D's ``RaycastingScene`` against the same triangle mesh, because it also returns the hit
 triangle's normal: the city's triangles are counter-clockwise seen from outside, so that normal is the
 ground-truth outward normal of every point.

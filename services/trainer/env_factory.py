@@ -11,7 +11,7 @@ import gymnasium as gym
 
 log = logging.getLogger(__name__)
 
-from aerotwin.core.envs import ENV_ID, register
+from aerotwin.core.env_id import ENV_ID, register
 
 
 def make_env(env_id: str, city_seed: int, **kwargs) -> gym.Env:

@@ -1,7 +1,7 @@
 """The twin as OGC 3D Tiles 1.1: ``tileset.json`` plus one GLB per map tile (mesh, or points not yet meshed).
 
 Frames. Every tile's content is in the map's local ENU frame (metres, around the geographic zero),
-written by ``aerotwin.core.gltf`` (glTF y-up; 3D Tiles clients turn it z-up, spec "glTF up axis").
+written by ``aerotwin.formats.gltf`` (glTF y-up; 3D Tiles clients turn it z-up, spec "glTF up axis").
 The root's ``transform`` takes that frame to Earth-centred Earth-fixed (ECEF, WGS84): columns east,
 north, up of the geographic zero and its ECEF position (pymap3d), so the tiles land on the globe.
 Without a geographic zero the root transform is the translation by ``offset`` (the input's own
