@@ -153,6 +153,30 @@ def test_one_fleet_default():
                 assert "list" in str(f.type), f"{cfg.__name__}.fleets should be list[str]"
 
 
+# -- nodes are classes ------------------------------------------------------------------------------
+
+NODE_FUNCTION_LINES = 60  # the issue's bound: a longer function in a node is wiring hiding a core or a class
+
+
+def test_every_node_is_a_class_of_short_methods():
+    """Each ``services/*/node.py`` defines its node as a class (state in attributes, one method per subscription,
+    as ``sim/node.py``'s ``SimNode``), and no function or method there is longer than 60 lines."""
+    bad = []
+    nodes = sorted(PKG.glob("*/node.py"))
+    assert {f.parent.name for f in nodes} >= set(SERVICES)
+    for f in nodes:
+        tree = ast.parse(f.read_text(), str(f))
+        classes = [n.name for n in tree.body if isinstance(n, ast.ClassDef) and n.name.endswith("Node")]
+        if not classes:
+            bad.append(f"{f.relative_to(REPO)}: no node class (a class named ...Node)")
+        for n in ast.walk(tree):
+            if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                length = n.end_lineno - n.lineno + 1
+                if length > NODE_FUNCTION_LINES:
+                    bad.append(f"{f.relative_to(REPO)}:{n.lineno} {n.name} is {length} lines")
+    assert not bad, "\n".join(bad)
+
+
 # -- installable parts ---------------------------------------------------------------------------------
 
 @pytest.fixture(scope="module")
