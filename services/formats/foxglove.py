@@ -179,7 +179,7 @@ def point_cloud(points: np.ndarray, frame_id: str, t: float, drone: np.ndarray |
     return point_cloud_packed(pack_points(points, drone, colors), colors is not None, frame_id, t)
 
 
-def scene_update(mesh: MeshTile, t: float | None = None) -> bytes:
+def scene_update(mesh: MeshTile, t: float | None = None, frame_id: str = frames.MAP) -> bytes:
     """A foxglove.SceneUpdate with the tile's mesh as one triangle list (entity ``mesh/{tile}`` in ``map``,
     replacing the tile's earlier entity: Foxglove keeps an entity per id until it is replaced or deleted)."""
     fm = _fm()
@@ -195,7 +195,7 @@ def scene_update(mesh: MeshTile, t: float | None = None) -> bytes:
                                    indices=np.asarray(mesh.triangles, np.int64).ravel().tolist(), **kw)
     meta = [fm.KeyValuePair(key="version", value=str(mesh.version)),
             fm.KeyValuePair(key="source_points", value=str(mesh.source_points))]
-    ent = fm.SceneEntity(timestamp=_ts(mesh.t if t is None else t), frame_id=frames.MAP, id=f"mesh/{mesh.tile}",
+    ent = fm.SceneEntity(timestamp=_ts(mesh.t if t is None else t), frame_id=frame_id, id=f"mesh/{mesh.tile}",
                          frame_locked=True, metadata=meta, triangles=[tri])
     return fm.SceneUpdate(entities=[ent]).encode()
 
@@ -213,12 +213,12 @@ def frame_transforms(rows: list[tuple[float, str, str, np.ndarray, np.ndarray]])
     return fm.FrameTransforms(transforms=out).encode()
 
 
-def poses_in_frame(t: float, positions: np.ndarray, attitudes: np.ndarray) -> bytes:
-    """A foxglove.PosesInFrame in ``map``: (P, 3) positions with (P, 3) roll-pitch-yaw."""
+def poses_in_frame(t: float, positions: np.ndarray, attitudes: np.ndarray, frame_id: str = frames.MAP) -> bytes:
+    """A foxglove.PosesInFrame in ``frame_id`` (``map``): (P, 3) positions with (P, 3) roll-pitch-yaw."""
     fm = _fm()
     q = frames.quaternion_zyx(np.asarray(attitudes, np.float64).reshape(-1, 3))
     poses = [_pose(p, qq) for p, qq in zip(np.asarray(positions, np.float64).reshape(-1, 3).tolist(), q.tolist())]
-    return fm.PosesInFrame(timestamp=_ts(t), frame_id=frames.MAP, poses=poses).encode()
+    return fm.PosesInFrame(timestamp=_ts(t), frame_id=frame_id, poses=poses).encode()
 
 
 def log_message(t: float, level: str, name: str, text: str) -> bytes:
@@ -380,8 +380,9 @@ class FoxgloveTwin:
 
     def __init__(self, tile_size: float = TilesetParams.point_tile_size,
                  colorize: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
-                 trajectory_step: float = 0.5, trajectory_len: int = 4000):
+                 trajectory_step: float = 0.5, trajectory_len: int = 4000, fleet_frames: bool = False):
         self.cloud = TiledCloud(tile_size)
+        self.fleet_frames = fleet_frames  # several fleets: each its own tree, '{fleet}/map' (frames.in_fleet)
         self.colorize = colorize
         self.trajectory_step, self.trajectory_len = float(trajectory_step), int(trajectory_len)
         self._drones: dict[tuple[str, str], _Drone] = {}
@@ -400,21 +401,34 @@ class FoxgloveTwin:
             return self.on_scan(*keys.parse_drone_key(key)[:2], msg)
         if isinstance(msg, MeshTile):
             fleet, _tile = keys.parse_mesh_key(key)
-            return [Out(topic_mesh(fleet), SCENE_UPDATE, scene_update(msg), msg.t)]
+            return [Out(topic_mesh(fleet), SCENE_UPDATE, scene_update(msg, frame_id=self.frame(fleet, frames.MAP)),
+                        msg.t)]
         if isinstance(msg, Trajectory):
             fleet, drone, _ = keys.parse_drone_key(key)
             return [Out(topic_trajectory(fleet, drone, corrected=True), POSES_IN_FRAME,
-                        poses_in_frame(msg.t, msg.position, msg.attitude), msg.t)]
+                        poses_in_frame(msg.t, msg.position, msg.attitude, self.frame(fleet, frames.MAP)), msg.t)]
         if isinstance(msg, TrainerMetrics):
             return [Out(topic_metrics(keys.parse_fleet_key(key)[0]), METRICS, metrics_json(msg), msg.t)]
         if isinstance(msg, Health):
             return self.on_health(msg)
         return []
 
+    def frame(self, fleet: str, frame: str) -> str:
+        """A frame's name in the tree served: ``frame``, or ``{fleet}/{frame}`` with several fleets."""
+        return frames.in_fleet(fleet if self.fleet_frames else None, frame)
+
+    def trajectory(self, fleet: str, drone: str) -> tuple[np.ndarray, np.ndarray]:
+        """A drone's sampled path so far: (P, 3) positions and (P, 3) roll-pitch-yaw (P may be 0)."""
+        st = self._drones.get((fleet, drone))
+        if st is None or not st.positions:
+            return np.zeros((0, 3)), np.zeros((0, 3))
+        return np.array(st.positions), np.array(st.attitudes)
+
     def on_telemetry(self, fleet: str, drone: str, msg: Telemetry) -> list[Out]:
         st = self._drones.setdefault((fleet, drone), _Drone())
         t = float(msg.times[-1])
-        rows = [(t, frames.MAP, frames.drone_frame(drone), msg.position[-1], msg.attitude[-1])]
+        rows = [(t, self.frame(fleet, frames.MAP), self.frame(fleet, frames.drone_frame(drone)), msg.position[-1],
+                 msg.attitude[-1])]
         out = [Out(topic_tf(fleet), FRAME_TRANSFORMS, frame_transforms(rows), t)]
         for p, a in zip(msg.position, msg.attitude):  # every sample of the block: the path between blocks too
             if not st.positions or np.linalg.norm(p - st.positions[-1]) >= self.trajectory_step:
@@ -425,12 +439,13 @@ class FoxgloveTwin:
         if t - st.last_out >= TRAJECTORY_PERIOD_S:
             st.last_out = t
             out.append(Out(topic_trajectory(fleet, drone), POSES_IN_FRAME,
-                           poses_in_frame(t, np.array(st.positions), np.array(st.attitudes)), t))
+                           poses_in_frame(t, np.array(st.positions), np.array(st.attitudes),
+                                          self.frame(fleet, frames.MAP)), t))
         return out
 
     def on_scan(self, fleet: str, drone: str, msg: Scan) -> list[Out]:
-        lidar = frames.lidar_frame(drone)
-        rows = [(msg.t, frames.drone_frame(drone), lidar, msg.mount_offset, msg.mount_rpy)]
+        lidar = self.frame(fleet, frames.lidar_frame(drone))
+        rows = [(msg.t, self.frame(fleet, frames.drone_frame(drone)), lidar, msg.mount_offset, msg.mount_rpy)]
         return [Out(topic_tf(fleet), FRAME_TRANSFORMS, frame_transforms(rows), msg.t),
                 Out(topic_scan(fleet, drone), POINT_CLOUD, point_cloud(msg.points, lidar, msg.t), msg.t)]
 
@@ -485,7 +500,7 @@ class FoxgloveTwin:
             pts, dr = t.tail(t.packed_n)
             t.packed += pack_points(pts, dr, self.colorize(pts, dr) if self.colorize is not None else None)
             t.packed_n = t.n
-        data = point_cloud_packed(t.packed, self.colorize is not None, frames.MAP, t.t)
+        data = point_cloud_packed(t.packed, self.colorize is not None, self.frame(fleet, frames.MAP), t.t)
         return Out(topic_tile(fleet, tile), POINT_CLOUD, data, t.t)
 
     def tile_messages(self) -> list[Out]:

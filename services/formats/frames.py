@@ -40,3 +40,10 @@ def stamp(t: float) -> tuple[int, int]:
     """Seconds (float) → (sec, nanosec), nanoseconds in [0, 1e9): the timestamp of both Foxglove and ROS."""
     ns = int(round(float(t) * 1e9))
     return ns // 1_000_000_000, ns % 1_000_000_000
+
+
+def in_fleet(fleet: str | None, frame: str) -> str:
+    """``frame`` of one fleet's tree: the name itself where a tool serves one fleet; ``{fleet}/{frame}`` where it serves
+    several (each fleet's ``map`` is its own ENU around its own geographic zero, so two fleets' trees must not merge:
+    ``city/map`` → ``city/drone/d0`` and ``farm/map`` → ``farm/drone/d0`` are two roots)."""
+    return f"{fleet}/{frame}" if fleet else frame

@@ -31,37 +31,34 @@ DISTRO = "ROS2_HUMBLE"
 definitions in every ROS 2 release since)."""
 
 
-class Rosbag2Twin:
-    """A rosbag2 being written; every method takes the message time ``t`` in seconds (bus time)."""
+class RosMessages:
+    """The twin's ROS 2 messages as ``rosbags`` objects (Humble's definitions), for a bag (:class:`Rosbag2Twin`) and
+    the live rmw_zenoh publisher (``aerotwin.viewer.ros2``) alike; ``serialize`` gives the CDR bytes (the 4-byte
+    encapsulation header first, little-endian) that both a bag and rmw_zenoh carry."""
 
-    def __init__(self, path: str | Path):
-        from rosbags.rosbag2 import StoragePlugin, Writer
+    POINT_CLOUD2 = "sensor_msgs/msg/PointCloud2"
+    TF_MESSAGE = "tf2_msgs/msg/TFMessage"
+    PATH = "nav_msgs/msg/Path"
+
+    def __init__(self):
         from rosbags.typesys import Stores, get_typestore
 
         self.ts = get_typestore(getattr(Stores, DISTRO))
         self.T = self.ts.types
-        self._w = Writer(Path(path), version=9, storage_plugin=StoragePlugin.MCAP)
-        self._w.open()
-        self._conns: dict[str, object] = {}
-        self.count = 0
-        self._static: dict[tuple[str, str], object] = {}  # every static transform so far, as tf2's broadcaster keeps
 
-    # -- plumbing
-    def _write(self, topic: str, msgtype: str, msg, t: float, latched: bool = False) -> None:
-        conn = self._conns.get(topic)
-        if conn is None:
-            qos = [_latched_qos()] if latched else []
-            conn = self._conns[topic] = self._w.add_connection(topic, msgtype, typestore=self.ts,
-                                                               offered_qos_profiles=qos)
-        self._w.write(conn, int(round(float(t) * 1e9)), self.ts.serialize_cdr(msg, msgtype))
-        self.count += 1
+    def serialize(self, msg, msgtype: str) -> bytes:
+        return bytes(self.ts.serialize_cdr(msg, msgtype))
 
-    def _header(self, t: float, frame_id: str):
+    def type_hash(self, msgtype: str) -> str:
+        """The type's RIHS01 hash (REP 2011: sha256 of its type description), as rmw_zenoh's keys carry it."""
+        return self.ts.hash_rihs01(msgtype)
+
+    def header(self, t: float, frame_id: str):
         sec, nsec = frames.stamp(t)
         return self.T["std_msgs/msg/Header"](stamp=self.T["builtin_interfaces/msg/Time"](sec=sec, nanosec=nsec),
                                              frame_id=frame_id)
 
-    def _pose(self, xyz, rpy):
+    def pose(self, xyz, rpy):
         T = self.T
         q = frames.quaternion_zyx(rpy)
         return T["geometry_msgs/msg/Pose"](
@@ -81,52 +78,90 @@ class Rosbag2Twin:
         fields = [PF(name=n, offset=rec.dtype.fields[n][1], datatype=PF.FLOAT32 if n != "drone" else PF.UINT16,
                      count=1) for n in rec.dtype.names]
         return T["sensor_msgs/msg/PointCloud2"](
-            header=self._header(t, frame_id), height=1, width=len(pts), fields=fields, is_bigendian=False,
+            header=self.header(t, frame_id), height=1, width=len(pts), fields=fields, is_bigendian=False,
             point_step=rec.dtype.itemsize, row_step=rec.dtype.itemsize * len(pts),
             data=np.frombuffer(rec.tobytes(), np.uint8), is_dense=True)
+
+    def transform_stamped(self, t: float, parent: str, child: str, xyz, rpy):
+        T = self.T
+        q = frames.quaternion_zyx(rpy)
+        return T["geometry_msgs/msg/TransformStamped"](
+            header=self.header(t, parent), child_frame_id=child,
+            transform=T["geometry_msgs/msg/Transform"](
+                translation=T["geometry_msgs/msg/Vector3"](x=float(xyz[0]), y=float(xyz[1]), z=float(xyz[2])),
+                rotation=T["geometry_msgs/msg/Quaternion"](x=float(q[0]), y=float(q[1]), z=float(q[2]),
+                                                           w=float(q[3]))))
+
+    def tf_message(self, transforms: list):
+        return self.T["tf2_msgs/msg/TFMessage"](transforms=list(transforms))
+
+    def path(self, t: float, positions: np.ndarray, attitudes: np.ndarray, times: np.ndarray | None = None,
+             frame_id: str = frames.MAP):
+        """A nav_msgs/Path in ``frame_id`` (each pose stamped with its own time where ``times`` is given)."""
+        T = self.T
+        pos = np.asarray(positions, np.float64).reshape(-1, 3)
+        att = np.asarray(attitudes, np.float64).reshape(-1, 3)
+        ts = np.full(len(pos), float(t)) if times is None else np.asarray(times, np.float64)
+        poses = [T["geometry_msgs/msg/PoseStamped"](header=self.header(tt, frame_id), pose=self.pose(p, a))
+                 for tt, p, a in zip(ts, pos, att)]
+        return T["nav_msgs/msg/Path"](header=self.header(t, frame_id), poses=poses)
+
+
+class Rosbag2Twin:
+    """A rosbag2 being written; every method takes the message time ``t`` in seconds (bus time)."""
+
+    def __init__(self, path: str | Path):
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        self.msgs = RosMessages()
+        self.ts, self.T = self.msgs.ts, self.msgs.T
+        self._w = Writer(Path(path), version=9, storage_plugin=StoragePlugin.MCAP)
+        self._w.open()
+        self._conns: dict[str, object] = {}
+        self.count = 0
+        self._static: dict[tuple[str, str], object] = {}  # every static transform so far, as tf2's broadcaster keeps
+
+    # -- plumbing
+    def _write(self, topic: str, msgtype: str, msg, t: float, latched: bool = False) -> None:
+        conn = self._conns.get(topic)
+        if conn is None:
+            qos = [_latched_qos()] if latched else []
+            conn = self._conns[topic] = self._w.add_connection(topic, msgtype, typestore=self.ts,
+                                                               offered_qos_profiles=qos)
+        self._w.write(conn, int(round(float(t) * 1e9)), self.ts.serialize_cdr(msg, msgtype))
+        self.count += 1
+
+    def point_cloud2(self, t: float, frame_id: str, points: np.ndarray, drone: np.ndarray | None = None):
+        return self.msgs.point_cloud2(t, frame_id, points, drone)
 
     # -- what the twin writes
     def map_cloud(self, t: float, fleet: str, points: np.ndarray, drone: np.ndarray | None = None,
                   increment: bool = False) -> None:
         """The map (``increment`` False: all of it, on /{fleet}/map) or one map/points increment."""
         topic = f"/{fleet}/map" + ("/points" if increment else "")
-        self._write(topic, "sensor_msgs/msg/PointCloud2", self.point_cloud2(t, frames.MAP, points, drone), t,
+        self._write(topic, RosMessages.POINT_CLOUD2, self.point_cloud2(t, frames.MAP, points, drone), t,
                     latched=not increment)
 
     def scan(self, t: float, fleet: str, drone: str, points: np.ndarray) -> None:
-        self._write(f"/{fleet}/drone/{drone}/scan", "sensor_msgs/msg/PointCloud2",
+        self._write(f"/{fleet}/drone/{drone}/scan", RosMessages.POINT_CLOUD2,
                     self.point_cloud2(t, frames.lidar_frame(drone), points), t)
 
     def transform(self, t: float, parent: str, child: str, xyz, rpy, static: bool = False) -> None:
         """One geometry_msgs/TransformStamped on /tf; or, ``static``, a parent/child pair's first on /tf_static,
         which (as tf2_ros' StaticTransformBroadcaster does) carries every static transform so far (latched)."""
-        T = self.T
         if static and (parent, child) in self._static:
             return
-        q = frames.quaternion_zyx(rpy)
-        tf = T["geometry_msgs/msg/TransformStamped"](
-            header=self._header(t, parent), child_frame_id=child,
-            transform=T["geometry_msgs/msg/Transform"](
-                translation=T["geometry_msgs/msg/Vector3"](x=float(xyz[0]), y=float(xyz[1]), z=float(xyz[2])),
-                rotation=T["geometry_msgs/msg/Quaternion"](x=float(q[0]), y=float(q[1]), z=float(q[2]),
-                                                           w=float(q[3]))))
+        tf = self.msgs.transform_stamped(t, parent, child, xyz, rpy)
         if static:
             self._static[(parent, child)] = tf
-        self._write("/tf_static" if static else "/tf", "tf2_msgs/msg/TFMessage",
-                    T["tf2_msgs/msg/TFMessage"](transforms=list(self._static.values()) if static else [tf]), t,
-                    latched=static)
+        self._write("/tf_static" if static else "/tf", RosMessages.TF_MESSAGE,
+                    self.msgs.tf_message(list(self._static.values()) if static else [tf]), t, latched=static)
 
     def path(self, t: float, fleet: str, drone: str, positions: np.ndarray, attitudes: np.ndarray,
              times: np.ndarray | None = None) -> None:
         """A nav_msgs/Path in ``map`` (each pose stamped with its own time where ``times`` is given)."""
-        T = self.T
-        pos = np.asarray(positions, np.float64).reshape(-1, 3)
-        att = np.asarray(attitudes, np.float64).reshape(-1, 3)
-        ts = np.full(len(pos), float(t)) if times is None else np.asarray(times, np.float64)
-        poses = [T["geometry_msgs/msg/PoseStamped"](header=self._header(tt, frames.MAP), pose=self._pose(p, a))
-                 for tt, p, a in zip(ts, pos, att)]
-        self._write(f"/{fleet}/drone/{drone}/path", "nav_msgs/msg/Path",
-                    T["nav_msgs/msg/Path"](header=self._header(t, frames.MAP), poses=poses), t)
+        self._write(f"/{fleet}/drone/{drone}/path", RosMessages.PATH,
+                    self.msgs.path(t, positions, attitudes, times), t)
 
     def close(self) -> None:
         self._w.close()

@@ -1,6 +1,6 @@
 """``aerotwin foxglove``: the live twin for Foxglove, through Foxglove's own WebSocket server (``foxglove-sdk``).
 
-The bridge is a bus node like the viewer: it subscribes to one fleet's map points, mesh tiles, telemetry,
+The bridge is a bus node like the viewer: it subscribes to its fleets' map points, mesh tiles, telemetry,
 scans, trajectories, trainer metrics and every heartbeat, turns them into Foxglove's well-known schemas
 (``aerotwin.formats.foxglove``: the topic table is there) and logs them on the SDK's channels, which the
 server sends to every client subscribed to them. Open ``ws://HOST:8765`` in Foxglove (Open connection →
@@ -14,6 +14,13 @@ Bounded, the slow client pays (docs/design.md §3.3): the SDK keeps ``--backlog`
 the oldest when a client falls behind; the bus side never waits on a client. A map tile's message is the whole
 tile, so a dropped one is superseded by that tile's next, and one tile per flush is sent again in turn
 (round robin) so that a tile that stopped changing still reaches a client that lost its last message.
+
+Several fleets (``--fleet a --fleet b``, or ``--fleet '*'`` for every fleet on the bus): the topics are already
+per fleet (``/{fleet}/...``); the frames become ``{fleet}/map`` → ``{fleet}/drone/{d}`` → ``{fleet}/drone/{d}/lidar``,
+one tree per fleet (each fleet's ENU is around its own geographic zero), so two fleets' ``drone/d0`` never collide.
+
+``--ros2``: the same map and poses also as ROS 2 topics over rmw_zenoh on the bridge's own zenoh session
+(:mod:`.ros2`), for ROS 2 nodes on the same router; ``--no-websocket`` leaves the Foxglove server out.
 """
 
 from __future__ import annotations
@@ -35,6 +42,7 @@ from aerotwin.formats import foxglove as fx
 
 from .colors import drone_colors, height_colors
 from .config import ViewerConfig
+from .ros2 import RmwZenohNode, Ros2Twin
 
 log = logging.getLogger(__name__)
 
@@ -53,7 +61,9 @@ class FoxgloveConfig(ServiceConfig):
 
     SERVICE = "foxglove"
 
-    fleet: str = option(DEFAULT_FLEET, "the fleet to serve: one world, one `map` frame (the launcher's mapping fleet)")
+    fleet: list[str] = option([DEFAULT_FLEET], "the fleets to serve (repeatable or comma-separated; '*': every fleet "
+                                               "on the bus); with one, its frames are `map`, `drone/{d}`; with "
+                                               "several, `{fleet}/map`, `{fleet}/drone/{d}` (a tree per fleet)")
     port: int = option(8765, "WebSocket port: 8765 is Foxglove's default for a Foxglove WebSocket connection")
     host: str = option("0.0.0.0", "interface to listen on: all, so a laptop on the drone's network can connect")
     backlog: int = option(256, "messages queued per client before its oldest are dropped: ~10 s of a two-drone "
@@ -69,6 +79,14 @@ class FoxgloveConfig(ServiceConfig):
     scans: bool = option(True, "serve each drone's newest scan in its LiDAR frame (off: less CPU on a small host)")
     query_cloud: bool = option(True, "on start, fetch the whole map (map/cloud) and the newest mesh tiles, so a "
                                      "bridge started late serves what was mapped before it")
+    websocket: bool = option(True, "serve Foxglove's WebSocket protocol on --port (off: ROS 2 only, with --ros2)")
+    ros2: bool = option(False, "also publish the map, /tf, /tf_static and paths as ROS 2 topics over rmw_zenoh on "
+                               "this zenoh session (a ROS 2 node with RMW_IMPLEMENTATION=rmw_zenoh_cpp on the same "
+                               "router sees them); not on a secure bus (the ACL has no ROS keys)")
+    ros_domain_id: int = option(0, "ROS 2 domain id of the rmw_zenoh keys (ROS_DOMAIN_ID of the ROS nodes)")
+    ros_node: str = option("aerotwin", "the ROS 2 node name the topics are published by")
+    ros_map_period: float = option(2.0, "seconds between whole-map PointCloud2 messages on /{fleet}/map while the "
+                                        "map grows (each is all of it: ~14 bytes a point)")
 
 
 class _Listener:
@@ -93,11 +111,14 @@ class FoxgloveBridge:
         import foxglove
 
         self.node, self.cfg, self._fg = node, cfg, foxglove
+        self.fleets = list(dict.fromkeys(cfg.fleet)) or [DEFAULT_FLEET]
         lo, hi = (float(v) for v in cfg.height_range)
         colorize = ((lambda p, d: height_colors(p[:, 2], lo, hi)) if cfg.color_by == "height"
                     else (lambda p, d: drone_colors(d)))
+        several = len(self.fleets) > 1 or any(f in (keys.ANY_FLEET, "**") for f in self.fleets)
         self.twin = fx.FoxgloveTwin(tile_size=cfg.tile_size, colorize=colorize,
-                                    trajectory_step=_VIEWER.trajectory_step, trajectory_len=_VIEWER.trajectory_len)
+                                    trajectory_step=_VIEWER.trajectory_step, trajectory_len=_VIEWER.trajectory_len,
+                                    fleet_frames=several)
         self.lock = threading.Lock()
         self.channels: dict[str, object] = {}
         self._tile_topics: dict[str, tuple[str, str]] = {}
@@ -107,29 +128,38 @@ class FoxgloveBridge:
         self._seen: dict[tuple[str, str], set] = {}  # during the overlap: each tile's rows held, as bytes
         self.sent = 0
         self.context = foxglove.Context()
-        self.server = foxglove.start_server(name=f"aerotwin {cfg.fleet}", host=cfg.host, port=cfg.port,
-                                            server_listener=_Listener(self), message_backlog_size=cfg.backlog,
-                                            context=self.context)
-        log.info("Foxglove WebSocket server on ws://%s:%d (fleet %s)",
-                 "localhost" if cfg.host in ("0.0.0.0", "::") else cfg.host, self.server.port, cfg.fleet)
+        self.server = None
+        if cfg.websocket:
+            self.server = foxglove.start_server(name=f"aerotwin {','.join(self.fleets)}", host=cfg.host,
+                                                port=cfg.port, server_listener=_Listener(self),
+                                                message_backlog_size=cfg.backlog, context=self.context)
+            log.info("Foxglove WebSocket server on ws://%s:%d (fleets %s)",
+                     "localhost" if cfg.host in ("0.0.0.0", "::") else cfg.host, self.server.port,
+                     ", ".join(self.fleets))
+        self.ros: Ros2Twin | None = None
+        if cfg.ros2:
+            self.ros = Ros2Twin(RmwZenohNode(node.session, cfg.ros_domain_id, cfg.ros_node), self.twin,
+                                period_s=cfg.ros_map_period)
+            log.info("ROS 2 over rmw_zenoh: domain %d, node /%s", cfg.ros_domain_id, cfg.ros_node)
         self.wire()
 
     # -- bus
     def wire(self) -> None:
-        f, node = self.cfg.fleet, self.node
-        # FIFO, never dropped: map points are increments; one lost is missing from its tile until a replace.
-        node.subscribe(keys.map_points(f), MapPoints, self.on_points, policy=FIFO, maxsize=64)
-        # LATEST per tile: a tile's new mesh replaces its previous version.
-        node.subscribe(keys.map_mesh(f), MeshTile, self.on_message, policy=LATEST)
-        # LATEST per drone: the panel draws the current pose; the trajectory samples what arrives.
-        node.subscribe(keys.telemetry(f), Telemetry, self.on_message, policy=LATEST)
-        if self.cfg.scans:
-            # LATEST per drone: only the newest scan is drawn; an older one waiting is superseded.
-            node.subscribe(keys.scan(f), Scan, self.on_message, policy=LATEST)
-        # LATEST per drone: each correction replaces the last.
-        node.subscribe(keys.trajectory(f), Trajectory, self.on_message, policy=LATEST)
-        # LATEST: a plot needs the current figures; the trainer sends ~1 Hz.
-        node.subscribe(keys.trainer_metrics(f), TrainerMetrics, self.on_message, policy=LATEST)
+        node = self.node
+        for f in self.fleets:
+            # FIFO, never dropped: map points are increments; one lost is missing from its tile until a replace.
+            node.subscribe(keys.map_points(f), MapPoints, self.on_points, policy=FIFO, maxsize=64)
+            # LATEST per tile: a tile's new mesh replaces its previous version.
+            node.subscribe(keys.map_mesh(f), MeshTile, self.on_message, policy=LATEST)
+            # LATEST per drone: the panel draws the current pose; the trajectory samples what arrives.
+            node.subscribe(keys.telemetry(f), Telemetry, self.on_message, policy=LATEST)
+            if self.cfg.scans or self.ros is not None:  # the LiDAR mount (/tf_static) comes with the scans
+                # LATEST per drone: only the newest scan is drawn; an older one waiting is superseded.
+                node.subscribe(keys.scan(f), Scan, self.on_message, policy=LATEST)
+            # LATEST per drone: each correction replaces the last.
+            node.subscribe(keys.trajectory(f), Trajectory, self.on_message, policy=LATEST)
+            # LATEST: a plot needs the current figures; the trainer sends ~1 Hz.
+            node.subscribe(keys.trainer_metrics(f), TrainerMetrics, self.on_message, policy=LATEST)
         # LATEST per service instance: the log says when one appears, rejects or fails.
         node.subscribe(keys.ALL_HEALTH, Health, self.on_message, policy=LATEST)
         node.every(1.0 / self.cfg.flush_hz, self.flush, name="tiles")
@@ -138,13 +168,15 @@ class FoxgloveBridge:
             threading.Thread(target=self.fetch_state, name="cloud", daemon=True).start()
             node.on_reconnect(lambda: threading.Thread(target=self.fetch_state, name="cloud", daemon=True).start())
 
-    def on_points(self, msg: MapPoints, key: str) -> None:
+    def on_points(self, msg: MapPoints, key: str, live: bool = True) -> None:
         fleet = keys.parse_fleet_key(key)[0]
         with self.lock:
             skip = self._held if time.monotonic() < self.overlap_until else None
             if skip is None and self._seen:
                 self._seen.clear()
             self.twin.cloud.add(fleet, msg, skip=skip)
+            if self.ros is not None:
+                self.ros.on_points(fleet, msg.points, msg.t, live=live)
 
     def on_message(self, msg, key: str) -> None:
         with self.lock:
@@ -152,6 +184,14 @@ class FoxgloveBridge:
             for o in outs:
                 if o.schema in LATCHED:
                     self.latched.setdefault(o.topic, {})[key] = o
+            if self.ros is not None and isinstance(msg, (Telemetry, Scan)):
+                fleet, drone, _ = keys.parse_drone_key(key)
+                if isinstance(msg, Telemetry):
+                    self.ros.on_pose(fleet, drone, float(msg.times[-1]), msg.position[-1], msg.attitude[-1])
+                else:
+                    self.ros.on_mount(fleet, drone, msg.t, msg.mount_offset, msg.mount_rpy)
+        if isinstance(msg, Scan) and not self.cfg.scans:
+            outs = [o for o in outs if o.schema != fx.POINT_CLOUD]  # subscribed for the mount only
         self.publish(outs)
 
     def fetch_state(self) -> None:
@@ -160,8 +200,9 @@ class FoxgloveBridge:
         import zenoh
 
         self.overlap_until = time.monotonic() + 3600.0
-        for selector, msg_type, handler in ((keys.map_cloud(self.cfg.fleet), MapPoints, self.on_points),
-                                            (keys.map_mesh(self.cfg.fleet, "*"), MeshTile, self.on_message)):
+        asks = [(keys.map_cloud(f), MapPoints, lambda m, k: self.on_points(m, k, live=False)) for f in self.fleets]
+        asks += [(keys.map_mesh(f, "*"), MeshTile, self.on_message) for f in self.fleets]
+        for selector, msg_type, handler in asks:
             try:
                 replies = list(self.node.session.get(selector, consolidation=zenoh.ConsolidationMode.NONE,
                                                      timeout=10.0))
@@ -206,6 +247,8 @@ class FoxgloveBridge:
         return ch
 
     def publish(self, outs: list[fx.Out]) -> None:
+        if self.server is None:
+            return
         now = time.time_ns()
         for o in outs:
             self.channel(o.topic, o.schema).log(o.data, log_time=now)
@@ -235,7 +278,10 @@ class FoxgloveBridge:
                     outs.append(extra)
             for fleet, tile in tiles:
                 self._tile_topics.setdefault(fx.topic_tile(fleet, tile), (fleet, tile))
+            maps = self.ros.due_maps(time.monotonic()) if self.ros is not None else []
         self.publish(outs)
+        if maps:
+            self.ros.send_maps(maps)
 
     def figures(self) -> None:
         with self.lock:
@@ -243,18 +289,38 @@ class FoxgloveBridge:
         self.publish(silent)
         with self.lock:
             self.node.values.update(points=self.twin.cloud.points, tiles=len(self.twin.cloud.tiles),
-                                    channels=len(self.channels), sent=self.sent)
+                                    channels=len(self.channels), sent=self.sent,
+                                    ros_published=self.ros.node.published if self.ros is not None else 0)
 
     def close(self) -> None:
+        if self.ros is not None:
+            self.ros.node.close()
         try:
-            self.server.stop()
+            if self.server is not None:
+                self.server.stop()
         except Exception:  # already stopped
             log.debug("server stop failed", exc_info=True)
 
 
 def main(argv: list[str] | None = None) -> int:
     cfg = FoxgloveConfig.from_args(argv)  # --help exits here, before zenoh or the SDK start
+    import sys
+
     from aerotwin.common.runtime import Node, setup_logging
+
+    if cfg.ros2 and cfg.certs:
+        print("aerotwin foxglove: error: --ros2 on a secure bus: the router's access control has no rule for ROS "
+              "keys (rmw_zenoh nodes would need identities of their own); run --ros2 on a plain bus", file=sys.stderr)
+        return 2
+    if not cfg.websocket and not cfg.ros2:
+        print("aerotwin foxglove: error: --no-websocket without --ros2 serves nothing", file=sys.stderr)
+        return 2
+    try:
+        for f in cfg.fleet:
+            keys.map_points(f)  # a fleet name is one key chunk (or '*')
+    except keys.KeyError_ as e:
+        print(f"aerotwin foxglove: error: --fleet: {e}", file=sys.stderr)
+        return 2
 
     setup_logging(cfg.log_level)
     with Node(FoxgloveConfig.SERVICE, cfg) as node:
