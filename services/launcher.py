@@ -19,9 +19,10 @@ import sys
 import threading
 import time
 import webbrowser
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
+from aerotwin.common.config import read_resolved_json, write_resolved_json
 from aerotwin.stack import DEFAULT_CHECKPOINT, StackOptions, plan as stack_plan
 
 log = logging.getLogger("aerotwin.up")
@@ -173,6 +174,17 @@ def options(a: argparse.Namespace) -> StackOptions:
 def plan(a: argparse.Namespace) -> list[tuple[str, list[str]]]:
     """(name, argv) of every child, router first: the stack's plan (services/stack.py) as processes."""
     return stack_plan(options(a)).children(sys.executable)
+
+
+def write_resolved(a: argparse.Namespace) -> str:
+    """STATE_DIR/config.json, beside the store, logs and training run it makes: the launcher's flags as resolved
+    (``config``, what :func:`read_resolved` rebuilds), the stack's options and every child's argv, for the reader."""
+    return write_resolved_json(a.state_dir, "up", vars(a), stack=asdict(options(a)), children=plan(a))
+
+
+def read_resolved(path: str | os.PathLike) -> argparse.Namespace:
+    """The flags of the ``aerotwin up`` that wrote ``path``: ``plan(read_resolved(path))`` is its plan again."""
+    return argparse.Namespace(**read_resolved_json(path, "up")["config"])
 
 
 def _endpoint_addr(endpoint: str) -> tuple[str, int]:
@@ -331,6 +343,7 @@ def main(argv: list[str] | None = None) -> int:
         shutil.rmtree(state / "store" / a.fleet, ignore_errors=True)
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     stack = stack_plan(options(a))
+    write_resolved(a)
     jobs = {s.name for s in stack.services if s.job}
     children = [Child(name, argv_, logs / f"{name}.log", job=name in jobs) for name, argv_ in stack.children()]
     if a.foxglove is not None:  # one more router client; with --secure it reads as the viewer (its rights)

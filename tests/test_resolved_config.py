@@ -28,3 +28,41 @@ def test_a_resolved_config_of_another_service_is_refused(tmp_path):
     assert json.loads(open(path).read())["service"] == "sim"
     with pytest.raises(ValueError, match="'sim' configuration"):
         TrainerConfig.read_resolved(path)
+
+
+def test_the_processor_writes_its_resolved_config_beside_its_store(zenoh_router, tmp_path, proc_guard, monkeypatch):
+    """A real processor started with flags and an environment variable: STORE/config.json is there by the time it
+    serves, and rebuilds the config those flags and that environment give."""
+    from conftest import bus_argv, wait_for
+    from support.services import start_service
+    from aerotwin.processor.config import ProcessorConfig
+
+    store = tmp_path / "store"
+    flags = ["--fleet", "rc", "--store", str(store), "--c-range", "25", "--max-scans-per-drone", "7",
+             "--instance", "rc-test"]
+    monkeypatch.setenv("AEROTWIN_FSYNC_WINDOW_S", "0.5")  # the child inherits it
+    proc_guard.append(start_service("processor", zenoh_router, *flags))
+    want = ProcessorConfig.from_args([*flags, *bus_argv(zenoh_router), "--log-level", "WARNING"])
+    path = store / "config.json"
+    # written before the processor opens its session: seconds after the start, minutes on a machine at load 30
+    wait_for(lambda: path.is_file() or proc_guard[0].poll() is not None, timeout=180, what="STORE/config.json")
+    assert proc_guard[0].poll() is None, "the processor exited"
+    back = ProcessorConfig.read_resolved(path)
+    assert back == want
+    assert (back.c_range, back.max_scans_per_drone, back.fsync_window_s) == (25.0, 7, 0.5)
+
+
+@pytest.mark.parametrize("argv", [["--drones", "3", "--map-range", "30", "--altitude", "5,9", "--duration", "60"],
+                                  ["--train", "--drones", "2", "--train-steps", "500", "--no-capacity-check"],
+                                  ["--secure", "--map-lidar", "", "--crash-loop", "3/20", "--foxglove"]])
+def test_aerotwin_up_writes_its_resolved_flags_and_they_rebuild_its_plan(tmp_path, argv):
+    """STATE_DIR/config.json of ``aerotwin up``: read back, the same flags, stack options and children's argv."""
+    from aerotwin.launcher import options, parse_args, plan, read_resolved, write_resolved
+
+    a = parse_args([*argv, "--state-dir", str(tmp_path)])
+    path = write_resolved(a)
+    assert path == str(tmp_path / "config.json")
+    back = read_resolved(path)
+    assert back == a and options(back) == options(a)
+    assert plan(back) == plan(a)
+    assert json.loads(open(path).read())["children"] == [[name, argv_] for name, argv_ in plan(a)]

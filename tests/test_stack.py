@@ -192,9 +192,14 @@ def test_up_serves_a_live_twin_and_survives_malformed_input(stack, artifacts_dir
     s.close()
 
 
-def test_up_exits_nonzero_naming_a_dead_service(stack):
-    """kill -9 one service: the launcher says which one died, stops the rest, and exits non-zero."""
+def test_up_exits_nonzero_naming_a_dead_service(stack, tmp_path):
+    """kill -9 one service: the launcher says which one died, stops the rest, and exits non-zero. Before that, the
+    resolved configurations it and its processor wrote (STATE_DIR/config.json, STORE/config.json) rebuild the
+    processes that run."""
     import psutil
+
+    from aerotwin.launcher import plan, read_resolved
+    from aerotwin.processor.config import ProcessorConfig
 
     router, _http, proc, lines = stack
     s = plain_session(router)
@@ -202,6 +207,11 @@ def test_up_exits_nonzero_naming_a_dead_service(stack):
     s.declare_subscriber("aerotwin/health/**", lambda smp: seen.add(msgpack.unpackb(smp.payload.to_bytes())["service"]))
     wait_for(lambda: "processor" in seen or proc.poll() is not None, timeout=30, what="the processor's heartbeat")
     children = psutil.Process(proc.pid).children()
+    running = sorted(c.cmdline() for c in children)
+    assert running == sorted(argv for _, argv in plan(read_resolved(tmp_path / "config.json")))
+    (mapping,) = [c.cmdline() for c in children if "aerotwin.processor" in c.cmdline() and "local" in c.cmdline()]
+    assert ProcessorConfig.read_resolved(tmp_path / "store" / "config.json") == \
+        ProcessorConfig.from_args(mapping[mapping.index("aerotwin.processor") + 1:])
     victims = [c for c in children if "aerotwin.processor" in c.cmdline() and "local" in c.cmdline()]  # not policy
     assert len(victims) == 1
     victims[0].kill()

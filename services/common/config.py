@@ -80,6 +80,28 @@ def _convert(tp: Any, raw: str) -> Any:
     raise TypeError(f"unsupported config type {tp}")
 
 
+def write_resolved_json(folder: str | os.PathLike, service: str, config: dict[str, Any], **more: Any) -> str:
+    """``FOLDER/config.json``: a program's resolved configuration as ``{"service": ..., "config": ...}`` (and any
+    ``more`` keys), written atomically (a temporary file renamed), so a reader never sees half of one."""
+    path = os.path.join(os.fspath(folder), "config.json")
+    os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
+    tmp = f"{path}.tmp{os.getpid()}"
+    with open(tmp, "w") as f:
+        json.dump({"service": service, "config": config, **more}, f, indent=1, sort_keys=True, default=str)
+        f.write("\n")
+    os.replace(tmp, path)
+    return path
+
+
+def read_resolved_json(path: str | os.PathLike, service: str) -> dict[str, Any]:
+    """What :func:`write_resolved_json` wrote (all of it); a ValueError if it is another program's."""
+    with open(path) as f:
+        data = json.load(f)
+    if data.get("service") != service:
+        raise ValueError(f"{path}: a {data.get('service')!r} configuration, not {service!r}")
+    return data
+
+
 @dataclass
 class ServiceConfig:
     """The flags every service takes (docs/design.md §3.4)."""
@@ -218,22 +240,12 @@ class ServiceConfig:
         """Write the resolved configuration beside a run's results (``FOLDER/config.json``), as KISS-ICP saves its
         config with its results, so any figure can be reproduced: ``Cfg.read_resolved(path)`` rebuilds it.
         Atomic (a temporary file renamed), so a reader never sees half of one."""
-        path = os.path.join(os.fspath(folder), "config.json")
-        os.makedirs(os.path.dirname(path) or ".", exist_ok=True)
-        tmp = f"{path}.tmp{os.getpid()}"
-        with open(tmp, "w") as f:
-            json.dump({"service": self.SERVICE, "config": self.to_dict()}, f, indent=1, sort_keys=True, default=str)
-            f.write("\n")
-        os.replace(tmp, path)
-        return path
+        return write_resolved_json(folder, self.SERVICE, self.to_dict())
 
     @classmethod
     def read_resolved(cls: type[T], path: str | os.PathLike) -> T:
         """The config a run wrote with :meth:`write_resolved` (its service must be this class's)."""
-        with open(path) as f:
-            data = json.load(f)
-        if data.get("service") != cls.SERVICE:
-            raise ValueError(f"{path}: a {data.get('service')!r} configuration, not {cls.SERVICE!r}")
+        data = read_resolved_json(path, cls.SERVICE)
         names = {f.name for f in dataclasses.fields(cls)}
         return cls(**{k: v for k, v in data["config"].items() if k in names})
 

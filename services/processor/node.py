@@ -225,6 +225,11 @@ class ProcessorNode:
 
 
 def run(cfg: ProcessorConfig) -> int:
+    if cfg.store:  # beside the map it keeps: how it was made (STORE/config.json, read back by read_resolved)
+        try:
+            cfg.write_resolved(cfg.store)
+        except OSError as e:  # a full disk: the store says so at each append and catches up; the map goes on
+            log.error("store %s: the resolved configuration was not written (%s)", cfg.store, e)
     pipe = Pipeline(cfg.exploration(), cfg.kalman(), training=cfg.training, store_dir=cfg.store or None,
                     fsync=cfg.fsync, episode_steps=cfg.episode_steps, done_on_collision=cfg.done_on_collision,
                     group_commit=bool(cfg.fsync and cfg.store))
