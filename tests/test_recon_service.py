@@ -105,7 +105,9 @@ def test_service_fills_from_cloud_meshes_tiles_and_survives_bad_input(zenoh_rout
     export = tmp_path / "glb"
     cmd = [sys.executable, "-m", "aerotwin.recon", *bus_argv(zenoh_router), "--fleet", fleet, "--instance", "t",
            "--tile-size", "20", "--tile-margin", "2", "--min-new-points", "500", "--rebuild-period-s", "0.5",
-           "--wlop-radius", "1.0", "--poisson-depth", "6", "--fill-timeout-s", "5", "--export-dir", str(export)]
+           "--wlop-radius", "1.0", "--poisson-depth", "6", "--fill-timeout-s", "5", "--export-dir", str(export),
+           # fewer points in memory than one tile holds: every tile goes to disk and back (its mesh stays the same)
+           "--resident-points", "2000", "--spill-dir", str(tmp_path / "spill")]
     proc = subprocess.Popen(cmd, cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     try:
         wait_for(lambda: "0_0" in meshes, timeout=40, what="the tile filled from map/cloud")
@@ -121,6 +123,10 @@ def test_service_fills_from_cloud_meshes_tiles_and_survives_bad_input(zenoh_rout
         wait_for(lambda: "1_0" in meshes, timeout=30, what="the tile built from live map points")
         wait_for(lambda: any(h.values.get("tiles_degenerate", 0) >= 1 and h.rejected >= 2 for h in health),
                  timeout=15, what="the degenerate tile and two rejections in the heartbeat")
+        wait_for(lambda: any(h.values.get("tiles_spilled", 0) >= 1 and h.values.get("tiles_loaded", 0) >= 1
+                             and h.values.get("points_resident", 1e9) <= 2000 + 3000 for h in health), timeout=15,
+                 what="tiles written to the spill folder and read back, at most the budget and one tile in memory")
+        assert list((tmp_path / "spill" / "meshes").glob("*.mesh"))  # each tile's newest mesh is on disk
         with lock:
             m0, m1 = meshes["0_0"], meshes["1_0"]
         assert "2_0" not in meshes
@@ -157,6 +163,44 @@ def test_service_fills_from_cloud_meshes_tiles_and_survives_bad_input(zenoh_rout
         s.close()
     assert "Traceback" not in out, out[-3000:]
     assert "degenerate" in out and "rejected" in out
+
+
+def test_tile_store_under_a_memory_budget_gathers_what_an_unbounded_one_does(tmp_path):
+    """The oracle is the same store without a budget: every gather (a tile with its margins) holds the same points
+    and origins, in any order, while at most the budget plus the tile just used stays in memory; clear() and
+    close() leave nothing on disk."""
+    from aerotwin.recon.tile_grid import TileStore
+
+    rng = np.random.default_rng(5)
+    ref, small = TileStore(10.0, 2.0), TileStore(10.0, 2.0, resident_points=1500, spill_dir=tmp_path / "t")
+    for _ in range(40):  # scans wandering over a 60 m square: old tiles are touched again later
+        c = rng.random(2) * 50
+        pts = np.c_[c + rng.random((400, 2)) * 12, rng.random(400)].astype(np.float32)
+        org = np.broadcast_to(np.r_[c, 30.0], pts.shape).astype(np.float32)
+        ref.add(pts, org)
+        small.add(pts, org)
+        assert small.resident <= 1500 + 400
+    assert small.spilled > 0 and list((tmp_path / "t").glob("*.npy"))
+    assert ref.tiles == small.tiles and len(ref) == len(small)
+
+    def rows(a, b):
+        return np.unique(np.hstack([a, b]), axis=0)
+
+    for tile in ref.tiles:
+        assert np.array_equal(rows(*ref.gather(tile)), rows(*small.gather(tile))), tile
+        assert small.count(tile) == ref.count(tile)
+        biggest = max(small.count(t) for t in small.tiles)
+        assert small.resident <= 1500 + 9 * biggest  # the budget, or the tile and its neighbours just gathered
+    assert small.loaded > 0
+    small.clear()
+    assert len(small) == 0 and not list((tmp_path / "t").glob("*.npy"))
+    own = TileStore(10.0, resident_points=10)
+    own.add(np.zeros((20, 3), np.float32) + [[1, 1, 0]], np.zeros((20, 3), np.float32))
+    own.add(np.zeros((20, 3), np.float32) + [[15, 1, 0]], np.zeros((20, 3), np.float32))
+    folder = own._dir
+    assert folder is not None and folder.exists()
+    own.close()
+    assert not folder.exists()
 
 
 # ---------------------------------------------------------------- aerotwin accuracy

@@ -19,9 +19,10 @@ def convert(cfg: ReconConfig) -> int:
     from aerotwin.formats.tiles3d import TileInput, write_tileset
 
     from .fileio import CrsError, SceneFrame, read_cloud, read_crs, sensor_origins, write_mesh
-    from .tile_pipeline import DegenerateTile, reconstruct
     from .poisson import Mesh
+    from .reconstructor import build_tile
     from .tile_grid import TileStore
+    from .tile_pipeline import DegenerateTile, reconstruct
 
     tiles3d = cfg.format == "3dtiles"
     if not tiles3d and cfg.output.lower().endswith("/"):
@@ -66,15 +67,11 @@ def convert(cfg: ReconConfig) -> int:
         store = TileStore(cfg.tile_size, cfg.tile_margin)
         store.add(pts, origins)
         for tile in store.tiles:
-            p, o = store.gather(tile)
-            b = store.bounds(tile)
-            own = p[(p[:, 0] >= b[0]) & (p[:, 0] < b[2]) & (p[:, 1] >= b[1]) & (p[:, 1] < b[3])]
-            try:
-                results.append((tile, own, reconstruct(p, o, params, rng, bounds=b).mesh))
-            except DegenerateTile as e:
-                log.warning("tile %s (%d points): degenerate: %s: %s", tile, len(p), e,
+            b = build_tile(store, tile, params, rng)
+            if b.mesh is None:
+                log.warning("tile %s (%d points): degenerate: %s: %s", tile, b.n_points, b.why,
                             "written as points" if tiles3d else "skipped")
-                results.append((tile, own, None))
+            results.append((tile, b.own, b.mesh))
     built = [(t, m) for t, _, m in results if m is not None]
     extras = frame.extras()
     if tiles3d:

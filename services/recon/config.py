@@ -51,6 +51,11 @@ class ReconConfig(ServiceConfig):
                                           "paper's 3.4.2")
     max_tiles_per_round: int = option(4, "tiles rebuilt per round at most, so one busy round stays a few seconds")
     export_dir: str | None = option(None, "also write every rebuilt tile as DIR/<fleet>_<tile>.glb for game engines")
+    resident_points: int = option(1_000_000, "map points kept in memory at most (24 B each: 24 MB); past it the tiles "
+                                             "used least recently go to --spill-dir and are read back when rebuilt, "
+                                             "so memory stays flat as the map grows (0: all in memory)")
+    spill_dir: str = option("", "folder for the tiles beyond --resident-points and each tile's newest mesh (what "
+                                "late joiners are answered with); '': a temporary folder, removed at exit")
     fill_timeout_s: float = option(10.0, "how long the start-up map/cloud query may take before serving anyway")
 
     # -- the per-tile pipeline (PipelineParams)

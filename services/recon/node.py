@@ -6,7 +6,11 @@ handler only files them into tiles, so it keeps up with any processor. The expen
 round takes the due (dirty) tiles with ALL the points filed into them since their last build, however many map
 points messages brought them, so falling behind makes rebuilds rarer and larger, never a growing queue. The
 heartbeat counts it: ``coalesced``, the map points messages filed beyond one per tile rebuilt (each rebuild takes
-every message that reached its tile)."""
+every message that reached its tile).
+
+Memory is bounded by options (``config.py``): ``--resident-points`` points in memory, the rest of the map and every
+tile's newest mesh on disk (``--spill-dir``; see ``reconstructor.py``); the heartbeat says how many tiles went to
+disk (``tiles_spilled``) and came back (``tiles_loaded``)."""
 
 from __future__ import annotations
 
@@ -20,7 +24,7 @@ from aerotwin.bus_schema import MapPoints, MeshTile, SchemaError, keys
 from aerotwin.common.runtime import FIFO, Node
 
 from .config import ReconConfig
-from .reconstructor import BadPoints, Reconstructor
+from .reconstructor import BadPoints, MeshShelf, Reconstructor
 
 log = logging.getLogger(__name__)
 
@@ -29,7 +33,7 @@ def build(cfg: ReconConfig) -> Reconstructor:
     rng = np.random.default_rng(cfg.seed)
     log.info("recon seed %d", cfg.seed)
     return Reconstructor(cfg.pipeline_params(), cfg.tile_size, cfg.tile_margin, cfg.min_new_points,
-                         cfg.max_tiles_per_round, rng)
+                         cfg.max_tiles_per_round, rng, cfg.resident_points, cfg.spill_dir or None)
 
 
 def fill(node: Node, recon: Reconstructor, fleet: str, timeout: float) -> bool:
@@ -60,7 +64,7 @@ class ReconNode:
         self.filed = 0  # map points messages filed since the last rebuild round
         self.coalesced = 0
         self.pubs: dict = {}
-        self.latest: dict[str, MeshTile] = {}  # key -> the newest version of each tile, for late joiners
+        self.latest = MeshShelf(f"{cfg.spill_dir}/meshes" if cfg.spill_dir else None)  # each tile's newest, on disk
 
     def run(self, session=None, install_signals: bool = True) -> int:
         cfg = self.cfg
@@ -68,6 +72,8 @@ class ReconNode:
             cfg.write_resolved(cfg.export_dir)
         with Node(ReconConfig.SERVICE, cfg, session=session, install_signals=install_signals) as node:
             self.node = node
+            node.on_close(self.recon.close)
+            node.on_close(self.latest.close)
             # FIFO, not LATEST: each MapPoints holds only the points new since the last one, so keeping
             # the latest would lose the rest for good. The handler only files points into tiles (no
             # geometry), so the queue stays short and never pushes back on the processor's Block
@@ -105,7 +111,7 @@ class ReconNode:
     def meshes(self, query_key: str, _params: dict):
         """Every tile's newest mesh, for a viewer that starts after the tiles were built."""
         asked = zenoh.KeyExpr(query_key)
-        return [(k, m) for k, m in list(self.latest.items()) if asked.intersects(zenoh.KeyExpr(k))]
+        return [(k, self.latest.get(k)) for k in self.latest.keys() if asked.intersects(zenoh.KeyExpr(k))]
 
     def rebuild(self) -> None:
         cfg, recon = self.cfg, self.recon
@@ -118,11 +124,12 @@ class ReconNode:
             key = keys.map_mesh(cfg.fleet, b.tile)
             if key not in self.pubs:  # a mesh tile is replaced by the next one: dropping one is harmless
                 self.pubs[key] = self.node.publisher(key, block=False)
-            self.latest[key] = MeshTile(
+            payload = MeshTile(
                 t=time.time(), seq=b.version - 1, tile=b.tile, vertices=b.vertices, triangles=b.triangles,
                 normals=b.normals, geo_zero=recon.geo_zero, bounds=b.bounds, source_points=b.source_points,
-                version=b.version)
-            self.pubs[key].put(self.latest[key])
+                version=b.version).encode()
+            self.latest.put(key, payload)
+            self.pubs[key].put(payload)
             if cfg.export_dir:
                 recon.export(b, cfg.export_dir, cfg.fleet)
         self.node.values.update(recon.figures(), coalesced=self.coalesced)
