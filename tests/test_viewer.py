@@ -140,6 +140,32 @@ def test_budget_thins_dense_tiles_first_and_keeps_sparse_tiles_whole():
     assert max(frac) / min(frac) < 2.5
 
 
+def test_held_budget_keeps_a_nested_subset_per_tile_and_counts_what_it_lets_go():
+    """The server side holds at most ``held_budget`` points. Oracle: an unbounded cloud fed the same messages with
+    the same seed draws the same ranks, so each bounded tile must hold exactly the unbounded tile's points of rank
+    below its kept level; what a browser is shown is a subset of what is held; received = held + evicted."""
+    rng = np.random.default_rng(7)
+    held_budget = 12_000
+    ref = TileCloud(10.0, 100_000, 16, np.random.default_rng(3), _nocolor)
+    tc = TileCloud(10.0, 100_000, 16, np.random.default_rng(3), _nocolor, held_budget=held_budget)
+    b = Browser()
+    for k in range(30):
+        p = np.c_[rng.uniform(0, 30, (1500, 2)), rng.uniform(0, 5, 1500)].astype(np.float32)
+        ref.add(p, np.zeros(len(p), np.uint16), fresh=k % 2 == 0)
+        b.apply(tc.add(p, np.zeros(len(p), np.uint16), fresh=k % 2 == 0))
+        b.apply(tc.commit())
+        ref.commit()
+        assert tc.held <= held_budget
+        assert tc.received == tc.held + tc.evicted == ref.received
+    assert tc.evicted > 0 and max(t.keep_level for t in tc.tiles.values()) > 0
+    for key, tile in tc.tiles.items():
+        pts, _, rnk = ref.tiles[key].merge_from(0)
+        assert _same(tc.points_of(key), pts[rnk < (1 << 16) >> tile.keep_level]), key
+        assert tile.level >= tile.keep_level
+        assert _subset(b.points(key), tc.points_of(key))
+    assert tc.stats()["points_evicted"] == tc.evicted
+
+
 def test_recolor_resends_every_tile_once_with_the_new_colours():
     tc = TileCloud(20.0, 10**6, 8, np.random.default_rng(0), lambda p, d: PALETTE[d % 10])
     b = Browser()
@@ -216,7 +242,7 @@ def test_mesh_tile_hides_exactly_its_tile_and_the_toggle_brings_it_back():
         tw.add_mesh("city", "1_0", bad)
     with pytest.raises(SchemaError):
         tw.add_mesh("city", "2_0", newer)  # tile id disagrees with its key
-    assert tw.fleets["city"].meshes["1_0"].version == 3
+    assert tw.fleets["city"].meshes["1_0"].version == 3  # the version only: the page holds the geometry
 
 
 def test_live_updates_keep_the_budget_and_bulk_loads_skip_the_inbox():

@@ -20,7 +20,10 @@ class ViewerConfig(ServiceConfig):
     port: int = option(8080, "HTTP port of the page: 8080 is viser's own default and what `aerotwin up` opens")
     host: str = option("0.0.0.0", "interface the page listens on: all, so a laptop on the drone's network can watch")
     point_budget: int = option(2_000_000, "points sent to a browser at most, all tiles together: a software-rendered "
-                                          "WebGL page still orbits smoothly at ~2 M points; 5 M kept server-side")
+                                          "WebGL page still orbits smoothly at ~2 M points")
+    held_points: int = option(2_000_000, "points the viewer holds per fleet at most (16 B each: 32 MB), a level-of-"
+                                         "detail subset per tile past it (the full map is the processor's map/cloud); "
+                                         "as many as a page is shown, so what is shown is always held (0: all)")
     tile_size: float = option(20.0, "edge of the square point tiles, m: the same grid as the recon tiles so a mesh "
                                     "tile hides exactly its own points; ~20 m keeps float16 offsets below 1 cm")
     chunks_per_tile: int = option(16, "point-cloud nodes a tile may hold before they are merged into one: bounds the "

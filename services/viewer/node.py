@@ -43,7 +43,7 @@ class ViewerNode:
                          height_range=tuple(cfg.height_range), color_by=cfg.color_by,
                          trajectory_step=cfg.trajectory_step, trajectory_len=cfg.trajectory_len,
                          rng=np.random.default_rng(cfg.seed), footprint=tuple(cfg.footprint),
-                         coverage_cell=cfg.coverage_cell, per_episode=cfg.per_episode)
+                         coverage_cell=cfg.coverage_cell, per_episode=cfg.per_episode, held_points=cfg.held_points)
         self.page = Page(cfg.host, cfg.port, cfg.point_size, footprint=tuple(cfg.footprint),
                          height_range=tuple(cfg.height_range))
         self.page.color_dd.value = cfg.color_by
@@ -114,6 +114,7 @@ class ViewerNode:
         fleet, tile = keys.parse_mesh_key(key)
         with self.lock:
             self.page.apply([(fleet, op) for op in self.twin.add_mesh(fleet, tile, msg)])
+        release_memory()  # a mesh tile is MBs: give back the heap the previous one's decoded arrays left
 
     def on_telemetry(self, msg: Telemetry, key: str) -> None:
         fleet, drone, _ = keys.parse_drone_key(key)

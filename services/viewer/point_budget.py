@@ -13,6 +13,12 @@ rebuilt as one chunk (its old chunks removed) only for the budget: while more th
 the tile that shows the most goes one level coarser (dense tiles are thinned first; sparse ones keep every
 point). Each of these touches one tile.
 
+What the server holds is bounded too (issue 32): at most ``held_budget`` points, all tiles together. Past it the
+tile holding the most keeps one level fewer of its points (``keep_level``: only ``rank < 2^16 >> keep_level``, the
+same nested subsets the display levels show, so a tile always shows a subset of what is held), and new points
+below a tile's kept level are not stored. Every point let go is counted (``points_evicted``); the full map stays
+the processor's (``map/cloud`` on the bus), the viewer holds a level-of-detail copy of it.
+
 The core is numpy in, plain operations out (:class:`PutChunk`, :class:`DropChunk`); the scene module turns
 those into viser calls. No bus, no viser, no globals.
 """
@@ -75,7 +81,8 @@ class _Tile:
     segments: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=list)  # points, drones, ranks
     chunks: list[_Chunk] = field(default_factory=list)  # in segment order; together they cover every segment
     level: int = 0
-    count: int = 0
+    count: int = 0  # points held
+    keep_level: int = 0  # held: the points with rank < RANK_RANGE >> keep_level; level >= keep_level
 
     @property
     def shown(self) -> int:
@@ -116,10 +123,13 @@ class TileCloud:
     """One fleet's points, tiled and decimated under a point budget. See the module docstring."""
 
     def __init__(self, tile_size: float, budget: int, chunks_per_tile: int, rng: np.random.Generator,
-                 colorize: Colorize):
+                 colorize: Colorize, held_budget: int = 0):
         if tile_size <= 0 or budget <= 0 or chunks_per_tile < 1:
             raise ValueError("tile_size and budget must be positive, chunks_per_tile at least 1")
         self.tile_size, self.budget, self.chunks_per_tile = float(tile_size), int(budget), int(chunks_per_tile)
+        self.held_budget = max(0, int(held_budget))  # 0: every point is held
+        self.held = 0  # points held, all tiles
+        self.evicted = 0  # points let go under held_budget (never stored, or thinned out of a tile)
         self.rng, self.colorize = rng, colorize
         self.tiles: dict[str, _Tile] = {}
         self.received = 0
@@ -153,15 +163,48 @@ class TileCloud:
             keep = np.zeros(len(points), dtype=bool)
             for s, e in zip(starts, ends):
                 tile = self._tile(int(idx[s, 0]), int(idx[s, 1]))
-                self._pending.setdefault(tile.key, len(tile.segments))
-                tile.segments.append((points[s:e], drones[s:e], ranks[s:e]))
-                tile.count += e - s
+                held = self._holds(tile, ranks[s:e])
+                if held.any():
+                    self._pending.setdefault(tile.key, len(tile.segments))
+                    tile.segments.append((points[s:e][held], drones[s:e][held], ranks[s:e][held]))
+                    tile.count += int(held.sum())
+                    self.held += int(held.sum())
                 if tile.key not in hidden:
                     keep[s:e] = ranks[s:e] < tile.threshold()
             return ops + self._put_inbox(points[keep], drones[keep])
         for s, e in zip(starts, ends):
-            ops += self._add_to_tile(int(idx[s, 0]), int(idx[s, 1]), points[s:e], drones[s:e], ranks[s:e])
+            tile = self._tile(int(idx[s, 0]), int(idx[s, 1]))
+            held = self._holds(tile, ranks[s:e])
+            if held.any():
+                ops += self._add_to_tile(tile, points[s:e][held], drones[s:e][held], ranks[s:e][held])
         ops += self._enforce_budget()
+        ops += self._enforce_held()
+        return ops
+
+    def _holds(self, tile: "_Tile", ranks: np.ndarray) -> np.ndarray:
+        """Which new points of a tile are stored (those at its kept level); the rest counted as evicted."""
+        held = ranks < (RANK_RANGE >> tile.keep_level)
+        self.evicted += int(len(held) - held.sum())
+        return held
+
+    def _enforce_held(self) -> list[PutChunk | DropChunk]:
+        """While more than ``held_budget`` points are held, the tile holding the most keeps one level fewer (and
+        shows no more than it keeps). Only between commits: no tile then has segments waiting in the inbox."""
+        ops: list[PutChunk | DropChunk] = []
+        while self.held_budget and self.held > self.held_budget and not self._pending:
+            tile = max(self.tiles.values(), key=lambda t: t.count)
+            if (RANK_RANGE >> tile.keep_level) <= 1:
+                break
+            tile.keep_level += 1
+            tile.level = max(tile.level, tile.keep_level)
+            pts, drn, rnk = tile.merge_from(0)
+            keep = rnk < (RANK_RANGE >> tile.keep_level)
+            tile.segments[0] = (pts[keep], drn[keep], rnk[keep])
+            gone = int(len(keep) - keep.sum())
+            tile.count -= gone
+            self.held -= gone
+            self.evicted += gone
+            ops += self._rebuild(tile)
         return ops
 
     def novel(self, points: np.ndarray) -> np.ndarray:
@@ -218,6 +261,7 @@ class TileCloud:
             ops += self._settle(tile)
         self._pending = {}
         ops += self._enforce_budget()
+        ops += self._enforce_held()
         return [op for op in ops if not (isinstance(op, PutChunk) and len(op.points) == 0)]
 
     def _tile(self, ix: int, iy: int) -> _Tile:
@@ -227,10 +271,10 @@ class TileCloud:
             tile = self.tiles[key] = _Tile(key, np.array([ix * self.tile_size, iy * self.tile_size, 0.0]))
         return tile
 
-    def _add_to_tile(self, ix: int, iy: int, pts: np.ndarray, drn: np.ndarray, rnk: np.ndarray) -> list:
-        tile = self._tile(ix, iy)
+    def _add_to_tile(self, tile: _Tile, pts: np.ndarray, drn: np.ndarray, rnk: np.ndarray) -> list:
         tile.segments.append((pts, drn, rnk))
         tile.count += len(pts)
+        self.held += len(pts)
         keep = rnk < tile.threshold()
         if not keep.any() and tile.chunks:
             return []  # nothing to show: the segment joins the last chunk's range (chunks cover up to the next)
@@ -308,9 +352,10 @@ class TileCloud:
             if keep.all():
                 continue
             tile.segments[0] = (pts[keep], drn[keep], rnk[keep])
+            self.held -= tile.count - int(keep.sum())
             tile.count = int(keep.sum())
             if tile.count == 0:
-                tile.level = 0
+                tile.level = tile.keep_level = 0
             ops += self._rebuild(tile)
         return ops
 
@@ -326,19 +371,12 @@ class TileCloud:
         """All of a tile's points, in arrival order."""
         return self.tiles[key].merge_from(0)[0]
 
-    def shown_mask(self, key: str) -> np.ndarray:
-        """Which of a tile's points (in :meth:`points_of` order) its level shows."""
-        tile = self.tiles[key]
-        return tile.merge_from(0)[2] < tile.threshold()
-
-    def chunk_names(self, key: str) -> list[str]:
-        return [c.name for c in self.tiles[key].chunks if c.shown > 0]
-
     def bounds(self) -> tuple[np.ndarray, np.ndarray] | None:
         """(lo, hi) corners of every point received, or None before the first."""
         return (self._lo.copy(), self._hi.copy()) if self.received else None
 
     def stats(self) -> dict[str, int]:
-        return {"points_received": self.received, "points_shown": self.shown, "tiles": len(self.tiles),
+        return {"points_received": self.received, "points_shown": self.shown, "points_held": self.held,
+                "points_evicted": self.evicted, "tiles": len(self.tiles),
                 "chunks": sum(1 for t in self.tiles.values() for c in t.chunks if c.shown > 0),
                 "max_level": max((t.level for t in self.tiles.values()), default=0)}

@@ -37,6 +37,14 @@ class PutMesh:
 
 
 @dataclass
+class MeshRef:
+    """What the twin keeps of a mesh tile once the page has it: its version (the page holds the geometry)."""
+
+    tile: str
+    version: int
+
+
+@dataclass
 class TileVisibility:
     """Points of ``tile`` shown (``visible``) or replaced by a mesh."""
 
@@ -137,7 +145,7 @@ class Fleet:
     cloud: TileCloud
     zero: tuple | None = None
     drone_index: dict[str, int] = field(default_factory=dict)
-    meshes: dict[str, PutMesh] = field(default_factory=dict)
+    meshes: dict[str, MeshRef] = field(default_factory=dict)
     mesh_covers: dict[str, set[str]] = field(default_factory=dict)  # mesh tile -> point tiles it replaces
     tracks: dict[str, Track] = field(default_factory=dict)
     metrics: TrainerMetrics | None = None
@@ -159,8 +167,10 @@ class Twin:
 
     def __init__(self, *, tile_size: float, point_budget: int, chunks_per_tile: int, height_range: tuple,
                  color_by: str, trajectory_step: float, trajectory_len: int, rng: np.random.Generator,
-                 footprint: tuple | None = None, coverage_cell: float = 2.0, per_episode: bool = False):
+                 footprint: tuple | None = None, coverage_cell: float = 2.0, per_episode: bool = False,
+                 held_points: int = 0):
         self.tile_size, self.point_budget, self.chunks_per_tile = tile_size, point_budget, chunks_per_tile
+        self.held_points = held_points  # per fleet, server side (0: all); see point_budget.py
         self.height_range = (float(height_range[0]), float(height_range[1]))
         self.color_by = color_by
         self.trajectory_step, self.trajectory_len = trajectory_step, trajectory_len
@@ -177,7 +187,8 @@ class Twin:
         f = self.fleets.get(name)
         if f is None:
             # Each fleet gets its own budget: the page shows one fleet at a time (or all of a few small ones).
-            cloud = TileCloud(self.tile_size, self.point_budget, self.chunks_per_tile, self.rng, self._colorize)
+            cloud = TileCloud(self.tile_size, self.point_budget, self.chunks_per_tile, self.rng, self._colorize,
+                              held_budget=self.held_points)
             f = self.fleets[name] = Fleet(name, cloud)
             if self.footprint is not None:
                 f.footprint = Footprint(self.footprint, self.coverage_cell)
@@ -350,8 +361,9 @@ class Twin:
             return []  # an older build that arrived late: the newer one stays
         ops: list = self.commit(fleet)  # inbox points under this mesh must go into their tile, to be hidden
         verts = self._to_display(f, np.asarray(msg.vertices, dtype=np.float32), msg.geo_zero)
-        mesh = f.meshes[tile] = PutMesh(tile, verts.astype(np.float32), np.asarray(msg.triangles, dtype=np.uint32),
-                                        None if msg.colors is None else np.asarray(msg.colors), msg.version)
+        mesh = PutMesh(tile, verts.astype(np.float32), np.asarray(msg.triangles, dtype=np.uint32),
+                       None if msg.colors is None else np.asarray(msg.colors), msg.version)
+        f.meshes[tile] = MeshRef(tile, msg.version)  # the geometry goes to the page only
         before = f.covered()
         f.mesh_covers[tile] = self.tiles_within(msg.bounds, f.zero, msg.geo_zero)
         ops.append(mesh)
@@ -434,8 +446,8 @@ class Twin:
         return True, f"{len(fresh)} services heard"
 
     def stats(self) -> dict[str, int]:
-        out = {"points_received": 0, "points_shown": 0, "tiles": 0, "chunks": 0, "mesh_tiles": 0, "drones": 0,
-               "max_level": 0}
+        out = {"points_received": 0, "points_shown": 0, "points_held": 0, "points_evicted": 0, "tiles": 0, "chunks": 0,
+               "mesh_tiles": 0, "drones": 0, "max_level": 0}
         for f in self.fleets.values():
             for k, v in f.cloud.stats().items():
                 if k == "max_level":
@@ -450,4 +462,4 @@ class Twin:
         return out
 
 
-__all__ = ["Twin", "Fleet", "Track", "PutMesh", "TileVisibility", "PutChunk", "DropChunk"]
+__all__ = ["Twin", "Fleet", "Track", "PutMesh", "MeshRef", "TileVisibility", "PutChunk", "DropChunk"]
