@@ -346,11 +346,11 @@ def main(argv: list[str] | None = None) -> int:
     write_resolved(a)
     jobs = {s.name for s in stack.services if s.job}
     children = [Child(name, argv_, logs / f"{name}.log", job=name in jobs) for name, argv_ in stack.children()]
-    if a.foxglove is not None:  # one more router client; with --secure it reads as the viewer (its rights)
+    if a.foxglove is not None:  # one more router client; with --secure as the foxglove identity (its own row)
         children.append(Child("foxglove", [sys.executable, "-m", "aerotwin.viewer.foxglove", "--mode", "client",
                                            "--connect", a.router, "--no-multicast-scouting", "--instance", "local",
                                            "--fleet", a.fleet] + (["--port", str(a.foxglove)] if a.foxglove else [])
-                                + (["--certs", a.certs, "--identity", "viewer"] if a.secure else []),
+                                + (["--certs", a.certs, "--identity", "foxglove"] if a.secure else []),
                                 logs / "foxglove.log"))
 
     stop = threading.Event()

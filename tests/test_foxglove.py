@@ -29,6 +29,7 @@ from foxglove_schemas_protobuf.Log_pb2 import Log  # noqa: E402
 from foxglove_schemas_protobuf.PointCloud_pb2 import PointCloud  # noqa: E402
 from foxglove_schemas_protobuf.PosesInFrame_pb2 import PosesInFrame  # noqa: E402
 from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate  # noqa: E402
+from test_secure import certdir, secure_router  # noqa: E402,F401  (a mutual-TLS router with the access-control table)
 
 JS = REPO / "tests" / "js"
 GEO = (40.46, -79.95, 230.0)
@@ -499,3 +500,38 @@ def test_a_busy_port_is_one_clear_line_and_exit_2():
                             "127.0.0.1", "--port", str(port)], cwd=REPO, capture_output=True, text=True, timeout=60)
     errors = [ln for ln in (r.stdout + r.stderr).splitlines() if " ERROR " in ln]
     assert r.returncode == 2 and len(errors) == 1 and f"127.0.0.1:{port}" in errors[0], r.stderr[-1500:]
+
+
+# ---------------------------------------------------------------- the bridge on the secure bus
+
+def test_the_bridge_receives_the_map_on_a_secure_bus_as_its_own_identity(secure_router, certdir):
+    """`aerotwin foxglove --certs DIR` on a mutual-TLS router with the access-control table: it connects as the
+    `foxglove` identity (its default), asks the processor's map/cloud, is delivered map/points and a drone's telemetry,
+    and its heartbeat (its own row's only put) says it holds every point: the answer's and the live increment's."""
+    endpoint, client = secure_router
+    processor, drone, router = client("processor"), client("drone-d0"), client("router")
+    rng = np.random.default_rng(11)
+    old = rng.uniform(-40, 40, (4000, 3)).astype(np.float32)
+    new = rng.uniform(-40, 40, (1500, 3)).astype(np.float32)
+    answer = MapPoints(t=1.0, seq=0, drone="d0", points=old, sensor_origins=old, geo_zero=GEO).encode()
+    queryable = processor.declare_queryable(keys.map_cloud("city"), lambda q: q.reply(keys.map_cloud("city"), answer))
+    beats: list = []
+    router.declare_subscriber(keys.health("foxglove", "*"), lambda s: beats.append(Health.decode(s.payload.to_bytes())))
+    bridge = subprocess.Popen([sys.executable, "-m", "aerotwin", "foxglove", "--mode", "client", "--connect", endpoint,
+                               "--no-multicast-scouting", "--certs", str(certdir), "--fleet", "city", "--host",
+                               "127.0.0.1", "--port", str(free_port()), "--instance", "sec"], cwd=REPO)
+    try:
+        wait_for(lambda: beats and beats[-1].values.get("points") == len(old), timeout=60,
+                 what=lambda: f"the bridge's heartbeat holding the map/cloud answer ({beats[-1:]})")
+        pub = processor.declare_publisher(keys.map_points("city"))
+        wait_for(lambda: pub.matching_status.matching, timeout=30, what="the bridge's map/points subscription")
+        pub.put(MapPoints(t=2.0, seq=1, drone="d0", points=new, sensor_origins=new, geo_zero=GEO).encode())
+        tel = Telemetry(t=2.0, seq=0, times=np.array([2.0]), position=np.array([[1.0, 2.0, 30.0]]),
+                        attitude=np.zeros((1, 3)), velocity=np.zeros((1, 3)), geo_zero=GEO)
+        drone.put(keys.telemetry("city", "d0"), tel.encode())
+        wait_for(lambda: beats[-1].values.get("points") == len(old) + len(new), timeout=30,
+                 what=lambda: f"the live increment in the bridge's map ({beats[-1].values})")
+        assert beats[-1].rejected == 0
+    finally:
+        interrupt(bridge, 20.0, signal.SIGTERM)
+        queryable.undeclare()

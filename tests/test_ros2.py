@@ -349,5 +349,5 @@ def test_bad_ros_flags_are_one_line_and_exit_2(tmp_path):
     for argv, what in ((["--no-websocket"], "serves nothing"), (["--fleet", "a/b"], "--fleet")):
         r = subprocess.run([sys.executable, "-m", "aerotwin", "foxglove", "--no-multicast-scouting", *argv],
                            cwd=REPO, capture_output=True, text=True, timeout=60)
-        lines = [ln for ln in r.stderr.splitlines() if ln.strip()]
+        lines = [ln for ln in r.stderr.splitlines() if ln.strip() and (" ERROR " in ln or "error:" in ln)]
         assert r.returncode == 2 and len(lines) == 1 and what in lines[0], r.stderr[-1500:]

@@ -45,7 +45,8 @@ def test_certs_cli_writes_every_identity_with_private_keys(tmp_path):
     r = subprocess.run([sys.executable, "-m", "aerotwin", "certs", str(tmp_path), "--drones", "a1,b2"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
-    want = {"router", "processor", "trainer", "recon", "viewer", "field", "observer", "drone-a1", "drone-b2"}
+    want = {"router", "processor", "trainer", "recon", "viewer", "foxglove", "field", "observer", "drone-a1",
+            "drone-b2"}
     assert {p.stem for p in tmp_path.glob("*.key")} == want | {"ca"}
     assert {p.stem for p in tmp_path.glob("*.pem")} == want | {"ca"}
     for k in tmp_path.glob("*.key"):
@@ -156,6 +157,7 @@ PROGRAMS = {  # program -> (modules it runs from, the identity it connects as)
     "trainer": ("aerotwin.trainer.node", "trainer"),
     "recon": ("aerotwin.recon.node", "recon"),
     "viewer": ("aerotwin.viewer.node", "viewer"),
+    "foxglove": ("aerotwin.viewer.foxglove", "foxglove"),
     "launcher": ("aerotwin.launcher", "router"),
 }
 # The bus verbs a key reaches: Node's and zenoh.Session's. liveliness().get/declare_subscriber are "watch".

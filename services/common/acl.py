@@ -87,6 +87,12 @@ SERVICE_GRANTS: tuple[Grant, ...] = (
           put=(keys.health("viewer"),),
           sub=(keys.map_points(), keys.map_mesh(), keys.ALL_TELEMETRY, keys.trainer_metrics(), keys.ALL_HEALTH),
           query=(keys.map_cloud(), keys.map_mesh())),
+    Grant("foxglove", "the Foxglove bridge (`aerotwin foxglove`, `aerotwin up --foxglove`): what the viewer reads, "
+                      "and the scans and SLAM trajectories", runs=("foxglove",),
+          put=(keys.health("foxglove"),),
+          sub=(keys.map_points(), keys.map_mesh(), keys.ALL_TELEMETRY, keys.ALL_SCANS, keys.trajectory(),
+               keys.trainer_metrics(), keys.ALL_HEALTH),
+          query=(keys.map_cloud(), keys.map_mesh())),
     Grant("field", "a ground gateway for several drones (and `aerotwin replay` of field recordings); a drone "
                    "flying by itself uses its own drone-{d}", runs=("field", "replay"),
           put=(keys.ALL_TELEMETRY, keys.ALL_SCANS, keys.trajectory(), keys.health("field"), keys.health("replay"))),

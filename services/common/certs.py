@@ -34,7 +34,7 @@ from pathlib import Path
 
 log = logging.getLogger(__name__)
 
-SERVICE_IDENTITIES = ("router", "processor", "trainer", "recon", "viewer", "field", "observer")
+SERVICE_IDENTITIES = ("router", "processor", "trainer", "recon", "viewer", "foxglove", "field", "observer")
 """Every identity but the drones'; ``drone-{d}`` is added per drone."""
 DRONE_PREFIX = "drone-"
 DEFAULT_DRONES = ("d0", "d1")

@@ -115,7 +115,7 @@ class FoxgloveBridge:
         lo, hi = (float(v) for v in cfg.height_range)
         colorize = ((lambda p, d: height_colors(p[:, 2], lo, hi)) if cfg.color_by == "height"
                     else (lambda p, d: drone_colors(d)))
-        several = len(self.fleets) > 1 or any(f in (keys.ANY_FLEET, "**") for f in self.fleets)
+        several = len(self.fleets) > 1 or any("*" in f for f in self.fleets)  # '*': every fleet on the bus
         self.twin = fx.FoxgloveTwin(tile_size=cfg.tile_size, colorize=colorize,
                                     trajectory_step=_VIEWER.trajectory_step, trajectory_len=_VIEWER.trajectory_len,
                                     fleet_frames=several)
@@ -129,6 +129,12 @@ class FoxgloveBridge:
         self.sent = 0
         self.context = foxglove.Context()
         self.server = None
+        self.ros: Ros2Twin | None = None
+        if cfg.ros2:
+            self.ros = Ros2Twin(RmwZenohNode(node.session, cfg.ros_domain_id, cfg.ros_node), self.twin,
+                                period_s=cfg.ros_map_period)
+            log.info("ROS 2 over rmw_zenoh: domain %d, node /%s", cfg.ros_domain_id, cfg.ros_node)
+        self.wire()  # first: a fleet that is no key chunk fails here (keys.KeyError_), before anything is served
         if cfg.websocket:
             self.server = foxglove.start_server(name=f"aerotwin {','.join(self.fleets)}", host=cfg.host,
                                                 port=cfg.port, server_listener=_Listener(self),
@@ -136,12 +142,6 @@ class FoxgloveBridge:
             log.info("Foxglove WebSocket server on ws://%s:%d (fleets %s)",
                      "localhost" if cfg.host in ("0.0.0.0", "::") else cfg.host, self.server.port,
                      ", ".join(self.fleets))
-        self.ros: Ros2Twin | None = None
-        if cfg.ros2:
-            self.ros = Ros2Twin(RmwZenohNode(node.session, cfg.ros_domain_id, cfg.ros_node), self.twin,
-                                period_s=cfg.ros_map_period)
-            log.info("ROS 2 over rmw_zenoh: domain %d, node /%s", cfg.ros_domain_id, cfg.ros_node)
-        self.wire()
 
     # -- bus
     def wire(self) -> None:
@@ -200,15 +200,14 @@ class FoxgloveBridge:
         import zenoh
 
         self.overlap_until = time.monotonic() + 3600.0
-        asks = [(keys.map_cloud(f), MapPoints, lambda m, k: self.on_points(m, k, live=False)) for f in self.fleets]
-        asks += [(keys.map_mesh(f, "*"), MeshTile, self.on_message) for f in self.fleets]
-        for selector, msg_type, handler in asks:
+
+        def ask(selector: str, msg_type, handler) -> None:
             try:
                 replies = list(self.node.session.get(selector, consolidation=zenoh.ConsolidationMode.NONE,
                                                      timeout=10.0))
             except Exception as e:  # zenoh's own error type: no answer is "nothing yet", the live stream goes on
                 log.warning("query %s failed: %s", selector, e)
-                continue
+                return
             n = 0
             for reply in replies:
                 if reply.ok is None:
@@ -221,8 +220,12 @@ class FoxgloveBridge:
                 except SchemaError as e:
                     self.node.reject(key, "query reply", str(e))
             log.info("%s: %d replies", selector, n)
-            if msg_type is MapPoints:
-                self.overlap_until = time.monotonic() + OVERLAP_S
+
+        for f in self.fleets:
+            ask(keys.map_cloud(f), MapPoints, lambda m, k: self.on_points(m, k, live=False))
+        self.overlap_until = time.monotonic() + OVERLAP_S
+        for f in self.fleets:
+            ask(keys.map_mesh(f, "*"), MeshTile, self.on_message)
 
     def _held(self, key: tuple[str, str], pts: np.ndarray) -> np.ndarray:
         """Which rows of ``pts`` the tile already holds, exactly (the overlap of a map/cloud answer with live
@@ -315,12 +318,6 @@ def main(argv: list[str] | None = None) -> int:
     if not cfg.websocket and not cfg.ros2:
         print("aerotwin foxglove: error: --no-websocket without --ros2 serves nothing", file=sys.stderr)
         return 2
-    try:
-        for f in cfg.fleet:
-            keys.map_points(f)  # a fleet name is one key chunk (or '*')
-    except keys.KeyError_ as e:
-        print(f"aerotwin foxglove: error: --fleet: {e}", file=sys.stderr)
-        return 2
 
     setup_logging(cfg.log_level)
     with Node(FoxgloveConfig.SERVICE, cfg) as node:
@@ -328,6 +325,9 @@ def main(argv: list[str] | None = None) -> int:
             bridge = FoxgloveBridge(node, cfg)
         except RuntimeError as e:  # the SDK's error for a port it cannot bind
             log.error("aerotwin foxglove: cannot serve on %s:%d: %s", cfg.host, cfg.port, e)
+            return 2
+        except keys.KeyError_ as e:  # a --fleet that is no key chunk
+            log.error("aerotwin foxglove: --fleet: %s", e)
             return 2
         node.on_close(bridge.close)
         node.spin()
