@@ -136,6 +136,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--foxglove", nargs="?", type=int, const=0, default=None, metavar="PORT", help="also run the "
                    "Foxglove bridge (aerotwin foxglove: the mapping fleet in Foxglove's well-known schemas) on PORT, "
                    "default the bridge's own (8765)")
+    p.add_argument("--ros2", action="store_true", help="also publish the map, /tf and paths as ROS 2 topics over "
+                   "rmw_zenoh on the router (the bridge's --ros2; without --foxglove, no WebSocket); not with --secure")
     p.add_argument("--state-dir", default=d.state_dir, help="map store, logs (relative to the working directory)")
     p.add_argument("--fresh", action="store_true", help="start with an empty map (delete the fleet's store first)")
     p.add_argument("--capacity-check", action=argparse.BooleanOptionalAction, default=True, help="say at start whether "
@@ -152,6 +154,8 @@ def parse_args(argv: list[str] | None) -> argparse.Namespace:
     p.add_argument("--backoff", default=f"{sup.backoff_s:g}/{sup.backoff_max_s:g}", metavar="FIRST/MAX",
                    help="restart delay in seconds: the first, doubled per death in a row up to the max")
     a = p.parse_args(argv)
+    if a.ros2 and a.secure:
+        p.error("--ros2 with --secure: the router's access control has no rule for ROS keys")
     if a.secure:  # the same host and port, scheme tls
         a.router = "tls/" + a.router.split("/", 1)[-1]
         a.certs = a.certs or str(Path(a.state_dir) / "certs")
@@ -346,11 +350,12 @@ def main(argv: list[str] | None = None) -> int:
     write_resolved(a)
     jobs = {s.name for s in stack.services if s.job}
     children = [Child(name, argv_, logs / f"{name}.log", job=name in jobs) for name, argv_ in stack.children()]
-    if a.foxglove is not None:  # one more router client; with --secure as the foxglove identity (its own row)
+    if a.foxglove is not None or a.ros2:  # one more router client; with --secure as the foxglove identity
         children.append(Child("foxglove", [sys.executable, "-m", "aerotwin.viewer.foxglove", "--mode", "client",
                                            "--connect", a.router, "--no-multicast-scouting", "--instance", "local",
                                            "--fleet", a.fleet] + (["--port", str(a.foxglove)] if a.foxglove else [])
-                                + (["--certs", a.certs, "--identity", "foxglove"] if a.secure else []),
+                                + (["--certs", a.certs, "--identity", "foxglove"] if a.secure else [])
+                                + (["--ros2"] + (["--no-websocket"] if a.foxglove is None else []) if a.ros2 else []),
                                 logs / "foxglove.log"))
 
     stop = threading.Event()
@@ -369,7 +374,7 @@ def main(argv: list[str] | None = None) -> int:
     overload = capacity.on_up(a) if a.capacity_check else None  # noqa: F841 (it watches the heartbeats)
     for c in services:
         c.start(env)
-    watch = HealthWatch(a.router, stack.expected | ({"foxglove"} if a.foxglove is not None else set()),
+    watch = HealthWatch(a.router, stack.expected | ({"foxglove"} if a.foxglove is not None or a.ros2 else set()),
                         a.certs if a.secure else None)
     url = f"http://127.0.0.1:{a.port}"
     log.info("aerotwin is up: %d drones in fleet %r; router %s; logs in %s; %s", a.drones, a.fleet, a.router, logs,
