@@ -512,10 +512,9 @@ def test_every_capture_replayed_through_the_processor_is_on_the_map(zenoh_router
 
     from support.services import start_service
 
-    # a replay at --speed 0 outruns the processor, and this test wants a step per scan: keep every waiting scan
+    # the processor's own overload limits: a --speed 0 replay paces itself on it, so every scan gets its step
     proc_guard.append(start_service("processor", zenoh_router, "--fleet", ",".join(PCAP_FLEETS), "--store", "",
-                                    "--delta-ob", str(DELTA_OB), "--c-range", str(C_RANGE),
-                                    "--max-scans-per-drone", "100000", "--max-scan-age-s", "1e9"))
+                                    "--delta-ob", str(DELTA_OB), "--c-range", str(C_RANGE)))
     recs = {}
     for fleet, (name, meta) in PCAP_FLEETS.items():
         out = tmp_path / f"{fleet}.mcap"

@@ -21,9 +21,7 @@ from support.services import start_service, stop_service
 N_SCANS = 240
 DELTA_OB = 0.25
 PROC_FLAGS = ["--store", "", "--delta-ob", str(DELTA_OB), "--c-range", "40",
-              # a replay at --speed 0 outruns the processor, and these tests want a step for every scan: keep every
-              # waiting scan (the mapping fleets' overload policy would place each drone's newest and count the rest)
-              "--max-scans-per-drone", "100000", "--max-scan-age-s", "1e9",
+              # the processor's own overload limits: a --speed 0 replay paces itself on the processor (mcap_io.py)
               # wheel odometry is centimetre-precise locally: let the Kalman filter follow it
               "--sigma-xy", "0.005", "--sigma-z", "0.005", "--sigma-v", "5.0", "--accel-q", "100"]
 

@@ -5,6 +5,13 @@ A recording holds our raw msgpack payloads, one MCAP channel per key expression,
 message's log time is when it was seen on the bus (recording) or its capture time (importers);
 replay republishes with those gaps, divided by ``--speed``.
 
+``--speed 0`` (as fast as possible) paces itself on the processor that places the scans (:class:`PlacementPacer`),
+so a replay never outruns it into its mapping overload policy (which drops a drone's oldest waiting scans to keep a
+live map current): at most ``--pace-ahead-s`` of the processor's measured placing rate (2 to ``--pace-window``
+scans) of each drone is sent and not yet placed. A scan counts as placed when the fleet's map points of that drone
+reach its time, or when a heartbeat of the processor serving the fleet shows its queue empty (a scan that added no
+point). With no processor serving the fleet (no heartbeat naming it in ``fleets_served``) it is not paced.
+
     aerotwin record OUT.mcap [--keys KEY ...] [--duration S]
     aerotwin replay IN.mcap [--speed X] [--from-s S] [--to-s S] [--fleet F] [--drone D]
 """
@@ -14,11 +21,12 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
-from aerotwin.bus_schema import keys
+from aerotwin.bus_schema import Scan, SchemaError, keys
 from aerotwin.common.config import ServiceConfig, option
 
 log = logging.getLogger(__name__)
@@ -143,6 +151,91 @@ class Pacer:
         return not self.stop.is_set()
 
 
+class PlacementPacer:
+    """``--speed 0``: hold each drone's next scan while the processor serving its fleet has ``window`` of its
+    scans not yet placed; see the module docstring. ``wait`` runs on the replay thread, the rest on the node's
+    subscription threads."""
+
+    STALE_S = 3.0  # a processor heartbeat older than this: that processor is gone (three missed 1 Hz beats)
+    HB_MARGIN_S = 0.2  # a heartbeat with an empty queue acknowledges the scans sent this long before it
+
+    def __init__(self, node, stop: threading.Event, ahead_s: float, max_window: int):
+        self.node, self.stop, self.ahead_s, self.max_window = node, stop, float(ahead_s), max(2, int(max_window))
+        self.cv = threading.Condition()
+        self.sent: dict[tuple[str, str], deque] = {}  # (fleet, drone) -> (scan t, wall time sent), oldest first
+        self.placed: dict[tuple[str, str], deque] = {}  # (fleet, drone) -> monotonic times of its recent placements
+        self.serving: dict[str, float] = {}  # fleet -> monotonic time of the last heartbeat of a processor serving it
+        self.fleets: set[str] = set()
+        self.waited_s = 0.0
+        self.paced = 0
+
+    def _watch(self, fleet: str) -> None:
+        from aerotwin.bus_schema import Health, MapPoints
+        from aerotwin.common.runtime import FIFO, LATEST
+
+        if not self.fleets:
+            self.node.subscribe(keys.health("processor", "*"), Health, self._on_health, policy=LATEST, name="pace_hb")
+        self.fleets.add(fleet)
+        self.node.subscribe(keys.map_points(fleet), MapPoints, self._on_points, policy=FIFO, maxsize=1024,
+                            name=f"pace_{fleet}")
+
+    def _on_points(self, msg, key: str) -> None:
+        if msg.replace or not msg.drone:
+            return
+        lane = (keys.parse_fleet_key(key)[0], msg.drone)
+        with self.cv:
+            q = self.sent.get(lane)
+            while q and q[0][0] <= msg.t:
+                q.popleft()
+                self.placed.setdefault(lane, deque(maxlen=64)).append(time.monotonic())
+            self.cv.notify_all()
+
+    def _on_health(self, msg, key: str) -> None:
+        fleets = set(str(msg.values.get("fleets_served", "")).split(",")) & self.fleets
+        if not fleets:
+            return
+        with self.cv:
+            for f in fleets:
+                self.serving[f] = time.monotonic()
+                if msg.queue_depth == 0:  # everything it had was taken: what was sent well before is placed
+                    for lane, q in self.sent.items():
+                        while lane[0] == f and q and q[0][1] < msg.t - self.HB_MARGIN_S:
+                            q.popleft()
+            self.cv.notify_all()
+
+    def window(self, lane: tuple[str, str]) -> int:
+        """Scans of a drone that may be unplaced: ``ahead_s`` of its measured placing rate, 2 to max_window."""
+        times = self.placed.get(lane)
+        if not times or len(times) < 2 or times[-1] <= times[0]:
+            return 2
+        rate = (len(times) - 1) / (times[-1] - times[0])
+        return int(min(self.max_window, max(2, self.ahead_s * rate)))
+
+    def wait(self, fleet: str, drone: str, scan_t: float) -> bool:
+        """Before sending a scan of ``fleet``/``drone`` taken at ``scan_t``; False when stopped."""
+        if fleet not in self.fleets:
+            self._watch(fleet)
+            deadline = time.monotonic() + 2.0 * self.STALE_S / 3  # two heartbeat periods to hear of a processor
+            with self.cv:
+                while fleet not in self.serving and time.monotonic() < deadline and not self.stop.is_set():
+                    self.cv.wait(0.05)
+            if fleet not in self.serving:
+                log.info("replay: no processor serves fleet %s: its scans are not paced", fleet)
+        lane = (fleet, drone)
+        t0 = time.monotonic()
+        with self.cv:
+            q = self.sent.setdefault(lane, deque())
+            while (len(q) >= self.window(lane) and time.monotonic() - self.serving.get(fleet, -1e9) < self.STALE_S
+                   and not self.stop.is_set()):
+                self.cv.wait(0.05)
+            q.append((float(scan_t), time.time()))
+        dt = time.monotonic() - t0
+        if dt > 0.001:
+            self.waited_s += dt
+            self.paced += 1
+        return not self.stop.is_set()
+
+
 # ---------------------------------------------------------------- CLI entry points
 
 @dataclass
@@ -165,7 +258,13 @@ class ReplayConfig(ServiceConfig):
 
     SERVICE = "replay"
     recording: str = option("recording.mcap", "input MCAP file", positional=True)
-    speed: float = option(1.0, "time scale: 2 = twice as fast; 0 = as fast as the bus takes it (congestion Block)")
+    speed: float = option(1.0, "time scale: 2 = twice as fast; 0 = as fast as the processor places the scans (paced "
+                               "on it: see --pace-ahead-s) and the bus takes the rest (congestion Block)")
+    pace_ahead_s: float = option(1.0, "with --speed 0: each drone's scans sent ahead of the processor, in seconds of "
+                                      "its measured placing rate: half its --max-scan-age-s default, so none waits "
+                                      "long enough to be dropped")
+    pace_window: int = option(16, "with --speed 0: scans of a drone sent and not yet placed at most (half the "
+                                  "processor's --max-scans-per-drone default)")
     from_s: float | None = option(None, "start this many seconds into the recording")
     to_s: float | None = option(None, "stop this many seconds into the recording")
     fleet: str = option("", "republish into this fleet instead of the recorded one")
@@ -206,6 +305,7 @@ def replay(cfg: ReplayConfig, node) -> int:
     """Republish ``cfg.recording`` through ``node``; returns the number of messages sent."""
     pubs: dict[str, object] = {}
     pacer = Pacer(cfg.speed, node.stopping)
+    placement = PlacementPacer(node, node.stopping, cfg.pace_ahead_s, cfg.pace_window) if cfg.speed <= 0 else None
     sent = 0
     aligned = None
     if getattr(cfg, "align", False):
@@ -216,6 +316,14 @@ def replay(cfg: ReplayConfig, node) -> int:
         if not pacer.wait(t_ns):
             break
         out_key = remap_key(key, cfg.fleet or None, cfg.drone or None)
+        if placement is not None and out_key.endswith("/scan"):
+            fleet, drone, _ = keys.parse_drone_key(out_key)
+            try:
+                scan_t = Scan.decode(payload).t
+            except SchemaError:  # sent as recorded: the processor counts it as bad input
+                scan_t = float("inf")
+            if not placement.wait(fleet, drone, scan_t):
+                break
         if aligned is not None and aligned.put(out_key, payload):  # a drone's telemetry or scan: through the SLAM
             sent += 1
             continue
@@ -226,6 +334,8 @@ def replay(cfg: ReplayConfig, node) -> int:
         sent += 1
     if aligned is not None:
         aligned.close()
+    if placement is not None and placement.paced:
+        log.info("replay paced on the processor: %d scans held, %.1f s in all", placement.paced, placement.waited_s)
     return sent
 
 
