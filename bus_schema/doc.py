@@ -38,7 +38,10 @@ def frames_section() -> str:
            "The Foxglove bridge (`aerotwin foxglove`), Foxglove recordings (`aerotwin record --foxglove`, "
            "`aerotwin convert --foxglove`) and ROS 2 bags (`--format rosbag2`) share one tree, rooted at `map` "
            "(ROS REP 105's name for a fixed world frame; ENU as REP 103 asks). Rotations are unit quaternions "
-           "(x, y, z, w) of the same Z·Y·X rotation.\n",
+           "(x, y, z, w) of the same Z·Y·X rotation. The live ROS 2 topics (`aerotwin foxglove --ros2`, over "
+           "rmw_zenoh) use it too. A tool serving several fleets at once (`aerotwin foxglove --fleet a --fleet b`, "
+           "`--fleet '*'`) prefixes every frame with its fleet (`a/map` → `a/drone/{drone}` → "
+           "`a/drone/{drone}/lidar`): a tree per fleet, since each fleet's ENU is around its own geographic zero.\n",
            "| frame | parent | what it is |", "|---|---|---|"]
     out += [f"| `{name}` | {f'`{parent}`' if parent else '(root)'} | {what} |" for name, parent, what in TF_FRAMES]
     return "\n".join(out) + "\n"

@@ -211,6 +211,34 @@ def test_meshes_poses_and_logs_decode_with_foxglove_schemas():
     assert [m.level for m in back] == [Log.INFO] and "again" in back[0].message
 
 
+
+def test_two_fleets_get_a_tree_each():
+    """A twin serving several fleets names every frame '{fleet}/...': the same drone name in two fleets is two
+    frames under two roots, and each fleet's tiles, meshes and paths are in its own map."""
+    tw = fx.FoxgloveTwin(tile_size=20.0, fleet_frames=True)
+    rng = np.random.default_rng(6)
+    seen = {}
+    for fleet, z in (("a", 10.0), ("b", 20.0)):
+        p = rng.uniform(0, 15, (100, 3)).astype(np.float32)
+        tw.on_message(keys.map_points(fleet), MapPoints(t=1.0, seq=0, drone="d0", points=p, sensor_origins=p,
+                                                        geo_zero=GEO))
+        tel = Telemetry(t=2.0, seq=0, times=np.array([2.0]), position=np.array([[1.0, 2.0, z]]),
+                        attitude=np.zeros((1, 3)), velocity=np.zeros((1, 3)), geo_zero=GEO)
+        outs = {o.schema: o for o in tw.on_message(keys.telemetry(fleet, "d0"), tel)}
+        (tf,) = FrameTransforms.FromString(outs[fx.FRAME_TRANSFORMS].data).transforms
+        seen[tf.child_frame_id] = (tf.parent_frame_id, tf.translation.z)
+        assert PosesInFrame.FromString(outs[fx.POSES_IN_FRAME].data).frame_id == f"{fleet}/map"
+        mesh = MeshTile(t=3.0, seq=0, tile="0_0", vertices=p[:3], triangles=np.array([[0, 1, 2]], np.uint32),
+                        geo_zero=GEO, bounds=np.array([0, 0, 20, 20.]), version=1)
+        (out,) = tw.on_message(keys.map_mesh(fleet, "0_0"), mesh)
+        assert SceneUpdate.FromString(out.data).entities[0].frame_id == f"{fleet}/map"
+    assert seen == {"a/drone/d0": ("a/map", 10.0), "b/drone/d0": ("b/map", 20.0)}
+    clouds = {o.topic: PointCloud.FromString(o.data).frame_id for o in tw.tile_messages()}
+    assert clouds == {fx.topic_tile("a", "0_0"): "a/map", fx.topic_tile("b", "0_0"): "b/map"}
+    one = fx.FoxgloveTwin()  # one fleet: the contract's names as they are
+    (o, *_) = one.on_message(keys.telemetry("a", "d0"), tel)
+    assert FrameTransforms.FromString(o.data).transforms[0].child_frame_id == "drone/d0"
+
 def test_trainer_metrics_are_json_their_schema_accepts():
     import jsonschema
 
