@@ -204,9 +204,11 @@ def test_every_top_level_name_in_the_wheel_starts_with_aerotwin(wheel):
         assert f"Provides-Extra: {extra}" in metadata
 
 
-def test_the_wheel_carries_the_committed_checkpoint(wheel):
+def test_the_wheel_carries_the_committed_checkpoint_and_not_the_benchmarks_peers(wheel):
     with zipfile.ZipFile(wheel) as z:
-        assert "aerotwin/trainer/checkpoints/dqn.pt" in z.namelist()
+        names = z.namelist()
+    assert "aerotwin/trainer/checkpoints/dqn.pt" in names
+    assert not [n for n in names if n.endswith(".zip")], "the SB3 peers (bench/checkpoints) ship to every drone"
 
 
 def test_a_field_install_carries_no_heavy_parts_and_runs_from_anywhere(wheel, tmp_path):

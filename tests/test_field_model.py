@@ -7,7 +7,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from aerotwin.core.error_model import Sigmas, jacobian, main, monte_carlo, paper_eqs, propagate
+from aerotwin.core.error_model import Sigmas, jacobian, monte_carlo, paper_eqs, propagate
+from aerotwin.recon.error_model_cli import main
 from aerotwin.core.frames import rotation_zyx
 
 RANGES = (1.0, 2.0, 5.0, 10.0, 20.0, 35.0, 50.0)

@@ -6,7 +6,8 @@
   Chamfer and Hausdorff distances of the raw points, the WLOP points and the mesh.
 
 ``aerotwin accuracy RAW [...]`` prints both; ``aerotwin accuracy --bunny DIR`` runs the bunny case;
-``aerotwin accuracy --model ...`` hands over to the error-propagation model (``aerotwin.core.error_model``).
+``aerotwin accuracy --model ...`` hands over to the error-propagation model's table (``error_model_cli.py``, the model
+in ``aerotwin.core.error_model``).
 """
 
 from __future__ import annotations
@@ -244,8 +245,8 @@ def _parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
-    if "--model" in argv:  # the error-propagation model belongs to the field service
-        from aerotwin.core.error_model import main as model_main
+    if "--model" in argv:  # the error-propagation model's table and plot
+        from .error_model_cli import main as model_main
 
         return model_main([a for a in argv if a != "--model"])
     a = _parser().parse_args(argv)

@@ -36,11 +36,6 @@ def orient_toward_origins(normals: np.ndarray, points: np.ndarray, origins: np.n
     return out
 
 
-def oriented_normals(points: np.ndarray, origins: np.ndarray, k: int = 20) -> np.ndarray:
-    """Estimate and orient: the normals the Poisson step gets."""
-    return orient_toward_origins(estimate_normals(points, k), points, origins)
-
-
 def orientation_agreement(normals: np.ndarray, truth: np.ndarray) -> float:
     """Fraction of points whose normal points to the same side as the true normal (dot > 0)."""
     if len(normals) == 0:

@@ -209,8 +209,11 @@ class DQNEvalPolicy:
 
 # ---------------------------------------------------------------- Stable-Baselines3
 
-SB3_CHECKPOINT = str(Path(__file__).resolve().parent / "checkpoints" / "sb3_dqn.zip")
-SB3_PPO_CHECKPOINT = str(Path(__file__).resolve().parent / "checkpoints" / "sb3_ppo.zip")
+# The peers are the benchmarks' and the evaluation's, not a drone's: they live in the checkout's bench/checkpoints
+# (8 MB the wheel does not carry); from an installed wheel, name the file (sb3:PATH, sb3-ppo:PATH).
+SB3_PEERS = Path(__file__).resolve().parents[2] / "bench" / "checkpoints"
+SB3_CHECKPOINT = str(SB3_PEERS / "sb3_dqn.zip")
+SB3_PPO_CHECKPOINT = str(SB3_PEERS / "sb3_ppo.zip")
 
 
 class SB3Policy:
@@ -228,6 +231,9 @@ class SB3Policy:
     def __init__(self, path: str | Path = SB3_CHECKPOINT, algo: str = "dqn"):
         from stable_baselines3 import DQN, PPO
 
+        if not Path(path).is_file():
+            raise FileNotFoundError(f"{path}: no SB3 checkpoint there (the peers are in a checkout's bench/checkpoints, "
+                                    "not in the wheel: give sb3:PATH or sb3-ppo:PATH)")
         self.model = (PPO if algo == "ppo" else DQN).load(str(path), device="cpu")
         self.n_actions = int(self.model.action_space.n)
 

@@ -266,8 +266,12 @@ def main(argv: list[str] | None = None) -> int:
     if a.env == ENV_ID and a.rangers is not None:
         env_kw["rangers"] = a.rangers
     log_rows = [] if a.collisions else None
-    res = evaluate(specs, parse_seed_range(a.city_seeds), a.episodes, a.env, env_kw, a.seed, a.radius, a.progress,
-                   log_rows)
+    try:
+        res = evaluate(specs, parse_seed_range(a.city_seeds), a.episodes, a.env, env_kw, a.seed, a.radius,
+                       a.progress, log_rows)
+    except FileNotFoundError as e:  # a policy's checkpoint is not there: one line, not a traceback
+        print(f"aerotwin eval: error: {e}", file=sys.stderr)
+        return 2
     if a.collisions:
         with open(a.collisions, "w") as f:
             for row in log_rows:
