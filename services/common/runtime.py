@@ -436,7 +436,9 @@ class Node:
             try:
                 for item in answer(str(query.key_expr), params):
                     reply_key, msg = item if isinstance(item, tuple) else (key, item)
-                    query.reply(reply_key, msg.encode())
+                    # Block, not zenoh's default Drop for replies: a reply is asked for and has no later sample to
+                    # stand in for it (a map/cloud chunk of 4.8 MB dropped behind a slower link never arrived)
+                    query.reply(reply_key, msg.encode(), congestion_control=zenoh.CongestionControl.BLOCK)
                     self.counters.add("published")
             except SchemaError as e:
                 self.reject(str(query.key_expr), "query", str(e))
