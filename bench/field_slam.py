@@ -53,8 +53,9 @@ LIDAR_HZ = 10.0
 SIDE_STEPS = 100  # 40 m a side at 0.4 m a scan: the street round the central block of a 120 m city
 
 
-def fly(lidar: str, noise: str, laps: int, seed: int):
-    """Scans, truth and telemetry priors of ``laps`` laps round the block at 4 m/s, a scan every 0.4 m."""
+def fly(lidar: str, noise: str, laps: int, seed: int, reverse: bool = False):
+    """Scans, truth and telemetry priors of ``laps`` laps round the block at 4 m/s, a scan every 0.4 m
+    (``reverse``: the other way round)."""
     from aerotwin.sim.simulator import make_simulator
 
     sim = make_simulator(city_seed=7, lidar=lidar, noise=noise, c_step=0.4, speed=4.0, seed=seed,
@@ -64,7 +65,7 @@ def fly(lidar: str, noise: str, laps: int, seed: int):
     drift = OdometryDrift(prof, rng) if prof.drift_t or prof.drift_yaw else None
     frames = [sim.reset(seed=seed, start=np.array([-20.0, -20.0, 3.0]))]
     for _ in range(laps):
-        for action in (0, 2, 1, 3):  # +x, +y, -x, -y
+        for action in ((2, 0, 3, 1) if reverse else (0, 2, 1, 3)):  # +x, +y, -x, -y (reverse: +y, +x, -y, -x)
             for _ in range(SIDE_STEPS):
                 frames.append(sim.step(action)[1])
     out = dict(t=[], points=[], truth=[], prior=[], velocity=[], fix=[])
@@ -138,16 +139,24 @@ def run_kiss(run, mount, voxel: float, max_range: float):
     return np.stack(poses), time.perf_counter() - t0
 
 
-def run_today(run, mount):
-    from aerotwin.field.align import align_track
+def as_track(run, mount):
+    """A flight as a recorded :class:`~aerotwin.field.importers.Track` (a telemetry sample at each scan)."""
     from aerotwin.field.importers import Track
     from aerotwin.core.frames import rpy_from_rotation
 
     P = np.stack(run["prior"])
     t = np.asarray(run["t"])
-    tr = Track((0.0, 0.0, 0.0), t, P[:, :3, 3].copy(), rpy_from_rotation(P[:, :3, :3]), np.stack(run["velocity"]),
-               np.asarray(run["fix"]), list(zip(t.tolist(), run["points"])), mount[:3, 3].copy(),
-               rpy_from_rotation(mount[:3, :3]))
+    att = rpy_from_rotation(P[:, :3, :3])
+    att[:, 2] = np.unwrap(att[:, 2])
+    return Track((0.0, 0.0, 0.0), t, P[:, :3, 3].copy(), att, np.stack(run["velocity"]),
+                 np.asarray(run["fix"]), list(zip(t.tolist(), run["points"])), mount[:3, 3].copy(),
+                 rpy_from_rotation(mount[:3, :3]))
+
+
+def run_today(run, mount):
+    from aerotwin.field.align import align_track
+
+    tr = as_track(run, mount)
     t0 = time.perf_counter()
     out, _ = align_track(tr)
     dt = time.perf_counter() - t0
@@ -195,29 +204,81 @@ def mit() -> dict:
             "fell_back_on": fallback_summary(rep["counters"])}
 
 
+def _world(track, mount=None):
+    """Every scan of a track placed by its telemetry at the scan (with ``mount``, sensor → body)."""
+    out = []
+    for ts, p in track.scans:
+        k = int(np.clip(np.searchsorted(track.t, ts), 0, len(track.t) - 1))
+        T = pose_matrix(track.position[k], track.attitude[k])
+        out.append(_transform(p, T if mount is None else T @ mount))
+    return np.concatenate(out)
+
+
 def sessions(n_scans: int, with_today: bool) -> dict:
     """The Fig. 14 merge on the Intel log: its first ``n_scans`` as two sessions (halves); how well
-    B's map agrees with A's where they overlap (mean distance of B's points to A's local surface)."""
+    B's map agrees with A's where they overlap (mean distance of B's points to A's local surface).
+    ``raw``: each half by its own odometry; ``ours``: ``merge_sessions`` (place recognition over submaps, one
+    joint graph); ``prior_map``: ``slam_sessions`` (B's SLAM registers onto A's map from the shared frame, the
+    merge before place recognition); ``today_aligner``: Open3D ICP onto A's map."""
     from aerotwin.field.align import align_sessions, overlap_agreement
     from aerotwin.field.importers import read_clf, split_track
+    from aerotwin.field.sessions import merge_sessions
     from aerotwin.field.slam import slam_sessions
 
     tr = read_clf(DATA, count=n_scans)
     halves = split_track(tr, tr.t[0] + (tr.t[-1] - tr.t[0]) / 2)
-
-    def world(track):
-        out = []
-        for ts, p in track.scans:
-            k = int(np.clip(np.searchsorted(track.t, ts), 0, len(track.t) - 1))
-            out.append(_transform(p, pose_matrix(track.position[k], track.attitude[k])))
-        return np.concatenate(out)
-
-    res = {"raw": overlap_agreement(world(halves[0]), world(halves[1]))["mean_m"]}
-    ours, _ = slam_sessions(halves, SlamParams(positions_are_gnss=False), carry_correction=True)
-    res["ours"] = overlap_agreement(world(ours[0]), world(ours[1]))["mean_m"]
+    res = {"raw": overlap_agreement(_world(halves[0]), _world(halves[1]))["mean_m"]}
+    t0 = time.perf_counter()
+    ours, reps = merge_sessions(halves, SlamParams(positions_are_gnss=False), carry_correction=True)
+    res["ours_s"] = time.perf_counter() - t0
+    res["ours"] = overlap_agreement(_world(ours[0]), _world(ours[1]))["mean_m"]
+    res["ours_matches"] = reps[1]["merge"]["matches_kept"]
+    prior, _ = slam_sessions(halves, SlamParams(positions_are_gnss=False), carry_correction=True)
+    res["prior_map"] = overlap_agreement(_world(prior[0]), _world(prior[1]))["mean_m"]
     if with_today:
         today, _ = align_sessions(halves, carry_correction=True)
-        res["today_aligner"] = overlap_agreement(world(today[0]), world(today[1]))["mean_m"]
+        res["today_aligner"] = overlap_agreement(_world(today[0]), _world(today[1]))["mean_m"]
+    return res
+
+
+def sim_sessions(lidar: str, noise: str, laps: int, seed: int) -> dict:
+    """Two flights over one city (the second the other way round, its own noise draws): B's map against A's
+    where they overlap (as :func:`sessions`), raw / ``merge_sessions`` / each session's own SLAM alone, and the
+    cross-session relations' error (Kümmerle et al. 2009: pairs of one scan of A and one of B whose true poses lie
+    within 2 m) of the same three."""
+    logging.basicConfig(level=logging.ERROR)
+    from scipy.spatial import cKDTree
+
+    from aerotwin.field.align import overlap_agreement
+    from aerotwin.field.sessions import merge_sessions
+    from aerotwin.field.slam import slam_track
+
+    runs = [fly(lidar, noise, laps, seed, reverse=False), fly(lidar, noise, laps, seed + 100, reverse=True)]
+    prof = runs[0][2]
+    params = SlamParams(positions_are_gnss=prof.fix > 0, max_range=40.0 if lidar == "rplidar-a2" else 60.0)
+    tracks = [as_track(r, m) for r, m, _ in runs]
+    mount = runs[0][1]
+    truth = [np.stack(r["truth"]) for r, _, _ in runs]
+    pa, pb = truth[0][:, :3, 3], truth[1][:, :3, 3]
+    pairs = [(i, j) for i, js in enumerate(cKDTree(pb).query_ball_point(pa, 2.0)) for j in js]
+    pairs = np.asarray(pairs, int).reshape(-1, 2)
+    pairs = pairs[np.random.default_rng(seed).choice(len(pairs), min(len(pairs), 2000), replace=False)]
+    both_truth = np.concatenate(truth)
+    cross = np.stack([pairs[:, 0], pairs[:, 1] + len(truth[0])], 1)
+
+    def scored(trs):
+        poses = [np.stack([pose_matrix(q, a) for q, a in zip(t.position, t.attitude)]) for t in trs]
+        err = relative_pose_error(np.concatenate(poses), both_truth, cross)
+        return {"overlap_m": overlap_agreement(_world(trs[0], mount), _world(trs[1], mount))["mean_m"],
+                "cross_trans_m": err["trans_m"], "cross_rot_deg": err["rot_deg"]}
+
+    res = {"raw": scored(tracks), "relations": int(len(cross))}
+    t0 = time.perf_counter()
+    merged, reps = merge_sessions(tracks, params)
+    res["ours_s"] = time.perf_counter() - t0
+    res["ours"] = scored(merged)
+    res["ours_matches"] = reps[1]["merge"]["matches_kept"]
+    res["alone"] = scored([slam_track(t, params)[0] for t in tracks])
     return res
 
 
@@ -260,6 +321,9 @@ def main() -> int:
     ap.add_argument("--session-scans", type=int, default=3000, help="Intel scans split into two sessions; 0: skip")
     ap.add_argument("--sessions-peer", action="store_true",
                     help="also merge the two Intel sessions with today's Open3D aligner (~4 min for 3000 scans)")
+    ap.add_argument("--sim-sessions", default="rplidar-a2",
+                    help="two sim flights (one lap each, opposite ways) of this preset merged, per noise profile; "
+                         "empty: skip")
     ap.add_argument("--no-mit", dest="mit", action="store_false", help="skip the whole MIT CSAIL log's import")
     ap.add_argument("--jobs", type=int, default=2,
                     help="3D flights run side by side in this many processes (the 2D flights, whose speed is "
@@ -296,7 +360,18 @@ def main() -> int:
     if args.session_scans:
         out["sessions"] = sessions(args.session_scans, args.sessions_peer)
         print("Intel log as two sessions, B onto A, overlap disagreement: " +
-              ", ".join(f"{k} {v * 100:.2f} cm" for k, v in out["sessions"].items()), flush=True)
+              ", ".join(f"{k} {v * 100:.2f} cm" for k, v in out["sessions"].items() if k in
+                        ("raw", "ours", "prior_map", "today_aligner")) +
+              f" ({out['sessions']['ours_matches']} place matches, {out['sessions']['ours_s']:.1f} s)", flush=True)
+    if args.sim_sessions:
+        out["sim_sessions"] = {}
+        for noise in ("consumer-gps", "odometry-drift"):
+            out["sim_sessions"][noise] = r = sim_sessions(args.sim_sessions, noise, 1, args.seed)
+            print(f"{args.sim_sessions} {noise}: two flights, B onto A, overlap disagreement raw "
+                  f"{r['raw']['overlap_m'] * 100:.2f} cm, alone {r['alone']['overlap_m'] * 100:.2f} cm, ours "
+                  f"{r['ours']['overlap_m'] * 100:.2f} cm ({r['ours_matches']} place matches); cross-session error "
+                  f"raw {r['raw']['cross_trans_m']:.3f} m, alone {r['alone']['cross_trans_m']:.3f} m, ours "
+                  f"{r['ours']['cross_trans_m']:.3f} m", flush=True)
     two_d = [r for k, r in runs.items() if k.startswith("rplidar")]
     sps = min(r["scans_per_s"] for r in two_d) if two_d else float("nan")
     summary = {
@@ -328,6 +403,18 @@ def main() -> int:
         # the Fig. 14 merge on the Intel halves: B's points' mean distance to A's surface where they overlap
         summary["intel_raw_sharpness_cm"] = out["sessions"]["raw"] * 100
         summary["intel_merge_sharpness_cm"] = out["sessions"]["ours"] * 100
+        summary["intel_prior_map_sharpness_cm"] = out["sessions"]["prior_map"] * 100
+    if "sim_sessions" in out:
+        ss = out["sim_sessions"].values()
+        summary["sim_merge_sharpness_cm"] = max(r["ours"]["overlap_m"] for r in ss) * 100
+        summary["sim_raw_sharpness_cm"] = min(r["raw"]["overlap_m"] for r in ss) * 100
+        summary["sim_merge_cross_err_m"] = max(r["ours"]["cross_trans_m"] for r in ss)
+        summary["sim_sessions"] = {k: {"raw_cm": r["raw"]["overlap_m"] * 100, "alone_cm": r["alone"]["overlap_m"] * 100,
+                                       "ours_cm": r["ours"]["overlap_m"] * 100,
+                                       "raw_cross_m": r["raw"]["cross_trans_m"],
+                                       "alone_cross_m": r["alone"]["cross_trans_m"],
+                                       "ours_cross_m": r["ours"]["cross_trans_m"], "matches": r["ours_matches"]}
+                                   for k, r in out["sim_sessions"].items()}
     if "intel" in out:
         summary["intel_scans"] = out["intel"]["scans"]
         summary["intel_sharpness_m"] = out["intel"]["sharpness_m"]

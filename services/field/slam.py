@@ -295,11 +295,11 @@ def _weak_direction(pts: np.ndarray, ratio: float, gap: float = 0.3) -> np.ndarr
     return v[:, 0].copy() if w[0] < ratio * max(w[1], 1e-12) else None
 
 
-def _named_keyframe(err) -> int | None:
+def _named_keyframe(err, char: str = "x") -> int | None:
     """The keyframe GTSAM's IndeterminateLinearSystemException names ("... near variable N (Symbol: x12)")."""
     import re
 
-    m = re.search(r"Symbol: x(\d+)", str(err or ""))
+    m = re.search(rf"Symbol: {re.escape(char)}(\d+)", str(err or ""))
     return int(m.group(1)) if m else None
 
 
@@ -317,11 +317,14 @@ class FieldSlam:
     """Scan by scan: :meth:`add_scan` → the scan's world pose; :meth:`trajectory` → every scan's
     current (corrected) pose; :meth:`correction` → the world correction at the latest scan."""
 
-    def __init__(self, params: SlamParams | None = None, prior_map: np.ndarray | None = None):
+    def __init__(self, params: SlamParams | None = None, prior_map: np.ndarray | None = None, key_char: str = "x"):
+        """``key_char``: the GTSAM symbol letter of this session's keyframes (sessions merged into one graph,
+        :func:`aerotwin.field.sessions.merge_sessions`, each have their own)."""
         import gtsam
 
         self.p = params or SlamParams()
         self._gtsam = gtsam
+        self.key_char = key_char
         isam_params = gtsam.ISAM2Params()
         isam_params.setRelinearizeThreshold(0.01)
         isam_params.relinearizeSkip = 1
@@ -617,7 +620,7 @@ class FieldSlam:
 
     def _add_keyframe(self, odom: np.ndarray, prior: np.ndarray, fix: int) -> bool:
         g, p = self._gtsam, self.p
-        X = g.symbol("x", len(self.kf_odom))
+        X = self._key(len(self.kf_odom))
         graph, values = g.NonlinearFactorGraph(), g.Values()
         k = len(self.kf_odom)
         if k == 0:
@@ -635,13 +638,13 @@ class FieldSlam:
             dist = float(np.linalg.norm(d[:3, 3]))
             st = p.odom_sigma_floor + p.odom_sigma_t * dist + p.prior_sigma_t * self._edge_sigma_extra
             sr = 0.1 + p.odom_sigma_r_deg * dist + p.prior_sigma_r_deg * self._edge_sigma_extra
-            graph.add(g.BetweenFactorPose3(g.symbol("x", k - 1), X, g.Pose3(d), self._noise(st, sr)))
+            graph.add(g.BetweenFactorPose3(self._key(k - 1), X, g.Pose3(d), self._noise(st, sr)))
             motion_3d = p.positions_are_gnss if p.motion_factor_3d is None else p.motion_factor_3d
             if self._motion_ok and (self._planar or motion_3d or self._edge_sigma_extra > 0):
                 # the telemetry's own motion: a second, independent measurement of the step
                 mt = p.odom_sigma_floor / 5 + p.motion_sigma_t * self._motion_dist
                 mr = 3.0 * p.ahrs_sigma_deg if p.positions_are_gnss else 0.2 + p.motion_sigma_r_deg * self._motion_dist
-                graph.add(g.BetweenFactorPose3(g.symbol("x", k - 1), X, g.Pose3(_ortho(self._motion)),
+                graph.add(g.BetweenFactorPose3(self._key(k - 1), X, g.Pose3(_ortho(self._motion)),
                                                self._noise(mt, mr)))
             guess = self.kf_est[-1] @ d
         self._edge_sigma_extra = 0.0
@@ -683,6 +686,9 @@ class FieldSlam:
         return loop
 
     # ------------------------------------------------------------ the solver, and what it falls back on
+    def _key(self, k: int) -> int:
+        return self._gtsam.symbol(self.key_char, int(k))
+
     def _update(self, graph, values, kind: str = "base") -> list[int]:
         """Add ``graph``'s factors (``kind``: 'base' for a keyframe's own factors, 'loop' / 'map' for a closure,
         which the graph can do without) and step iSAM2. A factor whose measurement is not finite is refused
@@ -728,7 +734,7 @@ class FieldSlam:
         goes on. Each fallback logs one line."""
         self.counters["graph_rebuilds"] += 1
         first = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
-        near = _named_keyframe(err)
+        near = _named_keyframe(err, self.key_char)
         log.warning("iSAM2 step failed (%s%s): solving the graph in batch", first,
                     f", near keyframe {near}" if near is not None else "")
         if self._solve_batch(new_values):
@@ -741,7 +747,7 @@ class FieldSlam:
             log.warning("the graph is solvable without the %d closure factor(s) just added: refused", len(optional))
             if self._solve_batch(new_values):
                 return
-        near = _named_keyframe(self._last_error) if near is None else near
+        near = _named_keyframe(self._last_error, self.key_char) if near is None else near
         tried = set()
         for _ in range(3):
             if near is None or near in tried or near >= len(self.kf_est):
@@ -751,7 +757,7 @@ class FieldSlam:
             log.warning("keyframe %d is under-constrained: held by a prior at its estimate", near)
             if self._solve_batch(new_values):
                 return
-            near = _named_keyframe(self._last_error)
+            near = _named_keyframe(self._last_error, self.key_char)
         for k in range(len(self.kf_est)):
             if k not in tried:
                 self._gauge_prior(k)
@@ -768,7 +774,7 @@ class FieldSlam:
 
     def _gauge_prior(self, k: int) -> None:
         g, p = self._gtsam, self.p
-        f = g.PriorFactorPose3(g.symbol("x", k), g.Pose3(_ortho(self.kf_est[k])),
+        f = g.PriorFactorPose3(self._key(k), g.Pose3(_ortho(self.kf_est[k])),
                                self._noise(p.gauge_sigma_t, p.gauge_sigma_r_deg))
         self._fl.append([f, "gauge", None, True])
         self.counters["gauge_priors"] += 1
@@ -784,7 +790,7 @@ class FieldSlam:
         init = g.Values()
         for i, X in enumerate(self.kf_est):
             if np.isfinite(X).all():
-                init.insert(g.symbol("x", i), g.Pose3(_ortho(X)))
+                init.insert(self._key(i), g.Pose3(_ortho(X)))
         if new_values is not None:
             for key in new_values.keys():
                 if not init.exists(key):
@@ -828,8 +834,8 @@ class FieldSlam:
         est = self._estimate()
         g = self._gtsam
         for i in range(len(self.kf_est)):
-            if est.exists(g.symbol("x", i)):
-                self.kf_est[i] = est.atPose3(g.symbol("x", i)).matrix()
+            if est.exists(self._key(i)):
+                self.kf_est[i] = est.atPose3(self._key(i)).matrix()
 
     def _flush_points(self) -> None:
         for kf, parts in self._kf_pending.items():
@@ -923,7 +929,7 @@ class FieldSlam:
         (``loops_reverted``). True if it stays."""
         g, p = self._gtsam, self.p
         graph = g.NonlinearFactorGraph()
-        graph.add(g.BetweenFactorPose3(g.symbol("x", i), g.symbol("x", k), g.Pose3(_ortho(T)),
+        graph.add(g.BetweenFactorPose3(self._key(i), self._key(k), g.Pose3(_ortho(T)),
                                        self._noise(p.loop_sigma_t, p.loop_sigma_r_deg, robust=True,
                                                    scan_plane_only=True)))
         if not self._closure(graph, "loop", f"loop {k} → {i}"):
@@ -973,7 +979,7 @@ class FieldSlam:
         log.debug("keyframe %d on the prior map: %.0f%% inliers, moved %.2f m", k, 100 * frac, moved)
         g = self._gtsam
         graph = g.NonlinearFactorGraph()
-        graph.add(g.PriorFactorPose3(g.symbol("x", k), g.Pose3(_ortho(T)),
+        graph.add(g.PriorFactorPose3(self._key(k), g.Pose3(_ortho(T)),
                                      self._noise(p.prior_map_sigma_t, p.loop_sigma_r_deg, robust=True,
                                                  scan_plane_only=True)))
         return self._closure(graph, "map", f"keyframe {k} on the prior map")
@@ -984,6 +990,13 @@ class FieldSlam:
         if not self.t:
             return np.empty(0), np.empty((0, 4, 4))
         self._refresh()
+        return self.scan_poses()
+
+    def scan_poses(self) -> tuple[np.ndarray, np.ndarray]:
+        """(t (S,), poses (S, 4, 4)) from the keyframe estimates as they stand (``kf_est``; no solver step: what a
+        joint graph of several sessions wrote there stays)."""
+        if not self.t:
+            return np.empty(0), np.empty((0, 4, 4))
         poses = np.stack([self.kf_est[k] @ r @ w for k, r, w in zip(self.scan_kf, self.scan_rel, self.tilt)])
         return np.asarray(self.t), poses
 
@@ -1013,20 +1026,14 @@ class FieldSlam:
 
 # ---------------------------------------------------------------- a recorded track
 
-def slam_track(track, params: SlamParams | None = None, prior_map: np.ndarray | None = None):
-    """Run :class:`FieldSlam` over a recorded :class:`~aerotwin.field.importers.Track` (scan by scan,
-    as live) and return (the track with corrected telemetry, report). Telemetry at a scan's time
-    becomes the scan's final corrected pose; between the first and the last scan the other samples
-    lie on the line between the poses of the scans around them (GNSS positions between scans carry
-    metres of white noise); outside that span, and for the velocity, a sample gets the correction of
-    the nearest scan. The report holds the counters, the scans' world poses and the map."""
-    from dataclasses import replace
-
-    slam = FieldSlam(params, prior_map)
+def run_track(track, params: SlamParams | None = None, prior_map: np.ndarray | None = None, key_char: str = "x"):
+    """:class:`FieldSlam` over a recorded :class:`~aerotwin.field.importers.Track`, scan by scan as live: (the SLAM,
+    the indices into ``track.scans`` of the scans it placed — a stale or duplicated one is not)."""
+    slam = FieldSlam(params, prior_map, key_char=key_char)
     mount = pose_matrix(track.mount_offset, track.mount_rpy)
     tp = track.t
     prev = None
-    kept = []  # indices into track.scans of the scans the SLAM placed (a stale or duplicated one is not)
+    kept = []
     for j, (ts, pts) in enumerate(track.scans):
         k = int(np.clip(np.searchsorted(tp, ts), 0, len(tp) - 1))
         if k > 0 and abs(tp[k - 1] - ts) < abs(tp[k] - ts):
@@ -1038,7 +1045,17 @@ def slam_track(track, params: SlamParams | None = None, prior_map: np.ndarray | 
         if res.status not in ("stale", "failed"):
             kept.append(j)
         prev = k
-    st, poses = slam.trajectory()
+    slam.trajectory()  # the solver's last steps into kf_est
+    return slam, np.asarray(kept, int)
+
+
+def corrected_track(track, slam: FieldSlam, kept: np.ndarray):
+    """(the track with the telemetry the SLAM's keyframe estimates (``kf_est``) give, report); see
+    :func:`slam_track`."""
+    from dataclasses import replace
+
+    st, poses = slam.scan_poses()
+    tp = track.t
     if len(st) == 0:
         return track, {"counters": slam.counters, "poses": poses, "t": st, "map": np.empty((0, 3)),
                        "scan_index": np.asarray(kept, int)}
@@ -1059,10 +1076,22 @@ def slam_track(track, params: SlamParams | None = None, prior_map: np.ndarray | 
     att[:, 2] = np.unwrap(att[:, 2])
     report = {"counters": dict(slam.counters), "poses": poses, "t": st, "map": slam.map_points(), "slam": slam,
               "scan_index": np.asarray(kept, int)}
-    log.info("field SLAM: %d scans, %d keyframes, %d loops closed, %d refused, %d without returns, %d jumps",
-             slam.counters["scans"], slam.counters["keyframes"], slam.counters["loops_closed"],
-             slam.counters["icp_refused"], slam.counters["no_returns"], slam.counters["odometry_jumps"])
     return replace(track, position=pos, attitude=att, velocity=vel), report
+
+
+def slam_track(track, params: SlamParams | None = None, prior_map: np.ndarray | None = None):
+    """Run :class:`FieldSlam` over a recorded :class:`~aerotwin.field.importers.Track` (scan by scan,
+    as live) and return (the track with corrected telemetry, report). Telemetry at a scan's time
+    becomes the scan's final corrected pose; between the first and the last scan the other samples
+    lie on the line between the poses of the scans around them (GNSS positions between scans carry
+    metres of white noise); outside that span, and for the velocity, a sample gets the correction of
+    the nearest scan. The report holds the counters, the scans' world poses and the map."""
+    slam, kept = run_track(track, params, prior_map)
+    out, report = corrected_track(track, slam, kept)
+    c = slam.counters
+    log.info("field SLAM: %d scans, %d keyframes, %d loops closed, %d refused, %d without returns, %d jumps",
+             c["scans"], c["keyframes"], c["loops_closed"], c["icp_refused"], c["no_returns"], c["odometry_jumps"])
+    return out, report
 
 
 def slam_sessions(tracks, params: SlamParams | None = None, carry_correction: bool = False):
