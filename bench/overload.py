@@ -11,8 +11,15 @@ the first minute to the end (and ``rss_mb_per_100k_map_points``: what grows with
 and the processor keep by design), ``sim_steps_per_s`` (all sims: what the drones sent, one mapping scan a step) and
 ``scans_placed_per_s`` (the processor), and ``oldest_wait_s_p95_all`` (the p95 of every service).
 
+A run named ``N+Kf`` (e.g. ``8+4f``) adds K **free-running** drones to ``aerotwin up --drones N``: sims started by
+the bench (``--run free --rate R``, the mapping LiDAR into the twin's fleet) whose LiDAR scans at its own rate,
+``--free-rate`` (10 Hz: a VLP-16's), whatever the twin does, flown by a random-walk pilot here (a cmd each tick,
+keeping a direction for a few seconds). The lock-step drones slow down with the twin; these do not: the
+processor must drop there (its mapping policy: a drone's oldest waiting scans, each drone's newest placed).
+
     nice -n 10 .venv/bin/python bench/overload.py                    # the issue's runs: 5 minutes each, ~17 min
     nice -n 10 .venv/bin/python bench/overload.py --minutes 2 --drones 2,8
+    nice -n 10 .venv/bin/python bench/overload.py --minutes 3 --drones 8+4f
 
 Last line: one JSON object, {"runs": {"2": {...}, "4": {...}, "8": {...}}, "minutes": M, "cpu_count": ...}.
 """
@@ -23,6 +30,8 @@ import argparse
 import json
 import logging
 import os
+import random
+import subprocess
 import sys
 import threading
 import time
@@ -32,7 +41,7 @@ import msgpack
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from fuzz import Stack  # noqa: E402  (aerotwin up in a temporary state folder, heartbeats and RSS over the bus)
+from fuzz import REPO, Stack  # noqa: E402  (aerotwin up in a temporary state folder, heartbeats and RSS over the bus)
 
 log = logging.getLogger("bench.overload")
 TWIN = "processor/local"
@@ -59,16 +68,73 @@ class Watch:
             self.beats.setdefault(f"{h['service']}/{h['instance']}", []).append((time.monotonic(), h))
 
 
+class FreeDrones:
+    """K free-running sims on the stack's router (see the module docstring) and the pilot that flies them: a cmd
+    per tick per drone (a free sim hovers through a tick without one), a new direction every ~5 s (the six moves;
+    the sim stops a move into a wall)."""
+
+    def __init__(self, stack: Stack, k: int, rate: float, fleet: str = "city", seed: int = 0):
+        from aerotwin.bus_schema import Cmd, keys
+
+        self.names = [f"f{i}" for i in range(k)]
+        self.procs = [subprocess.Popen(
+            [sys.executable, "-m", "aerotwin.sim", "--mode", "client", "--connect", stack.router,
+             "--no-multicast-scouting", "--fleet", f"{fleet}-free", "--drone", name, "--instance", name,
+             "--run", "free", "--rate", str(rate), "--map-lidar", "vlp16", "--map-fleet", fleet,
+             "--seed", str(seed + i + 1)],
+            cwd=REPO, stdout=subprocess.DEVNULL, stderr=open(Path(stack.tmp.name) / f"{name}.log", "wb"),
+            env={**os.environ, "PYTHONUNBUFFERED": "1"}) for i, name in enumerate(self.names)]
+        self.rng = random.Random(seed)
+        self.pubs = {n: stack.session.declare_publisher(keys.cmd(f"{fleet}-free", n)) for n in self.names}
+        self.heading = {n: self.rng.randrange(4) for n in self.names}
+        self.stop = threading.Event()
+        self._cmd = Cmd
+        self.period = 1.0 / rate
+        threading.Thread(target=self._fly, name="pilot", daemon=True).start()
+
+    def _fly(self) -> None:
+        k = 0
+        while not self.stop.wait(self.period):
+            k += 1
+            for n, pub in self.pubs.items():
+                if self.rng.random() < self.period / 5.0:  # a new heading every ~5 s: x/y, sometimes up or down
+                    self.heading[n] = self.rng.choice([0, 1, 2, 3, 0, 1, 2, 3, 4, 5])
+                pub.put(self._cmd(t=time.time(), seq=k, action=self.heading[n], step=k).encode())
+
+    def close(self) -> None:
+        self.stop.set()
+        for p in self.procs:
+            p.terminate()
+        for p in self.procs:
+            try:
+                p.wait(20)
+            except subprocess.TimeoutExpired:
+                p.kill()
+
+
+def parse_run(name: str) -> tuple[int, int]:
+    """'8' -> (8, 0); '8+4f' -> (8 lock-step drones, 4 free-running)."""
+    n, _, free = name.partition("+")
+    return int(n), int(free.rstrip("f") or 0)
+
+
 def p95(xs: list[float]) -> float:
     return float(np.percentile(xs, 95)) if xs else 0.0
 
 
-def watch_run(drones: int, minutes: float, sample_s: float, extra: list[str]) -> tuple[Watch, list, float, float, str]:
+def watch_run(drones: int, minutes: float, sample_s: float, extra: list[str], free: int = 0,
+              free_rate: float = 10.0) -> tuple[Watch, list, float, float, str]:
     """Run the stack for ``minutes`` after every service heartbeats: (watch, RSS samples, t0, t1, up's log)."""
     stack = Stack(extra, drones=drones)
+    flyers = None
     try:
         watch = Watch(stack)
         stack.wait_services({"sim", "processor", "trainer", "recon", "viewer"}, 300)
+        if free:
+            flyers = FreeDrones(stack, free, free_rate)
+            end = time.monotonic() + 120
+            while time.monotonic() < end and not all(f"sim/{n}" in watch.beats for n in flyers.names):
+                time.sleep(0.5)
         t0 = time.monotonic()
         rss: list[tuple[float, dict[str, float]]] = []
         while time.monotonic() - t0 < minutes * 60:
@@ -80,11 +146,14 @@ def watch_run(drones: int, minutes: float, sample_s: float, extra: list[str]) ->
         t1 = time.monotonic()
         up_log = (Path(stack.tmp.name) / "up.log").read_text(errors="replace")
     finally:
+        if flyers is not None:
+            flyers.close()
         stack.close()
     return watch, rss, t0, t1, up_log
 
 
-def figures(drones: int, minutes: float, watch: Watch, rss: list, t0: float, t1: float, up_log: str) -> dict:
+def figures(drones: int, minutes: float, watch: Watch, rss: list, t0: float, t1: float, up_log: str,
+            free: int = 0) -> dict:
     with watch.lock:
         points = [(t - t0, n) for t, n in watch.points if t0 <= t <= t1]
         beats = {k: [(t - t0, h) for t, h in v if t0 <= t <= t1] for k, v in watch.beats.items()}
@@ -102,6 +171,7 @@ def figures(drones: int, minutes: float, watch: Watch, rss: list, t0: float, t1:
 
     return {
         "drones": drones,
+        "free_running_drones": free,
         "map_points_per_min": per_min,
         "minutes_without_points": sum(1 for n in per_min if n == 0),
         "processor_queue_max": max((h["queue_depth"] for h in twin), default=0),
@@ -123,7 +193,9 @@ def figures(drones: int, minutes: float, watch: Watch, rss: list, t0: float, t1:
         "rss_mb_per_100k_map_points": {k: round(1e5 * (after[-1][1][k] - after[0][1][k]) / max(1, sum(per_min[1:])), 1)
                                        for k in after[0][1] if k in after[-1][1]},
         "rss_mb_end": {k: round(v, 1) for k, v in after[-1][1].items()},
-        "sim_steps_per_s": round(sum(grew(k, "scans") for k in beats if k.startswith("sim/")) / span, 2),
+        "sim_steps_per_s": round(sum(grew(k, "scans") for k in beats if k.startswith("sim/")
+                                     and not k.startswith("sim/f")) / span, 2),
+        "free_sim_steps_per_s": round(sum(grew(k, "scans") for k in beats if k.startswith("sim/f")) / span, 2),
         "scans_placed_per_s": round(grew(TWIN, "scans_placed") / span, 2),
         "restarts": int((beats.get("launcher/local") or [(0, {})])[-1][1].get("values", {}).get("restarts", 0)),
     }
@@ -132,7 +204,9 @@ def figures(drones: int, minutes: float, watch: Watch, rss: list, t0: float, t1:
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--minutes", type=float, default=5.0, help="per run, after every service heartbeats")
-    p.add_argument("--drones", default="2,4,8", help="the runs, comma-separated (2: the baseline)")
+    p.add_argument("--drones", default="2,4,8", help="the runs, comma-separated (2: the baseline; N+Kf: N lock-step "
+                   "drones and K free-running ones)")
+    p.add_argument("--free-rate", type=float, default=10.0, help="scans per second of each free-running drone")
     p.add_argument("--sample-s", type=float, default=5.0, help="RSS sampling period")
     p.add_argument("--up-args", default="", help="more flags for aerotwin up (e.g. '--map-lidar os1-64': a mapping "
                    "LiDAR of 65,536 beams, ~2.3x a VLP-16's cost a scan, to overload with fewer drones)")
@@ -140,13 +214,17 @@ def main() -> None:
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     runs, error = {}, None
     try:
-        for n in (int(x) for x in a.drones.split(",")):
-            log.info("aerotwin up --drones %d for %.1f min", n, a.minutes)
-            runs[str(n)] = figures(n, a.minutes, *watch_run(n, a.minutes, a.sample_s, a.up_args.split()))
-            log.info("%s", json.dumps(runs[str(n)]))
+        for name in a.drones.split(","):
+            n, free = parse_run(name)
+            log.info("aerotwin up --drones %d%s for %.1f min", n, f" + {free} free-running at {a.free_rate:g} Hz"
+                     if free else "", a.minutes)
+            runs[name] = figures(n, a.minutes, *watch_run(n, a.minutes, a.sample_s, a.up_args.split(), free,
+                                                          a.free_rate), free=free)
+            log.info("%s", json.dumps(runs[name]))
     except (Exception, SystemExit) as e:  # the figures measured so far still make the last line
         error = f"{type(e).__name__}: {e}"[:2000]
-    print(json.dumps({"runs": runs, "minutes": a.minutes, "up_args": a.up_args, "cpu_count": os.cpu_count(),
+    print(json.dumps({"runs": runs, "minutes": a.minutes, "up_args": a.up_args, "free_rate": a.free_rate,
+                      "cpu_count": os.cpu_count(),
                       "load_avg_1m_at_end": round(os.getloadavg()[0], 2), "error": error}))
 
 

@@ -46,16 +46,23 @@ class Drone:
         x, y, z = j % 51 - 25, (j // 51) % 51 - 25, 5 + (j // 2601) % 11
         return np.array([[x, y, z]], np.float32)
 
-    def send(self) -> float:
+    def payloads(self) -> tuple[bytes, bytes, float]:
+        """The next telemetry block and scan (encoded) and the scan's time."""
         t0 = self.k * 0.1
         times = np.round(t0 + 0.005 * np.arange(1, K + 1), 6)
-        self.tel.put(Telemetry(t=float(times[-1]), seq=self.k, times=times, position=np.tile(HOVER, (K, 1)),
-                               attitude=np.zeros((K, 3)), velocity=np.zeros((K, 3)), geo_zero=GEO).encode())
+        tel = Telemetry(t=float(times[-1]), seq=self.k, times=times, position=np.tile(HOVER, (K, 1)),
+                        attitude=np.zeros((K, 3)), velocity=np.zeros((K, 3)), geo_zero=GEO).encode()
         bulk = self.rng.uniform([-15, -15, -20], [15, 15, -12], (BULK, 3)).astype(np.float32)
         t = float(times[-1])
-        self.scan.put(Scan(t=t, seq=self.k, points=np.vstack([bulk, self.marker()]), step=self.k).encode())
-        self.sent[t] = time.monotonic()
+        scan = Scan(t=t, seq=self.k, points=np.vstack([bulk, self.marker()]), step=self.k).encode()
         self.k += 1
+        return tel, scan, t
+
+    def send(self) -> float:
+        tel, scan, t = self.payloads()
+        self.tel.put(tel)
+        self.scan.put(scan)
+        self.sent[t] = time.monotonic()
         return t
 
 
@@ -175,6 +182,66 @@ def test_a_processor_fed_faster_than_it_places_stays_bounded_current_and_counts_
         assert max(lat) <= bound, (d.name, max(lat), bound, rate)
     assert max(b.oldest_wait_s for b in beats) <= bound
     assert drained_s <= drain_s + 5.0, (drained_s, drain_s)
+    s.close()
+
+
+def test_a_replay_as_fast_as_possible_paces_itself_on_the_processor_and_loses_no_scan(
+        zenoh_router, tmp_path, proc_guard):
+    """``aerotwin replay --speed 0`` into a processor with its default overload limits: every scan placed (its
+    marker on the bus), none dropped. The control, in the same run: the same kind of recording replayed at
+    --speed 1e6 (unpaced, as fast as the bus takes it) loses scans to the mapping policy, so the load is real."""
+    from aerotwin.common.runtime import Node
+    from aerotwin.field.mcap_io import McapRecorder, ReplayConfig, replay
+
+    s = client_session(zenoh_router)
+    watch = Watch(s)
+    proc_guard.append(start(zenoh_router, "--fleet", FLEET, "--store", "", "--delta-ob", "0.5",
+                            log=tmp_path / "processor.log"))
+    wait_for(lambda: (h := watch.last()) is not None and h.seq >= 1, 60, what="the processor's heartbeat")
+    rng = np.random.default_rng(33)
+    n = 150  # scans per drone: several times the processor's 32 a drone (its --max-scans-per-drone default)
+
+    def record(path, names, base):
+        drones = [Drone(s, name, base + i, rng) for i, name in enumerate(names)]
+        rec, scans = McapRecorder(path), []
+        for k in range(n):
+            for d in drones:
+                tel, scan, t = d.payloads()
+                rec.add(keys.telemetry(FLEET, d.name), tel, int(t * 1e9) - 1000)
+                rec.add(keys.scan(FLEET, d.name), scan, int(t * 1e9))
+                scans.append((d.name, t))
+        rec.close()
+        return scans
+
+    def play(path, speed):
+        from conftest import bus_argv
+
+        cfg = ReplayConfig.from_args([str(path), *bus_argv(zenoh_router), "--speed", str(speed)])
+        with Node("replay", cfg, install_signals=False) as node:
+            time.sleep(0.3)
+            return replay(cfg, node)
+
+    def placed(scans):
+        with watch.lock:
+            return sum(k in watch.placed for k in scans)
+
+    def settled():
+        h = watch.last()
+        return h is not None and h.queue_depth == 0 and h.t > time.time() - 1.0
+
+    control = record(tmp_path / "control.mcap", ["a0", "a1"], 20)
+    paced = record(tmp_path / "paced.mcap", ["b0", "b1"], 22)
+    assert play(tmp_path / "control.mcap", 1e6) == 4 * n
+    wait_for(settled, 120, what="the processor idle after the unpaced replay", progress=lambda: placed(control))
+    time.sleep(1.5)  # a heartbeat after the last placement
+    dropped = watch.last().dropped
+    assert dropped > 0 and placed(control) + dropped == len(control), (placed(control), dropped)
+    assert play(tmp_path / "paced.mcap", 0) == 4 * n
+    wait_for(lambda: placed(paced) == len(paced), 120, progress=lambda: placed(paced),
+             what=lambda: f"every paced scan placed ({placed(paced)} of {len(paced)})")
+    wait_for(settled, 30, what="idle")
+    time.sleep(1.5)
+    assert watch.last().dropped == dropped, watch.last().values  # none of the paced replay's scans dropped
     s.close()
 
 
