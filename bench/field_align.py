@@ -19,7 +19,8 @@ sys.path.insert(0, str(REPO))
 
 import numpy as np  # noqa: E402
 
-from aerotwin.field.align import align_track, place, pose_matrix, sharpness  # noqa: E402
+from _align import align_track, place, sharpness  # noqa: E402
+from aerotwin.core.frames import pose_matrix  # noqa: E402
 from aerotwin.field.importers import read_clf  # noqa: E402
 
 DATA = REPO.parent / "shared" / "data" / "b_2d_laser_scans" / "intel.clf.bz2"

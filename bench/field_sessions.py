@@ -23,7 +23,7 @@ sys.path.insert(0, str(REPO))
 import numpy as np  # noqa: E402
 
 from aerotwin.bus_schema import Scan, Telemetry, keys  # noqa: E402
-from aerotwin.field.align import overlap_agreement, surface_distances  # noqa: E402
+from _align import overlap_agreement, surface_distances  # noqa: E402
 from aerotwin.field.importers import read_clf, write_track  # noqa: E402
 from aerotwin.field.mcap_io import read_recording, recording_span  # noqa: E402
 
@@ -70,7 +70,7 @@ def cloud(pipe, fleet):
 
 def aligned_sessions(tr, rec_path):
     """Session A aligned on its own; session B aligned onto A's map (what a second flight does)."""
-    from aerotwin.field.align import align_sessions
+    from _align import align_sessions
     from aerotwin.field.importers import split_track, write_tracks
 
     parts, reps = align_sessions(split_track(tr, tr.t[0] + (tr.t[-1] - tr.t[0]) / 2), carry_correction=True)

@@ -9,7 +9,7 @@ Flies a 2D (``rplidar-a2``) and a 3D (``vlp16``) LiDAR preset twice round a bloc
 * **ours**: ``aerotwin.field.slam.FieldSlam`` scan by scan, as live (KISS-ICP odometry, loop
   closure, GTSAM pose graph with the GNSS prior); the trajectory is the estimate at the end;
 * **KISS-ICP alone**: its ``KissICP`` pipeline (constant-velocity guess, no graph);
-* **today's aligner**: ``aerotwin.field.align.align_track`` (Open3D ICP against the last 100 scans).
+* **today's aligner**: ``bench/_align.py``'s ``align_track`` (Open3D ICP against the last 100 scans).
 
 Score: the relative-pose metric of Kümmerle et al. 2009 — mean |translation| and |rotation| of
 δ_est ⊖ δ_true over relations (i, j) — on two sets of relations from the sim's truth: every scan
@@ -154,7 +154,7 @@ def as_track(run, mount):
 
 
 def run_today(run, mount):
-    from aerotwin.field.align import align_track
+    from _align import align_track
 
     tr = as_track(run, mount)
     t0 = time.perf_counter()
@@ -165,7 +165,7 @@ def run_today(run, mount):
 
 
 def intel(n_scans: int) -> dict:
-    from aerotwin.field.align import sharpness
+    from _align import sharpness
     from aerotwin.field.importers import read_clf
     from aerotwin.field.slam import slam_track
 
@@ -220,7 +220,7 @@ def sessions(n_scans: int, with_today: bool) -> dict:
     ``raw``: each half by its own odometry; ``ours``: ``merge_sessions`` (place recognition over submaps, one
     joint graph); ``prior_map``: ``slam_sessions`` (B's SLAM registers onto A's map from the shared frame, the
     merge before place recognition); ``today_aligner``: Open3D ICP onto A's map."""
-    from aerotwin.field.align import align_sessions, overlap_agreement
+    from _align import align_sessions, overlap_agreement
     from aerotwin.field.importers import read_clf, split_track
     from aerotwin.field.sessions import merge_sessions
     from aerotwin.field.slam import slam_sessions
@@ -249,7 +249,7 @@ def sim_sessions(lidar: str, noise: str, laps: int, seed: int) -> dict:
     logging.basicConfig(level=logging.ERROR)
     from scipy.spatial import cKDTree
 
-    from aerotwin.field.align import overlap_agreement
+    from _align import overlap_agreement
     from aerotwin.field.sessions import merge_sessions
     from aerotwin.field.slam import slam_track
 

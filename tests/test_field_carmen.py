@@ -14,7 +14,7 @@ import numpy as np
 from conftest import need_data
 from aerotwin.field.importers import main as import_main
 from aerotwin.field.importers import read_clf
-from aerotwin.field.slam import pose_matrix
+from aerotwin.core.frames import pose_matrix
 
 OFFSET = (0.12, -0.03, 0.05)  # laser on the robot: x forward, y left (m), yaw (rad)
 N_SCANS = 200

@@ -13,11 +13,17 @@ corridor with known walls, driven along a known path.
 
 from __future__ import annotations
 
+import sys
+
 import numpy as np
 
-from conftest import need_data
+from conftest import REPO, need_data
 from aerotwin.core.exploration_params import ExplorationParams
-from aerotwin.field.slam import FieldSlam, SlamParams, inv, pose_matrix, relative_pose_error
+from aerotwin.core.frames import inverse_pose as inv
+from aerotwin.core.frames import pose_matrix
+from aerotwin.field.slam import FieldSlam, SlamParams, relative_pose_error
+
+sys.path.insert(0, str(REPO / "bench"))  # the map measures and the Open3D peer (bench/_align.py: not in the wheel)
 
 DELTA_OB = ExplorationParams().delta_ob
 RANGE_SIGMA = 0.01
@@ -399,15 +405,15 @@ def test_corrections_of_the_past_re_place_the_processors_map_onto_the_walls():
 def test_replay_align_streams_a_sharper_map_on_a_real_bus(zenoh_router, tmp_path):
     """``aerotwin replay --align`` on the Intel log through a router: every scan arrives with a
     telemetry sample at its time, in order, and the scans placed by what arrived make a sharper map
-    than the recorded odometry (the sharpness of aerotwin.field.align)."""
+    than the recorded odometry (the sharpness of bench/_align.py)."""
     import time
 
     from conftest import bus_argv, client_session, wait_for
     from aerotwin.bus_schema import Scan, Telemetry, keys
-    from aerotwin.field.align import sharpness
+    from _align import sharpness
     from aerotwin.field.importers import read_clf, write_track
     from aerotwin.field.mcap_io import replay_main
-    from aerotwin.field.slam import _transform
+    from aerotwin.core.frames import transform_points as _transform
 
     tr = read_clf(need_data("b_2d_laser_scans", "intel.clf.bz2"), count=400)
     rec = tmp_path / "intel.mcap"
@@ -472,10 +478,11 @@ def test_field_node_align_live_on_a_real_bus(zenoh_router):
 
 def _place_residuals(track, poses, scan_kf, loops, half: int = 3) -> np.ndarray:
     """For each loop (keyframes i, k): the scans of keyframes i ± ``half`` and of k ± ``half``, placed by ``poses``,
-    registered onto each other by Open3D's point-to-point ICP (aerotwin.field.align: another library than the
+    registered onto each other by Open3D's point-to-point ICP (bench/_align.py: another library than the
     SLAM's KISS-ICP) from where they lie; (L, 2): how far that moves the source's centroid (m) and turns it (deg)."""
-    from aerotwin.field.align import AlignParams, _icp, _voxel
-    from aerotwin.field.slam import _transform, rotation_angle
+    from _align import AlignParams, _icp, _voxel
+    from aerotwin.core.frames import rotation_angle
+    from aerotwin.core.frames import transform_points as _transform
 
     kf = np.asarray(scan_kf)
     out = []

@@ -1,7 +1,7 @@
 """The field SLAM never crashes (issue 28 item 1): faults injected into a real log — the Intel Research Lab's CARMEN
 log — and the SLAM keeps mapping, counts what it fell back on, and keeps the map's error within 2× the clean run's.
 
-The oracle of the map's error is not the SLAM's own output: the sharpness of aerotwin.field.align (the mean distance
+The oracle of the map's error is not the SLAM's own output: the sharpness of bench/_align.py (the mean distance
 of each scan, placed by the final poses, to the map of the scans before it — code that shares nothing with the
 SLAM) against the clean run's; and, for a forced wrong loop, the wrong relative pose itself (the final map must
 not obey it). The live alignment (``aerotwin field --align``'s hook) goes through the same faults and keeps
@@ -10,15 +10,22 @@ publishing every scan with telemetry in order.
 
 from __future__ import annotations
 
+import sys
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from conftest import need_data
-from aerotwin.field.align import sharpness
+from conftest import REPO, need_data
+from aerotwin.core.frames import inverse_pose as inv
+from aerotwin.core.frames import pose_matrix
+from aerotwin.core.frames import transform_points as _transform
 from aerotwin.field.importers import read_clf
-from aerotwin.field.slam import FieldSlam, SlamParams, _transform, inv, pose_matrix, slam_track
+from aerotwin.field.slam import FieldSlam, SlamParams, slam_track
+
+sys.path.insert(0, str(REPO / "bench"))  # the map measures and the Open3D peer (bench/_align.py: not in the wheel)
+
+from _align import sharpness  # noqa: E402
 
 N_SCANS = 900  # the log's first 3 minutes (≈ 60 m of corridors)
 PARAMS = SlamParams(positions_are_gnss=False)

@@ -88,3 +88,46 @@ def pose_corrections(t, old_position, old_attitude, t_key, new_position, new_att
     R = rotation_zyx(new_a) @ np.swapaxes(rotation_zyx(old_a), -1, -2)
     d = new_p - np.einsum("mij,mj->mi", R, old_p)
     return R, d
+
+
+# ---------------------------------------------------------------- poses as 4 × 4 matrices (SE(3))
+
+def pose_matrix(position, attitude) -> np.ndarray:
+    """The 4 × 4 body → world transform of a position and a roll-pitch-yaw attitude (Z·Y·X)."""
+    T = np.eye(4)
+    T[:3, :3] = rotation_zyx(np.asarray(attitude, np.float64))
+    T[:3, 3] = np.asarray(position, np.float64)
+    return T
+
+
+def pose_parts(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(position, roll-pitch-yaw) of a pose matrix: the inverse of :func:`pose_matrix`."""
+    return np.array(T[:3, 3], np.float64), rpy_from_rotation(T[:3, :3])
+
+
+def inverse_pose(T: np.ndarray) -> np.ndarray:
+    """T⁻¹ of a rigid transform (the rotation transposed, not a general matrix inverse)."""
+    out = np.eye(4)
+    out[:3, :3] = T[:3, :3].T
+    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
+    return out
+
+
+def rotation_angle(R: np.ndarray) -> float:
+    """The angle (rad) of a rotation matrix (or of a pose's rotation part)."""
+    return float(np.arccos(np.clip((np.trace(R[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
+
+
+def orthonormal_pose(T: np.ndarray) -> np.ndarray:
+    """T with its rotation made exactly orthonormal, the nearest rotation by SVD (products of poses drift by 1e-10;
+    KISS-ICP's Sophus aborts the process on a rotation that is not orthogonal to its tolerance)."""
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    out = np.array(T, np.float64)
+    out[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
+    out[3] = (0.0, 0.0, 0.0, 1.0)
+    return out
+
+
+def transform_points(points, T: np.ndarray) -> np.ndarray:
+    """Points (N, 3) moved by the 4 × 4 transform T, float64."""
+    return np.asarray(points, np.float64) @ T[:3, :3].T + T[:3, 3]

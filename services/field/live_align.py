@@ -22,8 +22,9 @@ import threading
 import numpy as np
 
 from aerotwin.bus_schema import Scan, SchemaError, Telemetry, Trajectory, keys
+from aerotwin.core.frames import pose_matrix, pose_parts
 
-from .slam import FieldSlam, SlamParams, interpolate_poses, pose_matrix, pose_parts
+from .slam import FieldSlam, SlamParams, interpolate_poses
 
 log = logging.getLogger(__name__)
 

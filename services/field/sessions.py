@@ -35,8 +35,12 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from .slam import (FieldSlam, SlamParams, _ortho, _planar, _transform, _voxel, corrected_track, inv, pose_matrix,
-                   rotation_angle, run_track)
+from aerotwin.core.frames import inverse_pose as inv
+from aerotwin.core.frames import orthonormal_pose as _ortho
+from aerotwin.core.frames import pose_matrix, rotation_angle, rpy_from_rotation
+from aerotwin.core.frames import transform_points as _transform
+
+from .slam import FieldSlam, SlamParams, _planar, corrected_track, run_track, voxel_filter
 
 log = logging.getLogger(__name__)
 
@@ -107,7 +111,7 @@ def submaps(slam: FieldSlam, session: int, p: MergeParams) -> list[Submap]:
                  if len(slam.kf_points[j])]
         if not parts:
             continue
-        pts = _voxel(np.concatenate(parts), slam.voxel)
+        pts = voxel_filter(np.concatenate(parts), slam.voxel)
         if len(pts) < 3 * slam.p.min_points:
             continue
         desc = scan_context(pts, radius, p.rings, p.sectors, planar=slam._planar)
@@ -230,8 +234,6 @@ def merge_sessions(tracks, params: SlamParams | None = None, merge: MergeParams 
     (corrected tracks, reports); each report as :func:`~aerotwin.field.slam.slam_track`'s plus ``merge``
     (matches found, kept, and whether the session joined the graph)."""
     import gtsam
-
-    from .slam import rpy_from_rotation
 
     p = merge or MergeParams()
     prm = params or SlamParams()

@@ -42,7 +42,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from aerotwin.core.frames import interpolate_pose, rotation_zyx, rpy_from_rotation
+from aerotwin.core.frames import inverse_pose as inv  # noqa: F401 — the SE(3) helpers' home is core.frames
+from aerotwin.core.frames import orthonormal_pose as _ortho
+from aerotwin.core.frames import (interpolate_pose, pose_matrix, pose_parts, rotation_angle, rotation_zyx,  # noqa: F401
+                                  rpy_from_rotation)
+from aerotwin.core.frames import transform_points as _transform
 
 log = logging.getLogger(__name__)
 
@@ -155,30 +159,6 @@ class SlamParams:
     gauge_sigma_r_deg: float = 10.0
 
 
-def pose_matrix(position, attitude) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = rotation_zyx(np.asarray(attitude, float))
-    T[:3, 3] = np.asarray(position, float)
-    return T
-
-
-def pose_parts(T: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(position, roll-pitch-yaw) of a pose matrix."""
-    return T[:3, 3].copy(), rpy_from_rotation(T[:3, :3])
-
-
-def inv(T: np.ndarray) -> np.ndarray:
-    out = np.eye(4)
-    out[:3, :3] = T[:3, :3].T
-    out[:3, 3] = -T[:3, :3].T @ T[:3, 3]
-    return out
-
-
-def rotation_angle(R: np.ndarray) -> float:
-    """The angle (rad) of a rotation matrix."""
-    return float(np.arccos(np.clip((np.trace(R[:3, :3]) - 1.0) / 2.0, -1.0, 1.0)))
-
-
 def interpolate_poses(t_key: np.ndarray, poses: np.ndarray, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(positions (M, 3), roll-pitch-yaw (M, 3)) at times ``t`` on the straight line between the key
     poses around each (position and the unwrapped angles linearly); clamped to the ends."""
@@ -202,7 +182,7 @@ def relative_pose_error(est: np.ndarray, truth: np.ndarray, pairs: np.ndarray) -
     return {"trans_m": float(np.mean(tr)), "rot_deg": float(np.mean(rot)), "relations": len(pairs)}
 
 
-def _voxel(points: np.ndarray, size: float) -> np.ndarray:
+def voxel_filter(points: np.ndarray, size: float) -> np.ndarray:
     """One point per cubic cell of side ``size`` (the first in order)."""
     if len(points) == 0:
         return points
@@ -210,20 +190,6 @@ def _voxel(points: np.ndarray, size: float) -> np.ndarray:
     key = (k[:, 0] << 42) | (k[:, 1] << 21) | k[:, 2]  # one int64 per cell: a 1-D unique is far cheaper
     _, idx = np.unique(key, return_index=True)
     return points[np.sort(idx)]
-
-
-def _ortho(T: np.ndarray) -> np.ndarray:
-    """T with its rotation made exactly orthonormal (products of poses drift by 1e-10; KISS-ICP's
-    Sophus aborts the process on a rotation that is not orthogonal to its tolerance)."""
-    U, _, Vt = np.linalg.svd(T[:3, :3])
-    out = np.array(T, float)
-    out[:3, :3] = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
-    out[3] = (0.0, 0.0, 0.0, 1.0)
-    return out
-
-
-def _transform(points: np.ndarray, T: np.ndarray) -> np.ndarray:
-    return np.asarray(points, float) @ T[:3, :3].T + T[:3, 3]
 
 
 def _tilt(T: np.ndarray) -> np.ndarray:
@@ -395,7 +361,7 @@ class FieldSlam:
         if self._prior_map_points is not None:
             from scipy.spatial import cKDTree
 
-            pts = _voxel(self._prior_map_points, self._voxel * 0.5)
+            pts = voxel_filter(self._prior_map_points, self._voxel * 0.5)
             self._prior_map = self._pyramid(pts)
             self._prior_tree = cKDTree(pts)
 
@@ -832,14 +798,13 @@ class FieldSlam:
         except RuntimeError as e:
             self._recover(e, [], None)
         est = self._estimate()
-        g = self._gtsam
         for i in range(len(self.kf_est)):
             if est.exists(self._key(i)):
                 self.kf_est[i] = est.atPose3(self._key(i)).matrix()
 
     def _flush_points(self) -> None:
         for kf, parts in self._kf_pending.items():
-            self.kf_points[kf] = _voxel(np.concatenate([self.kf_points[kf], *parts]), self.voxel)
+            self.kf_points[kf] = voxel_filter(np.concatenate([self.kf_points[kf], *parts]), self.voxel)
         self._kf_pending = {}
 
     def _submap(self, k: int, half: int, up_to: int | None = None) -> np.ndarray:
@@ -849,7 +814,7 @@ class FieldSlam:
         lo = max(0, k - half)
         Oi = inv(self.kf_odom[k])
         parts = [_transform(self.kf_points[j], Oi @ self.kf_odom[j]) for j in range(lo, hi + 1) if len(self.kf_points[j])]
-        return _voxel(np.concatenate(parts), self.voxel) if parts else np.empty((0, 3))
+        return voxel_filter(np.concatenate(parts), self.voxel) if parts else np.empty((0, 3))
 
     def _pyramid(self, points: np.ndarray) -> list:
         """KISS-ICP voxel maps of ``points`` for coarse-to-fine registration: its neighbour search
@@ -861,7 +826,7 @@ class FieldSlam:
         for size in self._pyramid_sizes():
             # a voxel keeps its first points only: spread them by sampling at a third of the level first
             m = VoxelHashMap(size, 1e9, 27 if size > self.voxel else self.p.max_points_per_voxel)
-            m.add_points(_voxel(points, size / 3.0) if size > self.voxel else points)
+            m.add_points(voxel_filter(points, size / 3.0) if size > self.voxel else points)
             out.append((size, m))
         return out
 
@@ -876,7 +841,7 @@ class FieldSlam:
         """Coarse-to-fine KISS-ICP registration over a map pyramid; (pose, inlier fraction)."""
         T = guess
         for size, target_map in pyramid:
-            src = _voxel(source, size / 3.0) if size > self.voxel else source
+            src = voxel_filter(source, size / 3.0) if size > self.voxel else source
             T = self._reg_loop.align_points_to_map(points=src, voxel_map=target_map, initial_guess=_ortho(T),
                                               max_correspondance_distance=size, kernel=size / 3.0)
         d, _ = target_tree.query(_transform(source, T), distance_upper_bound=self.inlier_m)

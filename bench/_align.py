@@ -1,4 +1,8 @@
-"""Scan-to-map alignment (optional): ICP of each scan against the local map, to correct GNSS (or
+"""The benchmarks' and tests' map measures and the Open3D peer aligner (not part of the wheel: Open3D is outside
+the ``field`` extra; moved out of ``aerotwin.field``). Import it with ``bench/`` on ``sys.path`` (a bench script
+has it; a test inserts it).
+
+Scan-to-map alignment (the peer): ICP of each scan against the local map, to correct GNSS (or
 odometry) error where scans overlap — consumer GPS errs by metres while δ_ob is centimetres.
 
 :func:`align_track` walks a recorded :class:`~aerotwin.field.importers.Track` in time order. Each scan
@@ -20,7 +24,8 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from aerotwin.core.frames import rotation_zyx, rpy_from_rotation
+from aerotwin.core.frames import pose_matrix, rpy_from_rotation
+from aerotwin.field.slam import voxel_filter as _voxel
 
 log = logging.getLogger(__name__)
 
@@ -40,24 +45,9 @@ class AlignParams:
     iterations: int = 30
 
 
-def pose_matrix(position, attitude) -> np.ndarray:
-    T = np.eye(4)
-    T[:3, :3] = rotation_zyx(np.asarray(attitude, float))
-    T[:3, 3] = np.asarray(position, float)
-    return T
-
-
 def place(points: np.ndarray, T: np.ndarray, mount: np.ndarray | None = None) -> np.ndarray:
     M = T if mount is None else T @ mount
     return np.asarray(points, float) @ M[:3, :3].T + M[:3, 3]
-
-
-def _voxel(points: np.ndarray, size: float) -> np.ndarray:
-    if len(points) == 0:
-        return points
-    keys = np.floor(points / size).astype(np.int64)
-    _, idx = np.unique(keys, axis=0, return_index=True)
-    return points[np.sort(idx)]
 
 
 def _icp(src: np.ndarray, dst: np.ndarray, init: np.ndarray, p: AlignParams) -> tuple[np.ndarray, float]:
