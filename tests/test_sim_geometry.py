@@ -224,3 +224,33 @@ def test_scan_to_world_follows_zyx_convention():
     # Pitch +90° about y (nose down in a z-up frame with R = Rz·Ry·Rx): x fwd → -z.
     w = scan_to_world(np.array([[1.0, 0, 0]]), np.zeros(3), np.array([0, np.pi / 2, 0]), np.zeros(3), np.zeros(3))
     np.testing.assert_allclose(w[0], [0, 0, -1], atol=1e-6)
+
+
+@pytest.mark.parametrize("seed", [7, 11])
+def test_mesh_caster_finds_pybullets_first_hits(seed):
+    """The sim's grid caster against pybullet's rayTestBatch (the oracle) on random segments through a
+    procedural city, from inside and outside buildings, 1-60 m long: the same hits and the same fractions (both
+    count a crossing within 1e-4 of a triangle's edge; Bullet's box culling may skip such a grazing hit just
+    outside a triangle's bounding box, so a ray nearly parallel to a surface may differ: at most 1 in 10^4)."""
+    from aerotwin.sim.city import BulletScene
+    from aerotwin.sim.raycast import MeshRayCaster, RayCaster
+
+    city = generate_city(seed)
+    scene = BulletScene(city)
+    rng = np.random.default_rng(seed)
+    n = 20_000
+    o = rng.uniform(city.bounds[:3] + [-5, -5, 0.1], city.bounds[3:] + 5, (n, 3))
+    d = rng.normal(size=(n, 3))
+    d /= np.linalg.norm(d, axis=1)[:, None]
+    length = rng.uniform(1.0, 60.0, n)
+    ends = o + d * length[:, None]
+    want = RayCaster(scene.client).cast(o, ends)
+    got = MeshRayCaster(city.vertices, city.triangles).cast(o, ends)
+    assert 0.1 < np.mean(want < 1.0) < 0.9  # both hits and misses are tested
+    np.testing.assert_array_equal(got < 1.0, want < 1.0)
+    assert np.mean(np.abs(got - want) * length < 1e-6) >= 0.9999  # metres along the ray
+    # one origin for every ray (the LiDAR's and the rangers' casts) gives the same as the origin repeated
+    one = MeshRayCaster(city.vertices, city.triangles).cast(o[0], ends[:500])
+    np.testing.assert_array_equal(one, MeshRayCaster(city.vertices, city.triangles).cast(
+        np.broadcast_to(o[0], (500, 3)), ends[:500]))
+    scene.close()

@@ -37,8 +37,10 @@ with (i₀, j₀) the drone's column; a is along +x, b along +y. Channels (:data
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 
 CHANNELS = ("seen", "obstacle", "height", "visited", "outside")
@@ -62,8 +64,8 @@ class CoverageParams:
 
 
 class CoverageMap:
-    """The grid of one map (an episode's, or a fleet's); padded by half a view on every side so
-    that the view is one array slice."""
+    """The grid of one map (an episode's, or a fleet's). The grids are allocated once per episode and updated in
+    place; the view is read from them directly (numba kernels below)."""
 
     def __init__(self, bounds, params: CoverageParams | None = None):
         self.params = params if params is not None else CoverageParams()
@@ -71,7 +73,6 @@ class CoverageMap:
         self.lo, self.hi = b[:3].copy(), b[3:].copy()
         c = self.params.cell
         self.shape = tuple(int(v) for v in np.maximum(1, np.ceil((self.hi - self.lo) / c - 1e-9)))  # (nx, ny, nz)
-        self.pad = self.params.size // 2 + 1
         fc = self.params.column_cell
         self.column_shape = tuple(int(v) for v in np.maximum(1, np.ceil((self.hi[:2] - self.lo[:2]) / fc - 1e-9)))
         self._span = max(float(self.hi[2] - self.lo[2]), 1e-9)
@@ -85,9 +86,14 @@ class CoverageMap:
         self.visited = np.zeros((nx, ny), bool)
         self.free = np.zeros((nx, ny, nz), bool)
         self.column_top = np.full(self.column_shape, -np.inf, np.float32)
-        p = self.pad
-        self._outside = np.full((nx + 2 * p, ny + 2 * p), 255, np.uint8)
-        self._outside[p:p + nx, p:p + ny] = 0
+
+    def _cell3(self, position) -> tuple[int, int, int]:
+        """:meth:`cell_of` of one position, as three ints (no arrays: the per-step path)."""
+        x = np.asarray(position, np.float64).reshape(3)
+        c, lo, sh = self.params.cell, self.lo, self.shape
+        return (min(max(math.floor((x[0] - lo[0]) / c), 0), sh[0] - 1),
+                min(max(math.floor((x[1] - lo[1]) / c), 0), sh[1] - 1),
+                min(max(math.floor((x[2] - lo[2]) / c), 0), sh[2] - 1))
 
     def cell_of(self, xyz: np.ndarray) -> np.ndarray:
         """(…, 3) positions → (…, 3) int voxel indices, clamped to the grid."""
@@ -96,44 +102,24 @@ class CoverageMap:
 
     def add(self, points: np.ndarray, origins: np.ndarray | None = None) -> None:
         """Count accepted points (N, 3) into the grid (exactly: every point once); with their sensor
-        ``origins`` ((N, 3) or (3,)) also carve the free space their beams crossed."""
-        pts = np.asarray(points, np.float64).reshape(-1, 3)
+        ``origins`` ((N, 3) or (3,)) also carve the free space their beams crossed. One pass over the points
+        (numba): a step touches a few hundred cells of grids that are reused, never reallocated."""
+        pts = np.ascontiguousarray(points, np.float64).reshape(-1, 3)
         if len(pts) == 0:
             return
         if origins is not None:
-            self._carve(np.broadcast_to(np.asarray(origins, np.float64), pts.shape), pts)
-        ijk = self.cell_of(pts)
-        nx, ny, nz = self.shape
-        flat = (ijk[:, 0] * ny + ijk[:, 1]) * nz + ijk[:, 2]
-        self.voxels.reshape(-1)[:] += np.bincount(flat, minlength=nx * ny * nz).astype(np.int32)
-        col = ijk[:, 0] * ny + ijk[:, 1]
-        self.counts.reshape(-1)[:] += np.bincount(col, minlength=nx * ny)
-        np.maximum.at(self.top.reshape(-1), col, pts[:, 2])
-        inside = ((pts[:, :2] >= self.lo[:2]) & (pts[:, :2] < self.hi[:2])).all(axis=1)
-        uv = np.floor((pts[inside, :2] - self.lo[:2]) / self.params.column_cell).astype(np.int64)
-        uv = np.minimum(uv, np.asarray(self.column_shape) - 1)  # float rounding at the upper edge
-        np.maximum.at(self.column_top.reshape(-1), uv[:, 0] * self.column_shape[1] + uv[:, 1],
-                      pts[inside, 2].astype(np.float32))
-
-    def _carve(self, origins: np.ndarray, pts: np.ndarray) -> None:
-        c = self.params.cell
-        d = pts - origins
-        length = np.linalg.norm(d, axis=1)
-        reach = length - c / 2  # stop half a cell short of the return
-        step = c / 4
-        k = int(np.ceil(max(float(reach.max()), 0.0) / step))
-        if k <= 0:
-            return
-        t = np.arange(k) * step  # distances along each beam
-        u = d / np.maximum(length, 1e-9)[:, None]
-        ok = t[None, :] < reach[:, None]
-        samples = origins[:, None, :] + u[:, None, :] * t[None, :, None]
-        inside = ((samples >= self.lo) & (samples < self.hi)).all(axis=2) & ok
-        ijk = self.cell_of(samples[inside])
-        self.free[ijk[:, 0], ijk[:, 1], ijk[:, 2]] = True
+            o = np.asarray(origins, np.float64)
+            one = o.ndim == 1
+            o = np.ascontiguousarray(o).reshape(-1, 3)
+            if not one and len(o) != len(pts):
+                raise ValueError(f"origins {o.shape} do not match points {pts.shape}")
+            c = self.params.cell
+            _carve(o, one, pts, self.lo, self.hi, c, c / 2, c / 4, self.free)
+        _count(pts, self.lo, self.hi, self.params.cell, self.params.column_cell, self.voxels, self.counts, self.top,
+               self.column_top)
 
     def visit(self, position: np.ndarray) -> None:
-        i, j, k = self.cell_of(position)
+        i, j, k = self._cell3(position)
         self.visited[i, j] = True
         self.free[i, j, k] = True
 
@@ -147,31 +133,92 @@ class CoverageMap:
         sl = tuple(slice(a[d], b[d] + 1) for d in range(3))
         return bool(self.free[sl].all() and not self.voxels[sl].any())
 
-    def _padded(self, a: np.ndarray, fill) -> np.ndarray:
-        p = self.pad
-        out = np.full((a.shape[0] + 2 * p, a.shape[1] + 2 * p), fill, a.dtype)
-        out[p:-p, p:-p] = a
-        return out
-
     def egocentric(self, position: np.ndarray) -> np.ndarray:
         """The (len(CHANNELS), size, size) uint8 view centred on ``position``'s column."""
-        s, sat = self.params.size, self.params.saturate
-        i0, j0, k0 = self.cell_of(position)
+        out = np.empty((len(CHANNELS), self.params.size, self.params.size), np.uint8)
+        i0, j0, k0 = self._cell3(position)
         z = float(np.asarray(position, np.float64).reshape(3)[2])
-        nz = self.shape[2]
-        seen = np.minimum(255, (self.counts * 255) // sat).astype(np.uint8)
-        layers = self.voxels[:, :, max(0, k0 - 1):min(nz, k0 + 2)].sum(axis=2)
-        obstacle = np.where(layers > 0, 255, 0).astype(np.uint8)
-        has = np.isfinite(self.top)
-        rel = np.where(has, self.top - z, 0.0)
-        height = np.where(has, np.clip(np.rint(128.0 + 127.0 * rel / self._span), 1, 255), 0).astype(np.uint8)
-        visited = np.where(self.visited, 255, 0).astype(np.uint8)
-        a0, b0 = i0 + self.pad - s // 2, j0 + self.pad - s // 2
-        out = np.empty((len(CHANNELS), s, s), np.uint8)
-        for c, grid in enumerate((seen, obstacle, height, visited)):
-            out[c] = self._padded(grid, 0)[a0:a0 + s, b0:b0 + s]
-        out[4] = self._outside[a0:a0 + s, b0:b0 + s]
+        _view(self.counts, self.voxels, self.top, self.visited, i0, j0, k0, z, self.params.saturate,
+              self._span, out)
         return out
+
+
+@nb.njit(cache=True)
+def _cell(v, lo, cell, n):
+    """floor((v − lo) / cell) clamped to [0, n − 1] (``CoverageMap.cell_of``, one coordinate)."""
+    q = int(math.floor((v - lo) / cell))
+    return min(max(q, 0), n - 1)
+
+
+@nb.njit(cache=True)
+def _count(P, lo, hi, cell, fcell, voxels, counts, top, column_top):
+    nx, ny, nz = voxels.shape
+    fu, fv = column_top.shape
+    for r in range(P.shape[0]):
+        x, y, z = P[r, 0], P[r, 1], P[r, 2]
+        i, j, k = _cell(x, lo[0], cell, nx), _cell(y, lo[1], cell, ny), _cell(z, lo[2], cell, nz)
+        voxels[i, j, k] += 1
+        counts[i, j] += 1
+        if z > top[i, j]:
+            top[i, j] = z
+        if lo[0] <= x < hi[0] and lo[1] <= y < hi[1]:
+            u = min(int(math.floor((x - lo[0]) / fcell)), fu - 1)  # float rounding at the upper edge
+            v = min(int(math.floor((y - lo[1]) / fcell)), fv - 1)
+            zf = np.float32(z)
+            if zf > column_top[u, v]:
+                column_top[u, v] = zf
+
+
+@nb.njit(cache=True)
+def _carve(O, one, P, lo, hi, cell, short, step, free):
+    """Each beam origin → point, sampled every ``step`` from the origin up to ``short`` before its return: the
+    samples inside the bounds mark their voxels free."""
+    nx, ny, nz = free.shape
+    for r in range(P.shape[0]):
+        q = 0 if one else r
+        ox, oy, oz = O[q, 0], O[q, 1], O[q, 2]
+        dx, dy, dz = P[r, 0] - ox, P[r, 1] - oy, P[r, 2] - oz
+        length = math.sqrt(dx * dx + dy * dy + dz * dz)
+        reach = length - short
+        inv = max(length, 1e-9)
+        ux, uy, uz = dx / inv, dy / inv, dz / inv
+        s = 0
+        while s * step < reach:
+            t = s * step
+            x, y, z = ox + ux * t, oy + uy * t, oz + uz * t
+            s += 1
+            if lo[0] <= x < hi[0] and lo[1] <= y < hi[1] and lo[2] <= z < hi[2]:
+                free[_cell(x, lo[0], cell, nx), _cell(y, lo[1], cell, ny), _cell(z, lo[2], cell, nz)] = True
+
+
+@nb.njit(cache=True)
+def _view(counts, voxels, top, visited, i0, j0, k0, z, sat, span, out):
+    """The egocentric view (module docstring) straight from the grids: pixel (a, b) is column
+    (i0 − size//2 + a, j0 − size//2 + b); outside the grid every channel is 0 but ``outside`` (255)."""
+    nx, ny, nz = voxels.shape
+    size = out.shape[1]
+    klo, khi = max(0, k0 - 1), min(nz, k0 + 2)
+    for a in range(size):
+        i = i0 - size // 2 + a
+        for b in range(size):
+            j = j0 - size // 2 + b
+            if i < 0 or i >= nx or j < 0 or j >= ny:
+                out[0, a, b] = out[1, a, b] = out[2, a, b] = out[3, a, b] = 0
+                out[4, a, b] = 255
+                continue
+            out[0, a, b] = min(255, (counts[i, j] * 255) // sat)
+            hit = 0
+            for k in range(klo, khi):
+                if voxels[i, j, k] > 0:
+                    hit = 255
+            out[1, a, b] = hit
+            t = top[i, j]
+            if np.isfinite(t):
+                out[2, a, b] = int(min(max(np.rint(128.0 + 127.0 * (t - z) / span), 1.0), 255.0))
+            else:
+                out[2, a, b] = 0
+            out[3, a, b] = 255 if visited[i, j] else 0
+            out[4, a, b] = 0
 
 
 def state_tail(position, bounds, last_action: int | None, n_actions: int, steps: int, max_steps: int,
@@ -184,7 +231,8 @@ def state_tail(position, bounds, last_action: int | None, n_actions: int, steps:
         out[int(last_action)] = 1.0
     b = np.asarray(bounds, np.float64).reshape(6)
     x = np.asarray(position, np.float64).reshape(3)
-    d = np.stack([x - b[:3], b[3:] - x], axis=1).reshape(6)  # (x−xmin, xmax−x, y−ymin, ymax−y, z−zmin, zmax−z)
-    out[n_actions:n_actions + 6] = 2.0 * np.clip(d / c_range, 0.0, 1.0) - 1.0
-    out[-1] = np.clip(2.0 * steps / max(1, max_steps) - 1.0, -1.0, 1.0)
+    for a in range(3):  # (x−xmin, xmax−x, y−ymin, ymax−y, z−zmin, zmax−z)
+        for s, d in enumerate((float(x[a] - b[a]), float(b[a + 3] - x[a]))):
+            out[n_actions + 2 * a + s] = 2.0 * min(max(d / c_range, 0.0), 1.0) - 1.0
+    out[-1] = min(max(2.0 * steps / max(1, max_steps) - 1.0, -1.0), 1.0)
     return out

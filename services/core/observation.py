@@ -91,7 +91,19 @@ def closeness_map(points: np.ndarray, position: np.ndarray, n: int, m: int, c_ra
 
 def maps_from_projection(counts: np.ndarray, closest: np.ndarray, c_range: float,
                          cmax: float) -> tuple[np.ndarray, np.ndarray]:
-    """(M_d, M_c) as float32 in [0, 1] from :func:`project`'s output."""
-    density = np.clip(counts / cmax, 0.0, 1.0).astype(np.float32)
-    closeness = np.where(np.isfinite(closest), np.clip(closest / c_range, 0.0, 1.0), 1.0).astype(np.float32)
+    """(M_d, M_c) as float32 in [0, 1] from :func:`project`'s output: M_d = clip(counts / C_max, 0, 1),
+    M_c = clip(closest / C_range, 0, 1), 1 where a cell is empty (one pass, numba)."""
+    counts, closest = np.ascontiguousarray(counts), np.ascontiguousarray(closest, np.float64)
+    density = np.empty(counts.shape, np.float32)
+    closeness = np.empty(closest.shape, np.float32)
+    _maps(counts.reshape(-1), closest.reshape(-1), float(c_range), float(cmax), density.reshape(-1),
+          closeness.reshape(-1))
     return density, closeness
+
+
+@nb.njit(cache=True)
+def _maps(counts, closest, c_range, cmax, density, closeness):
+    for k in range(counts.shape[0]):
+        density[k] = min(max(counts[k] / cmax, 0.0), 1.0)
+        r = closest[k]
+        closeness[k] = min(max(r / c_range, 0.0), 1.0) if np.isfinite(r) else 1.0

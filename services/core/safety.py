@@ -65,6 +65,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numba as nb
 import numpy as np
 
 from .rangers import AXES, RANGERS
@@ -104,6 +105,77 @@ class SafetyParams:
     memory: bool = True
     """obstacle memory (needs the coverage map): no move may come within ρ of the column below an accepted
     point of any earlier scan (module docstring)."""
+
+
+@nb.njit(cache=True)
+def _closeness_clear(c, c_range, reach, ok):
+    """ok[k] = False where a cell's closest point r_ij = M_c(i, j)·C_range (none where M_c = 1) lies inside s(θ_ij)."""
+    n, m = c.shape
+    for i in range(n):
+        for j in range(m):
+            v = np.float64(c[i, j])
+            if v < 1.0:
+                r = v * c_range
+                for k in range(6):
+                    if r < reach[k, i, j]:
+                        ok[k] = False
+
+
+@nb.njit(cache=True)
+def _ranger_clear(ranges, rays, rr, c_step, ok):
+    """ok[k] = False where a finite return q (relative to the drone) lies within ``rr`` of the segment 0 → C_step·d_k."""
+    for s in range(ranges.shape[0]):
+        for z in range(ranges.shape[1]):
+            d = np.float64(ranges[s, z])
+            if not np.isfinite(d):
+                continue
+            qx, qy, qz = rays[s, z, 0] * d, rays[s, z, 1] * d, rays[s, z, 2] * d
+            for k in range(6):
+                ax, sign = k // 2, 1.0 - 2.0 * (k % 2)
+                t = min(max((qx, qy, qz)[ax] * sign, 0.0), c_step)
+                ex = qx - (t * sign if ax == 0 else 0.0)
+                ey = qy - (t * sign if ax == 1 else 0.0)
+                ez = qz - (t * sign if ax == 2 else 0.0)
+                if math.sqrt(ex * ex + ey * ey + ez * ez) < rr:
+                    ok[k] = False
+
+
+@nb.njit(cache=True)
+def _remembered_clear(column_top, lo, c, x, rho, c_step, ok):
+    """Obstacle memory over the columns within C_step + ρ of x (``ActionShield.remembered_clear``)."""
+    reach = c_step + rho
+    nu, nv = column_top.shape
+    a0 = min(max(int(math.floor((x[0] - reach - lo[0]) / c)), 0), nu - 1)
+    a1 = min(max(int(math.floor((x[1] - reach - lo[1]) / c)), 0), nv - 1)
+    b0 = min(max(int(math.floor((x[0] + reach - lo[0]) / c)), 0), nu - 1)
+    b1 = min(max(int(math.floor((x[1] + reach - lo[1]) / c)), 0), nv - 1)
+    for u in range(a0, b0 + 1):
+        for v in range(a1, b1 + 1):
+            t = np.float64(column_top[u, v])
+            if not t > x[2] - reach:  # lower than every point of every move: never within ρ
+                continue
+            q00, q01 = lo[0] + u * c, lo[1] + v * c  # the square's lower corner
+            q10, q11 = q00 + c, q01 + c
+            here = _box_distance(x[0], x[1], x[0], x[1], x[2], q00, q01, q10, q11, t)
+            bound = min(rho, here)
+            for k in range(6):
+                ax, sign = k // 2, 1.0 - 2.0 * (k % 2)
+                e0 = x[0] + (sign * c_step if ax == 0 else 0.0)
+                e1 = x[1] + (sign * c_step if ax == 1 else 0.0)
+                e2 = x[2] + (sign * c_step if ax == 2 else 0.0)
+                d = _box_distance(min(x[0], e0), min(x[1], e1), max(x[0], e0), max(x[1], e1), min(x[2], e2),
+                                  q00, q01, q10, q11, t)
+                if d < bound - 1e-9:
+                    ok[k] = False
+
+
+@nb.njit(cache=True, inline="always")
+def _box_distance(s00, s01, s10, s11, zlow, q00, q01, q10, q11, t):
+    """D between the segment's x–y box [s0, s1] at lowest height zlow and the column over [q0, q1] with top t."""
+    g0 = max(0.0, max(q00 - s10, s00 - q10))
+    g1 = max(0.0, max(q01 - s11, s01 - q11))
+    g = max(0.0, zlow - t)
+    return math.sqrt((g0 * g0 + g1 * g1) + g * g)
 
 
 def _exit_distance(theta: np.ndarray, rho: float, length: float) -> np.ndarray:
@@ -156,9 +228,10 @@ class ActionShield:
 
     def collision_free(self, closeness: np.ndarray) -> np.ndarray:
         """(6,) bool over ±x, ±y, ±z: no cell of M_c can hold a point inside the move's capsule."""
-        c = np.asarray(closeness, np.float64).reshape(self.n, self.m)
-        r = np.where(c < 1.0, c * self.params.c_range, np.inf)
-        return ~(r[None] < self._reach).any(axis=(1, 2))
+        c = np.ascontiguousarray(closeness).reshape(self.n, self.m)
+        ok = np.ones(6, bool)
+        _closeness_clear(c, float(self.params.c_range), self._reach, ok)
+        return ok
 
     def mask(self, closeness: np.ndarray, position: np.ndarray | None = None, bounds=None,
              actions: tuple | None = None, coverage=None, ranges: np.ndarray | None = None) -> np.ndarray:
@@ -189,49 +262,21 @@ class ActionShield:
 
     def ranger_clear(self, ranges: np.ndarray) -> np.ndarray:
         """(6,) bool over ±x, ±y, ±z: no ranger return lies within ρ_r of the move's segment."""
-        q = RANGERS.offsets(ranges)  # relative to the drone: the segment runs from 0 to C_step·d
+        r = np.asarray(ranges)
+        if r.shape != (6, RANGERS.zones * RANGERS.zones):
+            raise ValueError(f"ranges must be (6, {RANGERS.zones * RANGERS.zones}), got {r.shape}")
         ok = np.ones(6, bool)
-        if len(q) == 0:
-            return ok
-        rr = self.params.radius + self.params.ranger_margin
-        for k in range(6):
-            d = DIRECTIONS[k]
-            t = np.clip(q @ d, 0.0, self.params.c_step)
-            ok[k] = not (np.linalg.norm(q - t[:, None] * d, axis=1) < rr).any()
+        _ranger_clear(np.ascontiguousarray(r), RANGERS.rays, self.params.radius + self.params.ranger_margin,
+                      float(self.params.c_step), ok)
         return ok
 
     def remembered_clear(self, coverage, position) -> np.ndarray:
         """(6,) bool over ±x, ±y, ±z: obstacle memory (module docstring) allows the move."""
-        p, cov = self.params, coverage
         x = np.asarray(position, np.float64).reshape(3)
-        c, rho = cov.params.column_cell, self.rho
-        reach = p.c_step + rho
-        shape = np.asarray(cov.column_shape)
-        a = np.clip(np.floor((x[:2] - reach - cov.lo[:2]) / c).astype(np.int64), 0, shape - 1)
-        b = np.clip(np.floor((x[:2] + reach - cov.lo[:2]) / c).astype(np.int64), 0, shape - 1)
-        top = cov.column_top[a[0]:b[0] + 1, a[1]:b[1] + 1].astype(np.float64)
-        near = top > x[2] - reach  # a column lower than every point of every move cannot come within ρ
         ok = np.ones(6, bool)
-        if not near.any():
-            return ok
-        iu, iv = np.nonzero(near)
-        t = top[iu, iv]
-        q0 = cov.lo[:2] + np.stack([a[0] + iu, a[1] + iv], axis=1) * c  # the squares' lower corners
-        q1 = q0 + c
-
-        def dist(s0, s1, zlow):  # D between the segment box [s0, s1] (x–y) at lowest height zlow and each column
-            gap = np.maximum(0.0, np.maximum(q0 - s1, s0 - q1))
-            g = np.maximum(0.0, zlow - t)
-            return np.sqrt((gap ** 2).sum(axis=1) + g * g)
-
-        here = dist(x[:2], x[:2], x[2])
-        bound = np.minimum(rho, here)
-        for k in range(6):
-            e = x + DIRECTIONS[k] * p.c_step
-            d = dist(np.minimum(x[:2], e[:2]), np.maximum(x[:2], e[:2]), min(x[2], e[2]))
-            ok[k] = not (d < bound - 1e-9).any()
+        _remembered_clear(coverage.column_top, coverage.lo, float(coverage.params.column_cell), x, self.rho,
+                          float(self.params.c_step), ok)
         return ok
-
 
     def roof_clear(self, coverage, position) -> bool:
         """The roof rule: no column within ``roof_radius`` (horizontally, from the drone to the column's

@@ -47,7 +47,8 @@ class SimConfig(ServiceConfig):
                                      "late-joining trainer gets going")
     geo_zero: list[float] = option(list(SCENARIO.geo_zero), "geographic zero lat,lon,h (deg, deg, m WGS84) of the "
                                                             "world frame")
-    ray_threads: int = option(1, "pybullet ray-cast threads (0: all cores); 1 leaves the cores to the other services")
+    ray_threads: int = option(1, "no effect, kept so existing command lines parse: the sim casts its rays on its own "
+                                 "grid of the city mesh in one thread (aerotwin.sim.raycast.MeshRayCaster), not pybullet's")
     export_city: str = option("", "write the city's ground-truth mesh to this PLY file (world ENU) and exit, for "
                                   "accuracy scoring; no bus")
     rangers: bool = option(True, "cast the drone's six obstacle rangers (aerotwin.core.rangers) with each scan and send "

@@ -58,6 +58,14 @@ class Drone:
         self.position = np.zeros(3)
         self.attitude = np.zeros(3)  # roll, pitch, yaw: level flight, heading east
         self.t = 0.0
+        # the motion profile of a step, the same every step: telemetry sample fractions τ, s(τ) and ds/dt
+        duration = params.c_step / params.speed
+        k = max(1, int(round(duration * params.telemetry_hz)))
+        tau = np.arange(1, k + 1) / k
+        self._duration, self._tau = duration, tau
+        self._s, self._ds = 3 * tau**2 - 2 * tau**3, 6 * tau * (1 - tau) / duration
+        n = max(1, int(np.ceil(params.c_step / (0.5 * params.radius))))
+        self._samples = np.arange(1, n + 1) / n  # the swept sphere's samples along a move, start excluded
 
     # -- geometry
     def in_bounds(self, x: np.ndarray, margin: float | None = None) -> bool:
@@ -111,26 +119,32 @@ class Drone:
         target = a + d * p.c_step
         stop, collision, oob = target, False, False
         if d.any():
-            n = max(1, int(np.ceil(p.c_step / (0.5 * p.radius))))
-            path = a + np.outer(np.arange(1, n + 1) / n, target - a)  # the sphere's samples, start excluded
             lo, hi = self.bounds[:3] + p.radius, self.bounds[3:] - p.radius
-            outside = np.flatnonzero(((path < lo) | (path > hi)).any(axis=1))
-            first_out = int(outside[0]) if len(outside) else n
-            for k in range(n):
-                if k == first_out:
-                    collision = oob = True
-                elif self.scene.sphere_hits(path[k], p.radius):
-                    collision = True
-                if collision:
-                    stop = path[k - 1] if k else a
-                    break
-        duration = p.c_step / p.speed
-        k = max(1, int(round(duration * p.telemetry_hz)))
-        tau = np.arange(1, k + 1) / k
-        s = 3 * tau**2 - 2 * tau**3
-        ds = 6 * tau * (1 - tau) / duration
-        pos = a + np.outer(s, stop - a)
-        vel = np.outer(ds, stop - a)
-        t = self.t + tau * duration
+            n = len(self._samples)
+            first_out = n
+            # the box is convex: a move from inside it to inside it stays in it (1e-9 m clear of its faces, so the
+            # samples' rounding cannot cross one)
+            inside = (a > lo + 1e-9).all() and (a < hi - 1e-9).all() and (target > lo + 1e-9).all() and \
+                (target < hi - 1e-9).all()
+            if not inside:
+                path = a + np.outer(self._samples, target - a)
+                outside = np.flatnonzero(((path < lo) | (path > hi)).any(axis=1))
+                first_out = int(outside[0]) if len(outside) else n
+            # one sphere around the whole move holds every sample's sphere: when it touches nothing (most moves),
+            # no sample does, and one query replaces n
+            swept = first_out == n and not self.scene.sphere_hits((a + target) / 2, p.c_step / 2 + p.radius)
+            if not swept:
+                path = a + np.outer(self._samples, target - a)
+                for k in range(n):
+                    if k == first_out:
+                        collision = oob = True
+                    elif self.scene.sphere_hits(path[k], p.radius):
+                        collision = True
+                    if collision:
+                        stop = path[k - 1] if k else a
+                        break
+        pos = a + np.outer(self._s, stop - a)
+        vel = np.outer(self._ds, stop - a)
+        t = self.t + self._tau * self._duration
         self.position, self.t = stop.copy(), float(t[-1])
         return Motion(t, pos, vel, collision, oob)

@@ -164,7 +164,7 @@ class DroneLidarEnv(gym.Env):
         self._mask = self._shield.mask(res.closeness, x, self.sim.city.bounds, self.actions, self.coverage,
                                        frame.ranges)
         state = np.empty(self.observation_space["state"].shape, np.float32)
-        state[:3] = np.clip((x - self._center) / self._half, -1.0, 1.0)
+        state[:3] = np.minimum(np.maximum((x - self._center) / self._half, -1.0), 1.0)
         state[3] = float(frame.collision)
         obs = {"density": res.density.astype(np.float32, copy=False).reshape(self._map_shape),
                "closeness": res.closeness.astype(np.float32, copy=False).reshape(self._map_shape)}

@@ -5,7 +5,7 @@
     telemetry, frame = sim.step(0)      # +x: the motion's telemetry, then the scan at the new pose
 
 The scan is taken from the true pose; telemetry carries the measured (noisy) pose and, in a
-separate evaluation field, the truth. :func:`scan_to_world` places a scan with a given pose.
+separate evaluation field, the truth. :meth:`Simulator.world_points` places a scan with a given pose (``frames.scan_to_world``).
 """
 
 from __future__ import annotations
@@ -14,14 +14,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from aerotwin.core.frames import rotate, rotation_zyx, scan_to_world, sensor_origin
+from aerotwin.core.frames import rotate, rotation_zyx
 from aerotwin.core.lidar import LidarPattern, unit_vectors
 from aerotwin.core.noise import NoiseProfile
 from aerotwin.core.rangers import RANGERS, RangerParams
 
 from .city import BulletScene, CityMesh
 from .drone import Drone, DroneParams
-from .raycast import RayCaster
+from .raycast import MeshRayCaster
+
+_PHASES = 64  # distinct LiDAR phases / attitudes kept (a step's fixed duration makes a few recur)
 
 
 @dataclass
@@ -60,19 +62,24 @@ class LidarScanner:
     def __init__(self, sim: "Simulator", lidar: LidarPattern):
         self.sim, self.lidar = sim, lidar
         self._az0, self._el = lidar.angles()
-        self._phase = None
+        self._phase, self._turns = None, {}
         self._turn(0.0)
-        self._rays, self._rays_key = self._dirs, b""
         self._mount_offset = np.asarray(lidar.mount_offset, float)
         self._r_mount = rotation_zyx(lidar.mount_rpy)
 
     def _turn(self, phase: float) -> None:
-        """The nominal beam directions (sensor frame) of a rotation turned by ``phase`` rad."""
+        """The nominal beam directions (sensor frame) of a rotation turned by ``phase`` rad. A step lasts a fixed
+        sim time, so a few phases recur: each one's directions are kept (at most ``_PHASES`` of them)."""
         if phase != self._phase:
-            self._phase, self._az = phase, self._az0 + phase
-            self._dirs = unit_vectors(self._az, self._el)
-            self._dirs32 = self._dirs.astype(np.float32)
-            self._rays_key = b""
+            got = self._turns.get(phase)
+            if got is None:
+                if len(self._turns) >= _PHASES:
+                    self._turns.clear()
+                az = self._az0 + phase
+                dirs = unit_vectors(az, self._el)
+                got = self._turns[phase] = [az, dirs, dirs.astype(np.float32), b"", None]
+            self._phase, self._turn_state = phase, got
+            self._az, self._dirs, self._dirs32 = got[0], got[1], got[2]
 
     def scan(self, rng: np.random.Generator) -> np.ndarray:
         """One rotation from the true pose: returns in the sensor frame, (N, 3) float32, misses dropped (the
@@ -80,16 +87,16 @@ class LidarScanner:
         gives the same episode whenever it starts)."""
         lid, noise, drone = self.lidar, self.sim.noise, self.sim.drone
         self._turn(lid.azimuth_phase(drone.t - self.sim.episode_t0))
-        r_wb = rotation_zyx(drone.attitude)
+        r_wb = self.sim.rotation(drone.attitude)
         r_ws = r_wb @ self._r_mount
         origin = drone.position + r_wb @ self._mount_offset
         if noise.sigma_theta > 0.0:  # each beam leaves at its own perturbed angle
             rays = rotate(unit_vectors(*noise.beam_angles(rng, self._az, self._el)), r_ws * lid.range_m)
-        else:  # the rays in the world frame only change with the attitude: keep them between scans
-            key = r_ws.tobytes()
-            if self._rays_key != key:
-                self._rays, self._rays_key = rotate(self._dirs, r_ws * lid.range_m), key
-            rays = self._rays
+        else:  # the rays in the world frame only change with the attitude (and the phase): keep them
+            st, key = self._turn_state, r_ws.tobytes()
+            if st[3] != key:
+                st[3], st[4] = key, rotate(self._dirs, r_ws * lid.range_m)
+            rays = st[4]
         frac = self.sim.caster.cast(origin, rays + origin)
         hit = frac < 1.0
         if lid.min_range_m > 0.0:
@@ -107,14 +114,28 @@ class Simulator:
         self._ranger_rays = None if rangers is None else rangers.rays.reshape(-1, 3)
         self.scene = BulletScene(city)
         self.drone = Drone(self.scene, city.bounds, drone, altitude_lock)
-        self.caster = RayCaster(self.scene.client, ray_threads)
+        # the city's own grid, not pybullet's rayTestBatch: the same first hits at ~1/20 of the time (raycast.py)
+        self.caster = MeshRayCaster(city.vertices, city.triangles)
         self.rng = np.random.default_rng(seed)
         self.scanner = LidarScanner(self, lidar)
         self._mount_offset = np.asarray(lidar.mount_offset, float)
+        self._r_mount = rotation_zyx(lidar.mount_rpy)
+        self._rotations: dict[bytes, np.ndarray] = {}
+        self._ranger_world: tuple[bytes, np.ndarray] | None = None
         self.episode = 0
         self.step_index = 0
         self.episode_t0 = 0.0  # sim time of the episode's start: the LiDAR's firing phase counts from it
         self.last_frame: Frame | None = None
+
+    def rotation(self, rpy: np.ndarray) -> np.ndarray:
+        """``rotation_zyx(rpy)``, kept per attitude (the drone flies level and never yaws: a handful recur)."""
+        key = np.asarray(rpy, np.float64).tobytes()
+        r = self._rotations.get(key)
+        if r is None:
+            if len(self._rotations) >= _PHASES:
+                self._rotations.clear()
+            r = self._rotations[key] = rotation_zyx(rpy)
+        return r
 
     # -- episodes
     def reset(self, seed: int | None = None, start: np.ndarray | None = None) -> Frame:
@@ -156,7 +177,10 @@ class Simulator:
         from the drone's centre, +inf where nothing lies within range; None without rangers."""
         if self.rangers is None:
             return None
-        rays = self._ranger_rays @ rotation_zyx(self.drone.attitude).T * self.rangers.range_m
+        key = self.drone.attitude.tobytes()
+        if self._ranger_world is None or self._ranger_world[0] != key:
+            self._ranger_world = key, self._ranger_rays @ self.rotation(self.drone.attitude).T * self.rangers.range_m
+        rays = self._ranger_world[1]
         x = self.drone.position
         frac = self.caster.cast(x, x + rays)
         out = np.where(frac < 1.0, frac * self.rangers.range_m, np.inf).astype(np.float32)
@@ -176,8 +200,11 @@ class Simulator:
         """The frame's points in the world, placed with the measured pose (or the truth)."""
         pos, att = (frame.truth_pose[:3], frame.truth_pose[3:]) if truth else (frame.measured_position,
                                                                                frame.measured_attitude)
-        return (scan_to_world(frame.points, pos, att, self._mount_offset, self.lidar.mount_rpy),
-                sensor_origin(pos, att, self._mount_offset))
+        # frames.scan_to_world and sensor_origin, with this sim's rotations kept (the same arithmetic)
+        rb = self.rotation(att)
+        origin = np.asarray(pos, np.float64).reshape(3) + rb @ self._mount_offset
+        pts = rotate(np.asarray(frame.points, np.float64).reshape(-1, 3), rb @ self._r_mount) + origin
+        return pts.astype(np.float32), origin
 
     def close(self) -> None:
         self.scene.close()
