@@ -7,7 +7,9 @@
 2. Latency, the same messages at their recorded times, each path in turn:
    - bus → `aerotwin foxglove` (a subprocess) → Foxglove's own client library (@foxglove/ws-protocol under node,
      tests/js/foxglove_client.mjs) decoding each map tile's foxglove.PointCloud with the advertised schema;
-   - bus → `aerotwin viewer` → Debian's chromium (bench/viewer.py's run 2: a hook in the page counts fresh points).
+   - bus → `aerotwin viewer` → Debian's chromium (bench/viewer.py's run 2: a hook in the page counts fresh points);
+   - bus → `aerotwin foxglove --ros2 --no-websocket` → a zenoh session subscribed to `/{fleet}/map/points`' rmw_zenoh
+     data key as an rmw_zenoh subscription is, each PointCloud2 decoded with rosbags' CDR deserializer.
    A publication's latency is from its put until the client holds every point published up to and including it
    (bench/viewer.py's ``latencies``: cumulative counts, order-preserving). A tile's message is all of its points,
    so the client's count is the sum over tiles of each tile's newest message.
@@ -171,6 +173,57 @@ def foxglove_arm(session, endpoint: str, points: list, fleet: str, burst: bool) 
         bridge.wait(15)
 
 
+def ros2_arm(session, endpoint: str, points: list, fleet: str, burst: bool) -> tuple[list[float], float, int]:
+    """The bridge with --ros2 only and a ROS-side subscriber of /{fleet}/map/points: (latencies ms, seconds until it
+    held everything, points it decoded)."""
+    import zenoh
+
+    from aerotwin.formats import rmw_zenoh as rz
+    from aerotwin.formats.rosbag2 import RosMessages
+
+    msgs = RosMessages()
+    pc2 = RosMessages.POINT_CLOUD2
+    bridge = subprocess.Popen([sys.executable, "-m", "aerotwin.viewer.foxglove", "--mode", "client", "--connect",
+                               endpoint, "--no-multicast-scouting", "--fleet", fleet, "--ros2", "--no-websocket",
+                               "--instance", "benchros", "--log-level", "WARNING", "--no-query-cloud", "--no-scans"],
+                              cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    total = sum(n for _, _, n, _ in points)
+    frames: list[tuple[float, int]] = []
+
+    def on_cloud(smp):
+        m = msgs.ts.deserialize_cdr(smp.payload.to_bytes(), pc2)
+        frames.append((time.time() * 1000.0, int(m.width) * int(m.height)))
+
+    try:
+        assert wait_heartbeat(session, "foxglove", "benchros", lambda h: True, 60), "the bridge did not start"
+        sub = session.declare_subscriber(rz.data_key(0, f"/{rz.ros_name(fleet)}/map/points", pc2,
+                                                     msgs.type_hash(pc2)), on_cloud)
+        pub = session.declare_publisher(keys.map_points(fleet), congestion_control=zenoh.CongestionControl.BLOCK)
+        wait_matched(pub)
+        time.sleep(1.0)
+        t0 = time.time()
+        if burst:
+            sent = []
+            for _, _, n, payload in points:
+                sent.append((time.time(), n))
+                pub.put(payload)
+        else:
+            sent = replay(points, pub.put)
+        end = time.monotonic() + 120.0
+        while sum(n for _, n in frames) < total and time.monotonic() < end:
+            time.sleep(0.05)
+        sub.undeclare()
+        pub.undeclare()
+        held = sum(n for _, n in frames)
+        done = max((t for t, _ in frames), default=t0 * 1000) / 1000.0 - t0
+        print(f"ros2{' burst' if burst else ''}: {total:,} points published, {held:,} decoded by the ROS side "
+              f"({len(sent)} messages, {len(frames)} PointCloud2)")
+        return latencies(sent, frames), done, held
+    finally:
+        bridge.terminate()
+        bridge.wait(15)
+
+
 def viewer_burst(session, endpoint: str, browser: Browser, points: list) -> tuple[float, int]:
     """Every message at once to a fresh viewer and its page: (seconds until the page counted all, points counted)."""
     import zenoh
@@ -229,6 +282,8 @@ def main(argv: list[str] | None = None) -> int:
         burst = shifted_copies(points, a.burst_points)
         fox_lat, _, fox_summary = foxglove_arm(session, endpoint, points, "benchfxlat", burst=False)
         _, fox_burst_s, fox_burst = foxglove_arm(session, endpoint, burst, "benchfxburst", burst=True)
+        ros_lat, _, ros_held = ros2_arm(session, endpoint, points, "benchroslat", burst=False)
+        _, ros_burst_s, ros_burst_held = ros2_arm(session, endpoint, burst, "benchrosburst", burst=True)
         browser = Browser()
         try:
             view_lat = bench_points_path(session, endpoint, browser, points)
@@ -247,6 +302,10 @@ def main(argv: list[str] | None = None) -> int:
         "foxglove_p50_ms": pct(fox_lat, 50), "foxglove_p95_ms": pct(fox_lat, 95), "foxglove_samples": len(fox_lat),
         "foxglove_client_points": fox_summary.get("points", 0),
         "viewer_p50_ms": pct(view_lat, 50), "viewer_p95_ms": pct(view_lat, 95), "viewer_samples": len(view_lat),
+        "ros2_p50_ms": pct(ros_lat, 50), "ros2_p95_ms": pct(ros_lat, 95), "ros2_samples": len(ros_lat),
+        "ros2_points": ros_held,
+        "ros2_burst_points_per_s": round(ros_burst_held / ros_burst_s) if ros_burst_s > 0 else None,
+        "ros2_burst_points": ros_burst_held,
         "foxglove_burst_points_per_s": round(fox_burst.get("points", 0) / fox_burst_s) if fox_burst_s > 0 else None,
         "foxglove_burst_client_points": fox_burst.get("points", 0),
         # the page's hook counts the viewer's fresh nodes only: a burst the viewer files straight into its tiles
@@ -258,9 +317,10 @@ def main(argv: list[str] | None = None) -> int:
     }
     print(f"map points → bridge → Foxglove client: p50 {figures['foxglove_p50_ms']} ms, p95 "
           f"{figures['foxglove_p95_ms']} ms; → viewer → browser: p50 {figures['viewer_p50_ms']} ms, p95 "
-          f"{figures['viewer_p95_ms']} ms ({len(points)} messages, {total:,} points)")
-    print(f"burst: Foxglove client {figures['foxglove_burst_points_per_s']} points/s, viewer page "
-          f"{figures['viewer_burst_points_per_s']} points/s")
+          f"{figures['viewer_p95_ms']} ms; → bridge --ros2 → ROS side: p50 {figures['ros2_p50_ms']} ms, p95 "
+          f"{figures['ros2_p95_ms']} ms ({len(points)} messages, {total:,} points)")
+    print(f"burst: Foxglove client {figures['foxglove_burst_points_per_s']} points/s, ROS side "
+          f"{figures['ros2_burst_points_per_s']} points/s, viewer page {figures['viewer_burst_points_per_s']} points/s")
     print(json.dumps(figures))
     return 0
 
