@@ -45,6 +45,8 @@ from fuzz import REPO, Stack  # noqa: E402  (aerotwin up in a temporary state fo
 
 log = logging.getLogger("bench.overload")
 TWIN = "processor/local"
+HELD = ("points", "points_resident", "tiles", "tiles_built", "tiles_spilled", "tiles_loaded", "points_received",
+        "points_shown", "points_held", "points_evicted", "mesh_tiles", "chunks")
 
 
 class Watch:
@@ -198,6 +200,9 @@ def figures(drones: int, minutes: float, watch: Watch, rss: list, t0: float, t1:
         "free_sim_steps_per_s": round(sum(grew(k, "scans") for k in beats if k.startswith("sim/f")) / span, 2),
         "scans_placed_per_s": round(grew(TWIN, "scans_placed") / span, 2),
         "restarts": int((beats.get("launcher/local") or [(0, {})])[-1][1].get("values", {}).get("restarts", 0)),
+        # what recon and the viewer hold at the end, against their budgets (--resident-points, --held-points)
+        "held_end": {who: {k: v for k, v in (beats.get(who) or [(0, {})])[-1][1].get("values", {}).items() if k in HELD}
+                     for who in ("recon/local", "viewer/local")},
     }
 
 
