@@ -346,15 +346,18 @@ def test_export_tool_writes_the_twin_as_3d_tiles_from_the_bus(zenoh_router, tmp_
 
     records, summary = read_tileset(out / "tileset.json")
     assert not summary["errors"] and summary["worst_outside_m"] == 0.0
-    kinds = {rec["extras"]["tile"]: rec["mode"] for rec in records}
-    assert {b.tile for b in served} <= {t for t, mode in kinds.items() if mode == 4}
-    assert kinds[broken.tile] == 0                                    # its points instead
-    # Every map point is either under a served mesh or in a point tile: nothing is lost.
+    meshed = {rec["extras"]["tile"] for rec in records if rec["mode"] == 4}
+    assert meshed == {b.tile for b in served}                         # the degenerate one is not a mesh
+    # Every map point is either under a served mesh or in exactly one point tile (the degenerate tile's
+    # points among them): nothing lost, nothing twice.
     covered = np.zeros(len(pts), bool)
     for b in served:
         covered |= (pts[:, 0] >= b.bounds[0]) & (pts[:, 0] < b.bounds[2]) & (pts[:, 1] >= b.bounds[1]) & (
             pts[:, 1] < b.bounds[3])
     assert summary["points"] == int((~covered).sum())
+    from test_tiles3d import check_tree
+
+    check_tree(out / "tileset.json", pts[~covered].astype(np.float32).astype(np.float64))
     assert_valid((out / "tiles").glob("*.glb"))
     # The root transform is the ENU frame of the map's geo zero (pymap3d as the oracle, vertex by vertex).
     import pymap3d
@@ -427,7 +430,9 @@ def test_a_mesh_that_degenerates_in_the_tileset_writer_is_one_line_and_its_point
         ts = write_tileset(tmp_path, tiles, geo_zero=(35.0, -85.0, 200.0))
     lines = [rec.getMessage() for rec in caplog.records]
     assert all(len([ln for ln in lines if name in ln]) == 1 for name in ("flat", "empty", "bare")), lines
-    assert {k: v["extras"]["content"] for k, v in ts.leaves.items()} == {"good": "points", "flat": "points"}
+    # good's and flat's points pooled (100 <= a leaf's budget): one point tile of both, no mesh
+    assert sorted(ts.pool) == ["flat", "good"] and not ts.meshes
+    assert {k: v["extras"]["content"] for k, v in ts.leaves.items()} == {"p": "points"}
     records, summary = read_tileset(tmp_path / "tileset.json")
-    assert summary["parsed"] == 2 and summary["points"] == 100 and summary["worst_outside_m"] == 0.0
+    assert summary["parsed"] == 1 and summary["points"] == 100 and summary["worst_outside_m"] == 0.0
     assert_valid((tmp_path / "tiles").glob("*.glb"))

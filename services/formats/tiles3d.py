@@ -1,4 +1,5 @@
-"""The twin as OGC 3D Tiles 1.1: ``tileset.json`` plus one GLB per map tile (mesh, or points not yet meshed).
+"""The twin as OGC 3D Tiles 1.1: ``tileset.json`` plus GLB tiles (recon's meshes, and the map's points
+in a level-of-detail tree).
 
 Frames. Every tile's content is in the map's local ENU frame (metres, around the geographic zero),
 written by ``aerotwin.formats.gltf`` (glTF y-up; 3D Tiles clients turn it z-up, spec "glTF up axis").
@@ -7,18 +8,32 @@ north, up of the geographic zero and its ECEF position (pymap3d), so the tiles l
 Without a geographic zero the root transform is the translation by ``offset`` (the input's own
 coordinates of the local origin), and the tileset shows in the input's coordinates, not on a globe.
 
-Tree. The map tiles are leaves of a quadtree: each interior tile has at most four children, no
-content, and ``refine: "ADD"`` (children add to what is drawn).
+Tree (adaptive, split by point count; the Potree / Entwine layout in 3D Tiles terms). The points no mesh
+covers are pooled and cut by a quadtree over the map (east, north): a node whose points fit the leaf
+budget (``TilesetParams.leaf_max_points``) is a leaf holding them all; a larger one keeps a voxel
+subsample of its points (about ``lod_points``: per voxel the point nearest the voxel's centre, voxels
+anchored at the node's corner, so the subsample is deterministic and spatially uniform) and hands the rest
+to its four quadrants, each squared to its own points (so empty space costs no level). A quadrant left
+with fewer than ``leaf_min_points`` is not made a tile: its points stay in the parent's content (a
+sparse file never becomes thousands of tiles of a few points). Every point is in exactly one tile, and
+every tile has ``refine: "ADD"``: a client draws a parent's subsample from afar and adds its children's
+points as it comes closer (``REPLACE`` would need each parent's points again in its children).
+
+Meshes (recon's tiles, one leaf each) go down the same quadtree by their centres and hang under the
+node where they stop: a node also splits while it holds more than ``max_children`` meshes, so a fully
+meshed city is a quadtree of mesh leaves. Meshes have no coarser level (no simplified parent meshes):
+they are drawn once their parent is refined.
 
 Bounding volumes: ``box`` = the axis-aligned (ENU) box of the content's vertices as written (float32
-positions + node translation), padded by ``TilesetParams.box_pad_m``; an interior tile's box holds
-its children's.
+positions + node translation), padded by ``TilesetParams.box_pad_m``, grown to hold its children's boxes.
 
 Geometric error (metres of error on screen if the tile is drawn but its children are not):
-- a leaf: its point spacing, the median distance from each of its points to the nearest other one —
-  the size of the detail its points (and the surface made from them) cannot show;
-- an interior tile: the diagonal of its box, since nothing of it is drawn until it is refined;
-- the tileset: the root's.
+- a tile with content: its point spacing, the median distance from each of its points to the nearest
+  other one (a mesh: the spacing of the map points it was made from; a parent: its subsample's spacing,
+  the detail the subsample cannot show);
+- a tile without content (a node of meshes only): the diagonal of its box, nothing of it is drawn;
+- never less than any child's (so refining never claims to add error);
+- the tileset: the root's box diagonal (nothing drawn at all).
 """
 
 from __future__ import annotations
@@ -30,7 +45,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .gltf import DegenerateMesh, glb_bytes, read_glb, write_atomic
+from .gltf import ENU_TO_GLTF, DegenerateMesh, glb_bytes, read_glb, write_atomic
 
 log = logging.getLogger(__name__)
 
@@ -40,19 +55,37 @@ class TilesetParams:
     """The tileset writer's defaults, each with its reason."""
 
     point_tile_size: float = 20.0
-    """m: the grid of point-only tiles when no mesh tile gives one: recon's tile size (its --tile-size)."""
+    """m: recon's tile size (its --tile-size): the grid the viewer and the Foxglove bridge file points on."""
     box_pad_m: float = 0.001
     """m: bounding boxes grow by this much, so float32 rounding never puts a vertex outside its box."""
     max_children: int = 4
-    """a quadtree: one interior tile per 2 × 2 block."""
+    """meshes a quadtree node holds before it splits: one node per 2 × 2 block of recon's tiles."""
     min_spacing_m: float = 0.001
-    """m: the smallest geometric error a leaf gets (coincident points give a spacing of 0)."""
+    """m: the smallest geometric error a tile gets (coincident points give a spacing of 0)."""
+    leaf_max_points: int = 20_000
+    """a point tile with more is split: a GLB of ~0.3 MB that CesiumJS decodes in a frame or two."""
+    leaf_min_points: int = 200
+    """no point tile with fewer (its points stay in the parent): recon's minimum points per tile
+    (its --min-points), below which a tile is too sparse to be a surface either."""
+    lod_points: int = 5_000
+    """points a parent keeps as its subsample: a quarter of a leaf, so the four children a parent refines to
+    each add about what it showed."""
+    min_cell_m: float = 0.05
+    """m: a node narrower than this is not split, however many points it holds (coincident returns)."""
+
+    def __post_init__(self):
+        merged = self.lod_points + 4 * (self.leaf_min_points - 1)  # the most a parent's content holds
+        if not 1 <= self.leaf_min_points <= self.lod_points or merged > self.leaf_max_points:
+            raise ValueError(f"tileset params: need 1 <= leaf_min_points ({self.leaf_min_points}) <= lod_points "
+                             f"({self.lod_points}) and lod_points + 4 (leaf_min_points - 1) = {merged} <= "
+                             f"leaf_max_points ({self.leaf_max_points}): a parent is a tile too")
 
 
 @dataclass
 class TileInput:
     """One map tile to write: a mesh (``triangles`` given) or a point set (``triangles`` None), in the
-    map's ENU frame. ``points`` are the map points the tile holds, for its spacing (default: vertices)."""
+    map's ENU frame. ``points`` are the map points the tile holds, for its spacing (default: vertices).
+    A point set joins the tileset's pool of points, which ``Tileset.write`` cuts into its own tiles."""
 
     tile: str
     vertices: np.ndarray
@@ -95,40 +128,73 @@ def _box(lo: np.ndarray, hi: np.ndarray) -> list[float]:
     return [*map(float, c), float(h[0]), 0.0, 0.0, 0.0, float(h[1]), 0.0, 0.0, 0.0, float(h[2])]
 
 
-def _quadtree(leaves: list[dict], max_children: int) -> dict:
-    """Group leaves (each with '_lo', '_hi') into interior tiles of at most ``max_children``."""
-    if len(leaves) <= max_children:
-        kids = leaves
-    else:
-        c = np.array([0.5 * (t["_lo"] + t["_hi"]) for t in leaves])
-        mx, my = np.median(c[:, 0]), np.median(c[:, 1])
-        quads = [[t for t, p in zip(leaves, c) if (p[0] < mx) == a and (p[1] < my) == b]
-                 for a in (True, False) for b in (True, False)]
-        quads = [q for q in quads if q]
-        if len(quads) == 1:  # all centres on one side of both medians (ties): split the list in two
-            half = len(leaves) // 2
-            order = np.lexsort((c[:, 1], c[:, 0]))
-            quads = [[leaves[i] for i in order[:half]], [leaves[i] for i in order[half:]]]
-        kids = [_quadtree(q, max_children) if len(q) > 1 else q[0] for q in quads]
-    lo = np.min([k["_lo"] for k in kids], axis=0)
-    hi = np.max([k["_hi"] for k in kids], axis=0)
-    return {"_lo": lo, "_hi": hi, "boundingVolume": {"box": _box(lo, hi)},
-            "geometricError": float(np.linalg.norm(hi - lo)), "refine": "ADD", "children": kids}
+def _voxels(rel: np.ndarray, edge: float) -> tuple[int, np.ndarray, np.ndarray]:
+    """(occupied voxels, each point's voxel (int, 3), each point's voxel number 0..occupied-1)."""
+    key = np.floor(rel / edge).astype(np.int64)
+    key -= key.min(axis=0)
+    dims = key.max(axis=0) + 1
+    if float(np.prod(dims.astype(np.float64))) < 2.0 ** 62:
+        _, inverse = np.unique(np.ravel_multi_index(key.T, dims), return_inverse=True)
+    else:  # too many voxels for one int64 number
+        _, inverse = np.unique(key, axis=0, return_inverse=True)
+    inverse = inverse.ravel()
+    return int(inverse.max()) + 1, key, inverse
 
 
-def _strip(node: dict) -> dict:
-    node.pop("_lo", None)
-    node.pop("_hi", None)
-    for k in node.get("children", []):
-        _strip(k)
-    return node
+def voxel_subsample(points: np.ndarray, budget: int, corner: np.ndarray, width: float, least: int = 0) -> np.ndarray:
+    """Indices (sorted) of at most ``budget`` points, one per occupied cubic voxel: the point nearest its
+    voxel's centre (ties: the first). Voxels are anchored at ``corner``; their edge is searched (from
+    ``width / sqrt(budget)``, what a surface over a square of that width needs) until between half the
+    budget and the budget are occupied, so points packed in a corner of the square still get their share.
+    Fewer than ``least`` (<= budget): topped up with each voxel's second-nearest point, then third…"""
+    p = np.asarray(points, np.float64)
+    if len(p) <= budget:
+        return np.arange(len(p))
+    rel = p - np.asarray(corner, np.float64)
+    edge = max(float(width), 1e-6) / np.sqrt(budget)
+    fine, best = None, None  # an edge with too many voxels; the finest edge found within the budget
+    for _ in range(30):
+        count, key, inverse = _voxels(rel, edge)
+        if count > budget:
+            fine = edge
+        else:
+            best = (edge, key, inverse)
+            if count >= budget / 2 or edge < 1e-6:
+                break
+        if best is None:
+            edge *= max(np.sqrt(count / budget), 1.05)
+        elif fine is None:
+            edge /= max(np.sqrt(budget / count), 1.05)
+        else:
+            edge = np.sqrt(fine * best[0])
+            if fine / best[0] > 0.98:
+                break
+    edge, key, inverse = best
+    d = ((rel - (key + 0.5) * edge) ** 2).sum(axis=1)
+    order = np.lexsort((np.arange(len(p)), d, inverse))  # by voxel, nearest its centre first
+    vox = inverse[order]
+    starts = np.flatnonzero(np.r_[True, vox[1:] != vox[:-1]])
+    rank = np.arange(len(p)) - np.repeat(starts, np.diff(np.r_[starts, len(p)]))  # 0 = nearest in its voxel
+    take = max(len(starts), min(int(least), budget))
+    return np.sort(order[np.lexsort((vox, rank))[:take]])
+
+
+def _square(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, float]:
+    """(corner, width) of the square over the xy of a box, centred on it."""
+    width = float(max(hi[0] - lo[0], hi[1] - lo[1]))
+    c = 0.5 * (lo[:2] + hi[:2])
+    return c - 0.5 * width, width
 
 
 class Tileset:
-    """A tileset folder kept current tile by tile: ``put`` writes one tile's GLB, ``write`` the JSON.
+    """A tileset folder kept current tile by tile: ``put`` writes one mesh tile's GLB (or pools a point
+    tile's points), ``write`` cuts the pooled points into their level-of-detail tiles and writes the JSON.
 
     Bad tiles never stop the rest: a tile whose mesh degenerates (no triangle with an area, no finite
-    vertex) is logged in one line and written as its points if it has any, else left out."""
+    vertex) is logged in one line and its points join the pool if it has any, else it is left out.
+
+    ``leaves``: every content tile of the last ``write`` (mesh tiles by their name, point tiles by their
+    quadtree path ``p``, ``p0``, ``p03``…); ``meshes``: the mesh tiles put; ``skipped``: tiles left out."""
 
     def __init__(self, folder: str | Path, geo_zero: tuple | None = None, params: TilesetParams | None = None,
                  extras: dict | None = None, offset: np.ndarray | None = None, content: str = "tiles/{tile}.glb"):
@@ -138,48 +204,60 @@ class Tileset:
         self.params = params or TilesetParams()
         self.geo_zero = None if geo_zero is None else tuple(float(v) for v in geo_zero)
         self.extras = dict(extras or {})
-        self.leaves: dict[str, dict] = {}
+        self.meshes: dict[str, dict] = {}
+        self.point_tiles: dict[str, dict] = {}
+        self.pool: dict[str, tuple[np.ndarray, np.ndarray | None]] = {}  # input tile -> (points, colours)
         self.skipped: list[str] = []
 
+    @property
+    def leaves(self) -> dict[str, dict]:
+        return {**self.meshes, **self.point_tiles}
+
     def put(self, t: TileInput) -> str | None:
-        """Write one tile's content (replacing its previous version); returns 'mesh', 'points' or None."""
+        """Write one mesh tile's content (replacing its previous version) or pool a point tile's points;
+        returns 'mesh', 'points' or None (left out)."""
         spacing_from = t.points if t.points is not None and len(t.points) else t.vertices
-        kind, data = None, None
         meta = {"tile": t.tile, **t.extras}
         if t.triangles is not None:
             try:
-                data, kind = glb_bytes(t.vertices, t.triangles, t.normals, self.geo_zero, t.tile,
-                                       {**meta, "content": "mesh"}, t.colors), "mesh"
+                data = glb_bytes(t.vertices, t.triangles, t.normals, self.geo_zero, t.tile,
+                                 {**meta, "content": "mesh"}, t.colors)
             except DegenerateMesh as e:
                 if t.points is None or not len(t.points):
                     self._skip(t.tile, f"degenerate mesh ({e}) and no points")
                     return None
                 log.warning("3D Tiles: tile %s: degenerate mesh (%s): written as its points", t.tile, e)
-        if data is None:
-            pts = t.points if t.triangles is not None else t.vertices
-            if pts is None or not len(pts):
-                self._skip(t.tile, "no points")
-                return None
-            try:
-                data, kind = glb_bytes(pts, None, None, self.geo_zero, t.tile, {**meta, "content": "points"},
-                                       t.colors if t.triangles is None else None), "points"
-            except DegenerateMesh as e:
-                self._skip(t.tile, str(e))
-                return None
-        v, _, _ = read_glb(data)  # the box holds exactly what a client reads back
-        pad = self.params.box_pad_m
-        uri = self.content.format(tile=t.tile)
-        write_atomic(self.folder / uri, data)
-        self.leaves[t.tile] = {
-            "_lo": v.min(axis=0) - pad, "_hi": v.max(axis=0) + pad,
-            "boundingVolume": {"box": _box(v.min(axis=0) - pad, v.max(axis=0) + pad)},
-            "geometricError": point_spacing(spacing_from, self.params.min_spacing_m),
-            "content": {"uri": uri}, "extras": {"tile": t.tile, "content": kind}}
-        return kind
+            else:
+                v, _, _ = read_glb(data)  # the box holds exactly what a client reads back
+                uri = self.content.format(tile=t.tile)
+                write_atomic(self.folder / uri, data)
+                pad = self.params.box_pad_m
+                self.pool.pop(t.tile, None)
+                self.meshes[t.tile] = {
+                    "_lo": v.min(axis=0) - pad, "_hi": v.max(axis=0) + pad,
+                    "geometricError": point_spacing(spacing_from, self.params.min_spacing_m),
+                    "content": {"uri": uri}, "extras": {"tile": t.tile, "content": "mesh"}}
+                return "mesh"
+        pts = t.points if t.triangles is not None else t.vertices
+        pts = np.zeros((0, 3)) if pts is None else np.asarray(pts, np.float64).reshape(-1, 3)
+        finite = np.isfinite(pts).all(axis=1)
+        if not finite.any():
+            self._skip(t.tile, "no finite point" if len(pts) else "no points")
+            return None
+        col = t.colors if t.triangles is None and t.colors is not None and len(t.colors) == len(pts) else None
+        self._drop_mesh(t.tile)
+        self.pool[t.tile] = (pts[finite], None if col is None else np.asarray(col, np.uint8).reshape(-1, 3)[finite])
+        return "points"
+
+    def _drop_mesh(self, tile: str) -> None:
+        old = self.meshes.pop(tile, None)
+        if old is not None:
+            (self.folder / old["content"]["uri"]).unlink(missing_ok=True)
 
     def _skip(self, tile: str, why: str) -> None:
         self.skipped.append(tile)
-        self.leaves.pop(tile, None)
+        self._drop_mesh(tile)
+        self.pool.pop(tile, None)
         log.warning("3D Tiles: tile %s left out: %s", tile, why)
 
     def transform(self) -> np.ndarray:
@@ -189,35 +267,129 @@ class Tileset:
         m[:3, 3] = self.offset
         return m
 
+    # ------------------------------------------------------------ the level-of-detail tree
+    def _point_tile(self, name: str, pts: np.ndarray, col: np.ndarray | None, level: int, kind: str) -> dict:
+        origin = 0.5 * (pts.min(axis=0) + pts.max(axis=0))  # what glb_bytes takes by default, given to know it
+        data = glb_bytes(pts, None, None, self.geo_zero, name,
+                         {"tile": name, "content": "points", "points": len(pts), "level": level, "lod": kind}, col,
+                         origin)
+        # What a reader gets back (read_glb's arithmetic, without parsing the file again): the float32 offsets
+        # plus the node translation, turned back from glTF's axes (exact: the matrix holds only 0 and ±1).
+        v = (((pts - origin) @ ENU_TO_GLTF.T).astype(np.float32).astype(np.float64) + ENU_TO_GLTF @ origin) @ ENU_TO_GLTF
+        uri = self.content.format(tile=name)
+        write_atomic(self.folder / uri, data)
+        pad = self.params.box_pad_m
+        node = {"_lo": v.min(axis=0) - pad, "_hi": v.max(axis=0) + pad,
+                "geometricError": point_spacing(pts, self.params.min_spacing_m), "content": {"uri": uri},
+                "extras": {"tile": name, "content": "points", "points": len(pts), "level": level, "lod": kind}}
+        self.point_tiles[name] = node
+        return node
+
+    def _node(self, name: str, level: int, pts: np.ndarray, col: np.ndarray | None, meshes: list[dict]) -> dict:
+        """The subtree of these points and mesh leaves (``_lo``/``_hi`` boxes; JSON fields added by write)."""
+        par = self.params
+        lo = np.min([*(m["_lo"] for m in meshes), *([pts.min(axis=0)] if len(pts) else [])], axis=0)
+        hi = np.max([*(m["_hi"] for m in meshes), *([pts.max(axis=0)] if len(pts) else [])], axis=0)
+        corner, width = _square(lo, hi)
+        split_points = len(pts) > par.leaf_max_points
+        can_split = width >= 2 * par.min_cell_m and level < 40
+        if not can_split or (not split_points and len(meshes) <= par.max_children):
+            if split_points:
+                log.warning("3D Tiles: tile %s keeps %d points (> %d) in %.3f m: not split below %.3f m", name,
+                            len(pts), par.leaf_max_points, width, par.min_cell_m)
+            own, kids = (self._point_tile(name, pts, col, level, "all") if len(pts) else None), list(meshes)
+        else:
+            keep = np.zeros(len(pts), bool)
+            if split_points:  # a subsample here, the rest to the quadrants
+                keep[voxel_subsample(pts, par.lod_points, np.r_[corner, pts[:, 2].min()], width,
+                                     par.leaf_min_points)] = True
+            else:  # split only for the meshes: the points fit one tile, here
+                keep[:] = True
+            half = corner + 0.5 * width
+            qp = (pts[:, 0] >= half[0]).astype(int) + 2 * (pts[:, 1] >= half[1])
+            qm = [int(c[0] >= half[0]) + 2 * int(c[1] >= half[1])
+                  for c in (0.5 * (m["_lo"] + m["_hi"]) for m in meshes)]
+            groups = []
+            for q in range(4):
+                mine = ~keep & (qp == q)
+                if mine.sum() < par.leaf_min_points:
+                    keep |= mine  # too few for a tile of their own: they stay in the parent's content
+                    mine[:] = False
+                ms = [m for m, k in zip(meshes, qm) if k == q]
+                groups.append((q, mine, ms))
+            kids = []
+            if not split_points and max(len(ms) for _, _, ms in groups) == len(meshes):
+                kids = list(meshes)  # the meshes' centres do not part: splitting would only repeat this node
+            else:
+                for q, mine, ms in groups:
+                    if mine.any() or ms:
+                        kids.append(self._node(f"{name}{q}", level + 1, pts[mine],
+                                               None if col is None else col[mine], ms))
+            own = None
+            if keep.any():
+                own = self._point_tile(name, pts[keep], None if col is None else col[keep], level,
+                                       "subsample" if split_points else "all")
+        node = dict(own) if own is not None else {}
+        boxes = [(own["_lo"], own["_hi"])] if own is not None else []
+        boxes += [(k["_lo"], k["_hi"]) for k in kids]
+        node["_lo"] = np.min([b[0] for b in boxes], axis=0)
+        node["_hi"] = np.max([b[1] for b in boxes], axis=0)
+        err = own["geometricError"] if own is not None else float(np.linalg.norm(node["_hi"] - node["_lo"]))
+        node["geometricError"] = max([err, *(k["geometricError"] for k in kids)])
+        if kids:
+            node["refine"] = "ADD"
+            node["children"] = kids
+        return node
+
     def write(self) -> Path:
-        """(Re)write ``tileset.json`` for the tiles put so far."""
-        if not self.leaves:
+        """(Re)write the point tiles and ``tileset.json`` for the tiles put so far."""
+        if not self.meshes and not self.pool:
             raise DegenerateMesh("no tile to write")
-        leaves = [dict(v) for _, v in sorted(self.leaves.items())]
-        root = _quadtree(leaves, self.params.max_children) if len(leaves) > 1 else leaves[0]
-        root = dict(root)
+        old = {v["content"]["uri"] for v in self.point_tiles.values()}
+        self.point_tiles = {}
+        pooled = [self.pool[k] for k in sorted(self.pool)]
+        pts = np.concatenate([p for p, _ in pooled]) if pooled else np.zeros((0, 3))
+        col = np.concatenate([c for _, c in pooled]) if pooled and all(c is not None for _, c in pooled) else None
+        meshes = [dict(v) for _, v in sorted(self.meshes.items())]
+        root = self._node("p", 0, pts, col, meshes)
+        if "content" not in root and len(root.get("children", [])) == 1:
+            root = root["children"][0]  # a lone mesh: it is the root
+        for uri in old - {v["content"]["uri"] for v in self.point_tiles.values()}:
+            (self.folder / uri).unlink(missing_ok=True)  # a point tile of an earlier write, now gone
         root["refine"] = "ADD"
         root["transform"] = [float(x) for x in self.transform().T.ravel()]  # column-major
-        root = _strip(json.loads(json.dumps(root, default=lambda a: a.tolist())))
+        diag = float(np.linalg.norm(root["_hi"] - root["_lo"]))
+        root = _finish(root)
         doc = {"asset": {"version": "1.1", "generator": "aerotwin",
                          "extras": {"frame": "tile contents in local ENU (m); root transform ENU -> ECEF (WGS84)"
                                     if self.geo_zero else "tile contents in the input's own frame (not on a globe)",
                                     **({"geo_zero": {"lat_deg": self.geo_zero[0], "lon_deg": self.geo_zero[1],
                                                      "h_m": self.geo_zero[2]}} if self.geo_zero else {}),
                                     **self.extras}},
-               "geometricError": root["geometricError"], "root": root}
+               "geometricError": max(diag, root["geometricError"]), "root": root}
         return write_atomic(self.folder / "tileset.json", json.dumps(doc, indent=1).encode())
 
 
-def map_tiles(points: np.ndarray, meshes: list[dict],
-              tile_size: float = TilesetParams.point_tile_size) -> list[TileInput]:
-    """The twin as tiles: every mesh tile, plus the map points no mesh covers as point tiles.
+def _finish(node: dict) -> dict:
+    """The JSON of a node: its box from ``_lo``/``_hi`` (dropped), children finished, plain floats."""
+    out = {"boundingVolume": {"box": _box(node["_lo"], node["_hi"])},
+           "geometricError": float(node["geometricError"])}
+    for k in ("refine", "transform", "content", "extras"):
+        if k in node:
+            out[k] = node[k]
+    if node.get("children"):
+        out["children"] = [_finish(k) for k in node["children"]]
+    return json.loads(json.dumps(out, default=lambda a: a.tolist()))
+
+
+def map_tiles(points: np.ndarray, meshes: list[dict]) -> list[TileInput]:
+    """The twin as tiles: every mesh tile, plus the map points no mesh covers as one point set (the
+    tileset cuts it into its level-of-detail tiles).
 
     ``meshes``: dicts with ``tile``, ``vertices``, ``triangles``, optional ``normals``, and ``bounds``
     [xmin, ymin, xmax, ymax] (recon's MeshTile fields). A point inside a mesh tile's bounds belongs to
-    that mesh (the viewer hides those points under the mesh) and counts for its spacing; the others are
-    cut into point tiles on the meshes' grid (their bounds' width) or, without meshes, ``tile_size``,
-    named ``ix_iy`` as recon names its tiles."""
+    that mesh (the viewer hides those points under the mesh) and counts for its spacing; if that mesh
+    degenerates, its points join the pool."""
     pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     pts = pts[np.isfinite(pts).all(axis=1)]
     out, free = [], np.ones(len(pts), bool)
@@ -228,16 +400,8 @@ def map_tiles(points: np.ndarray, meshes: list[dict],
         out.append(TileInput(str(m["tile"]), np.asarray(m["vertices"]), np.asarray(m["triangles"]),
                              m.get("normals"), points=pts[inside] if inside.any() else None,
                              extras={k: m[k] for k in ("version", "source_points") if k in m}))
-    if meshes:
-        tile_size = float(np.median([m["bounds"][2] - m["bounds"][0] for m in meshes]))
-    rest = pts[free]
-    if len(rest):
-        ij = np.floor(rest[:, :2] / tile_size).astype(np.int64)
-        keys, inv = np.unique(ij, axis=0, return_inverse=True)
-        taken = {t.tile for t in out}
-        for k, key in enumerate(keys):
-            name = f"{int(key[0])}_{int(key[1])}"
-            out.append(TileInput(name if name not in taken else f"{name}_points", rest[inv.ravel() == k]))
+    if free.any():
+        out.append(TileInput("map points", pts[free]))
     return out
 
 

@@ -3,6 +3,7 @@
     aerotwin clean IN OUT [--mean-k K --std-ratio S | --threshold OMEGA --neighbours W]
     aerotwin export --fleet F OUT.ply|OUT.las|OUT.laz [--store DIR | --connect ENDPOINT]
     aerotwin export --fleet F OUT_BAG --format rosbag2     (a ROS 2 bag: PointCloud2 on /F/map, in frame map)
+    aerotwin export --fleet F OUT_DIR --format 3dtiles     (3D Tiles 1.1: recon's meshes + the points, level of detail)
 
 ``clean`` reads PCD, PLY, LAS and LAZ, removes outliers (docs/design.md §4.7) and writes the kept points
 (with their other attributes) in the format of OUT's extension. ``export`` writes a fleet's map from
@@ -159,6 +160,7 @@ def write_las(path: str | Path, points_enu: np.ndarray, geo_zero: tuple | None) 
 
 def export_main(argv: list[str] | None = None) -> int:
     from aerotwin.common.config import ServiceConfig, option
+    from aerotwin.formats.tiles3d import TilesetParams
     from dataclasses import dataclass
 
     @dataclass
@@ -176,6 +178,12 @@ def export_main(argv: list[str] | None = None) -> int:
                                      "recording's poses and paths too: aerotwin convert IN.mcap OUT --rosbag2)",
                              choices=("auto", "3dtiles", "rosbag2"))
         mesh_timeout_s: float = option(10.0, "3dtiles: how long recon's map/mesh/* answer may take")
+        tile_points: int = option(TilesetParams.leaf_max_points, "3dtiles: a point tile with more is split "
+                                  "(a quadtree; the parent keeps a subsample)")
+        tile_min_points: int = option(TilesetParams.leaf_min_points, "3dtiles: no point tile with fewer (they "
+                                      "stay in the parent): recon's minimum points per tile")
+        lod_points: int = option(TilesetParams.lod_points, "3dtiles: points a parent tile keeps as its voxel "
+                                 "subsample, drawn from afar")
 
     cfg = ExportConfig.from_args(argv, prog="aerotwin export")
     if cfg.format == "auto" and _ext(cfg.out) not in (".ply", ".las", ".laz"):
@@ -228,8 +236,14 @@ def export_tiles(cfg, points: np.ndarray, geo_zero: tuple | None) -> int:
     points no mesh covers, as a 3D Tiles 1.1 tileset placed on the globe by the geographic zero."""
     from aerotwin.bus_schema import MeshTile, SchemaError, keys
     from aerotwin.common.bus import open_session, query_all
-    from aerotwin.formats.tiles3d import DegenerateMesh, map_tiles, write_tileset
+    from aerotwin.formats.tiles3d import DegenerateMesh, TilesetParams, map_tiles, write_tileset
 
+    try:
+        params = TilesetParams(leaf_max_points=cfg.tile_points, leaf_min_points=cfg.tile_min_points,
+                               lod_points=cfg.lod_points)
+    except ValueError as e:
+        print(f"aerotwin export: {e}", file=sys.stderr)
+        return 2
     meshes, bad = {}, 0
     with open_session(cfg) as s:
         for payload in query_all(s, keys.map_mesh(cfg.fleet, "*"), timeout=cfg.mesh_timeout_s):
@@ -249,12 +263,13 @@ def export_tiles(cfg, points: np.ndarray, geo_zero: tuple | None) -> int:
                                 "normals": m.normals, "bounds": m.bounds, "version": m.version,
                                 "source_points": m.source_points} for m in meshes.values()])
     try:
-        ts = write_tileset(cfg.out, tiles, geo, extras={"fleet": cfg.fleet})
+        ts = write_tileset(cfg.out, tiles, geo, params, extras={"fleet": cfg.fleet})
     except DegenerateMesh:
         print(f"aerotwin export: fleet {cfg.fleet}: nothing to export (no points, no mesh tiles)", file=sys.stderr)
         return 1
-    kinds = [v["extras"]["content"] for v in ts.leaves.values()]
-    print(f"fleet {cfg.fleet}: {cfg.out}/tileset.json: {kinds.count('mesh')} mesh tiles, {kinds.count('points')} "
-          f"point tiles ({len(points)} map points), {len(ts.skipped)} left out"
+    full = [v["extras"]["points"] for v in ts.point_tiles.values() if v["extras"]["lod"] == "all"]
+    print(f"fleet {cfg.fleet}: {cfg.out}/tileset.json: {len(ts.meshes)} mesh tiles, {len(ts.point_tiles)} point "
+          f"tiles ({len(points)} map points; {len(full)} hold all their points, {min(full, default=0)}-"
+          f"{max(full, default=0)} each), {len(ts.skipped)} left out"
           + (f", geo zero {tuple(geo)}" if geo else ", no geo zero: not on the globe"))
     return 0

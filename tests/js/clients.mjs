@@ -2,6 +2,7 @@
 //
 //   node clients.mjs validate A.glb [B.glb ...]   Khronos glTF-Validator: one JSON report per file
 //   node clients.mjs tileset DIR/tileset.json     loaders.gl: the tileset and every tile's content
+//   node clients.mjs tilesets A/tileset.json ...  the same for each, printing only each one's summary
 //
 // Each prints one JSON object per line; the last line of `tileset` is the summary.
 import { readFile } from 'node:fs/promises';
@@ -77,20 +78,20 @@ async function serve(folder) {
   return server;
 }
 
-async function tileset(file) {
+async function tileset(file, quiet = false) {
   const folder = path.dirname(path.resolve(file));
   const server = await serve(folder);
   try {
-    await readTileset(`http://127.0.0.1:${server.address().port}/${path.basename(file)}`);
+    await readTileset(`http://127.0.0.1:${server.address().port}/${path.basename(file)}`, quiet, file);
   } finally {
     server.close();
   }
 }
 
-async function readTileset(url) {
+async function readTileset(url, quiet = false, file = url) {
   const base = url.slice(0, url.lastIndexOf('/'));
   const json = await load(url, Tiles3DLoader, { '3d-tiles': { isTileset: true } });
-  const summary = { version: json.asset?.version, tiles: 0, contents: 0, parsed: 0, points: 0, triangles: 0,
+  const summary = { file, version: json.asset?.version, tiles: 0, contents: 0, parsed: 0, points: 0, triangles: 0,
     worst_outside_m: 0, transform: json.root.transform || null, gltfUpAxis: json.asset?.gltfUpAxis || 'Y',
     errors: [] };
   const stack = [[json.root, null]];
@@ -119,7 +120,7 @@ async function readTileset(url) {
       else summary.triangles += (prim.indices?.count || 0) / 3;
       summary.worst_outside_m = Math.max(summary.worst_outside_m, outside);
       summary.parsed += 1;
-      console.log(JSON.stringify(record));
+      if (!quiet) console.log(JSON.stringify(record));
     } catch (e) {
       summary.errors.push(`${uri}: ${e.message}`);
     }
@@ -130,7 +131,8 @@ async function readTileset(url) {
 const [cmd, ...args] = process.argv.slice(2);
 if (cmd === 'validate') await validate(args);
 else if (cmd === 'tileset') await tileset(args[0]);
+else if (cmd === 'tilesets') for (const f of args) await tileset(f, true);
 else {
-  console.error('usage: node clients.mjs validate FILE... | tileset TILESET.json');
+  console.error('usage: node clients.mjs validate FILE... | tileset TILESET.json | tilesets TILESET.json...');
   process.exit(2);
 }
