@@ -6,8 +6,10 @@
    at the mean sensor position): time and % agreeing with the ground-truth normals.
 2. WLOP: ours (numba, CGAL's kernel; and the paper's kernel) vs CGAL's
    ``wlop_simplify_and_regularize_point_set`` on the same noisy city tile, same h, iterations and
-   kept fraction: time and mean distance of the output to the ground-truth surface.
-   (CGAL's Python wheel may run its TBB-parallel version: ours is single-threaded numba.)
+   kept fraction: time and mean distance of the output to the ground-truth surface. Ours is CGAL's
+   algorithm (wlop.py), so its error is compared from CGAL's own initial subset (then both end at the
+   same points), and over 3 more independent draws each. CGAL's time includes its Python API's point
+   conversion (``cgal_wlop_0_iterations_s`` shows that part); ours runs numba on every core.
 3. Screened Poisson (Open3D, one thread) seconds per tile by octree depth, and the whole per-tile
    pipeline. Times are the best of a few runs (the machine is shared).
 
@@ -39,6 +41,7 @@ def timed(fn, *a, repeat: int = 1, **kw):
 
 
 def main() -> int:
+    import numba
     import open3d as o3d
 
     from aerotwin.recon import normals as nrm
@@ -87,21 +90,37 @@ def main() -> int:
     noisy = city_scan(seed=2, n_viewpoints=12, noise="sbas", lidar="vlp16", n_azimuth=300, z_range=(10, 20),
                       city_size=60.0, max_range=40.0, tilt=np.pi / 2)
     h, it, frac = 2.0, 20, 0.25
-    wlop(noisy.points[:500], np.random.default_rng(0), frac, h, 2)  # compile the numba pass outside the timing
-    x_ours, t_w = timed(lambda: wlop(noisy.points, np.random.default_rng(0), frac, h, it), repeat=3)  # same draw
-    x_huang, t_wh = timed(wlop, noisy.points, np.random.default_rng(0), frac, h, it, kernel="huang")
-    x_cgal, t_c = timed(cgal_wlop, noisy.points, frac, h, it, repeat=3)
-    d = {k: float(point_to_surface(v, noisy.vertices, noisy.triangles).mean())
-         for k, v in (("raw", noisy.points), ("ours", x_ours), ("huang", x_huang), ("cgal", x_cgal))}
-    fig.update({"wlop_points_in": len(noisy.points), "wlop_points_out": len(x_ours), "wlop_s": t_w,
-                "wlop_huang_kernel_s": t_wh, "cgal_wlop_s": t_c, "wlop_time_ratio_vs_cgal": t_w / t_c,
+    pts = noisy.points
+    wlop(pts[:500], np.random.default_rng(0), frac, h, 2)  # compile the numba passes outside the timing
+    x_ours, t_w = timed(lambda: wlop(pts, np.random.default_rng(0), frac, h, it), repeat=3)  # our own draw
+    x_huang, t_wh = timed(wlop, pts, np.random.default_rng(0), frac, h, it, kernel="huang")
+    x_cgal, t_c = timed(cgal_wlop, pts, frac, h, it, repeat=3)
+    start, t_c0 = timed(cgal_wlop, pts, frac, h, 0, repeat=3)  # CGAL's initial subset (its shuffle repeats per call)
+    x_same = wlop(pts, None, frac, h, it, init=start)  # ours from CGAL's draw: the same algorithm, so CGAL's output
+    err = lambda x: float(point_to_surface(x, noisy.vertices, noisy.triangles).mean())  # noqa: E731
+    d = {k: err(v) for k, v in (("raw", pts), ("ours", x_same), ("own_draw", x_ours), ("huang", x_huang),
+                                ("cgal", x_cgal))}
+    # independent draws: ours from rng(k), CGAL's from the input permuted by rng(k) (its shuffle is fixed)
+    draws = [(err(wlop(pts, np.random.default_rng(k), frac, h, it)),
+              err(cgal_wlop(pts[np.random.default_rng(k).permutation(len(pts))], frac, h, it))) for k in (1, 2, 3)]
+    fig.update({"wlop_points_in": len(pts), "wlop_points_out": len(x_ours), "wlop_s": t_w,
+                "wlop_huang_kernel_s": t_wh, "cgal_wlop_s": t_c, "cgal_wlop_0_iterations_s": t_c0,
+                "wlop_time_ratio_vs_cgal": t_w / t_c, "wlop_numba_threads": numba.get_num_threads(),
                 "raw_mean_dist_to_truth_m": d["raw"], "wlop_mean_dist_to_truth_m": d["ours"],
-                "wlop_huang_kernel_mean_dist_to_truth_m": d["huang"], "cgal_wlop_mean_dist_to_truth_m": d["cgal"]})
-    print(f"WLOP on {len(noisy.points)} points (sbas noise), h={h} m, {it} iterations, keep {frac:.0%}:")
-    print(f"  ours (CGAL kernel): {t_w:.2f} s, mean distance to truth {d['ours']:.3f} m")
+                "cgal_wlop_mean_dist_to_truth_m": d["cgal"], "wlop_error_ratio_vs_cgal": d["ours"] / d["cgal"],
+                "wlop_max_deviation_from_cgal_m": float(np.abs(x_same - x_cgal).max()),
+                "wlop_own_draw_mean_dist_to_truth_m": d["own_draw"],
+                "wlop_3_draws_mean_dist_to_truth_m": float(np.mean([a for a, _ in draws])),
+                "cgal_wlop_3_draws_mean_dist_to_truth_m": float(np.mean([b for _, b in draws])),
+                "wlop_huang_kernel_mean_dist_to_truth_m": d["huang"]})
+    print(f"WLOP on {len(pts)} points (sbas noise), h={h} m, {it} iterations, keep {frac:.0%}:")
+    print(f"  ours (CGAL kernel): {t_w:.2f} s; from CGAL's initial subset {d['ours']:.4f} m to the truth, "
+          f"{fig['wlop_max_deviation_from_cgal_m']:.1e} m from CGAL's output; own draw {d['own_draw']:.4f} m")
     print(f"  ours (paper kernel): {t_wh:.2f} s, {d['huang']:.3f} m")
-    print(f"  CGAL: {t_c:.2f} s, {d['cgal']:.3f} m   (raw {d['raw']:.3f} m)  → time ratio ours/CGAL "
-          f"{fig['wlop_time_ratio_vs_cgal']:.2f}")
+    print(f"  CGAL: {t_c:.2f} s ({t_c0:.2f} s of it with 0 iterations), {d['cgal']:.4f} m   (raw {d['raw']:.3f} m)  "
+          f"→ time ratio ours/CGAL {fig['wlop_time_ratio_vs_cgal']:.2f}")
+    print(f"  3 more draws each: ours {fig['wlop_3_draws_mean_dist_to_truth_m']:.4f} m, "
+          f"CGAL {fig['cgal_wlop_3_draws_mean_dist_to_truth_m']:.4f} m")
 
     # 3. Poisson per tile by depth, on the busiest tile (service defaults) of a dense ideal scan
     from aerotwin.recon.config import ReconConfig

@@ -58,6 +58,20 @@ def test_wlop_numba_pass_equals_plain_numpy(kernel):
     np.testing.assert_allclose(a, b, atol=1e-9)
 
 
+def test_wlop_from_cgals_initial_subset_returns_cgals_output():
+    """The same algorithm as CGAL's, not an approximation: started from the subset CGAL draws (its
+    shuffle is the same on every call: 0 iterations return it), ours ends where CGAL ends."""
+    rng = np.random.default_rng(3)
+    p = _noisy_plane(4000, 0.1, rng)
+    p[:, 2] += 0.5 * np.sin(p[:, 0])  # curved, so the attraction and the repulsion both matter
+    start = cgal_wlop(p, fraction=0.25, radius=1.0, iterations=0)
+    peer = cgal_wlop(p, fraction=0.25, radius=1.0, iterations=12)
+    ours = wlop(p, None, radius=1.0, iterations=12, init=start)
+    assert ours.shape == peer.shape == (1000, 3)
+    assert np.abs(peer - start).max() > 0.05  # it did move
+    np.testing.assert_allclose(ours, peer, atol=1e-8)
+
+
 def test_wlop_denoises_a_plane_as_well_as_cgal():
     p = _noisy_plane(6000, 0.1, np.random.default_rng(0))
     inner = lambda a: a[(a[:, :2] > 1.5).all(axis=1) & (a[:, :2] < 8.5).all(axis=1)]  # noqa: E731 - away from borders

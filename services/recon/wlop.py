@@ -5,238 +5,310 @@ A random subset X of the input P is iterated toward the data; each step (Huang e
     x_i ← Σ_j p_j (α_ij / v_j) / Σ_j (α_ij / v_j)                                  attraction to the data
         + μ · Σ_i' (x_i − x_i') (w_i' β_ii') / Σ_i' (w_i' β_ii')                   repulsion among X
 
-    v_j = 1 + Σ_j' θ(‖p_j − p_j'‖)   input density: dense regions of P attract less
-    w_i = 1 + Σ_i' θ(‖x_i − x_i'‖)   output density: dense regions of X repel more
+    v_j = 1 + Σ_j' θ(‖p_j − p_j'‖)   input density: dense regions of P attract less (optional)
+    w_i = 1 + Σ_i' θ(‖x_i − x_i'‖)   output density (i' = i included, as in CGAL): dense regions repel more
 
-Two kernels, both computed here with the same vectorised sums:
+over the neighbours within the support radius h. Two kernels:
 
+* ``kernel="cgal"`` (default) — CGAL's ``wlop_simplify_and_regularize_point_set`` exactly (CGAL 6.0.1,
+  ``compute_update_sample_point``): θ(r) = exp(−4r²/h²), α = θ(r) (an L2 local mean), β = θ(r)/r²,
+  repulsion only where at least 3 samples (itself included) lie within h, v_j only with
+  ``uniform=True`` (CGAL's ``require_uniform_sampling``, default off), μ = 0.45. Started from CGAL's
+  own initial subset, ours returns CGAL's output to 1e-9 m (tests/test_recon_core.py).
 * ``kernel="huang"`` — the paper's: θ(r) = exp(−r²/(h/4)²), α = θ(r)/r (LOP's L1 median),
-  β = θ(r)·|η'(r)|/r with η(r) = −r, i.e. θ(r)/r.
-* ``kernel="cgal"`` (default) — CGAL's ``wlop_simplify_and_regularize_point_set`` (read in its
-  header, ``compute_update_sample_point``): θ(r) = exp(−4r²/h²) (twice as wide for the same h),
-  α = θ(r) (an L2 local mean), β = θ(r)/r², repulsion only with at least 3 neighbours; CGAL applies
-  v_j only with ``require_uniform_sampling``, we always do (LiDAR density falls with range).
+  β = θ(r)·|η'(r)|/r with η(r) = −r, i.e. θ(r)/r, v_j on by default, no 3-neighbour rule.
 
-We default to CGAL's kernel, measured, not by taste: the L1 median's 1/r weight is singular at the
+CGAL's kernel is the default, measured, not by taste: the L1 median's 1/r weight is singular at the
 data, so each x_i stays with the returns nearest to it, and the repulsion's out-of-surface component
-is never pulled back. On a 20 m × 20 m plane with 0.1 m Gaussian noise (h = 1 m, μ = 0.45, 20
-iterations) the paper's kernel *raised* the mean out-of-plane distance from 0.080 m to 0.118 m (0.031 m
-with μ = 0), while the L2 kernel brought it to ~0.01 m, as CGAL does. Airborne returns are worse
-still for an L1 median: a pose error moves a whole scan, so a roof is a stack of offset layers,
-and the median sticks to one layer where the mean averages them (Table 4's metric).
+is never pulled back (on a 20 m × 20 m plane with 0.1 m noise, h = 1 m, μ = 0.45, 20 iterations, the
+paper's kernel raised the mean out-of-plane distance from 0.080 m to 0.118 m; the L2 kernel brought it
+to ~0.01 m). v_j is off by default as in CGAL: on bench/recon.py's SBAS tile it raised the mean
+distance to the truth from 0.3945 m to 0.401 m (CGAL's initial subset, 20 iterations).
 
-``wlop`` runs each iteration as one numba pass over neighbour lists from scipy's k-d tree;
-``wlop_numpy`` is the same iteration in plain numpy (``np.bincount`` sums), the oracle it is tested
-against.
+``wlop`` runs on a uniform grid of cells of side ≥ h (the data sorted by cell once, the samples
+re-binned each iteration by a counting sort), so each sample's neighbours lie in its 3 × 3 × 3 cells;
+each iteration is two numba passes parallel over the samples (w, then the update), each sample
+writing only its own result. ``wlop_numpy`` is the same iteration with scipy k-d tree neighbour lists
+and ``np.bincount`` sums, the oracle it is tested against.
 """
 
 from __future__ import annotations
 
+import math
+
+import numba as nb
 import numpy as np
 from scipy.spatial import cKDTree
 
-
-def _theta(d2: np.ndarray, h: float, kernel: str = "huang") -> np.ndarray:
-    """exp(−r²/(h/4)²) (Huang et al., LOP) or exp(−4r²/h²) (CGAL)."""
-    return np.exp(-d2 / (h / 4.0) ** 2) if kernel == "huang" else np.exp(-4.0 * d2 / (h * h))
-
-
-def _pairs(tree_a: cKDTree, tree_b: cKDTree, h: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(i, j, r) for every a_i, b_j closer than h."""
-    m = tree_a.sparse_distance_matrix(tree_b, h, output_type="ndarray")
-    return m["i"].astype(np.int64), m["j"].astype(np.int64), m["v"]
+MU_CGAL = 0.45  # CGAL's fixed repulsion weight
+_EPS2 = 1e-10  # squared distance below which a neighbour is the point itself (CGAL's threshold), m²
+_EPS2_V = 1e-8  # the same for the input densities v_j (CGAL's)
+_WSUM_MIN = 1e-10  # a weight sum below this leaves the term out (CGAL's)
+_MAX_CELLS_PER_POINT = 4  # the grid never has more cells than this many per input point (or 2^15)
 
 
-def density_weights(points: np.ndarray, h: float, tree: cKDTree | None = None, kernel: str = "huang") -> np.ndarray:
-    """1 + Σ over the other points of θ(distance): v_j for P, w_i for X."""
-    tree = cKDTree(points) if tree is None else tree
-    pairs = tree.query_pairs(h, output_type="ndarray")
-    w = np.ones(len(points))
-    if len(pairs):
-        d2 = np.sum((points[pairs[:, 0]] - points[pairs[:, 1]]) ** 2, axis=1)
-        t = _theta(d2, h, kernel)
-        w += np.bincount(pairs[:, 0], t, len(points)) + np.bincount(pairs[:, 1], t, len(points))
-    return w
+def _params(kernel: str, radius: float, uniform: bool | None) -> tuple[float, bool, int, bool]:
+    """(s with θ = exp(−s r²), L1?, minimum neighbour count for repulsion, v_j on?)."""
+    if kernel == "cgal":
+        return 4.0 / (radius * radius), False, 3, bool(uniform) if uniform is not None else False
+    if kernel == "huang":
+        return 16.0 / (radius * radius), True, 0, bool(uniform) if uniform is not None else True
+    raise ValueError(f"kernel {kernel!r}: 'cgal' or 'huang'")
 
 
-_KERNELS: dict = {}
+# ---------------------------------------------------------------------------------------------- grid
+def _grid_shape(p: np.ndarray, h: float) -> tuple[np.ndarray, float, np.ndarray]:
+    """(lower corner, cell side ≥ h, cells per axis) of a grid over the data's bounding box."""
+    lo = p.min(axis=0)
+    ext = np.maximum(p.max(axis=0) - lo, 0.0)
+    cap = max(1 << 15, _MAX_CELLS_PER_POINT * len(p))
+    cell = h
+    while True:
+        dims = (ext // cell).astype(np.int64) + 1
+        if int(np.prod(dims.astype(np.float64))) <= cap:
+            return lo, cell, dims
+        cell *= 1.25  # still ≥ h: every neighbour within h lies in the 3 × 3 × 3 cells
 
 
-def _step_kernel():
-    """One WLOP step as scatter-adds over unsorted candidate pairs, compiled once with numba."""
-    if "step" in _KERNELS:
-        return _KERNELS["step"]
-    import numba
-
-    @numba.njit(cache=True)
-    def step(x, p, inv_v, ai, aj, ri, rj, h, mu, l1):
-        m = x.shape[0]
-        h2 = h * h
-        s = 16.0 / h2 if l1 else 4.0 / h2  # θ(r) = exp(−s r²)
-        eps2 = (1e-10 * h) ** 2
-        # attraction: Σ_j α_ij/v_j p_j and Σ_j α_ij/v_j over the data pairs (i, j)
-        den = np.zeros(m)
-        acc = np.zeros((m, 3))
-        for q in range(ai.shape[0]):
-            i = ai[q]
-            j = aj[q]
-            e0 = p[j, 0] - x[i, 0]
-            e1 = p[j, 1] - x[i, 1]
-            e2 = p[j, 2] - x[i, 2]
-            d2 = e0 * e0 + e1 * e1 + e2 * e2
-            if d2 >= h2 or d2 <= eps2:
-                continue
-            wt = np.exp(-s * d2) * inv_v[j]
-            if l1:
-                wt /= np.sqrt(d2)
-            den[i] += wt
-            acc[i, 0] += wt * p[j, 0]
-            acc[i, 1] += wt * p[j, 1]
-            acc[i, 2] += wt * p[j, 2]
-        # output densities w_i = 1 + Σ θ over the unordered sample pairs (a, b)
-        w = np.ones(m)
-        th = np.zeros(ri.shape[0])
-        for q in range(ri.shape[0]):
-            a = ri[q]
-            b = rj[q]
-            d2 = 0.0
-            for c in range(3):
-                t = x[a, c] - x[b, c]
-                d2 += t * t
-            if d2 < h2 and d2 > eps2:
-                th[q] = np.exp(-s * d2)
-                w[a] += th[q]
-                w[b] += th[q]
-        # repulsion: Σ (x_a − x_b) w_b β_ab and Σ w_b β_ab, both directions of each pair
-        rden = np.zeros(m)
-        rep = np.zeros((m, 3))
-        cnt = np.zeros(m, np.int64)
-        if mu > 0.0:
-            for q in range(ri.shape[0]):
-                if th[q] == 0.0:
-                    continue
-                a = ri[q]
-                b = rj[q]
-                e0 = x[a, 0] - x[b, 0]
-                e1 = x[a, 1] - x[b, 1]
-                e2 = x[a, 2] - x[b, 2]
-                d2 = e0 * e0 + e1 * e1 + e2 * e2
-                beta = th[q] / np.sqrt(d2) if l1 else th[q] / d2
-                wa = w[b] * beta
-                wb = w[a] * beta
-                rden[a] += wa
-                rden[b] += wb
-                rep[a, 0] += wa * e0
-                rep[a, 1] += wa * e1
-                rep[a, 2] += wa * e2
-                rep[b, 0] -= wb * e0
-                rep[b, 1] -= wb * e1
-                rep[b, 2] -= wb * e2
-                cnt[a] += 1
-                cnt[b] += 1
-        out = x.copy()
-        for i in range(m):
-            if den[i] > 0.0:
-                for c in range(3):
-                    out[i, c] = acc[i, c] / den[i]
-            if rden[i] > 0.0 and (l1 or cnt[i] >= 3):
-                for c in range(3):
-                    out[i, c] += mu * rep[i, c] / rden[i]
-        return out
-
-    _KERNELS["step"] = step
-    return step
+@nb.njit(cache=True, inline="always")
+def _cell_of(x0, x1, x2, lo, inv, nx, ny, nz):
+    """(cx, cy, cz) of a position, clamped to the grid (a point outside sees the border cells)."""
+    cx = min(max(np.int64(math.floor((x0 - lo[0]) * inv)), 0), nx - 1)
+    cy = min(max(np.int64(math.floor((x1 - lo[1]) * inv)), 0), ny - 1)
+    cz = min(max(np.int64(math.floor((x2 - lo[2]) * inv)), 0), nz - 1)
+    return cx, cy, cz
 
 
-def _start(points: np.ndarray, rng: np.random.Generator, fraction: float, radius: float, n_out: int | None,
-           kernel: str):
-    """What both implementations start from: the data, h, its k-d tree, the inverse density weights 1/v_j and
-    the initial subset drawn from ``rng``; None for no points."""
-    if kernel not in ("cgal", "huang"):
-        raise ValueError(f"kernel {kernel!r}: 'cgal' or 'huang'")
-    p = np.ascontiguousarray(points, dtype=np.float64)
-    n = len(p)
-    if n == 0:
-        return None
-    m = min(int(n_out) if n_out is not None else max(1, int(round(fraction * n))), n)
-    h = float(radius)
-    tree_p = cKDTree(p)
-    inv_v = 1.0 / density_weights(p, h, tree_p, kernel)
-    return p, h, tree_p, inv_v, p[rng.choice(n, size=m, replace=False)].copy()
+@nb.njit(cache=True)
+def _bin(x, lo, inv, dims):
+    """Counting sort of the points by cell: (start (cells + 1,), order): the points of cell c are
+    order[start[c]:start[c + 1]]."""
+    nx, ny, nz = dims[0], dims[1], dims[2]
+    n = x.shape[0]
+    cell = np.empty(n, np.int64)
+    start = np.zeros(nx * ny * nz + 1, np.int64)
+    for i in range(n):
+        cx, cy, cz = _cell_of(x[i, 0], x[i, 1], x[i, 2], lo, inv, nx, ny, nz)
+        c = (cx * ny + cy) * nz + cz
+        cell[i] = c
+        start[c + 1] += 1
+    for c in range(nx * ny * nz):
+        start[c + 1] += start[c]
+    fill = start[:-1].copy()
+    order = np.empty(n, np.int64)
+    for i in range(n):
+        order[fill[cell[i]]] = i
+        fill[cell[i]] += 1
+    return start, order
 
 
-def wlop(points: np.ndarray, rng: np.random.Generator, fraction: float = 0.25, radius: float = 1.0,
-         iterations: int = 20, mu: float = 0.45, n_out: int | None = None, kernel: str = "cgal") -> np.ndarray:
-    """WLOP of ``points`` (N,3): returns (M,3) float64 with M = round(fraction·N) (or ``n_out``).
+@nb.njit(cache=True, parallel=True)
+def _input_density(ps, start, lo, inv, dims, h2, s):
+    """1/v_j for the (cell-sorted) data."""
+    nx, ny, nz = dims[0], dims[1], dims[2]
+    n = ps.shape[0]
+    out = np.empty(n)
+    for j in nb.prange(n):
+        cx, cy, cz = _cell_of(ps[j, 0], ps[j, 1], ps[j, 2], lo, inv, nx, ny, nz)
+        v = 1.0
+        for ax in range(max(cx - 1, 0), min(cx + 2, nx)):
+            for ay in range(max(cy - 1, 0), min(cy + 2, ny)):
+                base = (ax * ny + ay) * nz
+                for k in range(start[base + max(cz - 1, 0)], start[base + min(cz + 1, nz - 1) + 1]):
+                    e0 = ps[k, 0] - ps[j, 0]
+                    e1 = ps[k, 1] - ps[j, 1]
+                    e2 = ps[k, 2] - ps[j, 2]
+                    d2 = e0 * e0 + e1 * e1 + e2 * e2
+                    if d2 <= h2 and d2 >= _EPS2_V:
+                        v += math.exp(-s * d2)
+        out[j] = 1.0 / v
+    return out
 
-    ``radius`` is the support h; ``mu`` the repulsion weight μ ∈ [0, 0.5); ``kernel`` "cgal" or
-    "huang" (module docstring); the initial subset is drawn from ``rng``.
 
-    Neighbour candidates are gathered once within 2 h (k-d tree) and gathered again only after
-    some x_i has moved 0.5 h from where they were gathered, so every true neighbour within h is
-    always among them; one numba pass per iteration then evaluates both sums over the candidates."""
-    start = _start(points, rng, fraction, radius, n_out, kernel)
-    if start is None:
-        return np.zeros((0, 3))
-    p, h, tree_p, inv_v, x = start
-    step = _step_kernel()
-    anchor = None
-    for _ in range(int(iterations)):
-        if anchor is None or np.max(np.sum((x - anchor) ** 2, axis=1)) > (0.5 * h) ** 2:
-            anchor = x.copy()
-            tree_x = cKDTree(x)
-            ai, aj, _r = _pairs(tree_x, tree_p, 2.0 * h)
-            pr = tree_x.query_pairs(2.0 * h, output_type="ndarray").astype(np.int64)
-            ri, rj = np.ascontiguousarray(pr[:, 0]), np.ascontiguousarray(pr[:, 1])
-        x = step(x, p, inv_v, ai, aj, ri, rj, h, float(mu), kernel == "huang")
+@nb.njit(cache=True, parallel=True)
+def _iterate(x, ps, inv_v, pstart, lo, inv, dims, h2, s, mu, l1, min_count, iterations):
+    """``iterations`` WLOP steps from x (M, 3); ps, inv_v, pstart: the data sorted by cell."""
+    nx, ny, nz = dims[0], dims[1], dims[2]
+    m = x.shape[0]
+    xs = np.empty((m, 3))
+    w = np.empty(m)
+    for _ in range(iterations):
+        xstart, order = _bin(x, lo, inv, dims)
+        for k in range(m):
+            xs[k, 0] = x[order[k], 0]
+            xs[k, 1] = x[order[k], 1]
+            xs[k, 2] = x[order[k], 2]
+        # output densities w (of the cell-sorted samples)
+        for i in nb.prange(m):
+            cx, cy, cz = _cell_of(xs[i, 0], xs[i, 1], xs[i, 2], lo, inv, nx, ny, nz)
+            acc = 1.0
+            for ax in range(max(cx - 1, 0), min(cx + 2, nx)):
+                for ay in range(max(cy - 1, 0), min(cy + 2, ny)):
+                    base = (ax * ny + ay) * nz
+                    for k in range(xstart[base + max(cz - 1, 0)], xstart[base + min(cz + 1, nz - 1) + 1]):
+                        e0 = xs[k, 0] - xs[i, 0]
+                        e1 = xs[k, 1] - xs[i, 1]
+                        e2 = xs[k, 2] - xs[i, 2]
+                        d2 = e0 * e0 + e1 * e1 + e2 * e2
+                        if d2 <= h2:  # itself included, as in CGAL
+                            acc += math.exp(-s * d2)
+            w[i] = acc
+        # the update: attraction to the data, repulsion among the samples
+        for i in nb.prange(m):
+            q0 = xs[i, 0]
+            q1 = xs[i, 1]
+            q2 = xs[i, 2]
+            cx, cy, cz = _cell_of(q0, q1, q2, lo, inv, nx, ny, nz)
+            den = 0.0
+            a0 = 0.0
+            a1 = 0.0
+            a2 = 0.0
+            for ax in range(max(cx - 1, 0), min(cx + 2, nx)):
+                for ay in range(max(cy - 1, 0), min(cy + 2, ny)):
+                    base = (ax * ny + ay) * nz
+                    for k in range(pstart[base + max(cz - 1, 0)], pstart[base + min(cz + 1, nz - 1) + 1]):
+                        e0 = ps[k, 0] - q0
+                        e1 = ps[k, 1] - q1
+                        e2 = ps[k, 2] - q2
+                        d2 = e0 * e0 + e1 * e1 + e2 * e2
+                        if d2 <= h2 and d2 >= _EPS2:
+                            wt = math.exp(-s * d2) * inv_v[k]
+                            if l1:
+                                wt /= math.sqrt(d2)
+                            den += wt
+                            a0 += wt * ps[k, 0]
+                            a1 += wt * ps[k, 1]
+                            a2 += wt * ps[k, 2]
+            if den >= _WSUM_MIN:
+                n0 = a0 / den
+                n1 = a1 / den
+                n2 = a2 / den
+            else:
+                n0 = q0
+                n1 = q1
+                n2 = q2
+            if mu > 0.0:
+                rden = 0.0
+                r0 = 0.0
+                r1 = 0.0
+                r2 = 0.0
+                count = 0
+                for ax in range(max(cx - 1, 0), min(cx + 2, nx)):
+                    for ay in range(max(cy - 1, 0), min(cy + 2, ny)):
+                        base = (ax * ny + ay) * nz
+                        for k in range(xstart[base + max(cz - 1, 0)], xstart[base + min(cz + 1, nz - 1) + 1]):
+                            e0 = q0 - xs[k, 0]
+                            e1 = q1 - xs[k, 1]
+                            e2 = q2 - xs[k, 2]
+                            d2 = e0 * e0 + e1 * e1 + e2 * e2
+                            if d2 <= h2:
+                                count += 1  # itself included, as CGAL counts its search result
+                                if d2 >= _EPS2:
+                                    beta = math.exp(-s * d2) * w[k]
+                                    beta = beta / math.sqrt(d2) if l1 else beta / d2
+                                    rden += beta
+                                    r0 += beta * e0
+                                    r1 += beta * e1
+                                    r2 += beta * e2
+                if count >= min_count and rden >= _WSUM_MIN:
+                    n0 += mu * r0 / rden
+                    n1 += mu * r1 / rden
+                    n2 += mu * r2 / rden
+            o = order[i]
+            x[o, 0] = n0
+            x[o, 1] = n1
+            x[o, 2] = n2
     return x
 
 
-def wlop_numpy(points: np.ndarray, rng: np.random.Generator, fraction: float = 0.25, radius: float = 1.0,
-               iterations: int = 20, mu: float = 0.45, n_out: int | None = None, kernel: str = "cgal") -> np.ndarray:
-    """The same iteration with plain numpy sums over exact neighbour lists: the reference the numba
-    pass is tested against (slower, simpler to read)."""
-    start = _start(points, rng, fraction, radius, n_out, kernel)
+# ------------------------------------------------------------------------------------------- API
+def _start(points: np.ndarray, rng: np.random.Generator, fraction: float, n_out: int | None):
+    """The data (float64) and the initial subset drawn from ``rng``; None for no points."""
+    p = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3)
+    n = len(p)
+    if n == 0:
+        return None
+    m = min(int(n_out) if n_out is not None else max(1, int(round(fraction * n))), n)  # CGAL: ⌊fraction · N⌋
+    return p, p[rng.choice(n, size=m, replace=False)].copy()
+
+
+def wlop(points: np.ndarray, rng: np.random.Generator, fraction: float = 0.25, radius: float = 1.0,
+         iterations: int = 20, mu: float = MU_CGAL, n_out: int | None = None, kernel: str = "cgal",
+         uniform: bool | None = None, init: np.ndarray | None = None) -> np.ndarray:
+    """WLOP of ``points`` (N,3): returns (M,3) float64 with M = round(fraction·N) (or ``n_out``).
+
+    ``radius`` is the support h; ``mu`` the repulsion weight μ ∈ [0, 0.5); ``kernel`` "cgal" or
+    "huang" and ``uniform`` (v_j on/off; None: the kernel's default) as in the module docstring; the
+    initial subset is drawn from ``rng``, or given as ``init`` (M, 3)."""
+    s, l1, min_count, use_v = _params(kernel, float(radius), uniform)
+    start = _start(points, rng, fraction, n_out) if init is None else (
+        np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3), np.array(init, dtype=np.float64).reshape(-1, 3))
     if start is None:
         return np.zeros((0, 3))
-    p, h, tree_p, inv_v, x = start
-    m = len(x)
-    l1 = kernel == "huang"
-    eps = 1e-10 * max(h, 1e-12)
+    p, x = start
+    h = float(radius)
+    lo, cell, dims = _grid_shape(p, h)
+    inv = 1.0 / cell
+    pstart, order = _bin(p, lo, inv, dims)
+    ps = np.ascontiguousarray(p[order])
+    inv_v = _input_density(ps, pstart, lo, inv, dims, h * h, s) if use_v else np.ones(len(p))
+    return _iterate(np.ascontiguousarray(x), ps, inv_v, pstart, lo, inv, dims, h * h, s, float(mu), l1, min_count,
+                    int(iterations))
+
+
+def wlop_numpy(points: np.ndarray, rng: np.random.Generator, fraction: float = 0.25, radius: float = 1.0,
+               iterations: int = 20, mu: float = MU_CGAL, n_out: int | None = None, kernel: str = "cgal",
+               uniform: bool | None = None, init: np.ndarray | None = None) -> np.ndarray:
+    """The same iteration with k-d tree neighbour lists and ``np.bincount`` sums: the reference the
+    numba passes are tested against (slower, simpler to read)."""
+    s, l1, min_count, use_v = _params(kernel, float(radius), uniform)
+    start = _start(points, rng, fraction, n_out) if init is None else (
+        np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 3), np.array(init, dtype=np.float64).reshape(-1, 3))
+    if start is None:
+        return np.zeros((0, 3))
+    p, x = start
+    h = float(radius)
+    n, m = len(p), len(x)
+    tree_p = cKDTree(p)
+    inv_v = np.ones(n)
+    if use_v:
+        pr = tree_p.query_pairs(h, output_type="ndarray")
+        d2 = np.sum((p[pr[:, 0]] - p[pr[:, 1]]) ** 2, axis=1)
+        t = np.where(d2 >= _EPS2_V, np.exp(-s * d2), 0.0)
+        inv_v = 1.0 / (1.0 + np.bincount(pr[:, 0], t, n) + np.bincount(pr[:, 1], t, n))
     for _ in range(int(iterations)):
         tree_x = cKDTree(x)
-        # attraction: a weighted local median (Huang, L1) or mean (CGAL, L2) of the data around x_i
-        i, j, r = _pairs(tree_x, tree_p, h)
-        keep = r > eps
-        i, j, r = i[keep], j[keep], r[keep]
-        a = _theta(r * r, h, kernel) * inv_v[j]
+        # attraction: a weighted local mean (CGAL, L2) or median (Huang, L1) of the data within h
+        nb_p = tree_x.query_ball_tree(tree_p, h)
+        i = np.repeat(np.arange(m), [len(q) for q in nb_p])
+        j = np.fromiter((k for q in nb_p for k in q), np.int64, len(i))
+        d2 = np.sum((p[j] - x[i]) ** 2, axis=1)
+        keep = d2 >= _EPS2
+        i, j, d2 = i[keep], j[keep], d2[keep]
+        a = np.exp(-s * d2) * inv_v[j]
         if l1:
-            a /= r
+            a /= np.sqrt(d2)
         den = np.bincount(i, a, m)
         att = np.stack([np.bincount(i, a * p[j, c], m) for c in range(3)], axis=1)
-        has = den > 0
         new = x.copy()
+        has = den >= _WSUM_MIN
         new[has] = att[has] / den[has, None]
-        # repulsion among the projected points, weighted by their own density
-        pairs = tree_x.query_pairs(h, output_type="ndarray")
-        if len(pairs) and mu > 0:
-            a_idx, b_idx = pairs[:, 0], pairs[:, 1]
-            diff = x[a_idx] - x[b_idx]
-            r2 = np.sum(diff * diff, axis=1)
-            rr = np.sqrt(r2)
-            ok = rr > eps
-            a_idx, b_idx, diff, r2, rr = a_idx[ok], b_idx[ok], diff[ok], r2[ok], rr[ok]
-            t = _theta(r2, h, kernel)
-            w = 1.0 + np.bincount(a_idx, t, m) + np.bincount(b_idx, t, m)
-            beta = t / rr if l1 else t / r2  # Huang: θ(r)·|η'(r)|/r with η(r) = −r; CGAL: θ(r)/r²
-            wb_a = w[b_idx] * beta  # weight of neighbour b seen from a
-            wb_b = w[a_idx] * beta  # weight of neighbour a seen from b
-            rden = np.bincount(a_idx, wb_a, m) + np.bincount(b_idx, wb_b, m)
-            rep = np.stack([np.bincount(a_idx, wb_a * diff[:, c], m) - np.bincount(b_idx, wb_b * diff[:, c], m)
-                            for c in range(3)], axis=1)
-            got = rden > 0
-            if not l1:  # CGAL repels only with at least 3 neighbours
-                got &= (np.bincount(a_idx, minlength=m) + np.bincount(b_idx, minlength=m)) >= 3
+        # repulsion among the samples, weighted by their neighbours' densities w
+        nb_x = tree_x.query_ball_tree(tree_x, h)
+        count = np.array([len(q) for q in nb_x])  # itself included
+        i = np.repeat(np.arange(m), count)
+        j = np.fromiter((k for q in nb_x for k in q), np.int64, len(i))
+        diff = x[i] - x[j]
+        d2 = np.sum(diff * diff, axis=1)
+        w = 1.0 + np.bincount(i, np.exp(-s * d2), m)  # itself included (θ(0) = 1), as in CGAL
+        keep = d2 >= _EPS2
+        i, j, diff, d2 = i[keep], j[keep], diff[keep], d2[keep]
+        t = np.exp(-s * d2)
+        if mu > 0:
+            beta = t * w[j] / (np.sqrt(d2) if l1 else d2)
+            rden = np.bincount(i, beta, m)
+            rep = np.stack([np.bincount(i, beta * diff[:, c], m) for c in range(3)], axis=1)
+            got = (count >= min_count) & (rden >= _WSUM_MIN)
             new[got] += mu * rep[got] / rden[got, None]
         x = new
     return x
