@@ -111,15 +111,22 @@ def enu_to_ecef(geo_zero: tuple) -> np.ndarray:
     return m
 
 
+SPACING_SAMPLE = 4096
+"""points whose nearest neighbour the spacing's median is taken over (every k-th point): its standard error is
+about 2% of the spacing, and a tile of 20,000 points costs a fifth of the queries."""
+
+
 def point_spacing(points: np.ndarray, floor: float = TilesetParams.min_spacing_m) -> float:
-    """Median nearest-neighbour distance of the points (m), at least ``floor``."""
+    """Median nearest-neighbour distance of the points (m), at least ``floor``: over every point, or over
+    ``SPACING_SAMPLE`` of them evenly strided (each one's neighbour still searched among all)."""
     from scipy.spatial import cKDTree
 
     p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     p = p[np.isfinite(p).all(axis=1)]
     if len(p) < 2:
         return float(floor)
-    d, _ = cKDTree(p).query(p, k=2)
+    probe = p[::-(-len(p) // SPACING_SAMPLE)]
+    d, _ = cKDTree(p).query(probe, k=2)
     return max(float(np.median(d[:, 1])), float(floor))
 
 
