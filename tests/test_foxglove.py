@@ -212,6 +212,38 @@ def test_meshes_poses_and_logs_decode_with_foxglove_schemas():
 
 
 
+
+def test_a_mesh_tile_as_a_glb_model_lands_where_its_triangles_do():
+    """--mesh-as both: the SceneUpdate carries the tile's GLB as a model primitive beside the triangle list. Read with
+    trimesh (an independent glTF reader, node transforms applied) and turned as Foxglove's 3D panel turns a glTF
+    model (rotateX(+90°): glTF's Y-up to its Z-up, its ModelCache), the model's triangles are the tile's in `map`."""
+    import io
+
+    import trimesh
+
+    g = np.stack(np.meshgrid(np.arange(12.0), np.arange(9.0), indexing="ij"), -1).reshape(-1, 2)
+    rng = np.random.default_rng(8)
+    v = np.column_stack([g * 1.7 + [120.0, -40.0], 30 + rng.normal(0, 0.5, len(g))]).astype(np.float32)
+    tri = np.array([[i * 9 + j, (i + 1) * 9 + j, i * 9 + j + 1] for i in range(11) for j in range(8)] +
+                   [[(i + 1) * 9 + j, (i + 1) * 9 + j + 1, i * 9 + j + 1] for i in range(11) for j in range(8)],
+                   np.uint32)
+    mesh = MeshTile(t=5.0, seq=0, tile="6_-2", vertices=v, triangles=tri, geo_zero=GEO,
+                    bounds=np.array([120, -40, 140, -20.]), version=2)
+    (ent,) = SceneUpdate.FromString(fx.scene_update(mesh, mesh_as="both")).entities
+    (model,) = ent.models
+    assert ent.frame_id == "map" and model.media_type == "model/gltf-binary" and len(ent.triangles) == 1
+    scene = trimesh.load(io.BytesIO(model.data), file_type="glb", process=False, force="scene")
+    got = np.concatenate([m.vertices[m.faces] for m in scene.dump()])  # (F, 3 corners, 3), glTF world
+    rx = np.array([[1.0, 0, 0], [0, 0, -1.0], [0, 1.0, 0]])  # three.js rotateX(+pi/2)
+    got = got @ rx.T
+    want = v.astype(np.float64)[tri]
+
+    def key(corners):  # a triangle as its corners, rounded to 1 mm, rotation-invariant order
+        return tuple(sorted(tuple(np.round(c, 3)) for c in corners))
+    assert sorted(map(key, got)) == sorted(map(key, want))
+    (only,) = SceneUpdate.FromString(fx.scene_update(mesh, mesh_as="model")).entities
+    assert len(only.models) == 1 and not only.triangles
+
 def test_two_fleets_get_a_tree_each():
     """A twin serving several fleets names every frame '{fleet}/...': the same drone name in two fleets is two
     frames under two roots, and each fleet's tiles, meshes and paths are in its own map."""

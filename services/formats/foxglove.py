@@ -61,6 +61,11 @@ METRICS_SCHEMA = {
                    "values": {"type": "object", "additionalProperties": {"type": "number"}}},
 }
 
+MESH_AS = ("triangles", "model", "both")
+"""A mesh tile in a SceneUpdate: a triangle list, the tile's GLB as a model primitive, or both. Foxglove's 3D panel
+loads a glTF model turned from glTF's Y-up to its Z-up (rotateX(+90°) in its ModelCache), which takes the GLB's
+(east, up, −north) axes (``aerotwin.formats.gltf``) back to the map's ENU."""
+GLB_MEDIA_TYPE = "model/gltf-binary"
 MESH_COLOR = (0.78, 0.78, 0.74, 1.0)
 """A mesh tile without vertex colours: light grey, opaque (the viewer's meshes are lit grey too)."""
 TRAJECTORY_PERIOD_S = 1.0
@@ -179,10 +184,39 @@ def point_cloud(points: np.ndarray, frame_id: str, t: float, drone: np.ndarray |
     return point_cloud_packed(pack_points(points, drone, colors), colors is not None, frame_id, t)
 
 
-def scene_update(mesh: MeshTile, t: float | None = None, frame_id: str = frames.MAP) -> bytes:
-    """A foxglove.SceneUpdate with the tile's mesh as one triangle list (entity ``mesh/{tile}`` in ``map``,
-    replacing the tile's earlier entity: Foxglove keeps an entity per id until it is replaced or deleted)."""
+def tile_glb(mesh: MeshTile) -> bytes | None:
+    """The tile's mesh as GLB (``aerotwin.formats.gltf.glb_bytes``: recon's tiles' own), or None where nothing
+    valid is left of it."""
+    from aerotwin.formats.gltf import DegenerateMesh, glb_bytes
+
+    try:
+        return glb_bytes(mesh.vertices, mesh.triangles, mesh.normals, colors=mesh.colors, name=f"tile {mesh.tile}")
+    except DegenerateMesh:
+        return None
+
+
+def scene_update(mesh: MeshTile, t: float | None = None, frame_id: str = frames.MAP, mesh_as: str = "triangles"
+                 ) -> bytes:
+    """A foxglove.SceneUpdate with the tile's mesh as one triangle list and/or its GLB as a model primitive
+    (``mesh_as``, :data:`MESH_AS`; a tile with no valid GLB is a triangle list), entity ``mesh/{tile}`` in ``map``,
+    replacing the tile's earlier entity: Foxglove keeps an entity per id until it is replaced or deleted."""
+    if mesh_as not in MESH_AS:
+        raise ValueError(f"mesh_as must be one of {MESH_AS}, got {mesh_as!r}")
     fm = _fm()
+    prims: dict = {}
+    if mesh_as != "triangles":
+        glb = tile_glb(mesh)
+        if glb is not None:
+            prims["models"] = [fm.ModelPrimitive(pose=_pose((0, 0, 0), (0, 0, 0, 1)), scale=fm.Vector3(x=1, y=1, z=1),
+                                                 override_color=False, media_type=GLB_MEDIA_TYPE, data=glb)]
+        else:
+            mesh_as = "triangles"
+    if mesh_as == "model":
+        meta = [fm.KeyValuePair(key="version", value=str(mesh.version)),
+                fm.KeyValuePair(key="source_points", value=str(mesh.source_points))]
+        ent = fm.SceneEntity(timestamp=_ts(mesh.t if t is None else t), frame_id=frame_id, id=f"mesh/{mesh.tile}",
+                             frame_locked=True, metadata=meta, **prims)
+        return fm.SceneUpdate(entities=[ent]).encode()
     v = np.asarray(mesh.vertices, np.float64)
     pts = [fm.Point3(x=x, y=y, z=z) for x, y, z in v.tolist()]
     kw = {}
@@ -196,7 +230,7 @@ def scene_update(mesh: MeshTile, t: float | None = None, frame_id: str = frames.
     meta = [fm.KeyValuePair(key="version", value=str(mesh.version)),
             fm.KeyValuePair(key="source_points", value=str(mesh.source_points))]
     ent = fm.SceneEntity(timestamp=_ts(mesh.t if t is None else t), frame_id=frame_id, id=f"mesh/{mesh.tile}",
-                         frame_locked=True, metadata=meta, triangles=[tri])
+                         frame_locked=True, metadata=meta, triangles=[tri], **prims)
     return fm.SceneUpdate(entities=[ent]).encode()
 
 
@@ -380,7 +414,11 @@ class FoxgloveTwin:
 
     def __init__(self, tile_size: float = TilesetParams.point_tile_size,
                  colorize: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
-                 trajectory_step: float = 0.5, trajectory_len: int = 4000, fleet_frames: bool = False):
+                 trajectory_step: float = 0.5, trajectory_len: int = 4000, fleet_frames: bool = False,
+                 mesh_as: str = "triangles"):
+        if mesh_as not in MESH_AS:
+            raise ValueError(f"mesh_as must be one of {MESH_AS}, got {mesh_as!r}")
+        self.mesh_as = mesh_as
         self.cloud = TiledCloud(tile_size)
         self.fleet_frames = fleet_frames  # several fleets: each its own tree, '{fleet}/map' (frames.in_fleet)
         self.colorize = colorize
@@ -401,8 +439,8 @@ class FoxgloveTwin:
             return self.on_scan(*keys.parse_drone_key(key)[:2], msg)
         if isinstance(msg, MeshTile):
             fleet, _tile = keys.parse_mesh_key(key)
-            return [Out(topic_mesh(fleet), SCENE_UPDATE, scene_update(msg, frame_id=self.frame(fleet, frames.MAP)),
-                        msg.t)]
+            return [Out(topic_mesh(fleet), SCENE_UPDATE, scene_update(msg, frame_id=self.frame(fleet, frames.MAP),
+                                                                      mesh_as=self.mesh_as), msg.t)]
         if isinstance(msg, Trajectory):
             fleet, drone, _ = keys.parse_drone_key(key)
             return [Out(topic_trajectory(fleet, drone, corrected=True), POSES_IN_FRAME,

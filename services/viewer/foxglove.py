@@ -76,6 +76,8 @@ class FoxgloveConfig(ServiceConfig):
                            choices=("height", "drone"))
     height_range: list[float] = option(list(_VIEWER.height_range), "heights (m) at the ends of the colour ramp "
                                                                     "(the viewer's)")
+    mesh_as: str = option("triangles", "a mesh tile in Foxglove: a triangle list, the tile's GLB as a model "
+                                       "primitive (needs pygltflib), or both", choices=fx.MESH_AS)
     scans: bool = option(True, "serve each drone's newest scan in its LiDAR frame (off: less CPU on a small host)")
     query_cloud: bool = option(True, "on start, fetch the whole map (map/cloud) and the newest mesh tiles, so a "
                                      "bridge started late serves what was mapped before it")
@@ -118,7 +120,7 @@ class FoxgloveBridge:
         several = len(self.fleets) > 1 or any("*" in f for f in self.fleets)  # '*': every fleet on the bus
         self.twin = fx.FoxgloveTwin(tile_size=cfg.tile_size, colorize=colorize,
                                     trajectory_step=_VIEWER.trajectory_step, trajectory_len=_VIEWER.trajectory_len,
-                                    fleet_frames=several)
+                                    fleet_frames=several, mesh_as=cfg.mesh_as)
         self.lock = threading.Lock()
         self.channels: dict[str, object] = {}
         self._tile_topics: dict[str, tuple[str, str]] = {}
@@ -307,6 +309,7 @@ class FoxgloveBridge:
 
 def main(argv: list[str] | None = None) -> int:
     cfg = FoxgloveConfig.from_args(argv)  # --help exits here, before zenoh or the SDK start
+    import importlib.util
     import sys
 
     from aerotwin.common.runtime import Node, setup_logging
@@ -314,6 +317,10 @@ def main(argv: list[str] | None = None) -> int:
     if cfg.ros2 and cfg.certs:
         print("aerotwin foxglove: error: --ros2 on a secure bus: the router's access control has no rule for ROS "
               "keys (rmw_zenoh nodes would need identities of their own); run --ros2 on a plain bus", file=sys.stderr)
+        return 2
+    if cfg.mesh_as != "triangles" and importlib.util.find_spec("pygltflib") is None:
+        print("aerotwin foxglove: error: --mesh-as model needs pygltflib (pip install 'aerotwin[viewer]')",
+              file=sys.stderr)
         return 2
     if not cfg.websocket and not cfg.ros2:
         print("aerotwin foxglove: error: --no-websocket without --ros2 serves nothing", file=sys.stderr)
