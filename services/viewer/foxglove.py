@@ -252,7 +252,7 @@ class FoxgloveBridge:
         return ch
 
     def publish(self, outs: list[fx.Out]) -> None:
-        if self.server is None:
+        if not self.cfg.websocket:  # ROS 2 only (before the server is up, channels are made: it advertises them)
             return
         now = time.time_ns()
         for o in outs:
