@@ -72,6 +72,7 @@ from .rangers import AXES, RANGERS
 
 # bus_schema.ACTIONS order: +x, -x, +y, -y, +z, -z, hover
 DIRECTIONS = np.vstack([AXES, np.zeros((1, 3))])
+_SIGN = tuple(float(DIRECTIONS[k, k // 2]) for k in range(6))  # +1 / −1 along each move's own axis
 
 
 @dataclass(frozen=True)
@@ -249,12 +250,13 @@ class ActionShield:
             free = coverage.known_free(x + [-r, -r, -p.c_step - r], x + [r, r, -r])
             ok[5] = free or (roof and self.roof_clear(coverage, x))
         if position is not None and bounds is not None:
-            b = np.asarray(bounds, np.float64).reshape(6)
-            x = np.asarray(position, np.float64).reshape(3)
+            b = np.asarray(bounds, np.float64).reshape(6).tolist()
+            x = np.asarray(position, np.float64).reshape(3).tolist()
             for k in range(6):  # only the coordinate the move changes (the others stay as they are)
                 axis = k // 2
-                end = x[axis] + DIRECTIONS[k, axis] * self.params.c_step
-                ok[k] &= bool(b[axis] + self.rho <= end <= b[axis + 3] - self.rho)
+                end = x[axis] + _SIGN[k] * self.params.c_step
+                if not b[axis] + self.rho <= end <= b[axis + 3] - self.rho:
+                    ok[k] = False
         if p.memory and coverage is not None and position is not None and ok[:6].any():
             ok[:6] &= self.remembered_clear(coverage, position)
         ok[6] = True

@@ -121,7 +121,7 @@ class DroneLidarEnv(gym.Env):
 
     def step(self, action):
         a = int(action)
-        if not self.action_space.contains(a):
+        if not 0 <= a < self.n_actions:  # Discrete(n_actions).contains, without its per-call overhead
             raise ValueError(f"action {action!r} is not in {self.action_space}")
         shielded = self.shield and not self._mask[a]
         if shielded:

@@ -152,7 +152,7 @@ class Simulator:
         """Fly one action, then scan. Raises ValueError for an action outside ``bus_schema.ACTIONS``."""
         motion = self.drone.step(action)
         k = len(motion.t)
-        truth_att = np.tile(self.drone.attitude, (k, 1))
+        truth_att = np.repeat(self.drone.attitude[None], k, axis=0)
         tel = Telemetry(motion.t, self.noise.measure_position(self.rng, motion.position),
                         self.noise.measure_attitude(self.rng, truth_att),
                         self.noise.measure_velocity(self.rng, motion.velocity), motion.position, truth_att)

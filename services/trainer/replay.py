@@ -157,7 +157,7 @@ class ReplayBuffer:
     def _obs(self, seq: np.ndarray) -> dict:
         i = seq % self.obs_capacity
         m = self.maps[i]
-        out = {"density": m[:, 0], "closeness": m[:, 1], "state": self.states[i]}
+        out = {"maps": m, "density": m[:, 0], "closeness": m[:, 1], "state": self.states[i]}
         if self.topdown is not None:
             out["topdown"] = self.topdown[i]
         if self.masks is not None:
@@ -165,7 +165,8 @@ class ReplayBuffer:
         return out
 
     def sample(self, batch_size: int, rng: np.random.Generator) -> dict:
-        """A uniform batch of stored transitions (maps as uint8; ``dqn.to_tensors`` scales them)."""
+        """A uniform batch of stored transitions (maps as uint8, also stacked as ``maps`` (B, 2, n, m), the layout
+        the network takes; ``dqn.to_tensors`` scales them)."""
         n = min(self.written, self.capacity)
         if n == 0:
             raise ValueError("the replay buffer is empty")
