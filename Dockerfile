@@ -2,35 +2,81 @@
 #   --build-arg EXTRA=<sim|processor|trainer|recon|viewer|field|all>  the base install plus that service's extra
 #   --target router                                                     the base install, ENTRYPOINT `aerotwin router`
 #                                                                        (the offline stand-in for eclipse/zenoh)
-# Layers, most shared first: the base install's dependencies (the same layer in every image), the extra's system
-# libraries and dependencies, then the source (a code change rebuilds only that last layer). The dependency
-# layers are keyed on the requirement lists drawn from pyproject.toml, not on the file: an edit that leaves a
-# list as it was (another extra's pins, the version, tool settings) rebuilds none of them.
+# Dependency layers form a tree (.ci/compose/requirements.py, LAYERS), so images share what they have in common:
+#   deps (the base install: every image) -> science (scipy, numba) -> sim -> trainer -> all
+#                                                                   -> open3d -> processor | recon
+#                                                                   -> field
+#        -> viewer
+# a service's image is its extra's stage deps-EXTRA and the source on top (a code change rebuilds only that last
+# layer). The layers are keyed on the requirement lists drawn from pyproject.toml, not on the file: an edit that
+# leaves a list as it was (the version, tool settings, another layer's pins) rebuilds none of them.
 #
 # BASE: the official image by default; a machine without a registry builds one from Debian's archive
-# (.ci/compose/check.py: mmdebstrap, Debian's python3 3.11). PIP_FIND_LINKS / PIP_EXTRA_INDEX_URL: hand pip local
-# wheel folders or indexes (pip reads them from the environment). TORCH_INDEX: where the trainer's torch comes from:
-# PyTorch's CPU wheels, not PyPI's default build with several GB of CUDA libraries; '' = only the indexes above
-# (a wheel folder holding torch's CPU build).
+# (.ci/compose/check.py: mmdebstrap, Debian's python3 3.11). A wheel folder mounted at /wheels (podman build -v
+# DIR:/wheels:ro) is all pip uses (.ci/compose/pip_layer.sh); without one it asks PyPI. TORCH_INDEX: where the
+# trainer's torch comes from then: PyTorch's CPU wheels, not PyPI's default build with several GB of CUDA libraries.
 ARG BASE=python:3.11-slim-bookworm
+ARG EXTRA=all
 
 FROM ${BASE} AS requirements
 COPY pyproject.toml .ci/compose/requirements.py /src/
-RUN python3 /src/requirements.py /src/pyproject.toml > /src/base.txt \
-    && for e in sim processor trainer recon viewer field all; do \
-         python3 /src/requirements.py /src/pyproject.toml "$e" > "/src/$e.txt"; done
+RUN python3 /src/requirements.py /src/pyproject.toml --layers /src/layers
 
 FROM ${BASE} AS deps
-ARG PIP_FIND_LINKS=""
-ARG PIP_EXTRA_INDEX_URL=""
 ENV PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PIP_ROOT_USER_ACTION=ignore \
     PYTHONDONTWRITEBYTECODE=1 \
     PYTHONUNBUFFERED=1
 WORKDIR /app
-COPY --from=requirements /src/base.txt /tmp/requirements/base.txt
-RUN python3 -m pip install -r /tmp/requirements/base.txt "setuptools>=68"
+COPY .ci/compose/pip_layer.sh /usr/local/bin/pip-layer
+COPY --from=requirements /src/layers/base.txt /tmp/requirements/
+RUN pip-layer /tmp/requirements/base.txt "setuptools>=68"
+
+FROM deps AS deps-science
+COPY --from=requirements /src/layers/science.txt /tmp/requirements/
+RUN pip-layer /tmp/requirements/science.txt
+
+FROM deps-science AS deps-sim
+COPY --from=requirements /src/layers/sim.txt /tmp/requirements/
+RUN pip-layer /tmp/requirements/sim.txt
+
+FROM deps-sim AS deps-trainer
+ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
+COPY --from=requirements /src/layers/trainer.txt /tmp/requirements/
+RUN pip-layer /tmp/requirements/trainer.txt
+
+# open3d needs libusb-1.0-0, libgomp1, libgl1 and libegl1 at import time (without libegl1 recon died on its first
+# tile: libEGL.so.1); no other layer needs a system package.
+FROM deps-science AS deps-open3d
+RUN apt-get update \
+    && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends libusb-1.0-0 libgomp1 libgl1 libegl1 \
+    && rm -rf /var/lib/apt/lists/*
+COPY --from=requirements /src/layers/open3d.txt /tmp/requirements/
+RUN pip-layer /tmp/requirements/open3d.txt
+
+FROM deps-open3d AS deps-processor
+COPY --from=requirements /src/layers/processor.txt /tmp/requirements/
+RUN pip-layer /tmp/requirements/processor.txt
+
+FROM deps-open3d AS deps-recon
+COPY --from=requirements /src/layers/recon.txt /tmp/requirements/
+RUN pip-layer /tmp/requirements/recon.txt
+
+FROM deps-science AS deps-field
+COPY --from=requirements /src/layers/field.txt /tmp/requirements/
+RUN pip-layer /tmp/requirements/field.txt
+
+FROM deps AS deps-viewer
+COPY --from=requirements /src/layers/viewer.txt /tmp/requirements/
+RUN pip-layer /tmp/requirements/viewer.txt
+
+FROM deps-trainer AS deps-all
+RUN apt-get update \
+    && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends libusb-1.0-0 libgomp1 libgl1 libegl1 \
+    && rm -rf /var/lib/apt/lists/*
+COPY --from=requirements /src/layers/all.txt /tmp/requirements/
+RUN pip-layer /tmp/requirements/all.txt
 
 # The base install as `aerotwin router`: what the offline compose stack runs in place of eclipse/zenoh.
 FROM deps AS router
@@ -44,22 +90,7 @@ ENV AEROTWIN_MODE=router \
 ENTRYPOINT ["aerotwin", "router"]
 CMD ["--listen", "tcp/0.0.0.0:7447"]
 
-FROM deps AS service
-ARG EXTRA=all
-# open3d (processor, recon) needs libusb-1.0-0, libgomp1, libgl1 and libegl1 at import time (without libegl1 recon
-# died on its first tile: libEGL.so.1); the others need no system package.
-RUN case ",${EXTRA}," in *,processor,*|*,recon,*|*,all,*) \
-      apt-get update \
-      && DEBIAN_FRONTEND=noninteractive apt-get install -y --no-install-recommends libusb-1.0-0 libgomp1 libgl1 libegl1 \
-      && rm -rf /var/lib/apt/lists/* ;; esac
-# a build argument is scoped to its stage: pip's local wheels and indexes again, for the extra's dependencies
-ARG PIP_FIND_LINKS=""
-ARG PIP_EXTRA_INDEX_URL=""
-ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu
-COPY --from=requirements /src/${EXTRA}.txt /tmp/requirements/extra.txt
-RUN if grep -q '^torch==' /tmp/requirements/extra.txt && [ -n "${TORCH_INDEX}" ]; then \
-      set -- --extra-index-url "${TORCH_INDEX}"; fi \
-    && python3 -m pip install -r /tmp/requirements/extra.txt "$@"
+FROM deps-${EXTRA} AS service
 COPY pyproject.toml README.md ./
 COPY bus_schema ./bus_schema
 COPY services ./services

@@ -29,7 +29,9 @@ def config_class(command: str) -> type[ServiceConfig]:
     found = [c for _, c in inspect.getmembers(mod, inspect.isclass)
              if issubclass(c, ServiceConfig) and c is not ServiceConfig and c.__module__ == mod.__name__]
     assert found, mod.__name__
-    return found[0]
+    # the command line's class: the one no other derives from (the trainer's three programs' configs share parts)
+    (cli,) = [c for c in found if not any(o is not c and issubclass(o, c) for o in found)]
+    return cli
 
 
 def test_aerotwin_compose_prints_the_committed_compose_yaml():
@@ -286,16 +288,63 @@ def test_health_checks_survive_the_compatibility_api():
     assert deploy.startswith(stack.APP + "/") and (REPO / deploy[len(stack.APP) + 1:]).is_file()
 
 
-def test_every_dockerfile_stage_that_installs_requirements_sees_pips_local_wheels():
-    """A build argument is scoped to its stage: a stage whose pip installs requirements without declaring
-    PIP_FIND_LINKS / PIP_EXTRA_INDEX_URL gets PyPI's default torch, several GB of CUDA (it happened)."""
-    stage, declared, checked = None, set(), 0
+def _layer_files(tmp_path) -> dict[str, set[str]]:
+    out = tmp_path / "layers"
+    subprocess.run([sys.executable, str(REPO / ".ci" / "compose" / "requirements.py"), str(REPO / "pyproject.toml"),
+                    "--layers", str(out)], check=True, timeout=60)
+    return {p.stem: {ln.split("==")[0].lower() for ln in p.read_text().split()} for p in out.glob("*.txt")}
+
+
+def _stages() -> dict[str, tuple[str, list[str]]]:
+    """The Dockerfile's stages: name -> (the stage or image it is FROM, its lines)."""
+    stages: dict[str, tuple[str, list[str]]] = {}
+    name = None
     for line in (REPO / "Dockerfile").read_text().splitlines():
         if line.startswith("FROM "):
-            stage, declared = line.split()[-1], set()
-        elif line.startswith("ARG "):
-            declared.add(line.split()[1].split("=")[0])
-        elif "pip install -r" in line:
-            assert {"PIP_FIND_LINKS", "PIP_EXTRA_INDEX_URL"} <= declared, stage
-            checked += 1
-    assert checked == 2
+            parts = line.split()
+            name = parts[-1]
+            stages[name] = (parts[1], [])
+        elif name:
+            stages[name][1].append(line)
+    return stages
+
+
+def test_each_image_is_its_extras_layers_and_no_layer_repeats_one_below_it(tmp_path):
+    """The dependency layers (.ci/compose/requirements.py LAYERS) are the Dockerfile's deps-* stages, each FROM the
+    layer the tree puts under it and installing its own list; along each service's chain the layers add up to
+    exactly its extra's requirements (checked against the wheel's metadata above), none installs what a layer
+    below it did, and the drone's chain has none of torch, open3d, pybullet or cgal."""
+    sys.path.insert(0, str(REPO / ".ci" / "compose"))
+    import requirements
+
+    files, stages = _layer_files(tmp_path), _stages()
+    assert set(files) == set(requirements.LAYERS) | {"base"}
+    stage_of = {"base": "deps", **{n: f"deps-{n}" for n in requirements.LAYERS}}
+    for name, (parent, _) in requirements.LAYERS.items():
+        frm, lines = stages[stage_of[name]]
+        assert frm == stage_of[parent], (name, frm)
+        assert f"RUN pip-layer /tmp/requirements/{name}.txt" in lines, name
+    assert "RUN pip-layer /tmp/requirements/base.txt \"setuptools>=68\"" in stages["deps"][1]
+    assert stages["service"][0] == "deps-${EXTRA}"
+    for extra in ("sim", "processor", "trainer", "recon", "viewer", "field", "all"):
+        chain, name = [], extra
+        while name != "base":
+            chain.append(files[name])
+            name = requirements.LAYERS[name][0]
+        union = set().union(*chain)
+        assert union == _requirements(extra), extra
+        assert sum(len(c) for c in chain) == len(union), f"{extra}: a layer repeats a requirement below it"
+    field = set().union(*(files[n] for n in ("field", "science")))
+    assert not field & {"torch", "open3d", "pybullet", "cgal"}
+
+
+def test_the_torch_layers_take_torch_from_the_cpu_index_without_a_wheel_folder(tmp_path):
+    """A build argument is scoped to its stage: the stage whose layer has torch must declare TORCH_INDEX (PyTorch's
+    CPU wheels) or pip, without a wheel folder at /wheels, gets PyPI's default torch with several GB of CUDA."""
+    files, stages = _layer_files(tmp_path), _stages()
+    with_torch = {n for n, reqs in files.items() if "torch" in reqs}
+    assert with_torch == {"trainer"}
+    for n in with_torch:
+        assert "ARG TORCH_INDEX=https://download.pytorch.org/whl/cpu" in stages[f"deps-{n}"][1]
+    script = (REPO / ".ci" / "compose" / "pip_layer.sh").read_text()
+    assert "--no-index --find-links /wheels" in script and '--extra-index-url "$TORCH_INDEX"' in script

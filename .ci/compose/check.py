@@ -21,6 +21,7 @@ import contextlib
 import json
 import os
 import re
+import resource
 import shutil
 import signal
 import subprocess
@@ -50,6 +51,14 @@ HEARTBEATS_BY_S = 240.0  # images start cold on a busy 2-core machine: numba and
 SCALED = 3
 
 T0 = time.monotonic()
+
+
+def cpu_s() -> float:
+    """CPU seconds of every finished child process so far (podman waits on its runtime, which waits on the build's
+    commands): the work a phase did, whatever else loads the machine; on an idle 2-core machine its wall time is
+    about this over the cores it keeps busy."""
+    u = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return u.ru_utime + u.ru_stime
 
 
 def log(msg: str) -> None:
@@ -208,54 +217,62 @@ def compose_config() -> dict:
     return json.loads(compose("--profile", "secure", "config", "--format", "json", capture=True).stdout)
 
 
-def pip_locations() -> tuple[list[str], list[str], list[str]]:
-    """pip's local wheel folders and indexes on this machine (`pip config list`): find-links, extra index URLs
-    and the folders to mount into a build at the same paths, so the build's pip sees what this machine's does."""
-    out = subprocess.run([sys.executable, "-m", "pip", "config", "list"], capture_output=True, text=True).stdout
-    links, indexes, mounts = [], [], []
-    for line in out.splitlines():
-        key, _, value = line.partition("=")
-        value = value.strip().strip("'\"")
-        name = key.rsplit(".", 1)[-1]
-        if name not in ("find-links", "extra-index-url"):
-            continue
-        for loc in value.split():
-            path = loc[len("file://"):] if loc.startswith("file://") else loc
-            if not path.startswith("/") or not Path(path).exists():
-                continue  # a remote index: the build's own network reaches it
-            (links if name == "find-links" else indexes).append(loc)
-            top = Path(path).parent if Path(path).name == "simple" else Path(path)  # an index links ../../files
-            if str(top) not in mounts:
-                mounts.append(str(top))
-    return sorted(set(links)), sorted(set(indexes)), mounts
+WHEELHOUSE = REPO / "var" / "wheelhouse"
+
+
+def wheelhouse() -> tuple[Path, int]:
+    """Every image's requirements as wheels in one folder on the host (`pip wheel` with this machine's pip, whose
+    configuration finds its local wheels: the trainer's torch is the CPU build CI's .venv has): one resolution of
+    all the pins, so every image's layers hold the versions the test suite ran; mounted into each build at /wheels,
+    where .ci/compose/pip_layer.sh installs from it alone. A rerun finds the wheels it made."""
+    sys.path.insert(0, str(REPO / ".ci" / "compose"))
+    import tomllib
+
+    import requirements
+
+    project = tomllib.load(open(REPO / "pyproject.toml", "rb"))["project"]
+    reqs = sorted({r for layer in requirements.layers(project).values() for r in layer} | {"setuptools>=68"})
+    WHEELHOUSE.mkdir(parents=True, exist_ok=True)
+    listing, stamp = WHEELHOUSE / "requirements.txt", WHEELHOUSE / ".complete"
+    want = "".join(r + "\n" for r in reqs)
+    if not (stamp.exists() and listing.exists() and listing.read_text() == want):  # else: made for these pins
+        stamp.unlink(missing_ok=True)
+        listing.write_text(want)
+        sh("nice", "-n", "19", sys.executable, "-m", "pip", "wheel", "-q", "--find-links", str(WHEELHOUSE), "-r",
+           str(listing), "-w", str(WHEELHOUSE), capture=True, timeout=1200)
+        stamp.touch()
+    return WHEELHOUSE, len(list(WHEELHOUSE.glob("*.whl")))
 
 
 def images_to_build(cfg: dict) -> list[tuple[str, dict]]:
-    """(image, build section) of every image compose.yaml builds, and the drone's; the router's first (it is the
-    shared dependency layer and little more)."""
+    """(image, build section) of every image compose.yaml builds, and the drone's (`field`)."""
     seen: dict[str, dict] = {}
     for svc in cfg["services"].values():
         if "build" in svc and svc["image"] not in seen:
             seen[svc["image"]] = svc["build"]
     seen.setdefault(FIELD_IMAGE, {"context": str(REPO), "args": {"EXTRA": "field"}})
-    return sorted(seen.items(), key=lambda kv: (kv[1].get("target") != "router", kv[0]))
+    return sorted(seen.items())
 
 
-def build(cfg: dict) -> dict[str, float]:
-    links, indexes, mounts = pip_locations()
+# The build order: the router first (the base install's layer, under every image), the drone's next (the science
+# layer, under five), then two lanes at once, each on the layers the one before it left: the sim's line (sim, then
+# the trainer on it) beside the open3d line (processor, then recon on its layer) and the viewer.
+LANES = (("router",), ("field",), (("sim", "trainer"), ("processor", "recon", "viewer")))
+
+
+def build(cfg: dict, wheels: Path, jobs: int = 2) -> dict[str, float]:
+    by_name = {image.split(":")[0].removeprefix("aerotwin-"): (image, b) for image, b in images_to_build(cfg)}
     times: dict[str, float] = {}
-    for image, b in images_to_build(cfg):
-        argv = ["nice", "-n", "10", "podman", "build", "--layers", "-q", "-f", str(REPO / "Dockerfile"), "-t", image,
-                "--build-arg", f"BASE={BASE}", "--build-arg", "TORCH_INDEX=",
-                "--build-arg", "PIP_FIND_LINKS=" + " ".join(links),
-                "--build-arg", "PIP_EXTRA_INDEX_URL=" + " ".join(indexes)]
+
+    def one(name: str) -> None:
+        image, b = by_name.pop(name)
+        argv = ["nice", "-n", "19", "podman", "build", "--layers", "-q", "-f", str(REPO / "Dockerfile"), "-t", image,
+                "--build-arg", f"BASE={BASE}", "-v", f"{wheels}:/wheels:ro"]
         for k, v in (b.get("args") or {}).items():
             if k != "BASE":
                 argv += ["--build-arg", f"{k}={v}"]
         if b.get("target"):
             argv += ["--target", b["target"]]
-        for m in mounts:
-            argv += ["-v", f"{m}:{m}:ro"]
         t = time.monotonic()
         log(f"build {image}")
         r = subprocess.run(argv + [str(REPO)], capture_output=True, text=True)
@@ -263,6 +280,29 @@ def build(cfg: dict) -> dict[str, float]:
             raise SystemExit(f"compose-check: building {image} failed:\n{r.stdout[-3000:]}\n{r.stderr[-3000:]}")
         times[image] = round(time.monotonic() - t, 1)
         log(f"built {image} in {times[image]:.0f} s")
+
+    def lane(names: tuple[str, ...], errors: list) -> None:
+        try:
+            for name in names:
+                one(name)
+        except BaseException as e:  # SystemExit from a failed build: re-raised on the main thread
+            errors.append(e)
+
+    for step in LANES:
+        if isinstance(step[0], str) or jobs < 2:
+            for name in (step if isinstance(step[0], str) else [n for group in step for n in group]):
+                one(name)
+            continue
+        errors: list = []
+        threads = [threading.Thread(target=lane, args=(group, errors)) for group in step]
+        for th in threads:
+            th.start()
+        for th in threads:
+            th.join()
+        if errors:
+            raise errors[0]
+    for name in list(by_name):  # an image compose.yaml gained that LANES does not name yet
+        one(name)
     return times
 
 
@@ -355,8 +395,9 @@ class Observer:
                 if time.monotonic() > end:
                     raise
                 time.sleep(1.0)
-        # No map/points subscription: that stream fills the router's queue to this client, and a map/cloud reply
-        # (sent with congestion control Drop) then never arrives; the drones of the map come from map/cloud.
+        # No map/points subscription: the map and its drones come from map/cloud, whose replies are sent with
+        # congestion control Block (services/common/runtime.py; with zenoh's default Drop a 4.8 MB chunk never
+        # reached this client), each reply counted chunk by chunk.
         self.subs = [self.session.declare_subscriber(keys.ALL_HEALTH, on_health),
                      self.session.declare_subscriber(keys.map_mesh(fleet), on_mesh)]
 
@@ -509,9 +550,12 @@ def plain_stack(result: dict, artifacts: Path, cfg: dict) -> None:
         log(f"viewer page: {page.summary()}")
 
         # kill -s KILL processor: compose's restart policy brings it back with every point (its store's volume).
-        # podman counts `docker compose kill` (its API's kill) as a stop by the user, which no restart policy
-        # undoes (restart count 0, tried with `always` too): that is recorded, the container started again, and the
-        # restart policy is then checked on a real crash, SIGKILL to the container's process from outside.
+        # `docker compose kill` is a stop by the user to the engine: podman marks the container stopped-by-user
+        # and no restart policy undoes it (restart count 0, tried with `always` too), as Docker ignores the policy
+        # after a manual stop (its restart-policy docs; moby/moby#28396 for kill). That is recorded
+        # (compose_kill_restarted_by_policy), the container started again, and the restart policy is checked on
+        # what it is for, a crash: SIGKILL to the processor's own process (its host pid, from `podman inspect`),
+        # which the engine did not send, so the policy restarts it.
         t_kill = time.monotonic()
         compose("kill", "-s", "KILL", "processor", capture=True)
         result["compose_kill_restarted_by_policy"] = bool(wait(lambda: any(
@@ -691,6 +735,10 @@ def two_hosts(result: dict, cfg: dict) -> None:
 
 
 # --------------------------------------------------------------------------------------------------------- main
+class _Skip(Exception):
+    pass
+
+
 def verdict(r: dict) -> list[str]:
     """What falls short of issue 25's Must-show."""
     bad = []
@@ -730,6 +778,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--skip-secure", action="store_true", help="leave the secure profile out")
     p.add_argument("--skip-two-hosts", action="store_true", help="leave the two-namespace deployment out")
     p.add_argument("--no-build", action="store_true", help="check the images already built (a rerun of the checks)")
+    p.add_argument("--jobs", type=int, default=2, help="images built at once (LANES; 1: one after another)")
+    p.add_argument("--build-only", action="store_true", help="install, the base image and the builds; no checks")
     p.add_argument("--artifacts", default=os.environ.get("AEROTWIN_ARTIFACTS", str(REPO / "artifacts")))
     a = p.parse_args(argv)
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # a stopped check still takes its containers down
@@ -742,16 +792,42 @@ def main(argv: list[str] | None = None) -> int:
     t = time.monotonic()
     install()
     r["install_s"] = round(time.monotonic() - t, 1)
-    t = time.monotonic()
+    # the base image (Debian's archive) and the wheelhouse (PyPI, this machine's wheels) at once: both mostly wait
+    # on the network and the disk
+    t, c = time.monotonic(), cpu_s()
+    house: dict = {}
+
+    def make_wheelhouse() -> None:
+        try:
+            house["wheels"] = wheelhouse()
+            house["s"] = round(time.monotonic() - t, 1)
+        except BaseException as e:  # re-raised on the main thread
+            house["error"] = e
+
+    th = threading.Thread(target=make_wheelhouse)
+    if not a.no_build:
+        th.start()
     base_image(a.fresh)
     r["base_image_s"] = round(time.monotonic() - t, 1)
+    log(f"base image {BASE} in {r['base_image_s']:.0f} s")
+    if not a.no_build:
+        th.join()
+        if "error" in house:
+            raise house["error"]
+        r["wheelhouse_s"], r["wheelhouse_wheels"] = house["s"], house["wheels"][1]
+        log(f"wheelhouse: {house['wheels'][1]} wheels in {house['s']:.0f} s ({house['wheels'][0]})")
+    r["base_wheelhouse_cpu_s"] = round(cpu_s() - c, 1)
     driver = HealthDriver()
     try:
         with podman_service():
             cfg = compose_config()
-            t = time.monotonic()
-            times = build(cfg) if not a.no_build else {img: 0.0 for img, _ in images_to_build(cfg)}
+            t, c = time.monotonic(), cpu_s()
+            if a.no_build:
+                times = {img: 0.0 for img, _ in images_to_build(cfg)}
+            else:
+                times = build(cfg, house["wheels"][0], a.jobs)
             r["build_s"] = round(time.monotonic() - t, 1)
+            r["build_cpu_s"] = round(cpu_s() - c, 1)
             r["build_s_per_image"] = times
             r["images"] = sorted(times)
             r["image_mb"] = {img.split(":")[0].removeprefix("aerotwin-"): image_mb(img) for img in times}
@@ -764,11 +840,15 @@ def main(argv: list[str] | None = None) -> int:
             driver.start()
             t = time.monotonic()
             try:
+                if a.build_only:
+                    raise _Skip
                 plain_stack(r, artifacts, cfg)
                 if not a.skip_secure:
                     secure_stack(r)
                 if not a.skip_two_hosts:
                     two_hosts(r, cfg)
+            except _Skip:
+                r["checks"] = "skipped (--build-only)"
             except Exception as e:  # reported in the JSON line, the exit status says it fell short
                 r["error"] = f"{type(e).__name__}: {e}"
                 log(r["error"])
@@ -778,6 +858,9 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         driver.stop.set()
     r["total_s"] = round(time.monotonic() - T0, 1)
+    me = resource.getrusage(resource.RUSAGE_SELF)
+    r["total_cpu_s"] = round(cpu_s() + me.ru_utime + me.ru_stime, 1)  # and the check's own (the observers)
+    r["load_avg"] = [round(x, 1) for x in os.getloadavg()]
     short = verdict(r)
     r["ok"] = not short
     if short:
