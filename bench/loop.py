@@ -277,13 +277,13 @@ def child_inprocess(n: int, a) -> None:
     import logging
 
     from aerotwin.trainer import run as run_mod
-    from aerotwin.trainer.config import TrainerConfig
+    from aerotwin.trainer.config import InProcessTrainingConfig
     from aerotwin.trainer.train import train_inprocess
 
     logging.basicConfig(level=logging.WARNING)
     out = tempfile.mkdtemp(prefix="loop-inproc-")
-    cfg = TrainerConfig.from_args(["--envs", str(n), "--city-seeds", f"0-{n - 1}", "--lidar", "paper",
-                                   "--max-steps", str(EPISODE_STEPS), *dqn_flags(a), "--out", out], env={})
+    cfg = InProcessTrainingConfig.from_args(["--envs", str(n), "--city-seeds", f"0-{n - 1}", "--lidar", "paper",
+                                             "--max-steps", str(EPISODE_STEPS), *dqn_flags(a), "--out", out], env={})
     marks: list[tuple[float, int]] = []
     state = {"t_end": None}
     tick = run_mod.TrainingRun.tick

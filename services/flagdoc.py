@@ -59,7 +59,10 @@ def table(name: str) -> str:
     """The Markdown table of one service's own options (the shared bus flags only in the ``bus`` table)."""
     cls = _load(TABLES[name][0])
     hints = typing.get_type_hints(cls)
-    rows = ["| flag | env | default | what and why |", "|---|---|---|---|"]
+    # a command line of several programs (the trainer's PROGRAMS: choosing flag -> config) says which takes each
+    programs = {flag: {f.name for f in dataclasses.fields(c)} for flag, c in getattr(cls, "PROGRAMS", {}).items()}
+    rows = ["| flag | env | default | " + ("with | " if programs else "") + "what and why |",
+            "|---|---|---|" + ("---|" if programs else "") + "---|"]
     for f in dataclasses.fields(cls):
         if name != "bus" and f.name in _BUS_FIELDS:
             continue
@@ -72,7 +75,9 @@ def table(name: str) -> str:
         default = f.default if f.default is not dataclasses.MISSING else f.default_factory()
         choices = f.metadata.get("choices")
         why = f.metadata.get("help", "") + (f" (one of {', '.join(map(str, choices))})" if choices else "")
-        rows.append(f"| `{flag}` | `{_env_name(f)}` | {_cell(_default(default))} | {_cell(why)} |")
+        used = ", ".join(f"`{p}`" for p, names in programs.items() if f.name in names)
+        rows.append(f"| `{flag}` | `{_env_name(f)}` | {_cell(_default(default))} | " + (f"{used} | " if programs else "")
+                    + f"{_cell(why)} |")
     return "\n".join(rows)
 
 

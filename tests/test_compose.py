@@ -33,7 +33,9 @@ def config_class(command: str) -> type[ServiceConfig]:
     found = [c for _, c in inspect.getmembers(mod, inspect.isclass)
              if issubclass(c, ServiceConfig) and c is not ServiceConfig and c.__module__ == mod.__name__]
     assert found, f"no ServiceConfig in {mod.__name__}"
-    return found[0]
+    # the command line's class: the one no other derives from (the trainer's three programs' configs share parts)
+    (cli,) = [c for c in found if not any(o is not c and issubclass(o, c) for o in found)]
+    return cli
 
 
 def test_router_image_matches_python_binding():

@@ -6,19 +6,50 @@ import json
 
 import pytest
 
-from aerotwin.trainer.config import TrainerConfig
+from aerotwin.trainer.config import BusTrainingConfig, InProcessTrainingConfig, TrainerConfig
 
 
-def test_the_trainer_writes_its_resolved_config_beside_its_checkpoints(tmp_path):
+@pytest.mark.parametrize("program", [["--fleets", "a,b"], ["--envs", "2", "--city-seeds", "3-4"]])
+def test_the_trainer_writes_its_programs_resolved_config_beside_its_checkpoints(tmp_path, program):
     from aerotwin.trainer.run import TrainingRun
 
-    cfg = TrainerConfig.from_args(["--out", str(tmp_path / "run"), "--buffer-size", "64", "--learning-rate", "3e-4",
-                                   "--seed", "5"], env={"AEROTWIN_GAMMA": "0.95"})
-    run = TrainingRun(cfg, (16, 8), 4, 7, {})
+    cfg = TrainerConfig.from_args([*program, "--out", str(tmp_path / "run"), "--buffer-size", "64", "--learning-rate",
+                                   "3e-4", "--seed", "5", "--channels", "8,16"], env={"AEROTWIN_GAMMA": "0.95"})
+    prog = cfg.program()
+    assert type(prog) is (BusTrainingConfig if "--fleets" in program else InProcessTrainingConfig)
+    run = TrainingRun(prog, (16, 8), 4, 7, {})
     run.committer.join()
-    back = TrainerConfig.read_resolved(tmp_path / "run" / "config.json")
-    assert back == cfg  # flags, environment and defaults, all as resolved
-    assert (back.learning_rate, back.gamma, back.seed, back.buffer_size) == (3e-4, 0.95, 5, 64)
+    assert json.loads((tmp_path / "run" / "config.json").read_text())["service"] == "trainer"
+    back = type(prog).read_resolved(tmp_path / "run" / "config.json")
+    assert back == prog  # flags, environment and defaults, all as resolved
+    assert (back.learning_rate, back.gamma, back.seed, back.buffer_size, back.channels) == (3e-4, 0.95, 5, 64, (8, 16))
+    assert back.dqn_params() == run.learner.params  # the learner was made with exactly these
+
+
+def test_each_trainer_program_gets_only_its_own_options(caplog):
+    """``aerotwin trainer``'s flags choose one program; its config holds its options and no other program's, and an
+    option of another program given by mistake is one warning line, not a silent default."""
+    import dataclasses
+
+    from aerotwin.trainer.config import DeployConfig
+    from aerotwin.trainer.dqn_params import DQNParams
+
+    names = {c: {f.name for f in dataclasses.fields(c)} for c in (BusTrainingConfig, InProcessTrainingConfig,
+                                                                  DeployConfig)}
+    dqn = {f.name for f in dataclasses.fields(DQNParams)}
+    assert dqn <= names[BusTrainingConfig] and dqn <= names[InProcessTrainingConfig]
+    assert not dqn & names[DeployConfig] and "fleets" not in names[InProcessTrainingConfig]
+    assert "envs" not in names[BusTrainingConfig] and "deploy" not in names[BusTrainingConfig]
+    assert set().union(*names.values()) == {f.name for f in dataclasses.fields(TrainerConfig)}  # no flag left out
+    assert {c.SERVICE for c in names} == {"trainer"}  # its name on the bus, its certificate, its resolved file
+    with caplog.at_level("WARNING"):
+        prog = TrainerConfig.from_args(["--deploy", "p.pt", "--drone", "d1", "--learning-rate", "0.01"],
+                                       env={}).program()
+    assert type(prog) is DeployConfig and prog.drone == ["d1"]
+    assert [r.getMessage() for r in caplog.records] == ["--learning-rate is no option of --deploy: ignored"]
+    for argv in ([], ["--fleets", "a", "--envs", "2"]):
+        with pytest.raises(ValueError, match="give one of --fleets"):
+            TrainerConfig.from_args(argv, env={}).program()
 
 
 def test_a_resolved_config_of_another_service_is_refused(tmp_path):

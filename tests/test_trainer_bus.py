@@ -89,13 +89,13 @@ def test_short_training_run_over_the_bus_survives_bad_input_and_a_dead_sim(zenoh
     assert (run / "policy.pt").is_file() and (run / "fig9_reward_per_episode.png").is_file()
     # the policy says how it was trained, as an in-process one does: the flags given above, every DQN parameter
     from aerotwin.trainer.checkpoint import load_policy
-    from aerotwin.trainer.config import TrainerConfig
+    from aerotwin.trainer.config import BusTrainingConfig
 
     _, meta = load_policy(run / "policy.pt")
     assert meta["source"] == "bus" and meta["fleets"] == ["f0", "f1", "f2"]
     assert (meta["params"]["batch_size"], meta["params"]["buffer_size"], meta["params"]["learning_starts"]) == \
         (16, 5000, 100)
-    resolved = TrainerConfig.read_resolved(run / "config.json")  # the run's resolved configuration beside it
+    resolved = BusTrainingConfig.read_resolved(run / "config.json")  # the run's resolved configuration beside it
     assert resolved.fleets == ["f0", "f1", "f2"] and resolved.batch_size == 16 and resolved.instance == "bus-test"
     s.close()
 

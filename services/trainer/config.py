@@ -1,55 +1,66 @@
-"""The trainer's config: the paper's Table 2 as defaults, every deviation named with its reason.
+"""The trainer's configs, one per program: bus training (``--fleets``), in-process training (``--envs``) and
+deploy (``--deploy``). Each program is handed its own config, and writes that one beside its results.
 
-Table 2 (paper, Section 6.1): learning rate 1e-4, batch 64, training frequency "5 episodes",
-buffer 10^6, Polyak update 1 (a hard target copy), discount 0.99. The one deviation by default is
-``train_freq``: see its help.
+``TrainerConfig`` is the command line of all three (one ``aerotwin trainer``, one flag table); its
+:meth:`~TrainerConfig.program` picks the program and builds its config. The DQN's parameters are
+``DQNParams``' fields (dqn_params.py: the paper's Table 2 as defaults, every deviation named with its reason),
+taken by both training configs as their own.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import logging
+import typing
 from dataclasses import dataclass
 from pathlib import Path
 
 from aerotwin.bus_schema.keys import DEFAULT_FLEET
-from aerotwin.common.config import ServiceConfig, option
+from aerotwin.common.config import ServiceConfig, _flag_name, option
 from aerotwin.core.scenario import SCENARIO
 from aerotwin.core.env_id import ENV_ID
 
 from .dqn_params import DQNParams
 
+log = logging.getLogger(__name__)
+
 DEFAULT_CHECKPOINT = str(Path(__file__).resolve().parent / "checkpoints" / "dqn.pt")
 
 
 @dataclass
-class TrainerConfig(ServiceConfig):
-    """aerotwin trainer: DQN over the bus (--fleets), in-process (--envs), or --deploy a checkpoint."""
+class _Program(ServiceConfig):
+    """What all three programs take."""
 
     SERVICE = "trainer"
 
-    # -- what to do
-    fleets: list[str] = option([], "training fleets served over the bus, one lock-step sim each (comma-separated)")
-    envs: int = option(0, "train on this many in-process gymnasium environments instead of the bus (0: off)")
-    deploy: str | None = option(None, "serve actions from this checkpoint (no learning) to --fleet/--drone")
-    fleet: str = option(DEFAULT_FLEET, "the fleet a deployed policy flies")
-    drone: list[str] = option([], "drones a deployed policy flies (repeatable); empty: every drone of --fleet")
-    shared_map: bool = option(False, "deploy, explorer observation: each drone's coverage view holds every point of the "
-                                     "fleet and keeps it across episodes (a processor without --training); off: its own "
-                                     "points of its episode (a --training processor, as the policy was trained)")
-    # -- run length and files
-    total_steps: int = option(DQNParams.total_steps, "environment steps of a training run (all sims together): ~30 min on 2 CPU cores")
-    out: str = option("runs/trainer", "run folder: resumable checkpoint, TensorBoard events, metrics CSV, plots")
+    seed: int = option(0, "the one seed of the run (logged); torch and numpy are seeded from it once")
+    altitude_lock: bool = option(False, "five actions at a fixed altitude instead of seven")
+
+
+@dataclass
+class _Drones(ServiceConfig):
+    """What the two programs that fly drones over the bus take."""
+
+    SERVICE = "trainer"
+
+    drone: list[str] = option([], "drones served (repeatable); empty: every drone of the fleet(s)")
+    area_bounds: list[float] = option([], "xmin,ymin,zmin,xmax,ymax,zmax to scale Step.position to the env's [-1,1] "
+                                          "state; empty: a deployed checkpoint's own, else the sim's city bounds")
+    stall_timeout_s: float = option(10.0, "a sim whose step is this late is reported stalled (its cmd is re-sent)")
+
+
+@dataclass
+class TrainingConfig(DQNParams, _Program):
+    """What both learners take: the run's files, the observation and its shield, and every DQN parameter
+    (``DQNParams``' own fields, inherited: each is written once, in dqn_params.py)."""
+
+    out: str = option("runs/trainer", "run folder: resumable checkpoint, TensorBoard events, metrics CSV, plots, the "
+                                      "resolved config.json")
     save_policy: str | None = option(None, "also write a small policy-only checkpoint here at the end (e.g. the "
                                            "committed services/trainer/checkpoints/dqn.pt)")
     resume: bool = option(True, "resume from OUT/state.pt if it exists (network, optimiser, buffer, ε, RNG)")
     checkpoint_every: int = option(10_000, "steps between resumable checkpoints: a crash loses at most this much")
-    seed: int = option(0, "the one seed of the run (logged); torch and numpy are seeded from it once")
     progress: bool = option(True, "show a progress bar (steps/s, episode reward, ε) on stderr")
-    # -- environment (in-process and the obs scaling of bus steps)
-    env: str = option(ENV_ID, "gymnasium id of in-process envs (any registered env with the same spaces)")
-    city_seeds: str = option("0-199", "training city seeds A-B (evaluation uses seeds training never saw: 1000+)")
-    lidar: str = option(SCENARIO.lidar, "LiDAR preset of in-process envs: the paper's Table 3 sensor, cheap to cast")
-    noise: str = option(SCENARIO.noise, "noise profile of in-process envs: noise-free training, noise is an eval concern")
-    altitude_lock: bool = option(False, "five actions at a fixed altitude instead of seven")
     observation: str = option("explorer", "env observation: 'explorer' = the paper's maps + the egocentric top-down "
                                           "coverage view, heading and bound distances (beyond the paper); 'paper' = "
                                           "the paper's state only (the ablation)", choices=("explorer", "paper"))
@@ -57,60 +68,83 @@ class TrainerConfig(ServiceConfig):
                               "(aerotwin.core.safety); off = the paper's unmasked DQN")
     descend_known_free: bool = option(False, "the shield also masks descents into space no beam has shown free (the "
                                              "LiDAR never sees straight down: blind descents onto roofs)")
-    max_steps: int = option(SCENARIO.max_steps, "episode length of in-process envs (the sim's default range is 100-200 steps)")
-    area_bounds: list[float] = option([], "bus mode: xmin,ymin,zmin,xmax,ymax,zmax to scale Step.position to the "
-                                          "env's [-1,1] state; empty: the sim's default city bounds")
-    guide: str = option("", "in-process only: 'frontier' = guided exploration, some exploratory actions come from "
-                            "the frontier explorer (off-policy data, better than uniform; '' = plain ε-greedy)",
-                        choices=("", "frontier"))
-    guide_fraction: float = option(0.5, "share of exploratory actions taken from the guide when --guide is set")
+    max_steps: int = option(SCENARIO.max_steps, "episode length: of in-process envs; over the bus, the sims' (the "
+                                                "state's step fraction); the sim's default range is 100-200 steps")
     deploy_epsilon: float = option(0.05, "ε of the written policy when deployed/evaluated (Mnih 2015's evaluation "
                                          "ε): breaks the loops of a deterministic greedy policy")
-    # -- DQN (Table 2 and the rest)
-    learning_rate: float = option(DQNParams.learning_rate, "Table 2; the committed checkpoint was trained with 5e-4 (a named "
-                                        "deviation: it learns within the ~30 CPU-minutes budget)")
-    batch_size: int = option(DQNParams.batch_size, "Table 2")
-    buffer_size: int = option(DQNParams.buffer_size, "Table 2; maps are stored as uint8 and each observation once (~1.1 kB/step)")
-    gamma: float = option(DQNParams.gamma, "Table 2 discount factor")
-    tau: float = option(DQNParams.tau, "Table 2 'Polyak update 1': a hard copy of the online network")
-    target_update_interval: int = option(DQNParams.target_update_interval, "steps between hard target copies (Table 2 gives none; SB3/CleanRL-"
-                                                "scale value for short runs)")
-    train_freq: int = option(DQNParams.train_freq, "DEVIATION from Table 2's '5 episodes': one gradient step every 4 env steps "
-                                "(Mnih 2015) learns within a CPU-minutes budget; 5 episodes = ~750 steps per update")
-    gradient_steps: int = option(DQNParams.gradient_steps, "gradient steps per update")
-    learning_starts: int = option(DQNParams.learning_starts, "random steps that fill the buffer before learning (Table 2 gives none)")
-    eps_start: float = option(DQNParams.eps_start, "ε at the start of the linear schedule")
-    eps_end: float = option(DQNParams.eps_end, "final ε (Mnih 2015 uses 0.1; 0.05 keeps a deployed policy's exploration small)")
-    eps_fraction: float = option(DQNParams.eps_fraction, "fraction of total_steps over which ε decays linearly")
-    huber_delta: float = option(DQNParams.huber_delta, "Huber loss δ (Mnih 2015's error clipping to [-1, 1])")
-    max_grad_norm: float = option(DQNParams.max_grad_norm, "gradient norm clip (SB3's DQN default)")
-    double_dqn: bool = option(DQNParams.double_dqn, "double DQN targets (van Hasselt 2016); off keeps the paper's DQN (the committed "
-                                     "checkpoint used it: less over-estimation in short runs)")
-    dueling: bool = option(DQNParams.dueling, "dueling head Q = V + A − mean A (Wang 2016)")
-    n_step: int = option(DQNParams.n_step, "n-step returns (1 = the paper's one-step target)")
-    reward_scale: float = option(DQNParams.reward_scale, "rewards are multiplied by this before learning: O(1-100) rewards to O(0.1-10)"
-                                      " where the Huber loss is quadratic")
-    channels: list[int] = option(list(DQNParams.channels), "CNN channels (3×3, stride 2 each) over the two maps: ~52k parameters, 11 ms per batch-64 update on one CPU core")
-    hidden: int = option(DQNParams.hidden, "width of the MLP head")
     device: str = option("cpu", "torch device")
     learner_thread: bool = option(False, "gradient steps on a second thread while the next steps are collected (envs "
                                          "stepped, bus steps observed): an action may miss the last round's update; "
                                          "off, every action sees every update due before it (bit-reproducible)")
-    # -- bus
-    queue_size: int = option(1024, "bounded transition queue between the bus and the learner; full = back-pressure, "
-                                   "never a drop")
-    stall_timeout_s: float = option(10.0, "a sim whose step is this late is reported stalled (its cmd is re-sent)")
-    metrics_period_s: float = option(1.0, "period of trainer/metrics messages (~1 Hz per docs/design.md §3.1)")
 
     def dqn_params(self) -> DQNParams:
-        return DQNParams(learning_rate=self.learning_rate, batch_size=self.batch_size, buffer_size=self.buffer_size,
-                         gamma=self.gamma, tau=self.tau, target_update_interval=self.target_update_interval,
-                         train_freq=self.train_freq, gradient_steps=self.gradient_steps,
-                         learning_starts=self.learning_starts, eps_start=self.eps_start, eps_end=self.eps_end,
-                         eps_fraction=self.eps_fraction, total_steps=self.total_steps, huber_delta=self.huber_delta,
-                         max_grad_norm=self.max_grad_norm, double_dqn=self.double_dqn, dueling=self.dueling,
-                         n_step=self.n_step,
-                         reward_scale=self.reward_scale, channels=tuple(self.channels), hidden=self.hidden)
+        return DQNParams.of(self)
+
+
+@dataclass
+class BusTrainingConfig(TrainingConfig, _Drones):
+    """aerotwin trainer --fleets F1,F2: DQN learning from lock-step sims over the bus."""
+
+    fleets: list[str] = option([], "training fleets served over the bus, one lock-step sim each (comma-separated)")
+    queue_size: int = option(1024, "bounded transition queue between the bus and the learner; full = back-pressure, "
+                                   "never a drop")
+    metrics_period_s: float = option(1.0, "period of trainer/metrics messages (~1 Hz per docs/design.md §3.1)")
+
+
+@dataclass
+class InProcessTrainingConfig(TrainingConfig):
+    """aerotwin trainer --envs N: DQN on N in-process gymnasium environments (no bus)."""
+
+    envs: int = option(0, "train on this many in-process gymnasium environments instead of the bus (0: off)")
+    env: str = option(ENV_ID, "gymnasium id of in-process envs (any registered env with the same spaces)")
+    city_seeds: str = option("0-199", "training city seeds A-B (evaluation uses seeds training never saw: 1000+)")
+    lidar: str = option(SCENARIO.lidar, "LiDAR preset of in-process envs: the paper's Table 3 sensor, cheap to cast")
+    noise: str = option(SCENARIO.noise, "noise profile of in-process envs: noise-free training, noise is an eval concern")
+    guide: str = option("", "'frontier' = guided exploration, some exploratory actions come from the frontier "
+                            "explorer (off-policy data, better than uniform; '' = plain ε-greedy)",
+                        choices=("", "frontier"))
+    guide_fraction: float = option(0.5, "share of exploratory actions taken from the guide when --guide is set")
+
+
+@dataclass
+class DeployConfig(_Program, _Drones):
+    """aerotwin trainer --deploy CKPT: a checkpoint serving actions to the drones of a fleet (no learning)."""
+
+    deploy: str | None = option(None, "serve actions from this checkpoint (no learning) to --fleet/--drone")
+    fleet: str = option(DEFAULT_FLEET, "the fleet a deployed policy flies")
+    shared_map: bool = option(False, "explorer observation: each drone's coverage view holds every point of the "
+                                     "fleet and keeps it across episodes (a processor without --training); off: its own "
+                                     "points of its episode (a --training processor, as the policy was trained)")
+
+
+Program = BusTrainingConfig | InProcessTrainingConfig | DeployConfig
+
+
+@dataclass
+class TrainerConfig(BusTrainingConfig, InProcessTrainingConfig, DeployConfig):
+    """aerotwin trainer: DQN over the bus (--fleets), in-process (--envs), or --deploy a checkpoint.
+
+    The command line of three programs; :meth:`program` hands the one chosen its own config."""
+
+    # the flag that chooses each program, and its config (flagdoc's table says which program takes which option)
+    PROGRAMS: typing.ClassVar[dict[str, type]] = {"--fleets": BusTrainingConfig, "--envs": InProcessTrainingConfig,
+                                                  "--deploy": DeployConfig}
+
+    def program(self) -> Program:
+        """The config of the program the flags chose; ValueError unless exactly one was. Options of another
+        program are ignored, each with a warning line."""
+        chosen = [flag for flag, on in (("--fleets", bool(self.fleets)), ("--envs", self.envs > 0),
+                                        ("--deploy", self.deploy is not None)) if on]
+        if len(chosen) != 1:
+            raise ValueError("give one of --fleets F1,F2 (bus training), --envs N (in-process) or --deploy CKPT"
+                             + (f", not {' and '.join(chosen)}" if chosen else ": nothing to do"))
+        cls = self.PROGRAMS[chosen[0]]
+        mine = {f.name for f in dataclasses.fields(cls)}
+        defaults = TrainerConfig()
+        for f in dataclasses.fields(self):
+            if f.name not in mine and getattr(self, f.name) != getattr(defaults, f.name):
+                log.warning("%s is no option of %s: ignored", _flag_name(f), chosen[0])
+        return cls(**{name: getattr(self, name) for name in mine})
 
 
 def parse_seed_range(text: str) -> list[int]:

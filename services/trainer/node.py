@@ -16,22 +16,21 @@ from aerotwin.common.runtime import FIFO, Node
 from aerotwin.core.safety import SafetyParams
 from aerotwin.core.scenario import SCENARIO
 
+from .config import BusTrainingConfig, DeployConfig, Program
 from .streams import SIM_DEFAULT_BOUNDS, StreamTracker, bus_action
 
 log = logging.getLogger(__name__)
 
 
-def run(cfg) -> int:
-    if cfg.deploy is not None:
-        return run_deploy(cfg)
-    if cfg.fleets:
-        return run_bus_training(cfg)
-    if cfg.envs > 0:
-        from .train import train_inprocess
+def run(cfg: Program) -> int:
+    """Run the program whose config this is (``TrainerConfig.program()`` chose it)."""
+    if isinstance(cfg, DeployConfig):
+        return DeployNode(cfg).run()
+    if isinstance(cfg, BusTrainingConfig):
+        return BusTrainerNode(cfg).run()
+    from .train import train_inprocess
 
-        return train_inprocess(cfg)
-    log.error("nothing to do: give --fleets F1,F2 (bus training), --envs N (in-process) or --deploy CKPT")
-    return 2
+    return train_inprocess(cfg)
 
 
 class _Cmds:
@@ -57,18 +56,10 @@ class _Cmds:
             self.pubs[(fleet, drone)].put(cmd)
 
 
-def run_deploy(cfg) -> int:
-    return DeployNode(cfg).run()
-
-
-def run_bus_training(cfg) -> int:
-    return BusTrainerNode(cfg).run()
-
-
 class DeployNode:
     """A checkpoint flying drones: each step of a drone gets the policy's action (a reset after a done)."""
 
-    def __init__(self, cfg):
+    def __init__(self, cfg: DeployConfig):
         from .policy import load_or_random
 
         self.cfg = cfg
@@ -119,7 +110,7 @@ class BusTrainerNode:
     """DQN learning from lock-step sims over the bus. The subscriptions only queue; one loop (``run``) gathers the
     live sims' steps, acts for all of them in one forward pass, sends their cmds, then learns."""
 
-    def __init__(self, cfg):
+    def __init__(self, cfg: BusTrainingConfig):
         self.cfg = cfg
         self.n_actions = 5 if cfg.altitude_lock else 7
         self.bounds = cfg.area_bounds or SIM_DEFAULT_BOUNDS

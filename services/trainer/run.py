@@ -11,6 +11,7 @@ import time
 from pathlib import Path
 
 from .checkpoint import load_state, save_policy, save_state
+from .config import TrainingConfig
 from .learner import Episode, Learner, make_learner
 
 log = logging.getLogger(__name__)
@@ -78,7 +79,7 @@ def commit_replay(buffer) -> threading.Thread:
 
 
 class TrainingRun:
-    def __init__(self, cfg, map_shape: tuple[int, int], state_dim: int, n_actions: int, meta: dict,
+    def __init__(self, cfg: TrainingConfig, map_shape: tuple[int, int], state_dim: int, n_actions: int, meta: dict,
                  topdown_shape: tuple | None = None, mask: bool = False):
         self.cfg, self.meta = cfg, dict(meta)
         self.out = Path(cfg.out)

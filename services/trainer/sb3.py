@@ -69,12 +69,12 @@ def sb3_main(argv: list[str] | None = None) -> int:
     train the SB3 peer with the trainer's config (same Table-2 values, schedule, cities)."""
     from aerotwin.common.runtime import setup_logging
 
-    from .config import TrainerConfig
+    from .config import InProcessTrainingConfig
 
     pre = argparse.ArgumentParser(add_help=False)
     pre.add_argument("--algo", choices=("dqn", "ppo"), default="dqn", help="the SB3 learner (default dqn)")
     known, rest = pre.parse_known_args(sys.argv[1:] if argv is None else argv)
-    cfg = TrainerConfig.from_args(rest, prog="python -m aerotwin.trainer.sb3 [--algo dqn|ppo]")
+    cfg = InProcessTrainingConfig.from_args(rest, prog="python -m aerotwin.trainer.sb3 [--algo dqn|ppo]")
     setup_logging(cfg.log_level)
     default = SB3_CHECKPOINT if known.algo == "dqn" else SB3_PPO_CHECKPOINT
     train_sb3(cfg, cfg.total_steps, cfg.save_policy or default, n_envs=max(1, cfg.envs or 4), algo=known.algo)

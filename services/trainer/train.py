@@ -9,7 +9,7 @@ import threading
 import numpy as np
 
 from .checkpoint import policy_meta
-from .config import parse_seed_range
+from .config import InProcessTrainingConfig, parse_seed_range
 from .env_factory import obs_layout, vector_env
 from .learner import run_vector_env
 from .run import TrainingRun
@@ -38,7 +38,7 @@ def random_walk_rollout(envs, steps: int, seed: int) -> dict:
     return {"episode_rewards": ep_r, "step_rewards": step_r}
 
 
-def train_inprocess(cfg) -> int:
+def train_inprocess(cfg: InProcessTrainingConfig) -> int:
     seeds = parse_seed_range(cfg.city_seeds)
     envs = vector_env(cfg, seeds, cfg.envs, guide=cfg.guide)
     space = envs.single_observation_space
