@@ -5,7 +5,8 @@
 For every airborne file of the shared data (AEROTWIN_DATA, default ../shared/data) and for synthetic city maps
 of the given sizes (a ground of uneven density, building walls and roofs over a square that grows with the
 map, ~25 points per m² on the ground), the writer ``aerotwin export --format 3dtiles`` uses
-(``aerotwin.formats.tiles3d.write_tileset`` with the defaults) is timed, with its tiles, bytes per point and
+(``aerotwin.formats.tiles3d.write_tileset`` with the defaults) is timed (wall and this process's CPU time: on a
+shared machine the CPU time is the figure that holds), with its tiles, bytes per point and
 the points per leaf. Peers in the same run, on the same points: the map written as one LAZ file
 (``aerotwin export OUT.laz``'s writer, ``write_las``), and the tile count of the fixed 20 m grid the
 adaptive tree replaced (the number of occupied 20 m cells: one tile each). Prints one JSON object last.
@@ -58,18 +59,19 @@ def measure(name: str, pts: np.ndarray, geo, offset, root: Path) -> dict:
     from aerotwin.processor.tools import write_las
 
     out = root / name
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     ts = write_tileset(out, map_tiles(pts, []), geo_zero=geo, offset=offset)
-    t1 = time.perf_counter()
+    t1, c1 = time.perf_counter(), time.process_time()
     write_las(root / f"{name}.laz", pts, geo)
-    t2 = time.perf_counter()
+    t2, c2 = time.perf_counter(), time.process_time()
     size = sum(f.stat().st_size for f in out.rglob("*") if f.is_file())
     leaves = [v["extras"]["points"] for v in ts.point_tiles.values() if v["extras"]["lod"] == "all"]
     grid = len(np.unique(np.floor(pts[:, :2] / 20.0).astype(np.int64), axis=0))
     row = {"name": name, "points": len(pts), "tiles": len(ts.point_tiles), "leaf_min": min(leaves),
-           "leaf_max": max(leaves), "export_s": round(t1 - t0, 3),
-           "us_per_point": round(1e6 * (t1 - t0) / len(pts), 2), "bytes_per_point": round(size / len(pts), 2),
-           "laz_s": round(t2 - t1, 3), "laz_bytes_per_point": round((root / f"{name}.laz").stat().st_size / len(pts), 2),
+           "leaf_max": max(leaves), "export_s": round(t1 - t0, 3), "export_cpu_s": round(c1 - c0, 3),
+           "cpu_us_per_point": round(1e6 * (c1 - c0) / len(pts), 2), "bytes_per_point": round(size / len(pts), 2),
+           "laz_s": round(t2 - t1, 3), "laz_cpu_s": round(c2 - c1, 3),
+           "laz_bytes_per_point": round((root / f"{name}.laz").stat().st_size / len(pts), 2),
            "fixed_grid_20m_tiles": grid}
     shutil.rmtree(out)
     print(json.dumps(row), file=sys.stderr)
@@ -101,9 +103,11 @@ def main() -> int:
     load = os.getloadavg()[0]
     first, last = (synth[0], synth[-1]) if synth else ({}, {})
     print(json.dumps({"rows": rows, "load_avg_1min": round(load, 2),
-                      "city_us_per_point_last_over_first": round(last["us_per_point"] / first["us_per_point"], 2)
+                      "city_cpu_us_per_point_last_over_first":
+                          round(last["cpu_us_per_point"] / first["cpu_us_per_point"], 2)
                       if synth else None,
-                      "city_bytes_per_point_last_over_first": round(last["bytes_per_point"] / first["bytes_per_point"], 3)
+                      "city_bytes_per_point_last_over_first":
+                          round(last["bytes_per_point"] / first["bytes_per_point"], 3)
                       if synth else None}))
     return 0
 

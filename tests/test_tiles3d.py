@@ -254,7 +254,7 @@ def test_the_sparse_uav_file_exported_by_aerotwin_export_is_a_few_full_tiles_wit
     exported by `aerotwin export --format 3dtiles` as a user runs it (recon not running). With the defaults it
     is one tile of every point (a fixed 20 m grid made 9; a fine one thousands of 1-3 points); with a small
     budget every tile but the root holds >= the minimum, loaders.gl reads all of it, and a CesiumJS-style
-    selection draws only the root's subsample from 3 km up, more from 100 m, every point from 20 m."""
+    selection draws only the root's subsample from 3 km up, more from 50 m, every point from 20 m."""
     from aerotwin.processor.store import MapStore, store_path
 
     src = data_root() / "d_airborne_lidar" / "fullwave.laz"
@@ -283,7 +283,7 @@ def test_the_sparse_uav_file_exported_by_aerotwin_export_is_a_few_full_tiles_wit
     assert shapes["default"]["point_tiles"] == 1
     small = shapes["small"]
     assert small["depth"] >= 1 and small["leaf_min"] >= 200 and small["point_tiles"] <= len(pts) // 200
-    views = node_js("tileset_lod.mjs", str(tmp_path / "small" / "tileset.json"), "16", "3000", "100", "20")
+    views = node_js("tileset_lod.mjs", str(tmp_path / "small" / "tileset.json"), "16", "3000", "50", "20")
     far, mid, near, total = views
     assert total["total_points"] == len(pts)
     assert far["tiles"] == 1 and far["points"] <= 500 + 4 * 199      # the root's subsample (+ merged quadrants)

@@ -148,24 +148,20 @@ def _voxels(rel: np.ndarray, edge: float) -> tuple[int, np.ndarray, np.ndarray]:
     return int(inverse.max()) + 1, key, inverse
 
 
-def voxel_subsample(points: np.ndarray, budget: int, corner: np.ndarray, width: float, least: int = 0) -> np.ndarray:
-    """Indices (sorted) of at most ``budget`` points, one per occupied cubic voxel: the point nearest its
-    voxel's centre (ties: the first). Voxels are anchored at ``corner``; their edge is searched (from
-    ``width / sqrt(budget)``, what a surface over a square of that width needs) until between half the
-    budget and the budget are occupied, so points packed in a corner of the square still get their share.
-    Fewer than ``least`` (<= budget): topped up with each voxel's second-nearest point, then third…"""
-    p = np.asarray(points, np.float64)
-    if len(p) <= budget:
-        return np.arange(len(p))
-    rel = p - np.asarray(corner, np.float64)
-    edge = max(float(width), 1e-6) / np.sqrt(budget)
+SEARCH_SAMPLE = 65_536
+"""points (every k-th) the voxel edge is searched on before one pass over all of a large node's points."""
+
+
+def _edge_search(rel: np.ndarray, edge: float, budget: int) -> float:
+    """The finest voxel edge (from ``edge``) at which ``rel`` occupies at most ``budget`` voxels, at least half
+    of them where the points allow."""
     fine, best = None, None  # an edge with too many voxels; the finest edge found within the budget
     for _ in range(30):
-        count, key, inverse = _voxels(rel, edge)
+        count = _voxels(rel, edge)[0]
         if count > budget:
             fine = edge
         else:
-            best = (edge, key, inverse)
+            best = edge
             if count >= budget / 2 or edge < 1e-6:
                 break
         if best is None:
@@ -173,17 +169,37 @@ def voxel_subsample(points: np.ndarray, budget: int, corner: np.ndarray, width: 
         elif fine is None:
             edge /= max(np.sqrt(budget / count), 1.05)
         else:
-            edge = np.sqrt(fine * best[0])
-            if fine / best[0] > 0.98:
+            edge = np.sqrt(fine * best)
+            if fine / best > 0.98:
                 break
-    edge, key, inverse = best
-    d = ((rel - (key + 0.5) * edge) ** 2).sum(axis=1)
-    order = np.lexsort((np.arange(len(p)), d, inverse))  # by voxel, nearest its centre first
+    return best if best is not None else edge
+
+
+def voxel_subsample(points: np.ndarray, budget: int, corner: np.ndarray, width: float, least: int = 0) -> np.ndarray:
+    """Indices (sorted) of at most ``budget`` points, one per occupied cubic voxel: the point nearest its
+    voxel's centre (ties: the first). Voxels are anchored at ``corner``; their edge is searched (from
+    ``width / sqrt(budget)``, what a surface over a square of that width needs) until between half the
+    budget and the budget are occupied, so points packed in a corner of the square still get their share
+    (searched on ``SEARCH_SAMPLE`` strided points, then checked, and coarsened if need be, on all).
+    Fewer than ``least`` (<= budget): topped up with each voxel's second-nearest point, then third…"""
+    p = np.asarray(points, np.float64)
+    if len(p) <= budget:
+        return np.arange(len(p))
+    rel = p - np.asarray(corner, np.float64)
+    edge = max(float(width), 1e-6) / np.sqrt(budget)
+    if len(rel) > 2 * SEARCH_SAMPLE:
+        edge = _edge_search(rel[::len(rel) // SEARCH_SAMPLE], edge, budget)
+    edge = _edge_search(rel, edge, budget)
+    count, key, inverse = _voxels(rel, edge)
+    d = ((rel - (key + 0.5) * edge) ** 2).sum(axis=1) / (0.75 * edge * edge)  # 0 at the centre, < 1 in the voxel
+    order = np.argsort(inverse + np.minimum(d, 0.999), kind="stable")  # by voxel, nearest its centre first
     vox = inverse[order]
-    starts = np.flatnonzero(np.r_[True, vox[1:] != vox[:-1]])
+    first = np.r_[True, vox[1:] != vox[:-1]]
+    if count >= min(int(least), budget):
+        return np.sort(order[first])
+    starts = np.flatnonzero(first)
     rank = np.arange(len(p)) - np.repeat(starts, np.diff(np.r_[starts, len(p)]))  # 0 = nearest in its voxel
-    take = max(len(starts), min(int(least), budget))
-    return np.sort(order[np.lexsort((vox, rank))[:take]])
+    return np.sort(order[np.lexsort((vox, rank))[:min(int(least), budget)]])
 
 
 def _square(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, float]:
@@ -282,7 +298,8 @@ class Tileset:
                          origin)
         # What a reader gets back (read_glb's arithmetic, without parsing the file again): the float32 offsets
         # plus the node translation, turned back from glTF's axes (exact: the matrix holds only 0 and ±1).
-        v = (((pts - origin) @ ENU_TO_GLTF.T).astype(np.float32).astype(np.float64) + ENU_TO_GLTF @ origin) @ ENU_TO_GLTF
+        written = ((pts - origin) @ ENU_TO_GLTF.T).astype(np.float32)
+        v = (written.astype(np.float64) + ENU_TO_GLTF @ origin) @ ENU_TO_GLTF
         uri = self.content.format(tile=name)
         write_atomic(self.folder / uri, data)
         pad = self.params.box_pad_m
