@@ -1,6 +1,9 @@
 """Simulator speed: scans/s of each LiDAR preset against raw pybullet ``rayTestBatch`` over the same
-mesh with the same rays (the peer: the ray cast alone, no pattern, pose, noise or point building),
-and gymnasium environment steps/s with the processor's core in the loop.
+mesh with the same rays (the peer: the ray cast alone, no pattern, pose, noise or point building; the sim
+casts on its own grid of the mesh, ``aerotwin.sim.raycast.MeshRayCaster``, so ``overhead_vs_raw`` < 1 is
+its speed-up over pybullet's cast), and gymnasium environment steps/s with the processor's core in the loop:
+today's default observation (``env_steps_per_s_paper``: the paper LiDAR, the explorer observation) against
+the same env with the paper's observation (``env_steps_per_s_paper_observation``), in alternating bursts.
 
     .venv/bin/python bench/sim.py [--repeats 20]
 
@@ -131,28 +134,46 @@ def bench_mesh_vs_bodies(city, start: np.ndarray, repeats: int) -> dict:
     return out
 
 
-def bench_env(seconds: float) -> dict:
+def bench_env(seconds: float, rounds: int = 10) -> dict:
+    """Steps/s of the env with today's default observation (``explorer``) against the same env with the paper's
+    observation (its peer: the maps and the position only, no coverage view), both with the paper LiDAR and the
+    rangers, random actions; stepped in alternating bursts so a busy neighbour slows both alike."""
     import gymnasium as gym
 
     import aerotwin.sim  # noqa: F401
 
-    env = gym.make("aerotwin/DroneLidar-v0", lidar="paper")
-    env.reset(seed=0)
+    envs = {o: gym.make("aerotwin/DroneLidar-v0", lidar="paper", observation=o) for o in ("explorer", "paper")}
     rng = np.random.default_rng(0)
-    for _ in range(50):  # warm up (numba compiles the core's kernels)
-        _, _, term, trunc, _ = env.step(int(rng.integers(7)))
-        if term or trunc:
-            env.reset()
-    n, episodes, t0 = 0, 0, time.perf_counter()
-    while time.perf_counter() - t0 < seconds:
-        _, _, term, trunc, _ = env.step(int(rng.integers(7)))
-        n += 1
-        if term or trunc:
-            env.reset()
-            episodes += 1
-    dt = time.perf_counter() - t0
-    env.close()
-    return {"steps": n, "episodes": episodes, "steps_per_s": n / dt}
+    steps = {o: 0 for o in envs}
+    episodes = {o: 0 for o in envs}
+    spent = {o: 0.0 for o in envs}
+    cpu = {o: 0.0 for o in envs}
+
+    def run(o: str, n: int | None, burst: float = 0.0) -> None:
+        env, k = envs[o], 0
+        t0, c0 = time.perf_counter(), time.process_time()
+        while (k < n) if n is not None else (time.perf_counter() - t0 < burst):
+            _, _, term, trunc, _ = env.step(int(rng.integers(7)))
+            k += 1
+            if term or trunc:
+                env.reset()
+                if n is None:
+                    episodes[o] += 1
+        if n is None:
+            steps[o] += k
+            spent[o] += time.perf_counter() - t0
+            cpu[o] += time.process_time() - c0
+
+    for o, env in envs.items():
+        env.reset(seed=0)
+        run(o, 50)  # warm up (numba compiles the kernels)
+    for _ in range(rounds):
+        for o in envs:
+            run(o, None, seconds / rounds)
+    for env in envs.values():
+        env.close()
+    return {o: {"steps": steps[o], "episodes": episodes[o], "steps_per_s": steps[o] / spent[o],
+                "cpu_steps_per_s": steps[o] / max(cpu[o], 1e-9)} for o in envs}
 
 
 def main() -> int:
@@ -186,9 +207,15 @@ def main() -> int:
     figures["one_mesh_speedup_vs_bodies"] = round(speedup, 3)
     figures["one_mesh_same_hits"] = round(mb["same_hits"], 5)
     e = bench_env(a.env_seconds)
-    print(f"env aerotwin/DroneLidar-v0 (paper preset, random actions): {e['steps_per_s']:.0f} steps/s "
-          f"({e['steps']} steps, {e['episodes']} episodes)")
-    figures["env_steps_per_s_paper"] = round(e["steps_per_s"], 1)
+    ex, pa = e["explorer"], e["paper"]
+    print(f"env aerotwin/DroneLidar-v0 (paper preset, random actions), default observation 'explorer': "
+          f"{ex['steps_per_s']:.0f} steps/s ({ex['cpu_steps_per_s']:.0f} per CPU second; {ex['steps']} steps, "
+          f"{ex['episodes']} episodes); observation 'paper' (peer): {pa['steps_per_s']:.0f} steps/s "
+          f"({pa['cpu_steps_per_s']:.0f} per CPU second) = {ex['steps_per_s'] / pa['steps_per_s']:.3f}x")
+    figures["env_steps_per_s_paper"] = round(ex["steps_per_s"], 1)
+    figures["env_cpu_steps_per_s_paper"] = round(ex["cpu_steps_per_s"], 1)
+    figures["env_steps_per_s_paper_observation"] = round(pa["steps_per_s"], 1)
+    figures["env_explorer_vs_paper_observation"] = round(ex["steps_per_s"] / pa["steps_per_s"], 4)
     print(json.dumps(figures))
     return 0
 

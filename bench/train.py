@@ -11,6 +11,10 @@ side of the protocol costs (``trainer_protocol_vs_inprocess_ratio``). The real l
 
     .venv/bin/python bench/train.py [--env aerotwin-test/Toy-v0|aerotwin/DroneLidar-v0] [--steps K]
 
+The committed network's gradient step (``committed_gradient_step_ms``: services/trainer/checkpoints/dqn.pt's
+spec and recipe, batch 64, real env observations) is timed step by step against a CleanRL-style step on the
+same network and batches (``gradient_step_vs_cleanrl``).
+
 Last line: one JSON object with trainer_protocol_vs_inprocess_ratio and learner_updates_per_s (and more).
 """
 
@@ -139,6 +143,78 @@ def updates(L, n: int = 200) -> float:
     return n / (time.perf_counter() - t)
 
 
+def committed_gradient_step(n: int = 60, fill: int = 400) -> dict:
+    """One gradient step of the committed network (services/trainer/checkpoints/dqn.pt: its spec and recipe — the
+    explorer observation's top-down view, dueling head, double DQN, 3-step returns, the shield's mask), batch 64,
+    from a replay buffer of real env observations, against a CleanRL-style step on the same network and the
+    same batches (cleanrl/dqn.py's update: the TD target under no_grad, the loss, zero_grad, backward, a
+    plain Adam step; nothing else), interleaved step by step. ms per step, wall and CPU."""
+    import dataclasses
+
+    import torch.nn.functional as F
+
+    from aerotwin.trainer.checkpoint import load_policy
+    from aerotwin.trainer.dqn import QNetwork, to_tensors
+    from aerotwin.trainer.dqn_params import DQNParams
+    from aerotwin.trainer.env_factory import make_env
+    from aerotwin.trainer.learner import make_learner
+
+    net, meta = load_policy(REPO / "services/trainer/checkpoints/dqn.pt")
+    spec = net.spec()
+    fields = {f.name for f in dataclasses.fields(DQNParams)}
+    kw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in meta["params"].items() if k in fields}
+    params = DQNParams(**{**kw, "buffer_size": 5000})
+    L = make_learner(tuple(spec["map_shape"]), spec["state_dim"], spec["n_actions"], params, seed=0,
+                     topdown_shape=tuple(spec["topdown_shape"]), mask=True)
+    env = make_env(ENV_ID, 0, lidar="paper", max_steps=150)
+    rng = np.random.default_rng(0)
+    obs, info = env.reset(seed=0)
+    s = L.buffer.start(0, {**obs, "mask": info["action_mask"]})
+    for _ in range(fill):
+        a = int(rng.integers(spec["n_actions"]))
+        obs, r, term, trunc, info = env.step(a)
+        s2 = L.buffer.store({**obs, "mask": info["action_mask"]})
+        L.buffer.add_transition(s, a, float(r), s2, bool(term), 1)
+        s = s2
+        if term or trunc:
+            obs, info = env.reset()
+            s = L.buffer.store({**obs, "mask": info["action_mask"]})
+    env.close()
+    batches = [L.buffer.sample(64, rng) for _ in range(n + 5)]
+    torch.manual_seed(0)
+    q, q_target = QNetwork.from_spec(spec), QNetwork.from_spec(spec)
+    q_target.load_state_dict(q.state_dict())
+    opt = torch.optim.Adam(q.parameters(), lr=params.learning_rate)
+
+    def cleanrl(b) -> None:
+        ob = {k: v for k, v in b["obs"].items() if k != "maps"}  # CleanRL's buffer: the observation as stored
+        nx = {k: v for k, v in b["next_obs"].items() if k != "maps"}
+        with torch.no_grad():
+            target_max = q_target(*to_tensors(nx, "cpu", q.map_shape)).max(dim=1).values
+            td = torch.tensor(b["reward"]) + params.gamma * target_max * (1 - torch.tensor(b["done"]))
+        old = q(*to_tensors(ob, "cpu", q.map_shape)).gather(1, torch.tensor(b["action"]).unsqueeze(1)).squeeze(1)
+        loss = F.mse_loss(td, old)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+
+    for b in batches[:5]:
+        L.dqn.update(b)
+        cleanrl(b)
+    ours, peer = [], []
+    for b in batches[5:]:
+        t, c = time.perf_counter(), time.process_time()
+        L.dqn.update(b)
+        ours.append((time.perf_counter() - t, time.process_time() - c))
+        t, c = time.perf_counter(), time.process_time()
+        cleanrl(b)
+        peer.append((time.perf_counter() - t, time.process_time() - c))
+    o, p = np.array(ours), np.array(peer)
+    return {"ms": float(np.median(o[:, 0])) * 1e3, "cpu_ms": float(np.median(o[:, 1])) * 1e3,
+            "cleanrl_ms": float(np.median(p[:, 0])) * 1e3, "cleanrl_cpu_ms": float(np.median(p[:, 1])) * 1e3,
+            "vs_cleanrl": float(np.median(o[:, 0] / p[:, 0]))}
+
+
 def sb3_updates(env_id: str, n: int = 200) -> float | None:
     try:
         from stable_baselines3 import DQN
@@ -183,6 +259,7 @@ def main() -> int:
     proto = over_test_double(env_id, a.steps)
     ups = updates(L)
     sb3 = sb3_updates(env_id)
+    gs = committed_gradient_step() if env_id == ENV_ID else None
     shape = L.buffer.map_shape
     from aerotwin.trainer.replay import ReplayBuffer
 
@@ -194,12 +271,20 @@ def main() -> int:
           f"bench/loop.py): {proto:8.1f} env steps/s   ratio {proto / ip:.3f}")
     print(f"  learner updates (batch 64) : {ups:8.1f} /s" + (f"   SB3 DQN train(): {sb3:.1f} /s" if sb3 else ""))
     print(f"  replay bytes/transition    : {bpt:8.1f}   (float32 s and s' stored apiece: {naive})")
+    if gs is not None:
+        print(f"  committed network, one gradient step (batch 64): {gs['ms']:.2f} ms ({gs['cpu_ms']:.2f} ms CPU); "
+              f"CleanRL-style step, same network and batches: {gs['cleanrl_ms']:.2f} ms ({gs['cleanrl_cpu_ms']:.2f} "
+              f"ms CPU) = {gs['vs_cleanrl']:.3f}x")
     out = {"env": env_id, "n_envs": N_ENVS, "inprocess_steps_per_s": round(ip, 2),
            "trainer_protocol_steps_per_s": round(proto, 2), "trainer_protocol_peer": "LockstepPeer (test double)",
            "trainer_protocol_vs_inprocess_ratio": round(proto / ip, 4), "learner_updates_per_s": round(ups, 2),
            "sb3_updates_per_s": None if sb3 is None else round(sb3, 2),
            "updates_vs_sb3_ratio": None if not sb3 else round(ups / sb3, 3),
            "replay_bytes_per_transition": round(bpt, 1), "replay_bytes_naive_float32": naive}
+    if gs is not None:
+        out.update({"committed_gradient_step_ms": round(gs["ms"], 3), "committed_gradient_step_cpu_ms":
+                    round(gs["cpu_ms"], 3), "cleanrl_step_ms": round(gs["cleanrl_ms"], 3),
+                    "gradient_step_vs_cleanrl": round(gs["vs_cleanrl"], 4)})
     print(json.dumps(out))
     return 0
 
