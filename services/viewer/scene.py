@@ -187,10 +187,10 @@ class Page:
                     name = f"{self._tile_frame(fleet, op.tile, None if inbox else op.origin)}/{op.chunk}"
                     # world-sized points shrink with distance; a thinned tile (one point in 2^level) draws them
                     # 2^(level/2) larger, so its surface stays closed instead of turning into confetti
-                    self._nodes[name] = self.server.scene.add_point_cloud(
+                    self._nodes[name] = self._shed_copy(self.server.scene.add_point_cloud(
                         name, op.points, op.colors, point_size=self.point_size * 2.0 ** (op.level / 2),
                         precision=op.precision, point_shape="square", point_shading="flat",
-                        position=tuple(float(x) for x in op.origin) if inbox else (0.0, 0.0, 0.0))
+                        position=tuple(float(x) for x in op.origin) if inbox else (0.0, 0.0, 0.0)))
                 elif isinstance(op, DropChunk):
                     node = self._nodes.pop(f"/f_{fleet}/t_{op.tile}/{op.chunk}", None)
                     if node is not None:
@@ -201,6 +201,19 @@ class Page:
                     self._put_mesh(fleet, op)
                 else:
                     raise TypeError(f"unknown scene operation {op!r}")
+
+    @staticmethod
+    def _shed_copy(node: Any) -> Any:
+        """Drop the handle's own copy of a node's arrays. viser keeps two: the queued message's (what every browser
+        is sent, and replayed to one that joins later) and the handle's (for its getters and to compare assignments
+        against). This page never reads or re-assigns a point cloud's or mesh's arrays after creating it (a change
+        is a new node), so the handle's copy only doubled the viewer's memory per point shown (9 B) and per mesh
+        tile (~0.6 MB; issue 32). Left alone where viser's handles are not built this way."""
+        props = getattr(getattr(node, "_impl", None), "props", None)
+        for k, v in list(vars(props).items()) if props is not None else ():
+            if isinstance(v, np.ndarray) and v.size > 0:
+                object.__setattr__(props, k, np.empty((0, *v.shape[1:]), v.dtype))
+        return node
 
     def _aim(self, lo: np.ndarray, hi: np.ndarray, clients: bool, only: set | None = None) -> None:
         """Point the initial camera (what a page opening later starts with) at the box, and with ``clients`` the
@@ -249,7 +262,7 @@ class Page:
             node = self.server.scene.add_mesh_simple(name, m.vertices, m.triangles, color=MESH_COLOR,
                                                      side="double", flat_shading=True, visible=self._show_meshes,
                                                      cast_shadow=False, receive_shadow=False)
-        self._nodes[name] = node  # same name: viser replaces the previous version of this tile
+        self._nodes[name] = self._shed_copy(node)  # same name: viser replaces the previous version of this tile
 
     def select_fleet(self, fleet: str) -> None:
         self._selected = fleet
