@@ -168,7 +168,8 @@ class DQN:
         self.q_target.requires_grad_(False)
         # fused: one kernel over all parameters instead of ~10 small ops per tensor (the same Adam; 1.8 → 0.35 ms a
         # step on this network, one CPU thread)
-        self.optimizer = torch.optim.Adam(self.q.parameters(), lr=params.learning_rate, fused=True)
+        self.optimizer = torch.optim.Adam(self.q.parameters(), lr=params.learning_rate,
+                                          fused=self.device.type in ("cpu", "cuda") or None)
         self.updates = 0
         # held while the weights change in place (optimiser step, target copy) and while acting reads them: a
         # learner thread (Learner.pipelined) never lets an action see half an update
