@@ -18,6 +18,7 @@ Speed: scans per second of ``FieldSlam.add_scan`` (the sim's ray casting not cou
 real-time factor is that over the LiDAR's 10 Hz.
 
     .venv/bin/python bench/field_slam.py [--laps 2] [--intel-scans 3000] [--skip-peer-aligner] [--jobs 2]
+                                         [--sim-sessions rplidar-a2] [--no-mit]
 
 The 2D flights run first and alone (their speed is the claim); the two 3D flights then run side by
 side in ``--jobs`` processes (each flight's ours and KISS-ICP in one process, so their speeds compare).
@@ -25,9 +26,12 @@ The Intel sharpness uses the log's first ``--intel-scans`` scans (13631: the who
 is imported as ``aerotwin import clf --align`` does (its real-time factor and what the SLAM fell back on). The last
 line is one JSON object; ``rel_trans_err_m`` / ``rel_rot_err_deg`` are the worst of the four flights,
 ``scans_per_s`` / ``realtime_factor`` those of the 2D preset (``realtime_factor_3d`` the VLP-16's),
-``intel_merge_sharpness_cm`` / ``intel_raw_sharpness_cm`` the two-session merge against the raw odometry (B's
-points' mean distance to A's surface where they overlap), ``fell_back_on`` each flight's fallback counters,
-``wall_s`` the whole run.
+``intel_merge_sharpness_cm`` / ``intel_raw_sharpness_cm`` the two-session merge (``aerotwin.field.sessions``: place
+recognition over submaps, one joint graph) against the raw odometry (B's points' mean distance to A's surface where
+they overlap; ``intel_prior_map_sharpness_cm`` the merge before it, B's SLAM registered onto A's map from the shared
+frame), ``sim_merge_sharpness_cm`` / ``sim_raw_sharpness_cm`` / ``sim_merge_cross_err_m`` the same for two sim flights
+over one city (one lap each, opposite ways; the worst of the two noise profiles, and the cross-session relations'
+error against the sim's truth), ``fell_back_on`` each flight's fallback counters, ``wall_s`` the whole run.
 """
 
 from __future__ import annotations

@@ -23,7 +23,9 @@ Each session is first mapped on its own (:func:`aerotwin.field.slam.run_track`, 
   a loose prior at H · X_0 unless its positions are GNSS, whose fixes already place it in the shared frame; its
   priors moved by H), the kept matches as between-factors X_a⁻¹ X_b = T behind a Cauchy kernel (σ
   ``sigma_t`` / ``sigma_r_deg``), solved in batch by Levenberg–Marquardt; a match whose factor is still past
-  ``max_match_error`` (½ whitened², Cauchy-weighted) after it is taken out and the graph solved again.
+  ``max_match_error`` (½ whitened², Cauchy-weighted) after it is taken out and the graph solved again. Then the
+  verified matches outside the consensus that the solved graph agrees with (``grow_t`` / ``grow_r_deg``) join it and
+  it is solved again (``grow_rounds``): a long session bends more than one rigid transform allows.
 
 Numpy in, numpy out; no bus.
 """
@@ -75,6 +77,11 @@ class MergeParams:
     consensus_t: float = 1.5
     consensus_r_deg: float = 8.0
     min_matches: int = 3
+    grow_t: float = 1.0
+    grow_r_deg: float = 5.0
+    """a verified match outside the consensus joins once the joint graph, solved, agrees with it within these (the
+    consensus holds a session rigid; a long session bends by more than ``consensus_t`` from end to end)."""
+    grow_rounds: int = 2
     sigma_t: float = 0.05
     sigma_r_deg: float = 1.0
     anchor_sigma_t: float = 100.0
@@ -256,8 +263,9 @@ def merge_sessions(tracks, params: SlamParams | None = None, merge: MergeParams 
     infos = [{"matches_found": 0, "matches_kept": 0, "matches_inconsistent": 0, "matches_removed": 0,
               "verified": 0, "rejected": 0, "merged": s == 0} for s in range(len(tracks))]
     kept_matches: list[Match] = []
+    others: list[Match] = []
     for b in range(1, len(tracks)):
-        found, H = [], None
+        found, H, every = [], None, []
         for a in range(b):
             if not infos[a]["merged"]:
                 continue
@@ -265,8 +273,8 @@ def merge_sessions(tracks, params: SlamParams | None = None, merge: MergeParams 
             Hab, agree = consensus(ms, slams[a], slams[b], p)
             if len(agree) > len(found):
                 found, H = agree, Hab
+            every += ms
             infos[b]["matches_found"] += len(ms)
-        infos[b]["matches_inconsistent"] = infos[b]["matches_found"] - len(found)
         if len(found) < p.min_matches:
             log.warning("session %d: %d consistent place matches (< %d): left where its own SLAM put it", b,
                         len(found), p.min_matches)
@@ -278,9 +286,23 @@ def merge_sessions(tracks, params: SlamParams | None = None, merge: MergeParams 
         infos[b]["merged"] = True
         infos[b]["moved_by"] = None if gnss else H
         kept_matches += found
-    if kept_matches:
+        others += [m for m in every if not any(m is f for f in found)]
+    for rnd in range(p.grow_rounds + 1):
+        if not kept_matches:
+            break
+        for i in infos:
+            i["matches_kept"] = i["matches_removed"] = 0
         _solve_joint(slams, [i["merged"] for i in infos], [i.get("moved_by") for i in infos], kept_matches, p,
                      infos, gtsam)
+        # a match outside the consensus (one rigid transform per session; a long session bends) joins when the
+        # solved graph agrees with it
+        grow = [m for m in others if _agrees(m, slams, p)]
+        if not grow or rnd == p.grow_rounds:
+            break
+        kept_matches += grow
+        others = [m for m in others if not any(m is g for g in grow)]
+    for b in range(1, len(tracks)):
+        infos[b]["matches_inconsistent"] = infos[b]["matches_found"] - infos[b]["matches_kept"] - infos[b]["matches_removed"]
     out, reports = [], []
     for s, tr in enumerate(shifted):
         o, rep = corrected_track(tr, slams[s], kepts[s])
@@ -290,6 +312,11 @@ def merge_sessions(tracks, params: SlamParams | None = None, merge: MergeParams 
         log.info("session %d: %d place matches found, %d kept%s", s, infos[s]["matches_found"],
                  infos[s]["matches_kept"], "" if infos[s]["merged"] else " (not merged)")
     return out, reports
+
+
+def _agrees(m: Match, slams, p: MergeParams) -> bool:
+    D = inv(m.T) @ inv(slams[m.a].kf_est[m.ka]) @ slams[m.b].kf_est[m.kb]
+    return bool(np.linalg.norm(D[:3, 3]) <= p.grow_t and np.degrees(rotation_angle(D)) <= p.grow_r_deg)
 
 
 def _solve_joint(slams, merged, moved_by, matches, p: MergeParams, infos, g) -> None:

@@ -76,9 +76,13 @@ class SlamParams:
     motion_sigma_t: float = 0.01
     """σ of the telemetry's own motion between keyframes, a second factor beside ICP's, per metre
     (1 %: VIO/wheel-odometry class; a GNSS velocity of 0.05 m/s at 4 m/s is 1.25 %)."""
-    motion_sigma_r_deg: float = 1.0
+    motion_sigma_r_deg: float = 5.0
     """its rotation σ per metre for odometry-grade telemetry (plus 0.2°); with an AHRS its heading
-    differences carry the AHRS noise, so 3 · ``ahrs_sigma_deg``."""
+    differences carry the AHRS noise, so 3 · ``ahrs_sigma_deg``. Wheel odometry's heading is its weak part (the
+    Intel log's drifts ~2°/m from what the scans say): at 1°/m the chain took a fifth of that drift (the Intel
+    halves SLAM'd alone ended 43° apart at their seam; the first 3,000 scans' sharpness 3.23 cm); at 5°/m the
+    scans hold the heading (2.73 cm, the halves merge to 5.7 cm instead of 10.7) and the sim's no-fix 2D flight
+    is unchanged (0.065 m); its translation stays (a planar scan slides along a corridor)."""
     motion_factor_3d: bool | None = None
     """the telemetry's motion as that second factor for 3D sweeps whose scans all registered, too;
     None: with GNSS positions only. A GNSS flight's motion is the velocity's integral (white 0.05 m/s
