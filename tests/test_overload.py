@@ -231,18 +231,23 @@ def test_a_replay_as_fast_as_possible_paces_itself_on_the_processor_and_loses_no
 
     control = record(tmp_path / "control.mcap", ["a0", "a1"], 20)
     paced = record(tmp_path / "paced.mcap", ["b0", "b1"], 22)
-    assert play(tmp_path / "control.mcap", 1e6) == 4 * n
-    wait_for(settled, 120, what="the processor idle after the unpaced replay", progress=lambda: placed(control))
-    time.sleep(1.5)  # a heartbeat after the last placement
-    dropped = watch.last().dropped
-    assert dropped > 0 and placed(control) + dropped == len(control), (placed(control), dropped)
-    assert play(tmp_path / "paced.mcap", 0) == 4 * n
-    wait_for(lambda: placed(paced) == len(paced), 120, progress=lambda: placed(paced),
-             what=lambda: f"every paced scan placed ({placed(paced)} of {len(paced)})")
-    wait_for(settled, 30, what="idle")
-    time.sleep(1.5)
-    assert watch.last().dropped == dropped, watch.last().values  # none of the paced replay's scans dropped
-    s.close()
+    try:
+        assert play(tmp_path / "control.mcap", 1e6) == 4 * n
+        # the ledger: every control scan placed (its marker on the bus) or counted (the heartbeat's dropped)
+        wait_for(lambda: settled() and placed(control) + watch.last().dropped == len(control), 120,
+                 progress=lambda: placed(control),
+                 what=lambda: f"the unpaced replay's scans placed or counted: {placed(control)} placed, "
+                              f"{watch.last().dropped} dropped of {len(control)}")
+        dropped = watch.last().dropped
+        assert dropped > 0, "the unpaced replay did not overload the processor: the control shows nothing"
+        assert play(tmp_path / "paced.mcap", 0) == 4 * n
+        wait_for(lambda: placed(paced) == len(paced), 120, progress=lambda: placed(paced),
+                 what=lambda: f"every paced scan placed ({placed(paced)} of {len(paced)})")
+        wait_for(settled, 30, what="idle")
+        time.sleep(1.5)  # one more heartbeat
+        assert watch.last().dropped == dropped, watch.last().values  # none of the paced replay's scans dropped
+    finally:
+        s.close()
 
 
 def test_lane_intake_keeps_each_lanes_order_bounds_and_newest_against_a_ledger():
