@@ -130,7 +130,8 @@ class ServiceConfig:
     @classmethod
     def parser(cls, prog: str | None = None, description: str | None = None) -> argparse.ArgumentParser:
         p = argparse.ArgumentParser(prog=prog or f"aerotwin {cls.SERVICE}", description=description or cls.__doc__,
-                                    formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                                    formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+                                    allow_abbrev=False)  # '--deploy X' must not become '--deploy-epsilon X'
         hints = typing.get_type_hints(cls)
         for f in dataclasses.fields(cls):
             tp = hints[f.name]
