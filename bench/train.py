@@ -112,23 +112,25 @@ def over_test_double(env_id: str, steps: int) -> float:
 
     sub = sess.declare_subscriber(keys.trainer_metrics("bench0"), on_metrics)
     p = _params(WARM + steps)
-    with tempfile.TemporaryDirectory() as out:
-        cmd = [sys.executable, "-m", "aerotwin.trainer", "--mode", "client", "--connect", ep,
-               "--no-multicast-scouting", "--fleets", ",".join(f"bench{i}" for i in range(N_ENVS)),
-               "--total-steps", str(WARM + steps), "--buffer-size", str(p.buffer_size),
-               "--learning-starts", str(p.learning_starts), "--target-update-interval", str(p.target_update_interval),
-               f"--area-bounds={bounds}", "--metrics-period-s", "0.2", "--out", out, "--no-progress",
-               "--log-level", "WARNING"]
-        proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600)
-        if proc.returncode != 0:
-            raise RuntimeError(proc.stdout + proc.stderr)
-    sub.undeclare()
-    for peer in peers:
-        peer.close()
-    for e in envs:
-        e.close()
-    sess.close()
-    router.close()
+    try:  # the sessions closed whatever happens: their threads would keep a failed run's process alive
+        with tempfile.TemporaryDirectory() as out:
+            cmd = [sys.executable, "-m", "aerotwin.trainer", "--mode", "client", "--connect", ep,
+                   "--no-multicast-scouting", "--fleets", ",".join(f"bench{i}" for i in range(N_ENVS)),
+                   "--total-steps", str(WARM + steps), "--buffer-size", str(p.buffer_size),
+                   "--learning-starts", str(p.learning_starts), "--target-update-interval",
+                   str(p.target_update_interval), f"--area-bounds={bounds}", "--metrics-period-s", "0.2", "--out", out,
+                   "--no-progress", "--log-level", "WARNING"]
+            proc = subprocess.run(cmd, cwd=REPO, capture_output=True, text=True, timeout=600)
+            if proc.returncode != 0:
+                raise RuntimeError(proc.stdout + proc.stderr)
+    finally:
+        sub.undeclare()
+        for peer in peers:
+            peer.close()
+        for e in envs:
+            e.close()
+        sess.close()
+        router.close()
     window = [(t, s) for t, s in marks if s >= WARM]
     (t0, s0), (t1, s1) = window[0], window[-1]
     return (s1 - s0) / (t1 - t0)
