@@ -21,7 +21,6 @@ import contextlib
 import json
 import os
 import re
-import resource
 import shutil
 import signal
 import subprocess
@@ -47,18 +46,13 @@ HEAVY = ("torch", "open3d", "pybullet", "cgal")  # the drone image carries none 
 
 SERVICES = ("sim", "processor", "trainer", "recon", "viewer")
 MAP_POINTS_MIN, MAP_BY_S = 100_000, 90.0  # issue 25: >= 100,000 map points within 90 s of all heartbeats
-HEARTBEATS_BY_S = 240.0  # images start cold on a busy 2-core machine: numba and torch imports take a while
+# images start cold on a busy 2-core machine (numba and torch imports take a while): 240 s was enough at load 10-30;
+# at load 40 nine containers starting at once got ~1 CPU-second a minute each. --start-s (the two hosts' counter
+# reads it from the environment)
+HEARTBEATS_BY_S = float(os.environ.get("COMPOSE_CHECK_START_S", "240"))
 SCALED = 3
 
 T0 = time.monotonic()
-
-
-def cpu_s() -> float:
-    """CPU seconds of every finished child process so far (podman waits on its runtime, which waits on the build's
-    commands): the work a phase did, whatever else loads the machine; on an idle 2-core machine its wall time is
-    about this over the cores it keeps busy."""
-    u = resource.getrusage(resource.RUSAGE_CHILDREN)
-    return u.ru_utime + u.ru_stime
 
 
 def log(msg: str) -> None:
@@ -773,15 +767,20 @@ def verdict(r: dict) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
+    global HEARTBEATS_BY_S
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--fresh", action="store_true", help="rebuild the base image (and so every layer) from nothing")
     p.add_argument("--skip-secure", action="store_true", help="leave the secure profile out")
     p.add_argument("--skip-two-hosts", action="store_true", help="leave the two-namespace deployment out")
     p.add_argument("--no-build", action="store_true", help="check the images already built (a rerun of the checks)")
+    p.add_argument("--start-s", type=float, default=HEARTBEATS_BY_S,
+                   help="how long every service may take to heartbeat after an up (default %(default)s)")
     p.add_argument("--jobs", type=int, default=2, help="images built at once (LANES; 1: one after another)")
     p.add_argument("--build-only", action="store_true", help="install, the base image and the builds; no checks")
     p.add_argument("--artifacts", default=os.environ.get("AEROTWIN_ARTIFACTS", str(REPO / "artifacts")))
     a = p.parse_args(argv)
+    HEARTBEATS_BY_S = a.start_s
+    os.environ["COMPOSE_CHECK_START_S"] = str(a.start_s)
     signal.signal(signal.SIGTERM, lambda *_: sys.exit(143))  # a stopped check still takes its containers down
     if os.geteuid() != 0:
         raise SystemExit("compose-check: run as root (rootful podman, Debian packages)")
@@ -794,7 +793,7 @@ def main(argv: list[str] | None = None) -> int:
     r["install_s"] = round(time.monotonic() - t, 1)
     # the base image (Debian's archive) and the wheelhouse (PyPI, this machine's wheels) at once: both mostly wait
     # on the network and the disk
-    t, c = time.monotonic(), cpu_s()
+    t = time.monotonic()
     house: dict = {}
 
     def make_wheelhouse() -> None:
@@ -816,18 +815,16 @@ def main(argv: list[str] | None = None) -> int:
             raise house["error"]
         r["wheelhouse_s"], r["wheelhouse_wheels"] = house["s"], house["wheels"][1]
         log(f"wheelhouse: {house['wheels'][1]} wheels in {house['s']:.0f} s ({house['wheels'][0]})")
-    r["base_wheelhouse_cpu_s"] = round(cpu_s() - c, 1)
     driver = HealthDriver()
     try:
         with podman_service():
             cfg = compose_config()
-            t, c = time.monotonic(), cpu_s()
+            t = time.monotonic()
             if a.no_build:
                 times = {img: 0.0 for img, _ in images_to_build(cfg)}
             else:
                 times = build(cfg, house["wheels"][0], a.jobs)
             r["build_s"] = round(time.monotonic() - t, 1)
-            r["build_cpu_s"] = round(cpu_s() - c, 1)
             r["build_s_per_image"] = times
             r["images"] = sorted(times)
             r["image_mb"] = {img.split(":")[0].removeprefix("aerotwin-"): image_mb(img) for img in times}
@@ -858,8 +855,6 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         driver.stop.set()
     r["total_s"] = round(time.monotonic() - T0, 1)
-    me = resource.getrusage(resource.RUSAGE_SELF)
-    r["total_cpu_s"] = round(cpu_s() + me.ru_utime + me.ru_stime, 1)  # and the check's own (the observers)
     r["load_avg"] = [round(x, 1) for x in os.getloadavg()]
     short = verdict(r)
     r["ok"] = not short
