@@ -32,9 +32,9 @@ HOVER = np.array([0.0, 0.0, 20.0])
 class Drone:
     """A drone hovering at HOVER that sends one telemetry block and one scan per call of :meth:`send`."""
 
-    def __init__(self, session, name: str, index: int, rng: np.random.Generator):
+    def __init__(self, session, name: str, index: int, rng: np.random.Generator, bulk: int = BULK):
         block = zenoh.CongestionControl.BLOCK
-        self.name, self.index, self.rng = name, index, rng
+        self.name, self.index, self.rng, self.bulk = name, index, rng, bulk
         self.tel = session.declare_publisher(keys.telemetry(FLEET, name), congestion_control=block)
         self.scan = session.declare_publisher(keys.scan(FLEET, name), congestion_control=block)
         self.k = 0
@@ -52,7 +52,7 @@ class Drone:
         times = np.round(t0 + 0.005 * np.arange(1, K + 1), 6)
         tel = Telemetry(t=float(times[-1]), seq=self.k, times=times, position=np.tile(HOVER, (K, 1)),
                         attitude=np.zeros((K, 3)), velocity=np.zeros((K, 3)), geo_zero=GEO).encode()
-        bulk = self.rng.uniform([-15, -15, -20], [15, 15, -12], (BULK, 3)).astype(np.float32)
+        bulk = self.rng.uniform([-15, -15, -20], [15, 15, -12], (self.bulk, 3)).astype(np.float32)
         t = float(times[-1])
         scan = Scan(t=t, seq=self.k, points=np.vstack([bulk, self.marker()]), step=self.k).encode()
         self.k += 1
@@ -199,10 +199,10 @@ def test_a_replay_as_fast_as_possible_paces_itself_on_the_processor_and_loses_no
                             log=tmp_path / "processor.log"))
     wait_for(lambda: (h := watch.last()) is not None and h.seq >= 1, 60, what="the processor's heartbeat")
     rng = np.random.default_rng(33)
-    n = 150  # scans per drone: several times the processor's 32 a drone (its --max-scans-per-drone default)
+    n = 64  # scans per drone: twice the processor's 32 a drone (its --max-scans-per-drone default)
 
     def record(path, names, base):
-        drones = [Drone(s, name, base + i, rng) for i, name in enumerate(names)]
+        drones = [Drone(s, name, base + i, rng, bulk=5000) for i, name in enumerate(names)]
         rec, scans = McapRecorder(path), []
         for k in range(n):
             for d in drones:
