@@ -212,5 +212,7 @@ class Reconstructor:
 
     def figures(self) -> dict:
         s = self.store
-        return {"points": len(s), "tiles": len(s.tiles), "tiles_built": self.built, "tiles_degenerate": self.degenerate,
-                "points_resident": s.resident, "tiles_spilled": s.spilled, "tiles_loaded": s.loaded}
+        with self._lock:  # one moment's figures (add() runs on the subscription's thread)
+            return {"points": len(s), "tiles": len(s.tiles), "tiles_built": self.built,
+                    "tiles_degenerate": self.degenerate,
+                    "points_resident": s.resident, "tiles_spilled": s.spilled, "tiles_loaded": s.loaded}
