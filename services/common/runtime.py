@@ -437,7 +437,7 @@ class Node:
                 for item in answer(str(query.key_expr), params):
                     reply_key, msg = item if isinstance(item, tuple) else (key, item)
                     # Block, not zenoh's default Drop for replies: a reply is asked for and has no later sample to
-                    # stand in for it (a map/cloud chunk of 4.8 MB dropped behind a slower link never arrived)
+                    # stand in for it (one chunk of a chunked answer dropped under congestion leaves it incomplete)
                     query.reply(reply_key, msg.encode(), congestion_control=zenoh.CongestionControl.BLOCK)
                     self.counters.add("published")
             except SchemaError as e:
