@@ -389,9 +389,7 @@ class Observer:
                 if time.monotonic() > end:
                     raise
                 time.sleep(1.0)
-        # No map/points subscription: the map and its drones come from map/cloud, whose replies are sent with
-        # congestion control Block (services/common/runtime.py; with zenoh's default Drop a 4.8 MB chunk never
-        # reached this client), each reply counted chunk by chunk.
+        # No map/points subscription: the map and its drones come from map/cloud, each reply counted chunk by chunk.
         self.subs = [self.session.declare_subscriber(keys.ALL_HEALTH, on_health),
                      self.session.declare_subscriber(keys.map_mesh(fleet), on_mesh)]
 
@@ -405,13 +403,16 @@ class Observer:
 
     def cloud(self, timeout: float = 60.0, tries: int = 5):
         """The twin's whole map (map/cloud): (N, 3) float32 points, the drone names in it. A reply is chunked
-        (`chunk` of `chunks`); on a busy machine a 4.8 MB chunk may not arrive (seen: 11,620 of 211,620 points),
-        so an incomplete reply is asked again."""
+        (`chunk` of `chunks`); an incomplete reply is asked again, and counts as incomplete."""
         import numpy as np
+        import zenoh
 
         for _ in range(tries):
             chunks, names, want = {}, set(), None
-            for reply in self.session.get(self.keys.map_cloud(self.fleet), timeout=timeout):
+            # unconsolidated: zenoh's default keeps only the last reply per key, and every chunk has the same key
+            # (what took all but one chunk before, not the network; services/common/bus.py query_replies says so)
+            for reply in self.session.get(self.keys.map_cloud(self.fleet), consolidation=zenoh.ConsolidationMode.NONE,
+                                          timeout=timeout):
                 if reply.ok is None:
                     continue
                 m = self.MapPoints.decode(reply.ok.payload.to_bytes())
