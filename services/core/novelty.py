@@ -8,19 +8,29 @@ least δ_ob. The result equals that definition exactly; the spatial index only m
   the cells that p's δ-box touches — 2 × 2 × 2 of them, p's own cell first (it holds the conflicting
   point most often); the range widens by a 1e-6-cell margin so that float rounding can never hide
   a neighbour, and a cell whose box is farther than δ_ob from p is skipped;
+* the slot of a cell is its 2 × 2 × 2 group's hash times 8 plus its place in the group, so the cells a
+  point looks up share cache lines (linear probing, ≤ 0.75 occupied cells per slot);
+* an occupancy bitmap, one 64-bit word per 4 × 4 × 4 cells (one word per 16 slots; blocks that share a
+  word share it, which only costs a lookup), says for sure that a cell is empty: most of the neighbour
+  cells of a new point are, and are then never probed;
 * an accepted point is inserted at once, so later points of the same scan see it (the V_t term).
+
+Why these: profiled on bench/novelty.py (docs/results.md has the figures), the Python side
+of a scan is ~0.2 ms (1–3 % at every size) and the growth of the arrays 10–13 % at 10^5; the rest is
+the kernel waiting on memory — a new point looks up ~5.4 cells, 4.6 of them empty — so the layout, not
+the arithmetic, sets the speed.
 
 Distances are computed in float64 from the float32 coordinates, as
 ``sqrt(dx*dx + dy*dy + dz*dz)``, and compared with ``>= δ_ob`` (kept) and ``<= C_range`` (kept);
 the brute-force oracle in the tests does the same arithmetic.
 
 Memory per stored point, index included: position 12 B + sensor origin 12 B (float32), scan id 4 B
-(the scan table holds its drone and capture time), chain link 4 B; growable arrays with ×1.25 steps;
-and 4 B per hash slot (a 5-bit fingerprint and the chain head: a probe reads a point only when the
-fingerprints agree) with 1.67–3.3 slots per occupied cell. Cells hold several points each, so the
-total stays under 48 B (``bench/novelty.py`` reports the measured figure, array slack included).
-The cell side 2·δ_ob was chosen by measurement: against δ_ob and 3·δ_ob, it is the fastest on
-volumetric data and close to the fastest on surfaces.
+(the scan table holds its drone and capture time), chain link 4 B; growable arrays with ×1.125 steps,
+grown only when a point must be stored (a bulk ``add`` allocates exactly); 4 B per hash slot (a 5-bit
+fingerprint and the chain head: a probe reads a point only when the fingerprints agree) with 1.33–2.7
+slots per occupied cell, and 0.5 B per slot of bitmap. ``bench/novelty.py`` reports the measured
+figure, array slack included (≤ 40 B on its maps). The cell side 2·δ_ob was chosen by measurement:
+against δ_ob and 3·δ_ob, it is the fastest on volumetric data and close to the fastest on surfaces.
 """
 
 from __future__ import annotations
@@ -33,8 +43,9 @@ import numpy as np
 _EMPTY = np.int32(-1)
 _IDX = np.int64((1 << 26) - 1)  # slot value = 5-bit fingerprint << 26 | point index
 MAX_POINTS = (1 << 26) - 1  # 67 M points per map (2.7 GB): beyond, split the map by area
-_MAX_LOAD = 0.6  # occupied cells per hash slot before the table doubles (linear probing stays short)
+_MAX_LOAD = 0.75  # occupied cells per hash slot before the table doubles (linear probing stays short)
 _FACE_EPS = 1e-6  # cell-coordinate distance to a face within which the neighbour range is widened
+_SLOTS_PER_WORD = 16  # occupancy bitmap: one 64-bit word (4 × 4 × 4 cells) per 16 hash slots
 _PRUNE = 1.0 + 1e-5  # a neighbour cell is skipped when its box lies farther than δ·(1 + 5e-6)
 
 
@@ -58,9 +69,10 @@ def _find(heads, P, cx, cy, cz, inv, mask):
     """Cell (cx, cy, cz) in the slot table: (slot, head point, fingerprint); head = -1 and slot = the
     empty slot to use when the cell is absent. A slot holds fingerprint << 26 | head (-1: empty), so
     a probe reads a point (to compare its cell) only when the 5-bit fingerprints agree."""
-    h = _hash(cx, cy, cz)
-    s = h & mask
-    fp = (h >> np.int64(40)) & np.int64(31)
+    g = _hash(cx >> np.int64(1), cy >> np.int64(1), cz >> np.int64(1))
+    par = ((cx & np.int64(1)) << np.int64(2)) | ((cy & np.int64(1)) << np.int64(1)) | (cz & np.int64(1))
+    s = ((g << np.int64(3)) | par) & mask
+    fp = ((g >> np.int64(40)) + par * np.int64(13)) & np.int64(31)
     while True:
         v = np.int64(heads[s])
         if v < 0:
@@ -71,6 +83,33 @@ def _find(heads, P, cx, cy, cz, inv, mask):
                     and _cell(np.float64(P[j, 2]), inv) == cz):
                 return s, j, fp
         s = (s + 1) & mask
+
+
+@nb.njit(cache=True, inline="always")
+def _occ_word(cx, cy, cz, wmask):
+    """Word of the occupancy bitmap that holds cell (cx, cy, cz): one 64-bit word per 4 × 4 × 4 cells."""
+    return _hash(cx >> np.int64(2), cy >> np.int64(2), cz >> np.int64(2)) & wmask
+
+
+@nb.njit(cache=True, inline="always")
+def _occ_bit(cx, cy, cz):
+    return np.uint64(1) << np.uint64(((cx & np.int64(3)) << np.int64(4)) | ((cy & np.int64(3)) << np.int64(2))
+                                     | (cz & np.int64(3)))
+
+
+@nb.njit(cache=True)
+def _occ_fill(occ, heads, P, inv):
+    """Set the bit of every occupied cell (after the table or the bitmap changed size)."""
+    occ[:] = 0
+    wmask = np.int64(occ.shape[0] - 1)
+    for s in range(heads.shape[0]):
+        v = heads[s]
+        if v >= 0:
+            j = np.int64(v) & _IDX
+            cx = _cell(np.float64(P[j, 0]), inv)
+            cy = _cell(np.float64(P[j, 1]), inv)
+            cz = _cell(np.float64(P[j, 2]), inv)
+            occ[_occ_word(cx, cy, cz, wmask)] |= _occ_bit(cx, cy, cz)
 
 
 @nb.njit(cache=True)
@@ -108,7 +147,7 @@ def _gap(k, t):
 
 @nb.njit(cache=True)
 def _insert(pts, org, org_per_point, pos, c_range, check, delta, inv, start, accepted,
-            P, O, S, nxt, heads, mask, n, ncells, cell_limit, cap, scan_id):
+            P, O, S, nxt, heads, mask, n, ncells, cell_limit, cap, scan_id, occ):
     """Run Algorithm 1 over pts[start:]; stop early when the point arrays are full or the table
     needs to grow. Returns (index reached, n, ncells)."""
     d2 = delta * delta
@@ -121,10 +160,9 @@ def _insert(pts, org, org_per_point, pos, c_range, check, delta, inv, start, acc
     N = pts.shape[0]
     i = start
     big = np.int64(1) << np.int64(62)
+    wmask = np.int64(occ.shape[0] - 1)
     lcx, lcy, lcz, lslot, lhead, lfp = big, big, big, np.int64(-1), np.int64(-1), np.int64(0)
     while i < N:
-        if n >= cap or ncells >= cell_limit:
-            return i, n, ncells
         px = np.float64(pts[i, 0])
         py = np.float64(pts[i, 1])
         pz = np.float64(pts[i, 2])
@@ -150,8 +188,11 @@ def _insert(pts, org, org_per_point, pos, c_range, check, delta, inv, start, acc
         # Consecutive points of a scan often share a cell: reuse the last lookup then.
         if cx == lcx and cy == lcy and cz == lcz:
             own_slot, own_head, own_fp = lslot, lhead, lfp
-        else:
+        elif occ[_occ_word(cx, cy, cz, wmask)] & _occ_bit(cx, cy, cz):
             own_slot, own_head, own_fp = _find(heads, P, cx, cy, cz, inv, mask)
+            lcx, lcy, lcz, lslot, lhead, lfp = cx, cy, cz, own_slot, own_head, own_fp
+        else:  # an empty cell for sure: its slot is looked up only if p is stored
+            own_slot, own_head, own_fp = np.int64(-1), np.int64(-1), np.int64(0)
             lcx, lcy, lcz, lslot, lhead, lfp = cx, cy, cz, own_slot, own_head, own_fp
         if check:
             ok = not _conflict(own_head, px, py, pz, P, nxt, d2_lo, d2_hi, delta)
@@ -179,6 +220,8 @@ def _insert(pts, org, org_per_point, pos, c_range, check, delta, inv, start, acc
                         gz = _gap(kz, tz)
                         if gxy + gz * gz >= r2p:
                             continue
+                        if not (occ[_occ_word(kx, ky, kz, wmask)] & _occ_bit(kx, ky, kz)):
+                            continue  # empty for sure
                         _, j, _ = _find(heads, P, kx, ky, kz, inv, mask)
                         if _conflict(j, px, py, pz, P, nxt, d2_lo, d2_hi, delta):
                             ok = False
@@ -187,6 +230,8 @@ def _insert(pts, org, org_per_point, pos, c_range, check, delta, inv, start, acc
                         break
                 if not ok:
                     break
+        if ok and (n >= cap or (own_head < 0 and ncells >= cell_limit)):
+            return i, n, ncells  # full: grow, then decide p again (nothing of it was stored)
         if ok:
             P[n, 0] = pts[i, 0]
             P[n, 1] = pts[i, 1]
@@ -202,6 +247,10 @@ def _insert(pts, org, org_per_point, pos, c_range, check, delta, inv, start, acc
             S[n] = scan_id
             nxt[n] = own_head
             if own_head < 0:
+                if own_slot < 0:
+                    own_slot, _, own_fp = _find(heads, P, cx, cy, cz, inv, mask)
+                    lslot, lfp = own_slot, own_fp
+                occ[_occ_word(cx, cy, cz, wmask)] |= _occ_bit(cx, cy, cz)
                 ncells += 1
             heads[own_slot] = np.int32((own_fp << np.int64(26)) | n)
             lhead = np.int64(n)  # the cached lookup is of this cell (set just above)
@@ -288,12 +337,13 @@ class NoveltyMap:
         self._S = np.empty(cap, np.uint32)
         self._next = np.empty(cap, np.int32)
         self._heads = np.full(1024, _EMPTY, np.int32)
+        self._occ = np.zeros(1024 // _SLOTS_PER_WORD, np.uint64)
         self._n = 0
         self._ncells = 0
 
     def _grow_points(self, need: int) -> None:
         cap = self._P.shape[0]
-        new = max(need, cap + cap // 4, 1024)  # ×1.25: little slack, amortised O(1) copies
+        new = max(need, cap + cap // 8, 1024)  # ×1.125: little slack, amortised O(1) copies
         for name in ("_P", "_O"):
             a = np.empty((new, 3), np.float32)
             a[: self._n] = getattr(self, name)[: self._n]
@@ -308,6 +358,8 @@ class NoveltyMap:
         heads = np.full(size, _EMPTY, np.int32)
         _rehash(heads, self._heads, self._P, self._inv, np.int64(size - 1))
         self._heads = heads
+        self._occ = np.zeros(size // _SLOTS_PER_WORD, np.uint64)
+        _occ_fill(self._occ, heads, self._P, self._inv)
 
     def _new_scan(self, drone: int, t: float) -> int:
         if self._nscans == self._scan_t.shape[0]:
@@ -348,9 +400,13 @@ class NoveltyMap:
             raise ValueError(f"a map holds at most {MAX_POINTS} points; split the area into several maps")
         scan_id = self._new_scan(int(drone), float(t))
         i = 0
+        first = True
         while i < N:
-            if self._n >= self._P.shape[0]:
+            if not check and self._n + (N - i) > self._P.shape[0]:
+                self._grow_points(self._n + N - i)  # a bulk add stores every point: exactly what it needs
+            elif not first and self._n >= self._P.shape[0]:
                 self._grow_points(self._n + 1)  # by ×1.25: the kernel stops again when full
+            first = False
             limit = int(_MAX_LOAD * self._heads.shape[0])
             if self._ncells >= limit:
                 self._grow_table()
@@ -358,7 +414,7 @@ class NoveltyMap:
             i, self._n, self._ncells = _insert(
                 pts, org, per_point, pos, self.max_range, check, self.delta, self._inv, i, accepted,
                 self._P, self._O, self._S, self._next, self._heads, np.int64(self._heads.shape[0] - 1),
-                self._n, self._ncells, limit, self._P.shape[0], np.uint32(scan_id))
+                self._n, self._ncells, limit, self._P.shape[0], np.uint32(scan_id), self._occ)
         return accepted
 
     def move(self, index: np.ndarray, points: np.ndarray, origins: np.ndarray) -> None:
@@ -383,6 +439,8 @@ class NoveltyMap:
                                   self._n, limit)
             if done == self._n:
                 self._ncells = cells
+                self._occ = np.zeros(self._heads.shape[0] // _SLOTS_PER_WORD, np.uint64)
+                _occ_fill(self._occ, self._heads, self._P, self._inv)
                 return
             self._heads = np.full(self._heads.shape[0] * 2, _EMPTY, np.int32)
 
@@ -403,13 +461,14 @@ class NoveltyMap:
         """An independent copy (arrays trimmed to what is used, plus the usual growth slack later)."""
         new = NoveltyMap.__new__(NoveltyMap)
         new.__dict__.update(self.__dict__)
-        for name in ("_P", "_O", "_S", "_next", "_heads", "_scan_t", "_scan_drone"):
+        for name in ("_P", "_O", "_S", "_next", "_heads", "_occ", "_scan_t", "_scan_drone"):
             setattr(new, name, getattr(self, name).copy())
         return new
 
     def reset(self) -> None:
         """Empty the map (keeps the allocated arrays for the next episode)."""
         self._heads.fill(_EMPTY)
+        self._occ.fill(0)
         self._n = 0
         self._ncells = 0
         self._nscans = 0
@@ -445,4 +504,5 @@ class NoveltyMap:
     def nbytes(self) -> int:
         """Bytes allocated for the points and the index (slack of the growable arrays included)."""
         return int(self._P.nbytes + self._O.nbytes + self._S.nbytes + self._next.nbytes + self._heads.nbytes
+                   + self._occ.nbytes
                    + self._scan_t.nbytes + self._scan_drone.nbytes)
