@@ -25,6 +25,16 @@ def _trainer(endpoint: str, *args: str) -> subprocess.Popen:
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
 
 
+def _stop(proc: subprocess.Popen) -> str:
+    """SIGTERM, then its output; SIGKILL if it has not exited within a minute (a busy machine's clean exit)."""
+    proc.terminate()
+    try:
+        return proc.communicate(timeout=60)[0]
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        return proc.communicate()[0]
+
+
 class _Collect:
     def __init__(self, session, key, cls):
         self.items, self.cls = [], cls
@@ -54,7 +64,8 @@ def test_short_training_run_over_the_bus_survives_bad_input_and_a_dead_sim(zenoh
                     "--stall-timeout-s", "2", "--metrics-period-s", "0.3", "--instance", "bus-test",
                     "--observation", "paper")  # the toy peer publishes steps only (no map/points)
     try:
-        wait_for(lambda: sum(p.steps for p in peers) >= 150, 60, what="the trainer to drive the peers")
+        wait_for(lambda: sum(p.steps for p in peers) >= 150, 120, what="the trainer to drive the peers",
+                 progress=lambda: sum(p.steps for p in peers))  # 120 s without a step (start-up at load 30)
         peers[2].stop()  # a sim that stops answering mid-episode
         stopped_at = peers[2].steps
         for key, payload in _bad_steps("f0"):
@@ -62,7 +73,7 @@ def test_short_training_run_over_the_bus_survives_bad_input_and_a_dead_sim(zenoh
         stall = wait_for(lambda: next((m for m in metrics.items if m.values.get("stalls", 0) >= 1), None), 30,
                          what="the stall to be reported")
         wait_for(lambda: metrics.items[-1].global_step >= stall.global_step + 300, 30,
-                 what="training to go on with the other sims")
+                 what="training to go on with the other sims", progress=lambda: metrics.items[-1].global_step)
         proc.terminate()  # SIGTERM: the run writes its files and exits cleanly
         rc = proc.wait(timeout=60)
         out = proc.stdout.read()
@@ -115,19 +126,14 @@ def test_deploy_flies_a_drone_from_a_checkpoint(zenoh_router, tmp_path):
     proc = _trainer(zenoh_router, "--deploy", str(tmp_path / "p.pt"), "--fleet", "demo", "--drone", "d0",
                     "--instance", "deploy-test")
     try:
-        wait_for(lambda: peer.steps >= 80 or peer.episode >= 3 or proc.poll() is not None, 60,
-                 what="the deployed policy to fly d0")
+        wait_for(lambda: peer.steps >= 80 or peer.episode >= 3 or proc.poll() is not None, 120,
+                 what="the deployed policy to fly d0", progress=lambda: peer.steps)
         assert proc.poll() is None, proc.communicate()[0]
         wait_for(lambda: any(h.rejected > 0 for h in health.items), 10, what="d1's steps to be rejected")
         assert other.steps == 0
         assert any(h.values.get("policy") == "dqn" for h in health.items)
     finally:
-        proc.terminate()
-        try:
-            out = proc.communicate(timeout=10)[0]
-        except subprocess.TimeoutExpired:
-            proc.kill()
-            out = proc.communicate()[0]
+        out = _stop(proc)
         peer.close()
         other.close()
     assert "deploying DQN policy" in out
@@ -140,10 +146,9 @@ def test_deploy_without_a_checkpoint_falls_back_to_a_random_walk(zenoh_router, t
     proc = _trainer(zenoh_router, "--deploy", str(tmp_path / "missing.pt"), "--fleet", "demo", "--drone", "d0",
                     "--area-bounds", TOY_BOUNDS)
     try:
-        wait_for(lambda: peer.steps >= 20, 60, what="the random walk to fly d0")
+        wait_for(lambda: peer.steps >= 20, 120, what="the random walk to fly d0", progress=lambda: peer.steps)
     finally:
-        proc.terminate()
-        out = proc.communicate(timeout=10)[0]
+        out = _stop(proc)
         peer.close()
     assert "RANDOM WALK" in out
     s.close()
