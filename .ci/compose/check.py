@@ -772,6 +772,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--fresh", action="store_true", help="rebuild the base image (and so every layer) from nothing")
     p.add_argument("--skip-secure", action="store_true", help="leave the secure profile out")
+    p.add_argument("--skip-plain", action="store_true", help="leave the plain profile's checks out (a rerun)")
     p.add_argument("--skip-two-hosts", action="store_true", help="leave the two-namespace deployment out")
     p.add_argument("--no-build", action="store_true", help="check the images already built (a rerun of the checks)")
     p.add_argument("--start-s", type=float, default=HEARTBEATS_BY_S,
@@ -840,7 +841,8 @@ def main(argv: list[str] | None = None) -> int:
             try:
                 if a.build_only:
                     raise _Skip
-                plain_stack(r, artifacts, cfg)
+                if not a.skip_plain:
+                    plain_stack(r, artifacts, cfg)
                 if not a.skip_secure:
                     secure_stack(r)
                 if not a.skip_two_hosts:
