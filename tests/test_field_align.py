@@ -3,13 +3,12 @@ sharpness on the real Intel log (the Must-show 'alignment improving sharpness on
 
 from __future__ import annotations
 
-import sys
 
 import numpy as np
 
-from conftest import REPO, need_data
+from conftest import need_data
 
-sys.path.insert(0, str(REPO / "bench"))  # the map measures and the Open3D peer (bench/_align.py: not in the wheel)
+import support.bench_align  # noqa: F401,E402  (bench/_align.py as _align, bench/ kept off sys.path)
 
 from _align import (AlignParams, align_track, overlap_agreement, pose_matrix, sharpness,  # noqa: E402
                                   surface_distances)

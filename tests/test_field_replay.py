@@ -60,7 +60,7 @@ def _cloud(session, fleet):
 def test_intel_log_through_the_processor_two_sessions_one_map(zenoh_router, processor, tmp_path):
     from aerotwin.bus_schema import keys
     from scipy.spatial import cKDTree
-    sys.path.insert(0, str(REPO / "bench"))  # the Open3D aligner and map measures: bench/_align.py, not in the wheel
+    import support.bench_align  # noqa: F401,E402  (bench/_align.py as _align, bench/ kept off sys.path)
     from _align import align_sessions, overlap_agreement, pose_matrix, place
     from aerotwin.field.importers import read_clf, split_track, write_tracks
     from aerotwin.field.mcap_io import recording_span

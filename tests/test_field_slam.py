@@ -13,17 +13,16 @@ corridor with known walls, driven along a known path.
 
 from __future__ import annotations
 
-import sys
 
 import numpy as np
 
-from conftest import REPO, need_data
+from conftest import need_data
 from aerotwin.core.exploration_params import ExplorationParams
 from aerotwin.core.frames import inverse_pose as inv
 from aerotwin.core.frames import pose_matrix
 from aerotwin.field.slam import FieldSlam, SlamParams, relative_pose_error
 
-sys.path.insert(0, str(REPO / "bench"))  # the map measures and the Open3D peer (bench/_align.py: not in the wheel)
+import support.bench_align  # noqa: F401,E402  (bench/_align.py as _align, bench/ kept off sys.path)
 
 DELTA_OB = ExplorationParams().delta_ob
 RANGE_SIGMA = 0.01

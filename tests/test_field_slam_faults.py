@@ -10,20 +10,19 @@ publishing every scan with telemetry in order.
 
 from __future__ import annotations
 
-import sys
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from conftest import REPO, need_data
+from conftest import need_data
 from aerotwin.core.frames import inverse_pose as inv
 from aerotwin.core.frames import pose_matrix
 from aerotwin.core.frames import transform_points as _transform
 from aerotwin.field.importers import read_clf
 from aerotwin.field.slam import FieldSlam, SlamParams, slam_track
 
-sys.path.insert(0, str(REPO / "bench"))  # the map measures and the Open3D peer (bench/_align.py: not in the wheel)
+import support.bench_align  # noqa: F401,E402  (bench/_align.py as _align, bench/ kept off sys.path)
 
 from _align import sharpness  # noqa: E402
 

@@ -10,19 +10,18 @@ merge puts B's first pose against the odometry's is checked too.
 
 from __future__ import annotations
 
-import sys
 from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from conftest import REPO, need_data
+from conftest import need_data
 from aerotwin.core.frames import inverse_pose, pose_matrix, pose_parts, rotation_angle, transform_points
 from aerotwin.field.importers import read_clf, split_track
 from aerotwin.field.sessions import merge_sessions
 from aerotwin.field.slam import SlamParams
 
-sys.path.insert(0, str(REPO / "bench"))  # the map measures: bench/_align.py (not in the wheel)
+import support.bench_align  # noqa: F401,E402  (bench/_align.py as _align, bench/ kept off sys.path)
 from _align import overlap_agreement  # noqa: E402
 
 
