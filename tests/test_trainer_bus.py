@@ -163,17 +163,19 @@ def test_training_against_real_sim_and_processor_nodes(zenoh_router, tmp_path):
     bus = bus_argv(zenoh_router)
     procs = [subprocess.Popen([PY, "-m", "aerotwin.sim", *bus, "--fleet", f"t{i}", "--drone", "d0", "--city-seed",
                                str(10 + i), "--run", "lockstep", "--episode-steps", "40"], cwd=REPO,
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL) for i in range(2)]
+                              stdout=(tmp_path / f"sim{i}.log").open("w"), stderr=subprocess.STDOUT)
+             for i in range(2)]  # each service's log kept beside the run, for the failure message
     procs.append(subprocess.Popen([PY, "-m", "aerotwin.processor", *bus, "--fleet", "t0,t1", "--training",
-                                   "--episode-steps", "40"], cwd=REPO, stdout=subprocess.DEVNULL,
-                                  stderr=subprocess.DEVNULL))
+                                   "--episode-steps", "40"], cwd=REPO, stdout=(tmp_path / "processor.log").open("w"),
+                                  stderr=subprocess.STDOUT))
     s = client_session(zenoh_router)
     steps = _Collect(s, keys.step("*", "d0"), Step)
     try:
         out = subprocess.run([PY, "-m", "aerotwin.trainer", *bus, "--no-progress", "--fleets", "t0,t1",
                               "--total-steps", "250", "--learning-starts", "100", "--buffer-size", "5000",
                               "--out", str(tmp_path / "run")], cwd=REPO, capture_output=True, text=True, timeout=150)
-        assert out.returncode == 0, out.stdout + out.stderr
+        logs = "".join(f"\n--- {f.name}\n" + f.read_text()[-2000:] for f in sorted(tmp_path.glob("*.log")))
+        assert out.returncode == 0, out.stdout + out.stderr + logs
     finally:
         for p in procs:
             p.terminate()
