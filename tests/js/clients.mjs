@@ -7,10 +7,10 @@
 // Each prints one JSON object per line; the last line of `tileset` is the summary.
 import { readFile } from 'node:fs/promises';
 import path from 'node:path';
-import http from 'node:http';
 import validator from 'gltf-validator';
 import { load } from '@loaders.gl/core';
 import { Tiles3DLoader } from '@loaders.gl/3d-tiles';
+import { serve } from './serve.mjs';
 
 async function validate(files) {
   for (const file of files) {
@@ -60,22 +60,6 @@ function outsideBox(box, p) {
     worst = Math.max(worst, Math.abs(proj) - len);
   }
   return worst;
-}
-
-// Serve a folder on 127.0.0.1 (a free port), as a web server would serve a tileset to a client.
-async function serve(folder) {
-  const server = http.createServer(async (req, res) => {
-    try {
-      const file = path.join(folder, decodeURIComponent(new URL(req.url, 'http://x').pathname));
-      if (!file.startsWith(folder)) throw new Error('outside');
-      res.end(await readFile(file));
-    } catch {
-      res.statusCode = 404;
-      res.end();
-    }
-  });
-  await new Promise((ok) => server.listen(0, '127.0.0.1', ok));
-  return server;
 }
 
 async function tileset(file, quiet = false) {

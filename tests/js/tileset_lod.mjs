@@ -12,28 +12,12 @@
 // Prints one JSON object per height: {height_m, tiles, points, contents_loaded}; the last line is
 // {total_tiles, total_points} over the whole tree (every content loaded), for comparison.
 import path from 'node:path';
-import http from 'node:http';
-import { readFile } from 'node:fs/promises';
 import { load } from '@loaders.gl/core';
 import { Tiles3DLoader } from '@loaders.gl/3d-tiles';
+import { serve } from './serve.mjs';
 
 const SCREEN_H = 1080;
 const FOV_Y = Math.PI / 3;
-
-async function serve(folder) {
-  const server = http.createServer(async (req, res) => {
-    try {
-      const file = path.join(folder, decodeURIComponent(new URL(req.url, 'http://x').pathname));
-      if (!file.startsWith(folder)) throw new Error('outside');
-      res.end(await readFile(file));
-    } catch {
-      res.statusCode = 404;
-      res.end();
-    }
-  });
-  await new Promise((ok) => server.listen(0, '127.0.0.1', ok));
-  return server;
-}
 
 // Distance from a point to an axis-aligned box given as 3D Tiles' centre + three half-axis vectors.
 function boxDistance(box, p) {
