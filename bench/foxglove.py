@@ -154,13 +154,7 @@ def foxglove_arm(session, endpoint: str, points: list, fleet: str, burst: bool) 
         wait_matched(pub)
         time.sleep(1.0)  # the client connected (its first advertisement comes with the first tile)
         t0 = time.time()
-        if burst:
-            sent = []
-            for _, _, n, payload in points:
-                sent.append((time.time(), n))
-                pub.put(payload)
-        else:
-            sent = replay(points, pub.put)
+        sent = replay(points, pub.put, paced=not burst)
         summary = client.wait(180)
         pub.undeclare()
         done = max((t for t, _ in client.frames), default=t0 * 1000) / 1000.0 - t0
@@ -202,13 +196,7 @@ def ros2_arm(session, endpoint: str, points: list, fleet: str, burst: bool) -> t
         wait_matched(pub)
         time.sleep(1.0)
         t0 = time.time()
-        if burst:
-            sent = []
-            for _, _, n, payload in points:
-                sent.append((time.time(), n))
-                pub.put(payload)
-        else:
-            sent = replay(points, pub.put)
+        sent = replay(points, pub.put, paced=not burst)
         end = time.monotonic() + 120.0
         while sum(n for _, n in frames) < total and time.monotonic() < end:
             time.sleep(0.05)

@@ -248,12 +248,14 @@ def wait_matched(pub, timeout: float = 10.0) -> None:
         time.sleep(0.05)
 
 
-def replay(points: list, put) -> list[tuple[float, int]]:
-    """Publish the recorded map-points messages at their recorded relative times; (publication, points)."""
+def replay(points: list, put, paced: bool = True) -> list[tuple[float, int]]:
+    """Publish the recorded map-points messages at their recorded relative times (``paced``) or back to back (a
+    burst); (publication, points)."""
     sent = []
     t0, w0 = points[0][0], time.monotonic()
     for t_arr, _, n, payload in points:
-        time.sleep(max(0.0, w0 + (t_arr - t0) - time.monotonic()))
+        if paced:
+            time.sleep(max(0.0, w0 + (t_arr - t0) - time.monotonic()))
         sent.append((time.time(), n))
         put(payload)
     return sent
